@@ -41,6 +41,9 @@ Choices where the sources are silent:
   offset that it subtracts from e(k) before its tests so that they see white
   innovations again (the state update keeps using the raw innovation, which is the
   plant's true driving term).
+- At a confirmation the onset is estimated as well (`_onset`: GLR over onsets from
+  LOOKBACK_WINDOWS windows before the alarm scan to near the window's end): with a high αFDT a
+  fault usually begins inside, or just before, a window opened by a false alarm.
 - Detection state (a candidate being watched) is not retained across a restart;
   compensation, innovation offsets and the predictor state are.
 """
@@ -59,9 +62,20 @@ from service.model import InnovationsModel
 FaultType = Literal["sensor", "actuator", "disturbance"]
 FAULT_TYPES: tuple[str, ...] = ("sensor", "actuator", "disturbance")
 
+# How many windows before the confirmed one the onset of a fault may be placed in: a fault that
+# starts inside a window opened by a false alarm often fails that window's test and the next.
+LOOKBACK_WINDOWS = 2
+
+
+def history_length(window: int) -> int:
+    """Innovations the FDI keeps: the confirmed window (N+1) and LOOKBACK_WINDOWS windows before it."""
+    return (LOOKBACK_WINDOWS + 1) * window + 1
+
+
 def signature_horizon(window: int) -> int:
-    """Largest age k − t a signature is needed for: the refinement window ends at 2N+1 (+1 actuator)."""
-    return 2 * window + 2
+    """Largest age k − t a signature is needed for: the longest isolation window (history_length),
+    the refinement window after it (N+1), and one sample for the actuator alignment."""
+    return history_length(window) + window + 1
 
 
 # A hypothesis whose signature has less energy than this over the window cannot be estimated.
@@ -312,16 +326,19 @@ class RetainedState(BaseModel):
 
 @dataclass(frozen=True)
 class _Hypotheses:
-    """Enabled hypotheses, with window signatures aligned to the candidate scan."""
+    """Enabled hypotheses, with signatures aligned to the first innovation that shows the fault:
+    row j is the signature of the j-th innovation from the onset (G(j), actuator G(j+1))."""
 
     locations: tuple[Location, ...]
     index: np.ndarray  # component of e_f
-    age: np.ndarray  # samples from fault onset to the confirmation scan
-    weighted: np.ndarray  # (N+1, r, H): Ve⁻¹ g_h(j)
-    energy: np.ndarray  # (H,): c_h = Σ g_hᵀ Ve⁻¹ g_h
-    energy_cum: np.ndarray  # (N+1, H): c_h over the first j+1 lags (windows that start later)
-    weighted_tail: np.ndarray  # (N+1, r, H): Ve⁻¹ g_h(N+1+j), the window after the first
-    energy_tail: np.ndarray  # (H,)
+    shift: np.ndarray  # 1 for actuators (G_u(0) = 0), else 0: age of row j is j + shift
+    weighted: np.ndarray  # (signature_horizon, r, H): Ve⁻¹ g_h(j + shift)
+    energy_cum: np.ndarray  # (signature_horizon, H): c_h = Σ g_hᵀ Ve⁻¹ g_h over rows 0…j
+
+    def statistic(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """d_h = Σ_j g_hᵀ Ve⁻¹ e(j) and c_h for a window whose first innovation is the onset's."""
+        n = window.shape[0]
+        return np.einsum("jah,ja->h", self.weighted[:n], window), self.energy_cum[n - 1]
 
 
 class FaultTolerance:
@@ -339,8 +356,8 @@ class FaultTolerance:
         self.fdt_threshold = float(chi2.ppf(1 - config.alpha_fdt, r))
         self.fct_threshold = float(chi2.ppf(1 - config.alpha_fct, r * (N + 1)))
         self.isolation_threshold = float(chi2.ppf(1 - config.alpha_isolation, 1))
-        # Two windows and one step: the refinement window follows the first (J up to age 2N+1), and
-        # the actuator hypothesis is aligned one sample late (module docstring).
+        # Ages up to signature_horizon: isolation windows reach back before the confirmed one, the
+        # refinement window follows, and the actuator hypothesis is aligned one sample late.
         self.signature = {
             kind: signatures(model.phi, model.gamma, model.c, model.k, signature_horizon(N), kind)  # type: ignore[arg-type]
             for kind in FAULT_TYPES
@@ -356,12 +373,16 @@ class FaultTolerance:
         self._e = np.zeros(r)  # raw innovation of the last scan, for the time update
         self._primed = False
         self._scan = 0
-        self._ring = np.zeros((N + 1, r))  # test innovations of the last N+1 scans
+        # Test innovations of the last history_length scans: the window and the ones before it,
+        # where the onset of a fault confirmed late may lie.
+        self._ring = np.zeros((history_length(N), r))
         self._ring_pos = 0
+        self._clean_since = 0  # first scan whose innovation is consistent with the compensation in force
         self._candidate: tuple[int, float] | None = None  # (scan, t_s) of the FDT alarm
         self._reanchored = False  # the candidate was moved to a later onset once already
-        # Refinement of the last isolation: (hypothesis, first scan of its window, Σ d so far).
-        self._refine: tuple[int, int, float] | None = None
+        # Refinement of the last isolation: (hypothesis, first scan of its window, its first
+        # signature row = the isolation window's length, Σ d so far).
+        self._refine: tuple[int, int, int, float] | None = None
         self._fct_sum = 0.0
 
     def _hypotheses(self) -> _Hypotheses:
@@ -378,27 +399,23 @@ class FaultTolerance:
                     hint = " (set disturbance_hypothesis)" if key.startswith("disturbance:") else ""
                     raise ValueError(f"enabled: {key!r} is not a location of this model{hint}")
             locs = [by_key[key] for key in cfg.enabled]
-        cols, tails, index, age = [], [], [], []
+        rows = signature_horizon(N)  # ages shift … shift + signature_horizon − 1
+        cols, index, shift = [], [], []
         for loc in locs:
             i = self._names[loc.type].index(loc.signal)
-            shift = 1 if loc.type == "actuator" else 0
-            cols.append(self.signature[loc.type][0][shift : shift + N + 1, :, i])
-            tails.append(self.signature[loc.type][0][shift + N + 1 : shift + 2 * N + 2, :, i])
+            s = 1 if loc.type == "actuator" else 0
+            cols.append(self.signature[loc.type][0][s : s + rows, :, i])
             index.append(i)
-            age.append(N + shift)
-        g = np.stack(cols, axis=2) if cols else np.zeros((N + 1, self.model.r, 0))
-        g_tail = np.stack(tails, axis=2) if tails else np.zeros((N + 1, self.model.r, 0))
+            shift.append(s)
+        g = np.stack(cols, axis=2) if cols else np.zeros((rows, self.model.r, 0))
         weighted = np.einsum("ab,jbh->jah", self._ve_inv, g)
-        weighted_tail = np.einsum("ab,jbh->jah", self._ve_inv, g_tail)
-        energy = np.einsum("jah,jah->h", g, weighted)
-        for loc, c in zip(locs, energy, strict=True):
+        energy_cum = np.cumsum(np.einsum("jah,jah->jh", g, weighted), axis=0)
+        for loc, c in zip(locs, energy_cum[N], strict=True):
             if c < MIN_SIGNATURE_ENERGY:
                 raise ValueError(f"enabled: {loc.key} has no signature over the window (c = {c:.3g}); "
                                  "disable it")
-        energy_cum = np.cumsum(np.einsum("jah,jah->jh", g, weighted), axis=0)
-        return _Hypotheses(tuple(locs), np.array(index, dtype=int), np.array(age, dtype=int),
-                           weighted, energy, energy_cum, weighted_tail,
-                           np.einsum("jah,jah->h", g_tail, weighted_tail))
+        return _Hypotheses(tuple(locs), np.array(index, dtype=int), np.array(shift, dtype=int),
+                           weighted, energy_cum)
 
     # -- compensation ---------------------------------------------------------------------
 
@@ -449,13 +466,14 @@ class FaultTolerance:
         previous = float(store[i])
         store[i] = 0.0
         self._refine = None  # the instrument was recalibrated: nothing left to refine
+        self._clean_since = self._scan
         return [CompensationReset(t_s=t_s, scan=self._scan, location=loc, previous=previous)]
 
     # -- the scan ---------------------------------------------------------------------------
 
     def _predict(self, y: np.ndarray, u: np.ndarray) -> tuple[int, np.ndarray, float]:
         """The FDI predictor's step: time update with u, this scan's test innovation e and ε."""
-        model, N = self.model, self.config.window
+        model = self.model
         if self._primed:
             self._x = model.phi @ self._x + model.gamma @ (u + self._u_comp) + model.k @ self._e
         self._primed = True
@@ -464,9 +482,13 @@ class FaultTolerance:
         e_raw = y - self._y_comp - model.c @ self._x
         e = e_raw - self._offset
         self._ring[self._ring_pos] = e
-        self._ring_pos = (self._ring_pos + 1) % (N + 1)
+        self._ring_pos = (self._ring_pos + 1) % self._ring.shape[0]
         self._e = e_raw
         return scan, e, float(e @ self._ve_inv @ e)
+
+    def _history(self, length: int) -> np.ndarray:
+        """The last `length` test innovations, oldest first."""
+        return np.roll(self._ring, -self._ring_pos, axis=0)[self._ring.shape[0] - length :]
 
     def track(self, y: np.ndarray, u: np.ndarray) -> None:
         """FTCS switched off: keep the predictor on the plant (so switching on is bumpless) but
@@ -498,21 +520,24 @@ class FaultTolerance:
             events.append(FctRejected(t_s=t_s, scan=scan, candidate_s=cand_t, fct_sum=fct_sum,
                                       threshold=self.fct_threshold))
             return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, corrections=refined)
-        onset = 0 if self._reanchored else self._later_onset()
-        if onset:
+        onset = 0 if self._reanchored else self._onset(cand_scan)
+        if onset > 0:
             # The window opened on a false FDT alarm and the fault began inside it: watch a full
             # window from the fault's onset instead, so that isolation sees the whole signature.
-            tail = np.roll(self._ring, -self._ring_pos, axis=0)[onset:]
+            tail = self._history(N + 1 - onset)
             self._candidate = (cand_scan + onset, cand_t + onset * self.sample_time_s)
             self._fct_sum = float(np.einsum("ja,ab,jb->", tail, self._ve_inv, tail))
             self._reanchored = True
             return FtcsStep(events, e, eps, self.fdt_threshold, self._fct_sum, self.fct_threshold,
                             corrections=refined)
+        # onset < 0: the fault began in a window before, whose test it did not pass; isolate on
+        # the innovations from its onset, with the signature aligned there.
         self._reanchored = False
-        events.append(FaultConfirmed(t_s=t_s, scan=scan, occurred_s=cand_t, fct_sum=fct_sum,
+        onset_t = cand_t + onset * self.sample_time_s
+        events.append(FaultConfirmed(t_s=t_s, scan=scan, occurred_s=onset_t, fct_sum=fct_sum,
                                      threshold=self.fct_threshold))
         self._refine = None  # a new fault: the last isolation's refinement window is no longer clean
-        glr, corrections = self._isolate(y, t_s, scan, cand_t, events)
+        glr, corrections = self._isolate(y, t_s, scan, onset_t, N + 1 - onset, events)
         corrections = refined + corrections
         return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, glr, corrections)
 
@@ -524,19 +549,20 @@ class FaultTolerance:
         windows is b̂₁ + c₂ r̂ / (c₁ + c₂), r̂ = d₂ / c₂ the tail window's estimate of the residual."""
         if self._refine is None:
             return []
-        h, start, d = self._refine
+        h, start, first, d = self._refine
         hyp, N = self._hyp, self.config.window
         j = scan - start
-        d += float(np.einsum("a,a->", hyp.weighted_tail[j, :, h], e))
+        d += float(np.einsum("a,a->", hyp.weighted[first + j, :, h], e))
         if j < N:
-            self._refine = (h, start, d)
+            self._refine = (h, start, first, d)
             return []
         self._refine = None
-        c1, c2 = float(hyp.energy[h]), float(hyp.energy_tail[h])
+        c1 = float(hyp.energy_cum[first - 1, h])
+        c2 = float(hyp.energy_cum[first + N, h]) - c1
         if c2 < MIN_SIGNATURE_ENERGY:
             return []
         delta = d / (c1 + c2)  # = c₂ r̂ / (c₁ + c₂)
-        return self._accommodate(h, delta, int(hyp.age[h]) + N + 1, y, t_s, scan, events)
+        return self._accommodate(h, delta, first + N + int(hyp.shift[h]), y, t_s, scan, events)
 
     def _accommodate(self, h: int, delta: float, age: int, y: np.ndarray, t_s: float, scan: int,
                      events: list[Any]) -> list[StateCorrection]:
@@ -552,6 +578,7 @@ class FaultTolerance:
         self._x += state_correction(corrections, self.signature["sensor"][1], self.signature["actuator"][1])
         # The innovation the corrected, compensated predictor would have had this scan (for its time update).
         self._e = y - self._y_comp - self.model.c @ self._x
+        self._clean_since = scan + 1
         return corrections
 
     def _glr_confirms(self) -> bool:
@@ -560,39 +587,42 @@ class FaultTolerance:
         if self.config.confirmation != "chi2_or_glr" or not self._hyp.locations:
             return False
         hyp, N = self._hyp, self.config.window
-        window = np.roll(self._ring, -self._ring_pos, axis=0)
-        d = np.einsum("jah,ja->h", hyp.weighted[1:], window[1:])
+        d = np.einsum("jah,ja->h", hyp.weighted[1 : N + 1], self._history(N))
         energy = np.maximum(hyp.energy_cum[N] - hyp.energy_cum[0], MIN_SIGNATURE_ENERGY)
         return bool(np.max(d * d / energy) > self.glr_confirm_threshold)
 
-    def _later_onset(self) -> int:
-        """Offset (scans after the FDT alarm) of the fault's onset, when a later onset explains the
-        window significantly better than the alarm scan does; 0 otherwise.
+    def _onset(self, cand_scan: int) -> int:
+        """Offset (scans from the FDT alarm) of the fault's onset, when another onset explains the
+        innovations up to now significantly better than the alarm scan does; 0 otherwise.
 
-        GLR maximised over the onset as well as the hypothesis (Willsky–Jones), over onsets that
-        leave at least a tenth of the window to carry the signature; a later onset wins only if its
-        statistic exceeds the alarm-scan one by the isolation threshold.
+        GLR maximised over the onset as well as the hypothesis (Willsky–Jones). Later onsets leave at
+        least a tenth of the window to carry the signature; earlier ones reach back at most
+        LOOKBACK_WINDOWS windows, and never before the last change of compensation (older
+        innovations were computed with another one). Another onset wins only if its statistic
+        exceeds the alarm scan's by the isolation threshold.
         """
         hyp, N = self._hyp, self.config.window
         if not hyp.locations:
             return 0
-        window = np.roll(self._ring, -self._ring_pos, axis=0)
+        back = history_length(N) - (N + 1)
+        first = -min(back, max(cand_scan - self._clean_since, 0))
         last = N - max(N // 10, 1)
-        best = np.empty(last + 1)
-        for o in range(last + 1):
-            d = np.einsum("jah,ja->h", hyp.weighted[: N + 1 - o], window[o:])
-            best[o] = np.max(d * d / hyp.energy_cum[N - o])
-        o = int(np.argmax(best))
-        return o if best[o] - best[0] > self.isolation_threshold else 0
+        history = self._history(history_length(N))
+        best = np.empty(last - first + 1)
+        for o in range(first, last + 1):
+            d, c = hyp.statistic(history[back + o :])
+            best[o - first] = np.max(d * d / c)
+        o = int(np.argmax(best)) + first
+        return o if best[o - first] - best[-first] > self.isolation_threshold else 0
 
     def _isolate(
-        self, y: np.ndarray, t_s: float, scan: int, cand_t: float, events: list[Any]
+        self, y: np.ndarray, t_s: float, scan: int, onset_t: float, length: int, events: list[Any]
     ) -> tuple[dict[str, float], list[StateCorrection]]:
-        """GLR over the window that just closed; accommodate the winner if significant."""
+        """GLR over the last `length` innovations (the first is the onset's); accommodate the
+        winner if significant."""
         hyp = self._hyp
-        window = np.roll(self._ring, -self._ring_pos, axis=0)  # oldest (the candidate) first
-        d = np.einsum("jah,ja->h", hyp.weighted, window)
-        t_stat = d * d / hyp.energy
+        d, energy = hyp.statistic(self._history(length))
+        t_stat = d * d / energy
         glr = {loc.key: float(v) for loc, v in zip(hyp.locations, t_stat, strict=True)}
         ranked = np.sort(t_stat)[::-1]
         # Isolate only when the best hypothesis is significant against "no fault" and, when there
@@ -602,21 +632,22 @@ class FaultTolerance:
         ambiguous = self.config.separation and ranked.size > 1 and ranked[0] - ranked[1] < self.isolation_threshold
         if not glr or ranked[0] < self.isolation_threshold or ambiguous:
             events.append(FaultUnisolated(t_s=t_s, scan=scan, glr=glr, threshold=self.isolation_threshold,
-                                          occurred_s=cand_t, confirmed_s=t_s))
+                                          occurred_s=onset_t, confirmed_s=t_s))
             return glr, []
         h = int(np.argmax(t_stat))
-        loc, i, age = hyp.locations[h], int(hyp.index[h]), int(hyp.age[h])
-        b = float(d[h] / hyp.energy[h])
+        loc, i = hyp.locations[h], int(hyp.index[h])
+        b = float(d[h] / energy[h])
         events.append(FaultIsolated(t_s=t_s, scan=scan, location=loc, magnitude=b, glr=glr,
-                                    occurred_s=cand_t, confirmed_s=t_s))
+                                    occurred_s=onset_t, confirmed_s=t_s))
         if loc.type == "disturbance":
             # J_d ≡ 0: the predictor's state is right; only the tests' offset changes.
             store, _ = self._store(loc)
             store[i] += b
+            self._clean_since = scan + 1
             return glr, []
-        corrections = self._accommodate(h, b, age, y, t_s, scan, events)
+        corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events)
         if self.config.refine:
-            self._refine = (h, scan + 1, 0.0)
+            self._refine = (h, scan + 1, length, 0.0)
         return glr, corrections
 
     # -- restart survival -------------------------------------------------------------------
@@ -646,5 +677,6 @@ class FaultTolerance:
         self._x = np.array(s.x)
         self._e = np.array(s.e)
         self._primed, self._scan = s.primed, s.scan
+        self._clean_since = s.scan
         self._candidate = None
         self._refine = None

@@ -444,6 +444,31 @@ def test_fault_inside_a_false_alarm_window_is_reanchored_to_its_onset():
     assert ev.magnitude == pytest.approx(b, rel=1e-9)
 
 
+def test_fault_hidden_in_a_rejected_window_is_isolated_from_its_onset():
+    """Noise-free but for one spike that opens a window at scan 10; a sensor bias starts at 48,
+    so late that the window's test rejects. The next window (alarm at 51) confirms; the onset is
+    placed back at 48, in the rejected window, and the isolation over 48 … 91 is exact, where one
+    aligned at the alarm (the signature's start missed) would be biased."""
+    model = make_model(*MODELS["2x2"])
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW))
+    b, onset = 3.0 * np.sqrt(model.ve[0, 0]), 48
+    spike = 6.0 * np.sqrt(np.diag(model.ve))
+    x = np.zeros(model.n)
+    events = []
+    for k in range(onset + 3 * WINDOW):
+        y = model.c @ x + (spike if k == 10 else 0.0) + (np.array([b, 0.0]) if k >= onset else 0.0)
+        events += ftcs.update(y, np.zeros(model.m), float(k)).events
+        x = model.phi @ x + model.k @ (spike if k == 10 else np.zeros(model.r))
+    rejected = [ev.candidate_s for ev in events if ev.kind == "fct_rejected"]
+    isolated = [ev for ev in events if ev.kind == "fault_isolated"]
+    assert rejected[:1] == [10.0]  # the fault hid in the first window
+    assert len(isolated) == 1, [(e.location.key, e.magnitude, e.occurred_s) for e in isolated]
+    ev = isolated[0]
+    assert ev.location.key == location_key(model, "sensor", 0)
+    assert ev.occurred_s == onset and ev.confirmed_s > 10 + WINDOW + WINDOW
+    assert ev.magnitude == pytest.approx(b, rel=1e-9)
+
+
 def test_faults_starting_at_random_times_are_isolated():
     """With αFDT = 0.2 a false-alarm window is open most of the time; faults start regardless
     (not `when_idle`). The first isolation after onset names the fault in at least 9 of 10 runs."""
@@ -516,7 +541,8 @@ def test_refinement_combines_two_windows_into_a_better_estimate():
             errors[refine].append(ftcs.compensation[location_key(model, kind, i)] - b)
     hyp = FaultTolerance(model, FtcsConfig(window=WINDOW))._hyp
     h = [loc.key for loc in hyp.locations].index(location_key(model, kind, i))
-    expected = np.sqrt(hyp.energy[h] / (hyp.energy[h] + hyp.energy_tail[h]))
+    c1, c12 = hyp.energy_cum[WINDOW, h], hyp.energy_cum[2 * WINDOW + 1, h]
+    expected = np.sqrt(c1 / c12)
     ratio = np.std(errors[True]) / np.std(errors[False])
     print(f"refinement: std ratio {ratio:.3f}, expected {expected:.3f}")
     assert expected < 0.95  # the tail carries information, else the test would prove nothing
