@@ -257,12 +257,13 @@ def test_csth_model_is_stable_white_and_has_the_emulators_gains(csth_model):
     assert max(held_out.tests.auto_outside) <= 3
     assert held_out.fit_one_step[0] > 85 and held_out.fit_one_step[1] > 85
     g_model, g_plant = dc_gain(model), csth_step_gains()
-    # The direct gains (level/level setpoint, temperature/steam valve) within 10 %. The small
-    # cross gain temperature/level setpoint is not checked: the model finds ≈ −0.24 with the
-    # disturbance active against −0.056 in the noise-free step test (see docs).
+    print(f"CSTH DC gain: model {g_model.round(4).tolist()}, step test {g_plant.round(4).tolist()}")
+    # Every gain within 10 % of its output's largest step-test gain (cross gains near zero have
+    # no relative error to speak of), and the direct gains within 10 % of themselves.
+    scale = np.abs(g_plant).max(axis=1, keepdims=True)
+    assert np.all(np.abs(g_model - g_plant) < 0.10 * scale)
     for i in range(2):
         assert abs(g_model[i, i] / g_plant[i, i] - 1) < 0.10
-    assert abs(g_model[0, 1]) < 0.1 * abs(g_plant[0, 0])  # steam valve barely moves the level
 
 
 def test_shipped_models_load_and_carry_their_provenance():
@@ -271,9 +272,10 @@ def test_shipped_models_load_and_carry_their_provenance():
         assert m.provenance["plant"] == name and m.provenance["validation"]
     scp = model_io.load(run.REPO / "models" / "scp.json")
     assert scp.sample_time_s == 240.0
-    # SCP case 1: the identified DC gain against the problem's nominal gains (SCP.md), 10 %.
+    # SCP case 1: the identified DC gain against the problem's nominal gains (SCP.md), within
+    # 10 % of each output's largest (measured: 3.4 % at most).
     nominal = np.array([[4.05, 1.77, 5.88], [5.39, 5.72, 6.90], [4.38, 4.42, 7.20]])
-    assert np.all(np.abs(dc_gain(scp) - nominal) < 0.12 * np.abs(nominal).max(axis=1, keepdims=True))
+    assert np.all(np.abs(dc_gain(scp) - nominal) < 0.10 * np.abs(nominal).max(axis=1, keepdims=True))
 
 
 @pytest.mark.slow

@@ -124,12 +124,15 @@ class Recipe(BaseModel):
 
 
 SHIPPED: dict[str, Recipe] = {
-    # CSTH: GBN on (level setpoint, steam valve) about the seed operating point; mean hold
-    # 60 s ≈ the settling time of both responses (≈ 100 s), amplitudes small enough for the
-    # linearisation (level ±0.5 mA ≈ ±1.2 cm, steam ±1.5 mA), large against the disturbance.
+    # CSTH: GBN on (level setpoint, steam valve) about the seed operating point. The slow hot-water
+    # disturbance dominates the low frequencies where the DC gain is estimated, so the test puts
+    # its power there: mean hold 150 s (beyond the ≈ 100 s settling time), ±1.5 mA on both inputs
+    # (the plant is linear over it: step tests of 0.5 and 2 mA give the same gains), 20 000 s.
+    # Shorter holds or a smaller level amplitude leave the small temperature/level-setpoint cross
+    # gain several times too large (docs/identification.md).
     "csth": Recipe(
         plant="csth", plant_seed=11,
-        excitation=ExcitationSpec(kind="gbn", samples=10000, amplitude=[0.5, 1.5], switch_time=60,
+        excitation=ExcitationSpec(kind="gbn", samples=20000, amplitude=[1.5, 1.5], switch_time=150,
                                   warmup=200, seed=12),
         # CVA: it passes the residual–input tests here, the GOBF route (4 poles per input)
         # does not (docs/identification.md has both sets of figures).
