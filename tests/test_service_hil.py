@@ -4,6 +4,12 @@ Accelerated (×25). Checked against the emulator's ground truth and the scenario
 isolation and size, the true temperature back at setpoint, restart after kill -9 with the
 compensation back and the event log exactly once, operator requests, garbage on the
 measurement topic, and fallback/recovery when the plant goes silent and comes back.
+
+The size of an isolated bias is checked twice: against the lock-step simulator (the same core
+and plant seed without bus or clock, so the distributed run must give its numbers: 1 %), and
+against the bias introduced, within 15 %: about two standard deviations of the GLR estimate
+over plant seeds on the CSTH (7 %, `apc simulate --trials 8`), so a single seed's estimate may
+be 10 % off and still right.
 """
 
 from __future__ import annotations
@@ -18,8 +24,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from plant_emulator.scenario import load_scenario
+from service import model as model_io
 from service.bus import Bus, ZenohSettings
 from service.runtime.eventlog import read_all
+from service.simulate import default_model_path, make_setup, simulate
 from service.wire import Keys, Measurement, Truth, decode
 
 pytestmark = pytest.mark.hil
@@ -95,6 +104,19 @@ class Watcher:
         self.bus.close()
 
 
+def lockstep_compensation(scenario: str, t_s: float) -> dict[str, float]:
+    """The cumulative compensation after the scan at t_s when the scenario runs in lock-step."""
+    sc = load_scenario(ROOT / "scenarios" / scenario)
+    run = simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed)
+    return {f"{e['location']['type']}:{e['location']['signal']}": e["cumulative"]
+            for e in run.events if e["kind"] == "compensation_applied" and e["t_s"] <= t_s}
+
+
+def check_bias(value: float, reference: float, introduced: float) -> None:
+    assert abs(value - reference) <= 0.01 * introduced, (value, reference)
+    assert abs(value - introduced) <= 0.15 * introduced, (value, introduced)
+
+
 def isolations(events: list[dict]) -> list[dict]:
     return [e for e in events if e["kind"] == "fault_isolated"]
 
@@ -155,10 +177,13 @@ def test_sensor_bias_through_router_with_kill9_restart_ops_and_garbage(router, t
         # allowed, a loop that falls behind is not.
         assert status["overruns"] <= 0.02 * status["scans"], status
 
-        # Isolation at ~600 s, then kill -9 of the service.
-        watch.wait_plant_time(700, 60)
-        comp = watch.status()["compensation"]
-        assert abs(comp["sensor:temperature"] - 0.4) <= 0.04, comp
+        # Isolation at ~600 s and its refinement a window later (~701 s), then kill -9 of the service
+        # (after the refinement, so that the compensation read here is the one it retained).
+        watch.wait_plant_time(720, 60)
+        status = watch.status()
+        comp = status["compensation"]
+        reference = lockstep_compensation("csth-temperature-bias.toml", status["plant_time_s"])
+        check_bias(comp["sensor:temperature"], reference["sensor:temperature"], 0.4)
         service.send_signal(signal.SIGKILL)
         service.wait(timeout=10)
         service = start_service(state, zenoh_args("client", router))
@@ -205,7 +230,8 @@ def test_actuator_bias_peer_to_peer_then_plant_silence_and_recovery(free_port, t
     try:
         watch.wait_plant_time(900, 80)
         status = watch.status()
-        assert abs(status["compensation"]["actuator:steam_valve"] - 3.0) <= 0.3, status["compensation"]
+        reference = lockstep_compensation("csth-steam-valve-bias-3ma.toml", status["plant_time_s"])
+        check_bias(status["compensation"]["actuator:steam_valve"], reference["actuator:steam_valve"], 3.0)
         setpoint = status["setpoints"]["temperature"]
         emulator.send_signal(signal.SIGKILL)
         emulator.wait(timeout=10)
@@ -233,7 +259,8 @@ def test_actuator_bias_peer_to_peer_then_plant_silence_and_recovery(free_port, t
     assert fallback["level"] == "ERROR"
     iso = isolations(log)
     assert iso and iso[0]["location"] == {"type": "actuator", "signal": "steam_valve"}
-    assert abs(iso[0]["magnitude"] - 3.0) <= 0.3
+    check_bias(iso[0]["magnitude"], lockstep_compensation("csth-steam-valve-bias-3ma.toml", iso[0]["t_s"])[
+        "actuator:steam_valve"], 3.0)
     # The first run's truth after accommodation: temperature back at setpoint.
     first_run = [t for t in watch.truths[: next((i for i in range(1, len(watch.truths))
                                                   if watch.truths[i].t_s < watch.truths[i - 1].t_s),
