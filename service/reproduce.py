@@ -191,8 +191,8 @@ def _slope(table, at: float, half_width: float = 0.5) -> float:
 
 NOTES = """## Differences that matter
 
-- **Models.** The controllers and the FTCS run on our identified models (`models/scp.json`, 18 states,
-  GOBF; `models/csth.json`, 12 states, subspace), not the paper's. J, ISE and every FTCS figure depend on
+- **Models.** The controllers and the FTCS run on our identified models (`models/scp.json`, {scp_n} states,
+  GOBF; `models/csth.json`, {csth_n} states, subspace), not the paper's. J, ISE and every FTCS figure depend on
   the model's Ve and K: the GLR signatures, the FDT/FCT thresholds and the bias estimates all come from it.
 - **Noise.** Part I's SCP disturbance and measurement noise models are unpublished; the plant emulator's
   are our design (plant_emulator/scp.py), so absolute J and ISE are not comparable, only rankings and ratios.
@@ -209,14 +209,20 @@ NOTES = """## Differences that matter
   cm and °C through the transmitter tables' local slope at the operating point (≈ 2.4 cm/mA, 6.4 °C/mA);
   J stays in mA² as in the paper.
 - **Isolation timing.** With αFDT = 0.2 (CSTH) or 0.75 (SCP) a false FDT window is usually open when a
-  fault starts. At confirmation the FTCS therefore maximises the GLR over the onset too and, when a later
-  onset explains the window clearly better, watches a full window from there before isolating
-  (docs/ftcs.md). That gives the paper's timing on the CSTH (onset 500 s, isolated at 600 s).
+  fault starts. At confirmation the FTCS therefore maximises the GLR over the onset too, from two windows
+  before the alarm to near the window's end (docs/ftcs.md). When a later onset explains the window clearly
+  better, it watches a full window from there before isolating; that gives the paper's timing on the CSTH
+  (onset 500 s, isolated at 600 s). When an earlier one does (the fault failed a window's test before), it
+  isolates at once from there: in csth-sequential the steam-valve bias failed two windows, was confirmed
+  at 1238 s and placed at 1002 s. Against onsets searched inside the window only, the earlier onsets raised
+  Table 7's actuator PST from 93 and 97 to 97 and 100, and also the false alarms after the disturbance
+  steps (with the hypothesis from 0.033, 0.087, 0.107 to 0.070, 0.107, 0.137): longer windows carry more
+  of the model mismatch that follows a large step.
 - **FTCS rules beyond METHOD.md** (defaults, docs/ftcs.md). Confirmation also by the GLR statistic
   (false confirmations stay ≤ 2 αFCT), separation from the runner-up before compensating, and a
   refinement window after each isolation. With the FCT alone (`confirmation = "chi2"`), our models
   absorb small biases within the window: the CSTH's 2 mA steam-valve bias was not confirmed (window
-  sum 248 against δ = 251.7 at seed 7) and Table 7's PST was 0–7 %. The rules are there to
+  sum 230 against δ = 251.7 at seed 7) and Table 7's PST was 0–10 %. The rules are there to
   reach the paper's detection with identified models like ours, not to copy its numbers.
 - **Disturbance hypothesis.** Steps in both disturbances at once are one event for the FDI; with the
   hypothesis on, the first confirmation after the step is classified as a disturbance (PST column), the
@@ -256,7 +262,8 @@ def run(args: argparse.Namespace) -> int:
         f"{min(st.scans_per_s):.0f}–{max(st.scans_per_s):.0f} scans/s). Per-study JSON and recordings: "
         f"`{args.out.name}/`.", "",
     ]
-    args.report.write_text("\n".join([*header, *body, "", NOTES]), encoding="utf-8")
+    notes = NOTES.format(scp_n=st.models["scp"].n, csth_n=st.models["csth"].n)
+    args.report.write_text("\n".join([*header, *body, "", notes]), encoding="utf-8")
     if not args.quiet:
         print(f"wrote {args.report} in {elapsed:.0f} s", file=sys.stderr)
     return 0
