@@ -520,10 +520,12 @@ class FaultTolerance:
             events.append(FctRejected(t_s=t_s, scan=scan, candidate_s=cand_t, fct_sum=fct_sum,
                                       threshold=self.fct_threshold))
             return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, corrections=refined)
-        onset = 0 if self._reanchored else self._onset(cand_scan)
-        if onset > 0:
+        onset = self._onset(cand_scan)
+        if onset > 0 and not self._reanchored:
             # The window opened on a false FDT alarm and the fault began inside it: watch a full
             # window from the fault's onset instead, so that isolation sees the whole signature.
+            # (Once per candidate: the next search, over that window, isolates where it lands —
+            # the first may have missed an onset too close to the window's end to be searched.)
             tail = self._history(N + 1 - onset)
             self._candidate = (cand_scan + onset, cand_t + onset * self.sample_time_s)
             self._fct_sum = float(np.einsum("ja,ab,jb->", tail, self._ve_inv, tail))
@@ -531,7 +533,8 @@ class FaultTolerance:
             return FtcsStep(events, e, eps, self.fdt_threshold, self._fct_sum, self.fct_threshold,
                             corrections=refined)
         # onset < 0: the fault began in a window before, whose test it did not pass; isolate on
-        # the innovations from its onset, with the signature aligned there.
+        # the innovations from its onset, with the signature aligned there (likewise a later
+        # onset found in a re-anchored window).
         self._reanchored = False
         onset_t = cand_t + onset * self.sample_time_s
         events.append(FaultConfirmed(t_s=t_s, scan=scan, occurred_s=onset_t, fct_sum=fct_sum,

@@ -444,6 +444,27 @@ def test_fault_inside_a_false_alarm_window_is_reanchored_to_its_onset():
     assert ev.magnitude == pytest.approx(b, rel=1e-9)
 
 
+def test_fault_at_the_end_of_a_false_alarm_window_is_isolated_from_its_onset():
+    """As above, but the bias starts at 47, later than the first search reaches (offset 37 > N − N/10):
+    the candidate moves to the nearest onset it can reach, and the search over that window finds
+    the true onset and isolates there, exactly."""
+    model = make_model(*MODELS["2x2"])
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW))
+    b, onset = 4.0 * np.sqrt(model.ve[0, 0]), 47
+    assert onset - 10 > WINDOW - WINDOW // 10
+    spike = 6.0 * np.sqrt(np.diag(model.ve))
+    x = np.zeros(model.n)
+    isolated = []
+    for k in range(onset + 3 * WINDOW):
+        y = model.c @ x + (spike if k == 10 else 0.0) + (np.array([b, 0.0]) if k >= onset else 0.0)
+        isolated += [ev for ev in ftcs.update(y, np.zeros(model.m), float(k)).events if ev.kind == "fault_isolated"]
+        x = model.phi @ x + model.k @ (spike if k == 10 else np.zeros(model.r))
+    assert len(isolated) == 1, [(e.location.key, e.magnitude, e.occurred_s) for e in isolated]
+    ev = isolated[0]
+    assert ev.location.key == location_key(model, "sensor", 0) and ev.occurred_s == onset
+    assert ev.magnitude == pytest.approx(b, rel=1e-9)
+
+
 def test_fault_hidden_in_a_rejected_window_is_isolated_from_its_onset():
     """Noise-free but for one spike that opens a window at scan 10; a sensor bias starts at 48,
     so late that the window's test rejects. The next window (alarm at 51) confirms; the onset is
