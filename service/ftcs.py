@@ -30,9 +30,10 @@ Choices where the sources are silent:
   restarts at the next scan.
 - Signatures are in plant time (J(t;t) = 0): a sensor bias from scan t shows in e(t);
   an actuator bias on the command applied over (t−1, t] first shows in e(t) too,
-  because G_u(0) = 0. The candidate scan t is the first innovation that shows the
-  fault, so the actuator hypothesis uses G_u(1..N+1) over the window and its state
-  correction has age N+1 (sensor and disturbance: G(0..N), age N).
+  because G_u(0) = 0. The onset scan t is the first innovation that shows the
+  fault, so over an isolation window of L innovations the actuator hypothesis uses
+  G_u(1..L) and its state correction has age L (sensor and disturbance: G(0..L−1),
+  age L−1); L = N+1 when the onset is the alarm scan.
 - Disturbance hypothesis: a step b e_i in the innovation, entering the state through
   K and the output through I. Then x̂ − x obeys δ(k+1) = (Φ − KC) δ(k) with δ(t) = 0:
   J_d ≡ 0, G_d ≡ I (a permanent mean shift; the sensor's G_y = I − C J_y decays as
@@ -283,7 +284,7 @@ def state_correction(
     corrections: list[StateCorrection], j_sensor: np.ndarray, j_actuator: np.ndarray
 ) -> np.ndarray:
     """The state increment dx = −Σ b̂ J_f(age) e_f for a predictor whose signatures are
-    j_sensor, j_actuator (from `signatures`, horizon ≥ N+1)."""
+    j_sensor, j_actuator (from `signatures`, horizon ≥ signature_horizon(N))."""
     dx = np.zeros(j_sensor.shape[1])
     for corr in corrections:
         j = j_sensor if corr.location.type == "sensor" else j_actuator
@@ -466,7 +467,7 @@ class FaultTolerance:
         previous = float(store[i])
         store[i] = 0.0
         self._refine = None  # the instrument was recalibrated: nothing left to refine
-        self._clean_since = self._scan
+        self._changed_compensation(self._scan)
         return [CompensationReset(t_s=t_s, scan=self._scan, location=loc, previous=previous)]
 
     # -- the scan ---------------------------------------------------------------------------
@@ -504,7 +505,8 @@ class FaultTolerance:
         events: list[Any] = []
         refined = self._refine_step(e, y, t_s, scan, events)
         if self._candidate is None:
-            if eps > self.fdt_threshold:
+            # A window opens only on an innovation computed with the compensation in force.
+            if eps > self.fdt_threshold and scan >= self._clean_since:
                 self._candidate, self._fct_sum = (scan, t_s), eps
                 events.append(FdtAlarm(t_s=t_s, scan=scan, epsilon=eps, threshold=self.fdt_threshold))
             return FtcsStep(events, e, eps, self.fdt_threshold,
@@ -548,8 +550,14 @@ class FaultTolerance:
         """Accumulate the window after an isolation; at its end, combine it with the first.
 
         After accommodation with b̂₁ the innovations carry the residual b − b̂₁, which has acted since
-        the onset: its signature in the next window is the tail g(N+1+j). The ML estimate over both
-        windows is b̂₁ + c₂ r̂ / (c₁ + c₂), r̂ = d₂ / c₂ the tail window's estimate of the residual."""
+        the onset: over the next window its signature is the tail g(L+j), L the isolation window's
+        length. The ML estimate over both windows is b̂₁ + c₂ r̂ / (c₁ + c₂), r̂ = d₂ / c₂ the tail
+        window's estimate of the residual.
+
+        The refinement is skipped when the tail window does not fit the isolated fault alone: under
+        it d₂ ~ N(c₂ r, c₂) with r ~ N(0, 1/c₁), so d₂² / (c₂ (1 + c₂/c₁)) is χ²₁; beyond the
+        isolation threshold another fault has most likely begun in the window, and folding it into
+        this estimate would mis-size both (the FDI finds the new one from its own onset)."""
         if self._refine is None:
             return []
         h, start, first, d = self._refine
@@ -562,7 +570,7 @@ class FaultTolerance:
         self._refine = None
         c1 = float(hyp.energy_cum[first - 1, h])
         c2 = float(hyp.energy_cum[first + N, h]) - c1
-        if c2 < MIN_SIGNATURE_ENERGY:
+        if c2 < MIN_SIGNATURE_ENERGY or d * d / (c2 * (1 + c2 / c1)) > self.isolation_threshold:
             return []
         delta = d / (c1 + c2)  # = c₂ r̂ / (c₁ + c₂)
         return self._accommodate(h, delta, first + N + int(hyp.shift[h]), y, t_s, scan, events)
@@ -581,8 +589,14 @@ class FaultTolerance:
         self._x += state_correction(corrections, self.signature["sensor"][1], self.signature["actuator"][1])
         # The innovation the corrected, compensated predictor would have had this scan (for its time update).
         self._e = y - self._y_comp - self.model.c @ self._x
-        self._clean_since = scan + 1
+        self._changed_compensation(scan + 1)
         return corrections
+
+    def _changed_compensation(self, clean_since: int) -> None:
+        """Innovations before `clean_since` were computed with another compensation: no window may
+        use them, so a window being watched (opened by a refinement's window, say) is dropped."""
+        self._clean_since = clean_since
+        self._candidate, self._reanchored = None, False
 
     def _glr_confirms(self) -> bool:
         """The GLR confirmation (config.confirmation = "chi2_or_glr"). The window's first innovation
@@ -600,9 +614,9 @@ class FaultTolerance:
 
         GLR maximised over the onset as well as the hypothesis (Willsky–Jones). Later onsets leave at
         least a tenth of the window to carry the signature; earlier ones reach back at most
-        LOOKBACK_WINDOWS windows, and never before the last change of compensation (older
-        innovations were computed with another one). Another onset wins only if its statistic
-        exceeds the alarm scan's by the isolation threshold.
+        LOOKBACK_WINDOWS · N scans, and never before the last change of compensation (older
+        innovations were computed with another one; no window opens before it either). Another
+        onset wins only if its statistic exceeds the alarm scan's by the isolation threshold.
         """
         hyp, N = self._hyp, self.config.window
         if not hyp.locations:
@@ -646,7 +660,7 @@ class FaultTolerance:
             # J_d ≡ 0: the predictor's state is right; only the tests' offset changes.
             store, _ = self._store(loc)
             store[i] += b
-            self._clean_since = scan + 1
+            self._changed_compensation(scan + 1)
             return glr, []
         corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events)
         if self.config.refine:
@@ -680,6 +694,5 @@ class FaultTolerance:
         self._x = np.array(s.x)
         self._e = np.array(s.e)
         self._primed, self._scan = s.primed, s.scan
-        self._clean_since = s.scan
-        self._candidate = None
+        self._changed_compensation(s.scan)
         self._refine = None

@@ -490,6 +490,74 @@ def test_fault_hidden_in_a_rejected_window_is_isolated_from_its_onset():
     assert ev.magnitude == pytest.approx(b, rel=1e-9)
 
 
+@pytest.mark.parametrize("kind", ["sensor", "actuator"])
+def test_isolation_and_refinement_equal_the_ml_estimate_from_the_onset(kind):
+    """Index check against brute force, N = 5 (short enough that every signature row differs). A
+    window is forced open at scan c (private fields: every onset from 2N before c to N after it is
+    then reachable, with and without a re-anchoring already done); the bias starts at c + o. After
+    the refinement the cumulative estimate must equal the ML estimate over every innovation from the
+    onset on (Σ gᵀV⁻¹e / Σ gᵀV⁻¹g, g aligned at the onset), and the predictor's state error must be
+    exactly (b − b̂) J(age) — what a wrong row, length or age anywhere would break."""
+    model, N, b, i = make_model(*MODELS["2x2"]), 5, 30.0, 1
+    key = location_key(model, kind, i)
+    G, J = signatures(model.phi, model.gamma, model.c, model.k, 4 * N + 2, kind)
+    shift = 1 if kind == "actuator" else 0
+    vinv = np.linalg.inv(model.ve)
+    checked = 0
+    for reanchored, offsets in ((False, range(-2 * N, N)), (True, range(1, N))):
+        for o in offsets:
+            ftcs = FaultTolerance(model, FtcsConfig(window=N, enabled=[key]))
+            ftcs.fdt_threshold, ftcs.fct_threshold = np.inf, -1.0  # every window confirms
+            c = 3 * N + 5
+            onset = c + o
+            rng = np.random.default_rng(100 + o)
+            x, u_prev, noise, applied = np.zeros(model.n), np.zeros(model.m), [], []
+            for k in range(c + 3 * N + 5):
+                if k == c:
+                    ftcs._candidate, ftcs._fct_sum, ftcs._reanchored = (c, float(c)), 0.0, reanchored
+                e = 0.5 * rng.multivariate_normal(np.zeros(model.r), model.ve)
+                noise.append(e)
+                y = model.c @ x + e + (b * np.eye(model.r)[i] if kind == "sensor" and k >= onset else 0.0)
+                u = rng.normal(size=model.m)
+                step = ftcs.update(y, u_prev, float(k))
+                isolated = [ev for ev in step.events if ev.kind == "fault_isolated"]
+                assert not isolated or isolated[0].occurred_s == onset
+                applied += [ev.cumulative for ev in step.events if ev.kind == "compensation_applied"]
+                if len(applied) == 2:  # the refinement: check, and stop
+                    g = G[shift : shift + k - onset + 1, :, i]
+                    inn = b * g + np.array(noise[onset:])
+                    ml = np.einsum("ja,ab,jb->", g, vinv, inn) / np.einsum("ja,ab,jb->", g, vinv, g)
+                    assert applied[1] == pytest.approx(ml, abs=1e-9)
+                    expected = (b - applied[1]) * J[k - onset + shift][:, i]
+                    np.testing.assert_allclose(ftcs.state_estimate - x, expected, atol=1e-9)
+                    checked += 1
+                    break
+                bias_u = b * np.eye(model.m)[i] if kind == "actuator" and k + 1 >= onset else 0.0
+                x = model.phi @ x + model.gamma @ (u + bias_u) + model.k @ e
+                u_prev = u
+    assert checked == 3 * N + N - 1
+
+
+@pytest.mark.parametrize("second_onset", [51, 60])
+def test_a_fault_beginning_in_the_refinement_window_of_another_is_sized_apart(second_onset):
+    """Noise-free: a y1 bias from scan 10 is isolated at 50 and refined at 91; a y2 bias begins inside
+    that refinement window. The refinement must not fold it into y1 (its tail window does not fit y1
+    alone), and the window watched while the refinement changed the compensation must not be used:
+    both biases end up exact."""
+    model = make_model(*MODELS["2x2"])
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW))
+    b = 4.0 * np.sqrt(np.diag(model.ve))
+    x = np.zeros(model.n)
+    for k in range(400):
+        y = model.c @ x + (np.array([b[0], 0.0]) if k >= 10 else 0.0) + (np.array([0.0, b[1]]) if k >= second_onset
+                                                                       else 0.0)
+        ftcs.update(y, np.zeros(model.m), float(k))
+        x = model.phi @ x
+    comp = ftcs.compensation
+    assert comp[location_key(model, "sensor", 0)] == pytest.approx(b[0], rel=1e-6)
+    assert comp[location_key(model, "sensor", 1)] == pytest.approx(b[1], rel=1e-6)
+
+
 def test_faults_starting_at_random_times_are_isolated():
     """With αFDT = 0.2 a false-alarm window is open most of the time; faults start regardless
     (not `when_idle`). The first isolation after onset names the fault in at least 9 of 10 runs."""
