@@ -209,15 +209,15 @@ NOTES = """## Differences that matter
   cm and °C through the transmitter tables' local slope at the operating point (≈ 2.4 cm/mA, 6.4 °C/mA);
   J stays in mA² as in the paper.
 - **Isolation timing.** With αFDT = 0.2 (CSTH) or 0.75 (SCP) a false FDT window is usually open when a
-  fault starts. At confirmation the FTCS therefore maximises the GLR over the onset too, from two windows
+  fault starts. At confirmation the FTCS therefore maximises the GLR over the onset too, from 2N scans
   before the alarm to near the window's end (docs/ftcs.md). When a later onset explains the window clearly
   better, it watches a full window from there before isolating; that gives the paper's timing on the CSTH
   (onset 500 s, isolated at 600 s). When an earlier one does (the fault failed a window's test before), it
-  isolates at once from there: in csth-sequential the steam-valve bias failed two windows, was confirmed
-  at 1238 s and placed at 1002 s. Against onsets searched inside the window only, the earlier onsets raised
-  Table 7's actuator PST from 93 and 97 to 97 and 100, and also the false alarms after the disturbance
-  steps (with the hypothesis from 0.033, 0.087, 0.107 to 0.070, 0.107, 0.137): longer windows carry more
-  of the model mismatch that follows a large step.
+  isolates at once from there: in csth-sequential the steam-valve bias failed the test of the window
+  opened at 910 s, was confirmed at 1111 s and placed at 1002 s. Against onsets searched inside the
+  window only, the earlier onsets raised Table 7's actuator PST from 93 and 97 to 97 and 100, and also
+  the false alarms after the disturbance steps with the hypothesis (from 0.033, 0.087, 0.107 to 0.070,
+  0.107, 0.130): longer windows carry more of the model mismatch that follows a large step.
 - **FTCS rules beyond METHOD.md** (defaults, docs/ftcs.md). Confirmation also by the GLR statistic
   (false confirmations stay ≤ 2 αFCT), separation from the runner-up before compensating, and a
   refinement window after each isolation. With the FCT alone (`confirmation = "chi2"`), our models
