@@ -422,72 +422,64 @@ if __name__ == "__main__":
 # A fault that begins inside a window opened by a false FDT alarm
 
 
-def test_fault_inside_a_false_alarm_window_is_reanchored_to_its_onset():
-    """Noise-free but for one spike that opens a window at scan 10; a sensor bias starts at 35,
-    inside it. The window is confirmed (spike + fault), the onset is moved to 35 and a full window
-    from there isolates the bias exactly, with the spike outside it."""
-    model = make_model(*MODELS["2x2"])
+SPIKE_SCAN = 10
+
+
+def spike_then_sensor_bias(model, snr, onset):
+    """Noise-free but for one spike at scan 10 that opens a window; a y1 bias of snr·σ from
+    `onset`. Returns the bias and the events of 3 windows after the onset."""
     ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW))
-    b, onset = 4.0 * np.sqrt(model.ve[0, 0]), 35
-    spike = 6.0 * np.sqrt(np.diag(model.ve))
-    x = np.zeros(model.n)
-    isolated = []
-    for k in range(onset + 3 * WINDOW):
-        y = model.c @ x + (spike if k == 10 else 0.0) + (np.array([b, 0.0]) if k >= onset else 0.0)
-        step = ftcs.update(y, np.zeros(model.m), float(k))
-        isolated += [ev for ev in step.events if ev.kind == "fault_isolated"]
-        x = model.phi @ x + model.k @ (spike if k == 10 else np.zeros(model.r))
-    assert len(isolated) == 1, [(e.location.key, e.magnitude, e.occurred_s) for e in isolated]
-    ev = isolated[0]
-    assert ev.location.key == location_key(model, "sensor", 0)
-    assert ev.occurred_s == onset and ev.confirmed_s == onset + WINDOW
-    assert ev.magnitude == pytest.approx(b, rel=1e-9)
-
-
-def test_fault_at_the_end_of_a_false_alarm_window_is_isolated_from_its_onset():
-    """As above, but the bias starts at 47, later than the first search reaches (offset 37 > N − N/10):
-    the candidate moves to the nearest onset it can reach, and the search over that window finds
-    the true onset and isolates there, exactly."""
-    model = make_model(*MODELS["2x2"])
-    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW))
-    b, onset = 4.0 * np.sqrt(model.ve[0, 0]), 47
-    assert onset - 10 > WINDOW - WINDOW // 10
-    spike = 6.0 * np.sqrt(np.diag(model.ve))
-    x = np.zeros(model.n)
-    isolated = []
-    for k in range(onset + 3 * WINDOW):
-        y = model.c @ x + (spike if k == 10 else 0.0) + (np.array([b, 0.0]) if k >= onset else 0.0)
-        isolated += [ev for ev in ftcs.update(y, np.zeros(model.m), float(k)).events if ev.kind == "fault_isolated"]
-        x = model.phi @ x + model.k @ (spike if k == 10 else np.zeros(model.r))
-    assert len(isolated) == 1, [(e.location.key, e.magnitude, e.occurred_s) for e in isolated]
-    ev = isolated[0]
-    assert ev.location.key == location_key(model, "sensor", 0) and ev.occurred_s == onset
-    assert ev.magnitude == pytest.approx(b, rel=1e-9)
-
-
-def test_fault_hidden_in_a_rejected_window_is_isolated_from_its_onset():
-    """Noise-free but for one spike that opens a window at scan 10; a sensor bias starts at 48,
-    so late that the window's test rejects. The next window (alarm at 51) confirms; the onset is
-    placed back at 48, in the rejected window, and the isolation over 48 … 91 is exact, where one
-    aligned at the alarm (the signature's start missed) would be biased."""
-    model = make_model(*MODELS["2x2"])
-    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW))
-    b, onset = 3.0 * np.sqrt(model.ve[0, 0]), 48
+    b = snr * np.sqrt(model.ve[0, 0])
     spike = 6.0 * np.sqrt(np.diag(model.ve))
     x = np.zeros(model.n)
     events = []
     for k in range(onset + 3 * WINDOW):
-        y = model.c @ x + (spike if k == 10 else 0.0) + (np.array([b, 0.0]) if k >= onset else 0.0)
+        kick = spike if k == SPIKE_SCAN else np.zeros(model.r)
+        y = model.c @ x + kick + (np.array([b, 0.0]) if k >= onset else 0.0)
         events += ftcs.update(y, np.zeros(model.m), float(k)).events
-        x = model.phi @ x + model.k @ (spike if k == 10 else np.zeros(model.r))
-    rejected = [ev.candidate_s for ev in events if ev.kind == "fct_rejected"]
+        x = model.phi @ x + model.k @ kick
+    return b, events
+
+
+def only_isolation(model, events, b, onset):
+    """The single isolation, of y1's sensor, from `onset`, exact (noise-free)."""
     isolated = [ev for ev in events if ev.kind == "fault_isolated"]
-    assert rejected[:1] == [10.0]  # the fault hid in the first window
     assert len(isolated) == 1, [(e.location.key, e.magnitude, e.occurred_s) for e in isolated]
     ev = isolated[0]
-    assert ev.location.key == location_key(model, "sensor", 0)
-    assert ev.occurred_s == onset and ev.confirmed_s > 10 + WINDOW + WINDOW
+    assert ev.location.key == location_key(model, "sensor", 0) and ev.occurred_s == onset
     assert ev.magnitude == pytest.approx(b, rel=1e-9)
+    return ev
+
+
+def test_fault_inside_a_false_alarm_window_is_reanchored_to_its_onset():
+    """The bias starts at 35, inside the spike's window. The window is confirmed (spike + fault),
+    the onset is moved to 35, and a full window from there isolates the bias exactly, the spike
+    outside it."""
+    model, onset = make_model(*MODELS["2x2"]), 35
+    b, events = spike_then_sensor_bias(model, 4.0, onset)
+    assert only_isolation(model, events, b, onset).confirmed_s == onset + WINDOW
+
+
+def test_fault_at_the_end_of_a_false_alarm_window_is_isolated_from_its_onset():
+    """The bias starts at 47, later than the first search reaches (offset 37 > N − N/10): the
+    candidate moves to the nearest onset it can reach (46, so that window closes at 86), and the
+    search over that window finds the true onset and isolates there, exactly."""
+    model, onset = make_model(*MODELS["2x2"]), 47
+    assert onset - SPIKE_SCAN > WINDOW - WINDOW // 10
+    b, events = spike_then_sensor_bias(model, 4.0, onset)
+    reach = SPIKE_SCAN + WINDOW - WINDOW // 10
+    assert only_isolation(model, events, b, onset).confirmed_s == reach + WINDOW
+
+
+def test_fault_hidden_in_a_rejected_window_is_isolated_from_its_onset():
+    """A smaller bias starts at 48, so late that the spike window's test rejects. The next window
+    (alarm at 51) confirms; the onset is placed back at 48, in the rejected window, and the
+    isolation from there is exact, where one aligned at the alarm (the signature's start missed)
+    would be biased."""
+    model, onset = make_model(*MODELS["2x2"]), 48
+    b, events = spike_then_sensor_bias(model, 3.0, onset)
+    assert [ev.candidate_s for ev in events if ev.kind == "fct_rejected"][:1] == [float(SPIKE_SCAN)]
+    assert only_isolation(model, events, b, onset).confirmed_s > SPIKE_SCAN + 2 * WINDOW
 
 
 @pytest.mark.parametrize("kind", ["sensor", "actuator"])
