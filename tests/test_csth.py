@@ -347,16 +347,23 @@ def collect_noise(p: CsthPlant, n: int) -> dict[str, np.ndarray]:
     return out
 
 
+def assert_published_noise_statistics(s: dict[str, np.ndarray], std_rel: float, lag_abs: float,
+                                      level_lag_bound: float) -> None:
+    """The seed's noise figures (CSTH.md): level white, std 0.029; temperature std 0.033, lag-1
+    0.59; cold-water flow std 0.085, lag-1 0.97."""
+    assert np.std(s["level"]) == pytest.approx(0.029, rel=std_rel)
+    assert abs(lag1(s["level"])) < level_lag_bound
+    assert np.std(s["temperature"]) == pytest.approx(0.033, rel=std_rel)
+    assert lag1(s["temperature"]) == pytest.approx(0.59, abs=lag_abs)
+    assert np.std(s["cold_water"]) == pytest.approx(0.085, rel=std_rel)
+    assert lag1(s["cold_water"]) == pytest.approx(0.97, abs=lag_abs)
+
+
 def test_generated_noise_statistics():
     p = CsthPlant(CsthConfig(seed=1234))
     s = collect_noise(p, 20000)
     # std within 10 %, lag-1 within 0.03 (fixed seed; 20 000 samples)
-    assert np.std(s["level"]) == pytest.approx(0.029, rel=0.1)
-    assert abs(lag1(s["level"])) < 0.03
-    assert np.std(s["temperature"]) == pytest.approx(0.033, rel=0.1)
-    assert lag1(s["temperature"]) == pytest.approx(0.59, abs=0.03)
-    assert np.std(s["cold_water"]) == pytest.approx(0.085, rel=0.1)
-    assert lag1(s["cold_water"]) == pytest.approx(0.97, abs=0.03)
+    assert_published_noise_statistics(s, std_rel=0.1, lag_abs=0.03, level_lag_bound=0.03)
     # hot-water setpoint: 0.2 / (1 − 0.95 z⁻¹) v, σv = 1 → std 0.2 / sqrt(1 − 0.95²) = 0.641
     assert np.std(s["hw"]) == pytest.approx(0.2 / math.sqrt(1 - 0.95**2), rel=0.1)
     assert lag1(s["hw"]) == pytest.approx(0.95, abs=0.03)
@@ -377,12 +384,7 @@ def test_noise_enters_the_measurements_as_documented():
 def test_recorded_sequences_have_the_stated_statistics():
     rec = csth.load_recorded_noise()
     assert all(len(v) == 2500 for v in rec.values())
-    assert np.std(rec["level"]) == pytest.approx(0.029, rel=0.03)
-    assert abs(lag1(rec["level"])) < 0.05
-    assert np.std(rec["temperature"]) == pytest.approx(0.033, rel=0.03)
-    assert lag1(rec["temperature"]) == pytest.approx(0.59, abs=0.01)
-    assert np.std(rec["cold_water"]) == pytest.approx(0.085, rel=0.03)
-    assert lag1(rec["cold_water"]) == pytest.approx(0.97, abs=0.01)
+    assert_published_noise_statistics(rec, std_rel=0.03, lag_abs=0.01, level_lag_bound=0.05)
 
 
 def test_replay_reproduces_the_recordings_and_wraps():
