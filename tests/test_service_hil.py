@@ -14,6 +14,7 @@ be 10 % off and still right.
 
 from __future__ import annotations
 
+import functools
 import json
 import signal
 import subprocess
@@ -104,12 +105,17 @@ class Watcher:
         self.bus.close()
 
 
+@functools.cache
+def lockstep_events(scenario: str) -> tuple[dict, ...]:
+    """The FTCS events of the scenario run in lock-step at its own seed (one run per scenario)."""
+    sc = load_scenario(ROOT / "scenarios" / scenario)
+    return tuple(simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed).events)
+
+
 def lockstep_compensation(scenario: str, t_s: float) -> dict[str, float]:
     """The cumulative compensation after the scan at t_s when the scenario runs in lock-step."""
-    sc = load_scenario(ROOT / "scenarios" / scenario)
-    run = simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed)
     return {f"{e['location']['type']}:{e['location']['signal']}": e["cumulative"]
-            for e in run.events if e["kind"] == "compensation_applied" and e["t_s"] <= t_s}
+            for e in lockstep_events(scenario) if e["kind"] == "compensation_applied" and e["t_s"] <= t_s}
 
 
 def check_bias(value: float, reference: float, introduced: float) -> None:
