@@ -12,13 +12,14 @@ import argparse
 import json
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, SecretStr
+
+from service.runtime.dropqueue import DropOldestQueue
 
 # Re-exported for type hints elsewhere, so that no other module imports zenoh.
 Publisher = zenoh.Publisher
@@ -99,40 +100,8 @@ class ZenohSettings(BaseModel):
         return conf
 
 
-class Inbox:
-    """A bounded, thread-safe queue of payloads: the oldest is dropped (and counted) when full."""
-
-    def __init__(self, maxlen: int) -> None:
-        if maxlen < 1:
-            raise ValueError("maxlen must be ≥ 1")
-        self._items: deque[bytes] = deque()
-        self._maxlen = maxlen
-        self._cond = threading.Condition()
-        self.received = 0
-        self.dropped = 0
-
-    def push(self, payload: bytes) -> None:
-        with self._cond:
-            if len(self._items) >= self._maxlen:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(payload)
-            self.received += 1
-            self._cond.notify()
-
-    def get(self, timeout: float | None = None) -> bytes | None:
-        """The oldest payload, waiting up to `timeout` seconds (None: forever); None on timeout."""
-        with self._cond:
-            if not self._cond.wait_for(lambda: self._items, timeout):
-                return None
-            return self._items.popleft()
-
-    def drain(self) -> list[bytes]:
-        """All queued payloads, oldest first, without waiting."""
-        with self._cond:
-            items = list(self._items)
-            self._items.clear()
-            return items
+class Inbox(DropOldestQueue[bytes]):
+    """Payloads received on a subscription: drop-oldest, counted (Zenoh's callback thread never blocks)."""
 
 
 class Bus:

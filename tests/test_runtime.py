@@ -112,3 +112,23 @@ def test_a_failing_scan_is_reported_and_the_loop_goes_on(tmp_path, free_port):
     assert daemon.scan_errors == 1 and daemon.sup.counters.scans == 20 and len(calls) == 21
     errors = [e for e in read_all(tmp_path) if e["kind"] == "scan_error"]
     assert len(errors) == 1 and "ZeroDivisionError: injected" in errors[0]["reason"]
+
+
+def test_drop_oldest_queue_keeps_newest_counts_drops_and_wakes_on_close():
+    import threading
+
+    from service.runtime.dropqueue import DropOldestQueue
+
+    q: DropOldestQueue[int] = DropOldestQueue(3)
+    for i in range(5):
+        q.push(i)
+    assert (q.received, q.dropped, len(q)) == (5, 2, 3)
+    assert q.get(timeout=0) == 2
+    assert q.drain() == [3, 4]
+    assert q.get(timeout=0.01) is None
+    got: list[object] = []
+    consumer = threading.Thread(target=lambda: got.append(q.wait_batch()))
+    consumer.start()
+    q.close()
+    consumer.join(timeout=2)
+    assert got == [None] and not consumer.is_alive()
