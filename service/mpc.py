@@ -1,41 +1,33 @@
-"""Constrained MPC on an augmented predictor, solved with OSQP (METHOD.md §3).
+"""Constrained MPC on an augmented predictor (METHOD.md §3): set up once, then `solve` each scan.
 
-The QP is built once. Its decision vector is x = [U; s]: the q free moves
-U = [u(k|k); …; u(k+q−1|k)] (held after q) and one slack per output that has a
-limit. Output limits are soft: yL − s ≤ ŷ(k+j|k) ≤ yH + s, s ≥ 0, with an exact
-(linear) plus a small quadratic penalty on s, so the controller always has a
-move and meets the limits exactly whenever they can be met. Input and rate
-limits are hard.
+The condensed QP (`service.qp`: decision x = [U; s], soft output limits with one slack per
+limited output, an exact L1 plus a small quadratic penalty on the slacks; hard input and rate
+limits) is built and conditioned once. Each scan only vectors change: the linear cost, the first
+rate row and the output rows, all affine in v = [z; y; r; u_prev; us]. The solver
+(`controller.solver`: "daqp", the default, exact; or "osqp") is set up once as well
+(`service.qpsolvers`).
 
-Each scan only vectors change: the linear cost, the bounds of the first rate
-row and of the output rows. They are affine in
-v = [z; y; r; u_prev; us] (z = Φa x̂a + Ka e, the prediction without this
-scan's input), so one precomputed matrix-vector product gives each of them.
-
-Everything here is in deviation variables; `MpcConfig` (absolute engineering
-units, as an operator sets them) is converted with the model's operating point.
+Everything here is in deviation variables; `MpcConfig` (absolute engineering units, as an
+operator sets them) is converted with the model's operating point.
 """
 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import Literal
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.optimize import lsq_linear
 
 from service.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation
 from service.model import InnovationsModel
+from service.qp import QpInstance, condense, condition
+from service.qpsolvers import DaqpSolver, OsqpSolver, QpSolver
 
-# OSQP treats magnitudes beyond this as infinite.
-_INF = 1e20
-# Solver outcomes whose solution is used (clipped into the move box); anything else → fallback.
-_USABLE = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+QpSolverName = Literal["daqp", "osqp"]
 
 
 class MpcStatus(StrEnum):
@@ -67,8 +59,9 @@ class MpcConfig(BaseModel):
     y_high: list[float | None] | None = None
     slack_linear: float = Field(1e3, gt=0, description="exact penalty on output-limit violation")
     slack_quadratic: float = Field(1e2, ge=0)
-    max_iter: int = Field(4000, ge=1)
-    eps: float = Field(1e-5, gt=0, description="OSQP absolute and relative tolerance")
+    solver: QpSolverName = Field("daqp", description="daqp: exact dense active-set (default); osqp: ADMM")
+    max_iter: int = Field(4000, ge=1, description="iteration limit of the solver")
+    eps: float = Field(1e-5, gt=0, description="OSQP absolute and relative tolerance (daqp: exact, unused)")
 
     @model_validator(mode="after")
     def _check(self) -> MpcConfig:
@@ -142,6 +135,7 @@ class MpcProblem:
     y_high: np.ndarray
     slack_linear: float
     slack_quadratic: float
+    solver: QpSolverName
     max_iter: int
     eps: float
 
@@ -159,7 +153,7 @@ class MpcProblem:
             du_max=_vector(cfg.du_max, m, np.inf, zeros_m),
             y_low=_vector(cfg.y_low, r, -np.inf, model.y0), y_high=_vector(cfg.y_high, r, np.inf, model.y0),
             slack_linear=cfg.slack_linear, slack_quadratic=cfg.slack_quadratic,
-            max_iter=cfg.max_iter, eps=cfg.eps,
+            solver=cfg.solver, max_iter=cfg.max_iter, eps=cfg.eps,
         )
 
 
@@ -172,125 +166,35 @@ class MpcResult:
     slack: np.ndarray  # output-limit violation per constrained output (0 when limits are met)
 
 
-def prediction_matrices(aug: AugmentedModel, p: int, q: int) -> tuple[np.ndarray, np.ndarray]:
-    """Ψ (p r × na) and Θ (p r × q m) with Y = Ψ z + Θ U, z = x̂a(k+1|k) − Γa u(k|k).
-
-    Rows are ordered j = 1..p, outputs within; inputs are held after move q.
-    """
-    r, m = aug.c.shape[0], aug.gamma.shape[1]
-    psi = np.zeros((p * r, aug.na))
-    markov = np.zeros((p, r, m))  # H_i = Ca Φa^(i−1) Γa, i = 1..p
-    power = np.eye(aug.na)
-    for j in range(p):
-        psi[j * r : (j + 1) * r] = aug.c @ power
-        markov[j] = aug.c @ power @ aug.gamma
-        power = aug.phi @ power
-    step = np.cumsum(markov, axis=0)  # S_i = H_1 + … + H_i
-    theta = np.zeros((p * r, q * m))
-    for j in range(1, p + 1):
-        rows = slice((j - 1) * r, j * r)
-        for move in range(min(j, q)):
-            if move < q - 1:
-                theta[rows, move * m : (move + 1) * m] = markov[j - move - 1]
-            else:  # the last move is held to the end of the horizon
-                theta[rows, move * m : (move + 1) * m] = step[j - move - 1]
-    return psi, theta
-
-
 class Mpc:
     """Set up once from (augmented model, problem); then `solve` each scan."""
 
     def __init__(self, aug: AugmentedModel, prob: MpcProblem) -> None:
         self.aug, self.prob = aug, prob
-        p, q = prob.p, prob.q
         r, m, na = aug.c.shape[0], aug.gamma.shape[1], aug.na
-        self.m, self.r, self.q = m, r, q
-        psi, theta = prediction_matrices(aug, p, q)
-        self._psi, self._theta = psi, theta
-
-        we = np.tile(prob.we, p)
-        wu = np.tile(prob.wu, q)
-        ws = np.tile(prob.ws, q)
-        d = sp.eye(q * m) - sp.eye(q * m, k=-m)  # ΔU = D U − E u_prev
-        e_first = np.zeros((q * m, m))
-        e_first[:m] = np.eye(m)
-        h_u = 2.0 * (theta.T @ (we[:, None] * theta) + (d.T @ sp.diags(wu) @ d).toarray() + np.diag(ws))
-
-        # Reference trajectory Yr = A_y y + A_r r (first-order filter per output).
-        j = np.arange(1, p + 1)[:, None]
-        phi_r = (1.0 - prob.alpha[None, :] ** j).reshape(-1)
-        a_r = np.tile(np.eye(r), (p, 1)) * phi_r[:, None]
-        a_y = np.tile(np.eye(r), (p, 1)) - a_r
-        g_r = -2.0 * theta.T * we[None, :]
-        # q_U = G v with v = [z; y; r; u_prev; us].
-        self._g = np.hstack([
-            -g_r @ psi,                               # z
-            g_r @ a_y,                                # y
-            g_r @ a_r,                                # r
-            -2.0 * (d.T @ sp.diags(wu) @ e_first),    # u_prev
-            -2.0 * np.tile(np.diag(prob.ws), (q, 1)),  # us
-        ])
+        self.m, self.r, self.q = m, r, prob.q
+        qp = condense(aug, prob)
+        self._qp = qp
+        self._scale, h, a = condition(qp)
+        self._solver: QpSolver = (DaqpSolver(h, a, prob.max_iter) if prob.solver == "daqp"
+                                  else OsqpSolver(h, a, prob.max_iter, prob.eps))
         self._v = np.zeros(na + 2 * r + 2 * m)
         self._iz, self._iy, self._ir = slice(0, na), slice(na, na + r), slice(na + r, na + 2 * r)
         self._iu, self._ius = slice(na + 2 * r, na + 2 * r + m), slice(na + 2 * r + m, na + 2 * r + 2 * m)
-
-        # Soft output limits: one slack per output that has any finite limit.
-        self._soft = np.flatnonzero(np.isfinite(prob.y_low) | np.isfinite(prob.y_high))
-        ns = self._soft.size
-        rows_hi = [j * r + i for j in range(p) for i in self._soft if np.isfinite(prob.y_high[i])]
-        rows_lo = [j * r + i for j in range(p) for i in self._soft if np.isfinite(prob.y_low[i])]
-        slack_of = {int(i): col for col, i in enumerate(self._soft)}
-
-        def slack_cols(rows: list[int], sign: float) -> sp.csc_matrix:
-            s = sp.lil_matrix((len(rows), ns))
-            for row, y_row in enumerate(rows):
-                s[row, slack_of[y_row % r]] = sign
-            return s.tocsc()
-
-        nx = q * m + ns
-        p_mat = sp.triu(  # OSQP reads the upper triangle
-            sp.block_diag([sp.csc_matrix(h_u), 2.0 * prob.slack_quadratic * sp.eye(ns)], format="csc"), format="csc")
-        blocks = [
-            [sp.eye(q * m), None],  # u bounds
-            [d, None],  # Δu bounds
-            [sp.csc_matrix(theta[rows_hi]), slack_cols(rows_hi, -1.0)],  # ŷ − s ≤ yH
-            [sp.csc_matrix(theta[rows_lo]), slack_cols(rows_lo, 1.0)],  # ŷ + s ≥ yL
-            [sp.csc_matrix((ns, q * m)), sp.eye(ns)],  # s ≥ 0
-        ]
-        a_mat = sp.bmat(blocks, format="csc")
-        self._rows_hi = np.array(rows_hi, dtype=int)
-        self._rows_lo = np.array(rows_lo, dtype=int)
-        self._psi_hi, self._psi_lo = psi[rows_hi], psi[rows_lo]
-        n_hi, n_lo = len(rows_hi), len(rows_lo)
-        self._o_du = q * m
-        self._o_hi = 2 * q * m
-        self._o_lo = self._o_hi + n_hi
-        y_hi = np.array([prob.y_high[i % r] for i in rows_hi])
-        y_lo = np.array([prob.y_low[i % r] for i in rows_lo])
-        self._y_hi, self._y_lo = y_hi, y_lo
-
-        cap = lambda x: np.clip(x, -_INF, _INF)  # noqa: E731
-        self._l = np.concatenate([cap(np.tile(prob.u_low, q)), cap(np.tile(-prob.du_max, q)),
-                                  np.full(n_hi, -_INF), y_lo, np.zeros(ns)])
-        self._u = np.concatenate([cap(np.tile(prob.u_high, q)), cap(np.tile(prob.du_max, q)),
-                                  y_hi, np.full(n_lo, _INF), np.full(ns, _INF)])
-        self._rate_limited = bool(np.any(np.isfinite(prob.du_max)))
-        self._bounds_vary = self._rate_limited or bool(self._soft.size)
-        self._bounds_changed = False  # set when the input offset moves the bounds
+        nm = qp.n_moves
+        self._f = np.zeros(nm + qp.soft.size)
+        self._f[nm:] = qp.slack_cost
+        # This scan's bounds (the QP's, moved by the actuator offset and this scan's vectors).
+        self._x_low, self._x_high = qp.x_low.copy(), qp.x_high.copy()
+        self._a_low, self._a_high = qp.a_low.copy(), qp.a_high.copy()
+        self._high_rows = slice(qp.n_rate, qp.n_rate + qp.n_high)
+        self._low_rows = slice(qp.n_rate + qp.n_high, qp.n_rate + qp.n_high + qp.n_low)
+        self._rate_limited = qp.n_rate > 0
         self._no_slack = np.zeros(0)
         self._offset = np.zeros(m)
         self._u_low, self._u_high = prob.u_low.copy(), prob.u_high.copy()
-        self._cost = np.zeros(nx)
-        self._cost[q * m :] = prob.slack_linear
-        self._solver = osqp.OSQP()
-        self._solver.setup(
-            p_mat, self._cost, a_mat, self._l, self._u, verbose=False, warm_starting=True, polishing=False,
-            eps_abs=prob.eps, eps_rel=prob.eps, max_iter=prob.max_iter, adaptive_rho=True,
-            # A fixed adaptation interval: the default derives it from the measured setup time,
-            # which makes iterates (and so closed-loop results) differ from run to run.
-            adaptive_rho_interval=25,
-        )
-        self._plan = None  # previous solution's moves, deviation variables (q × m)
+        self._plan: np.ndarray | None = None  # previous solution's moves, deviation variables (q × m)
+        self._warm = np.zeros(nm + qp.soft.size)  # the previous solution shifted one scan (OSQP's start)
         # Steady-state target data (only used when WS ≠ 0).
         self._use_target = bool(np.any(prob.ws > 0))
         if self._use_target:
@@ -300,14 +204,13 @@ class Mpc:
             self._g_ss = c @ inv @ aug.gamma[:n]
             self._g_d = c @ inv @ aug.bd + aug.cd
         self.last_solution: np.ndarray | None = None
-        self.last_solve_s = 0.0  # wall time of the last bare OSQP solve (statistics, benchmarks)
+        self.last_solve_s = 0.0  # wall time of the last bare solve (statistics, benchmarks)
 
     def steady_target(self, r: np.ndarray, d_hat: np.ndarray) -> np.ndarray:
         """us,k: inputs within limits whose steady state best meets the setpoint (weights WE)."""
         w = np.sqrt(np.maximum(self.prob.we, 1e-12))
-        lo = np.maximum(self._u_low, -_INF)
-        hi = np.minimum(self._u_high, _INF)
-        res = lsq_linear(w[:, None] * self._g_ss, w * (r - self._g_d @ d_hat), bounds=(lo, hi), method="bvls")
+        res = lsq_linear(w[:, None] * self._g_ss, w * (r - self._g_d @ d_hat), bounds=(self._u_low, self._u_high),
+                         method="bvls")
         return res.x
 
     def set_input_offset(self, offset: np.ndarray) -> None:
@@ -319,9 +222,9 @@ class Mpc:
         self._offset = np.asarray(offset, dtype=float).copy()
         self._u_low = self.prob.u_low + self._offset
         self._u_high = self.prob.u_high + self._offset
-        self._l[: self.q * self.m] = np.maximum(np.tile(self._u_low, self.q), -_INF)
-        self._u[: self.q * self.m] = np.minimum(np.tile(self._u_high, self.q), _INF)
-        self._bounds_changed = True
+        nm = self._qp.n_moves
+        self._x_low[:nm] = np.tile(self._u_low, self.q)
+        self._x_high[:nm] = np.tile(self._u_high, self.q)
 
     def move_box(self, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval allowed for this scan's (true-input) move given the last applied input."""
@@ -346,7 +249,8 @@ class Mpc:
         self, z: np.ndarray, y: np.ndarray, r: np.ndarray, u_prev: np.ndarray, d_hat: np.ndarray | None = None
     ) -> MpcResult:
         """One scan: z from the predictor, measured y, setpoint r, last applied input (deviations)."""
-        m, q = self.m, self.q
+        qp, m, q = self._qp, self.m, self.q
+        nm = qp.n_moves
         v = self._v
         v[self._iz] = z
         v[self._iy] = y
@@ -354,43 +258,50 @@ class Mpc:
         v[self._iu] = u_prev
         if self._use_target:
             v[self._ius] = self.steady_target(r, np.zeros(self.aug.nd) if d_hat is None else d_hat)
-        np.dot(self._g, v, out=self._cost[: q * m])
-        if self._rate_limited:
-            o = self._o_du
-            self._l[o : o + m] = np.maximum(u_prev - self.prob.du_max, -_INF)
-            self._u[o : o + m] = np.minimum(u_prev + self.prob.du_max, _INF)
-        if self._rows_hi.size:
-            self._u[self._o_hi : self._o_lo] = self._y_hi - self._psi_hi @ z
-        if self._rows_lo.size:
-            self._l[self._o_lo : self._o_lo + self._rows_lo.size] = self._y_lo - self._psi_lo @ z
-        if self._bounds_vary or self._bounds_changed:
-            self._solver.update(q=self._cost, l=self._l, u=self._u)
-            self._bounds_changed = False
-        else:  # nothing in the bounds depends on this scan: only the cost moves
-            self._solver.update(q=self._cost)
-        t0 = time.perf_counter()
-        res = self._solver.solve(raise_error=False)
-        self.last_solve_s = time.perf_counter() - t0
-        x = res.x
-        if res.info.status_val in _USABLE and x is not None:
-            plan = x[: q * m].reshape(q, m)  # x is a fresh array each solve: no copy needed
+        np.dot(qp.cost_map, v, out=self._f[:nm])
+        if self._rate_limited:  # the first move's rate row holds u_prev
+            self._a_low[:m] = u_prev - self.prob.du_max
+            self._a_high[:m] = u_prev + self.prob.du_max
+        if qp.n_high:
+            self._a_high[self._high_rows] = qp.y_high_rows - qp.psi_high @ z
+        if qp.n_low:
+            self._a_low[self._low_rows] = qp.y_low_rows - qp.psi_low @ z
+        var, row = self._scale.var, self._scale.row
+        warm = None
+        if self._plan is not None and isinstance(self._solver, OsqpSolver):
+            warm = self._warm / var
+        out = self._solver.solve(self._f * var, self._x_low / var, self._x_high / var,
+                                 self._a_low * row, self._a_high * row, warm)
+        self.last_solve_s = out.solve_s
+        if out.x is not None:
+            x = out.x * var
+            plan = x[:nm].reshape(q, m)
             lo, hi = self.move_box(u_prev)
             u = np.minimum(np.maximum(plan[0], lo), hi)  # removes solver-tolerance overshoot only
             if all(map(math.isfinite, u)):  # the move is what goes out; the rest of x is the plan
                 self._plan = plan
                 self.last_solution = x
-                slack = np.maximum(x[q * m :], 0.0) if self._soft.size else self._no_slack
-                return MpcResult(u, MpcStatus.SOLVED, res.info.status, res.info.iter, slack)
+                self._warm[: nm - m] = x[m:nm]
+                self._warm[nm - m :] = x[nm - m :]  # last move held; slacks as they were
+                slack = np.maximum(x[nm:], 0.0) if qp.soft.size else self._no_slack
+                return MpcResult(u, MpcStatus.SOLVED, out.status, out.iterations, slack)
         u = self.fallback(u_prev)
         if self._plan is not None:  # the plan moves on one step
             self._plan = np.vstack([self._plan[1:], self._plan[-1:]])
-        return MpcResult(u, MpcStatus.FALLBACK, res.info.status, res.info.iter, np.zeros(self._soft.size))
+        return MpcResult(u, MpcStatus.FALLBACK, out.status, out.iterations, np.zeros(qp.soft.size))
+
+    def last_qp(self) -> QpInstance:
+        """The QP of the last `solve`, unscaled (H, f, A, bounds), for an independent solve beside it."""
+        qp = self._qp
+        return QpInstance(qp.h, self._f.copy(), qp.a, self._x_low.copy(), self._x_high.copy(), self._a_low.copy(),
+                          self._a_high.copy())
 
     def predicted_outputs(self, z: np.ndarray) -> np.ndarray:
         """ŷ(k+j|k), j = 1..p (p × r, deviations) of the last plan; for traces, not for the scan."""
+        qp = self._qp
         if self._plan is None:
-            return (self._psi @ z).reshape(self.prob.p, self.r)
-        return (self._psi @ z + self._theta @ self._plan.reshape(-1)).reshape(self.prob.p, self.r)
+            return (qp.psi @ z).reshape(self.prob.p, self.r)
+        return (qp.psi @ z + qp.theta @ self._plan.reshape(-1)).reshape(self.prob.p, self.r)
 
     def reset_plan(self) -> None:
         """Forget the previous plan (after manual mode: the operator's moves replaced it)."""

@@ -1,11 +1,11 @@
-"""MPC against independent computations: brute-force predictions with least squares, a second QP
-method (SLSQP) with active limits, and a property test that limits are never violated."""
+"""MPC against independent computations: brute-force predictions with least squares, the KKT conditions
+of an independently built QP with active limits, and a property test that limits are never violated."""
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize
+from scipy.optimize import nnls
 
 from service.estimator import Predictor, augment
 from service.mpc import Mpc, MpcConfig, MpcProblem, MpcStatus
@@ -43,9 +43,10 @@ def least_squares_form(aug, prob, z, y, r, u_prev):
     return a, b, base, m_y, d, e_prev
 
 
-def test_unconstrained_move_equals_least_squares_solution():
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_unconstrained_move_equals_least_squares_solution(solver):
     model, cfg = csth_like(seed=4)
-    cfg = cfg.model_copy(update=dict(u_low=None, u_high=None, setpoint_filter=[0.5, 0.8], eps=1e-9))
+    cfg = cfg.model_copy(update=dict(u_low=None, u_high=None, setpoint_filter=[0.5, 0.8], eps=1e-9, solver=solver))
     aug = augment(model, "ssmpc-b", 1e-4)
     prob = MpcProblem.from_config(cfg, model)
     mpc = Mpc(aug, prob)
@@ -58,49 +59,105 @@ def test_unconstrained_move_equals_least_squares_solution():
     np.testing.assert_allclose(res.u, u_ls[:2], rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("size", ["csth", "scp"])
-def test_constrained_move_matches_second_qp_method(size):
-    model, cfg = (csth_like if size == "csth" else scp_like)(seed=7)
-    cfg = cfg.model_copy(update=dict(prediction_horizon=30, control_horizon=5, eps=1e-9, max_iter=20000))
-    if size == "csth":
-        cfg = cfg.model_copy(update=dict(u_low=[-0.3, -0.2], u_high=[0.3, 0.2], du_max=[0.1, 0.1]))
-    aug = augment(model, "ssmpc-a", 1e-4)
-    prob = MpcProblem.from_config(cfg, model)
-    mpc = Mpc(aug, prob)
-    m, q = model.m, prob.q
-    rng = np.random.default_rng(11)
-    z = (0.3 if size == "csth" else 0.02) * rng.normal(size=aug.na)
-    y, r, u_prev = 0.1 * rng.normal(size=model.r), 0.4 * np.ones(model.r), np.zeros(m)
-    res = mpc.solve(z, y, r, u_prev)
-    assert res.status is MpcStatus.SOLVED
-    assert np.all(res.slack < 1e-6)  # these limits can be met: soft limits act as hard ones
-
+def independent_qp(aug, prob, z, y, r, u_prev):
+    """The scan's QP in x = [U; s], as G x ≤ h, from simulation and METHOD.md §3 alone (not from Mpc):
+    cost ‖A U − b‖² + ρ1 Σ s + ρ2 Σ s², hard input and rate limits, ŷ − s ≤ yH and ŷ + s ≥ yL per limited output."""
     a, b, base, m_y, d, e_prev = least_squares_form(aug, prob, z, y, r, u_prev)
-    # Second method: SLSQP on the same problem with hard limits, analytic derivatives.
-    rows = []  # G U ≤ h
-    dmax = np.tile(prob.du_max, q)
-    rows += [(d, dmax + e_prev), (-d, dmax - e_prev)]
-    r_out = model.r
-    for i in range(r_out):
-        sel = np.arange(i, prob.p * r_out, r_out)
-        if np.isfinite(prob.y_high[i]):
-            rows.append((m_y[sel], prob.y_high[i] - base[:, i]))
-        if np.isfinite(prob.y_low[i]):
-            rows.append((-m_y[sel], base[:, i] - prob.y_low[i]))
-    g = np.vstack([gm for gm, _ in rows])
-    h = np.concatenate([hv for _, hv in rows])
-    cons = [{"type": "ineq", "fun": lambda x: h - g @ x, "jac": lambda x: -g}]
-    bounds = list(zip(np.tile(prob.u_low, q), np.tile(prob.u_high, q), strict=True))
-    ref = minimize(lambda x: float(np.sum((a @ x - b) ** 2)), np.zeros(q * m),
-                   jac=lambda x: 2 * a.T @ (a @ x - b), method="SLSQP", bounds=bounds, constraints=cons,
-                   options={"ftol": 1e-12, "maxiter": 2000})
-    assert ref.success, ref.message
-    x_mpc = mpc.last_solution[: q * m]
-    cost_mpc = float(np.sum((a @ x_mpc - b) ** 2))
-    assert cost_mpc == pytest.approx(ref.fun, rel=1e-5, abs=1e-9)
-    np.testing.assert_allclose(res.u, ref.x[:m], atol=2e-4)
-    # Some limit is active, otherwise the test would not exercise the constraints.
-    assert np.max(g @ ref.x - h) > -1e-6 or np.any(np.isclose(np.abs(ref.x), np.tile(prob.u_high, q), atol=1e-6))
+    p, q, m, n_out = prob.p, prob.q, aug.gamma.shape[1], aug.c.shape[0]
+    soft = [i for i in range(n_out) if np.isfinite(prob.y_low[i]) or np.isfinite(prob.y_high[i])]
+    nu, ns = q * m, len(soft)
+    hess = np.zeros((nu + ns, nu + ns))
+    hess[:nu, :nu] = 2 * a.T @ a
+    hess[nu:, nu:] = 2 * prob.slack_quadratic * np.eye(ns)
+    grad0 = np.concatenate([-2 * a.T @ b, np.full(ns, prob.slack_linear)])
+    rows, rhs, is_limit = [], [], []
+
+    def add(row_u, row_s, bound, limit=True):
+        rows.append(np.concatenate([row_u, row_s]))
+        rhs.append(bound)
+        is_limit.append(limit)
+
+    eye_u = np.eye(nu)
+    for i in range(nu):
+        add(eye_u[i], np.zeros(ns), np.tile(prob.u_high, q)[i])
+        add(-eye_u[i], np.zeros(ns), -np.tile(prob.u_low, q)[i])
+        add(d[i], np.zeros(ns), np.tile(prob.du_max, q)[i] + e_prev[i])
+        add(-d[i], np.zeros(ns), np.tile(prob.du_max, q)[i] - e_prev[i])
+    for col, i in enumerate(soft):
+        unit = np.eye(ns)[col]
+        add(np.zeros(nu), -unit, 0.0, limit=False)  # s ≥ 0
+        for j in range(p):
+            if np.isfinite(prob.y_high[i]):
+                add(m_y[j * n_out + i], -unit, prob.y_high[i] - base[j, i])
+            if np.isfinite(prob.y_low[i]):
+                add(-m_y[j * n_out + i], -unit, base[j, i] - prob.y_low[i])
+    g, h = np.array(rows), np.array(rhs)
+    finite = np.isfinite(h)
+    return hess, grad0, g[finite], h[finite], np.array(is_limit)[finite]
+
+
+def kkt_certificate(hess, grad0, g, h, x, active_tol=1e-7):
+    """Bound on ‖x − x*‖ for the strictly convex QP min ½xᵀHx + grad0ᵀx s.t. G x ≤ h, checked from the KKT
+    conditions alone: multipliers λ ≥ 0 on the rows active at x (non-negative least squares), the stationarity
+    residual ρ; x is then the exact optimum of the problem with cost grad0 − ρ, so ‖x − x*‖ ≤ ‖ρ‖ / λmin(H).
+    Returns (that bound, largest constraint violation, the active rows)."""
+    slack = g @ x - h
+    active = slack > -active_tol
+    _, residual = nnls(g[active].T, -(hess @ x + grad0), maxiter=50 * g.shape[1])
+    return residual / np.linalg.eigvalsh(hess)[0], float(slack.max()), active
+
+
+def closed_loop_problems(size, seeds, scans=60):
+    """QPs met in closed loop on synthetic plants with input, rate and output limits active at times:
+    yields (mpc, aug, prob, z, y, r, u_prev) just before each solve."""
+    for seed in seeds:
+        model, cfg = (csth_like if size == "csth" else scp_like)(seed=seed)
+        if size == "csth":  # tighter limits and a shorter horizon (the independent QP is built by simulation)
+            cfg = cfg.model_copy(update=dict(prediction_horizon=60, u_low=[-1.0, -1.0], u_high=[1.0, 1.0],
+                                             du_max=[0.15, 0.15], y_high=[0.4, None]))
+        aug = augment(model, "ssmpc-a", 1e-4)
+        prob = MpcProblem.from_config(cfg, model)
+        mpc, pred = Mpc(aug, prob), Predictor(aug)
+        rng = np.random.default_rng(seed)
+        x, u = np.zeros(model.n), np.zeros(model.m)
+        r = np.zeros(model.r)
+        for k in range(scans):
+            if k % 20 == 0:
+                r = rng.uniform(-0.8, 0.8, size=model.r)
+            e = rng.normal(scale=0.05, size=model.r)
+            y = model.c @ x + e
+            _, z = pred.innovate(y)
+            yield mpc, aug, prob, z, y, r, u
+            u = mpc.last_solution[: model.m] if mpc.last_solution is not None else u
+            pred.commit(z, u)
+            x = model.phi @ x + model.gamma @ u + model.k @ e
+
+
+@pytest.mark.parametrize("size", ["csth", "scp"])
+def test_constrained_move_is_the_exact_optimum_by_its_kkt_conditions(size):
+    """Every move, over closed-loop scans of several plants with input, rate and output limits active, is the
+    optimum of the independently built QP to 1e-6, proven from the KKT conditions (no second solver)."""
+    active_rows = []
+    for mpc, aug, prob, z, y, r, u_prev in closed_loop_problems(size, seeds=[1, 2, 3]):
+        res = mpc.solve(z, y, r, u_prev)
+        assert res.status is MpcStatus.SOLVED
+        hess, grad0, g, h, is_limit = independent_qp(aug, prob, z, y, r, u_prev)
+        bound, violation, active = kkt_certificate(hess, grad0, g, h, mpc.last_solution)
+        assert violation < 1e-7
+        assert bound < 1e-6
+        np.testing.assert_allclose(res.u, mpc.last_solution[: aug.gamma.shape[1]], atol=1e-9)
+        active_rows.append(int(np.sum(active & is_limit)))
+    # Limits were active in a good share of the scans, otherwise the test would not exercise them.
+    assert np.mean(np.array(active_rows) > 0) > 0.25
+
+
+def test_kkt_certificate_rejects_a_move_that_is_not_optimal():
+    mpc, aug, prob, z, y, r, u_prev = next(iter(closed_loop_problems("scp", seeds=[1], scans=1)))
+    mpc.solve(z, y, r, u_prev)
+    hess, grad0, g, h, _ = independent_qp(aug, prob, z, y, r, u_prev)
+    off = mpc.last_solution.copy()
+    off[0] += 1e-3 * np.sign(-off[0] or 1.0)  # inside the box, away from the optimum
+    assert kkt_certificate(hess, grad0, g, h, off)[0] > 1e-5
 
 
 def test_soft_output_limit_is_exact_when_it_can_be_met_and_still_gives_a_move_when_not():
@@ -149,12 +206,14 @@ def test_solver_failure_gives_the_previous_plans_next_move_not_nan():
     dumax=st.floats(0.01, 1.0),
     scale=st.floats(0.0, 10.0),
     formulation=st.sampled_from(["cmpc", "ssmpc-a", "ssmpc-b", "ssmpc-c"]),
+    solver=st.sampled_from(["daqp", "osqp"]),
 )
-def test_moves_never_violate_input_and_rate_limits(seed, umax, dumax, scale, formulation):
+def test_moves_never_violate_input_and_rate_limits(seed, umax, dumax, scale, formulation, solver):
     rng = np.random.default_rng(seed)
     model = random_stable_model(rng, n=int(rng.integers(2, 7)), m=2, r=2)
     cfg = MpcConfig(prediction_horizon=20, control_horizon=4, we=[1.0, 0.5], wu=[0.1, 0.1],
-                    u_low=[-umax, -umax], u_high=[umax, umax], du_max=[dumax, dumax], y_high=[0.5, None])
+                    u_low=[-umax, -umax], u_high=[umax, umax], du_max=[dumax, dumax], y_high=[0.5, None],
+                    solver=solver)
     aug = augment(model, formulation)
     mpc = Mpc(aug, MpcProblem.from_config(cfg, model))
     pred = Predictor(aug)
@@ -168,3 +227,11 @@ def test_moves_never_violate_input_and_rate_limits(seed, umax, dumax, scale, for
         assert np.all(np.abs(res.u - u) <= dumax + 1e-12)
         pred.commit(z, res.u)
         u = res.u
+
+
+@pytest.mark.parametrize("size", ["csth", "scp"])
+def test_no_fallback_on_feasible_problems_from_the_first_scan(size):
+    """The QP here is always feasible (soft output limits, u_prev within limits): a fallback would be a defect."""
+    statuses = [mpc.solve(z, y, r, u_prev).status for mpc, _, _, z, y, r, u_prev
+                in closed_loop_problems(size, seeds=[4, 5], scans=150)]
+    assert statuses.count(MpcStatus.FALLBACK) == 0
