@@ -198,7 +198,7 @@ NOTES = """## Differences that matter
   are our design (plant_emulator/scp.py), so absolute J and ISE are not comparable, only rankings and ratios.
   They meet the open-loop output standard deviations of SCP.md (0.029, 0.042, 0.028) with a split
   dominated by the slow disturbances (docs/emulator.md); the closed-loop input standard deviations
-  (above) come out larger than the paper's, most for u1 (about 4×), so the paper's split between
+  (above) come out larger than the paper's, most for u1 (about 5×), so the paper's split between
   disturbance and measurement noise, or its model, differs from ours. With disturbances that
   dominate, the identified predictor tracks fast and absorbs a bias within a few samples, which
   lowers the power of the χ² FCT (see the FTCS rules below); recalibrating the split to both SCP.md
@@ -228,6 +228,14 @@ NOTES = """## Differences that matter
   hypothesis on, the first confirmation after the step is classified as a disturbance (PST column), the
   compensation stays untouched, and the false alarm index falls (FAI columns). What remains are later
   isolations while the controller's disturbance estimate is still settling.
+- **Exact moves.** Every move is the QP's exact optimum (DAQP, `controller.solver = "daqp"`, docs/mpc.md).
+  The runs before 2026-12-15 used OSQP at eps 1e-5, which stopped up to 0.1 from the optimum on SCP-size
+  QPs and fell back in 129 of 2000 scans; its early stops damped the moves. Against those runs the SCP
+  CMPC input standard deviations rose (u1 0.0240 → 0.0301, u3 0.0148 → 0.0188), case 2 and 5 J fell
+  (10.106 → 10.052, 9.402 → 9.211), the disturbance-step FAI moved by at most 0.013, and the rankings
+  and every CSTH figure stayed as they were. The figures no longer depend on where a first-order
+  method happens to stop (which differed between machines), and the whole run is about ten times
+  faster (567 s → 40–60 s on this machine).
 - **Soft output limits.** Our MPC's output limits are soft (exact penalty), so it always has a move: case 3,
   infeasible for the paper's CMPC, gives a J here.
 - **Trials.** NT is given in each table; the paper used NT = 100.
