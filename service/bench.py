@@ -35,7 +35,7 @@ def _csth_bench() -> tuple[InnovationsModel, MpcConfig]:
 
 
 SIZES = {"csth": _csth_bench, "scp": lambda: scp_like(0)}
-SETPOINT_SPAN = {"csth": 0.35, "scp": 0.6}  # setpoints uniform in ±span: limits active about a third of scans
+SETPOINT_SPAN = {"csth": 0.3, "scp": 0.65}  # setpoints uniform in ±span: limits active about a third of scans
 
 
 def exact_move(mpc: Mpc) -> tuple[np.ndarray, bool]:
