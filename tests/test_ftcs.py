@@ -1,4 +1,4 @@
-"""Tests of service/ftcs.py against brute-force simulation of plant + predictor and χ² closed forms.
+"""Tests of the service/ftcs package against brute-force simulation of plant + predictor and χ² closed forms.
 
 The plant in these tests is the innovations model itself (x(k+1) = Φx + Γ uT + K(e + d),
 y = Cx + e + d + sensor bias), so the fault-free predictor's innovations are exactly e
@@ -23,6 +23,7 @@ from service.ftcs import (
     signatures,
     state_correction,
 )
+from service.ftcs.detector import Candidate
 from service.model import InnovationsModel, spectral_radius
 
 WINDOW = 40
@@ -506,7 +507,7 @@ def test_isolation_and_refinement_equal_the_ml_estimate_from_the_onset(kind):
             x, u_prev, noise, applied = np.zeros(model.n), np.zeros(model.m), [], []
             for k in range(c + 3 * N + 5):
                 if k == c:
-                    ftcs._candidate, ftcs._fct_sum, ftcs._reanchored = (c, float(c)), 0.0, reanchored
+                    ftcs._candidate, ftcs._fct_sum, ftcs._reanchored = Candidate(c, float(c)), 0.0, reanchored
                 e = 0.5 * rng.multivariate_normal(np.zeros(model.r), model.ve)
                 noise.append(e)
                 y = model.c @ x + e + (b * np.eye(model.r)[i] if kind == "sensor" and k >= onset else 0.0)

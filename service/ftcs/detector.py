@@ -1,8 +1,6 @@
-"""Fault detection, isolation and accommodation (FTCS): GLR on the innovations of the model's predictor.
-
-This module owns the numeric FDI layer of METHOD.md §4 — signatures, FDT/FCT, GLR
-isolation, cumulative compensation, state correction — and its typed events. It is
-pure: no clock, no I/O; time stamps are passed in.
+"""The FDI, scan by scan (`FaultTolerance`): FDT/FCT, GLR isolation, cumulative compensation and
+state correction on the innovations of the model's predictor (METHOD.md §4), with what a scan
+returns (`FtcsStep`) and what survives a restart (`RetainedState`). Pure: no clock, no I/O.
 
 Scan semantics (one `update` per scan, before the controller's estimator):
 
@@ -52,244 +50,34 @@ Choices where the sources are silent:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.stats import chi2
 
+from service.ftcs.config import FtcsConfig
+from service.ftcs.events import (
+    CompensationApplied,
+    CompensationReset,
+    FaultConfirmed,
+    FaultIsolated,
+    FaultUnisolated,
+    FctRejected,
+    FdtAlarm,
+)
+from service.ftcs.hypotheses import (
+    MIN_SIGNATURE_ENERGY,
+    build_hypotheses,
+    history_length,
+    signature_horizon,
+)
+from service.ftcs.locations import FAULT_TYPES, Location
+from service.ftcs.signatures import StateCorrection, signatures, state_correction
 from service.model import InnovationsModel
 
-FaultType = Literal["sensor", "actuator", "disturbance"]
-FAULT_TYPES: tuple[str, ...] = ("sensor", "actuator", "disturbance")
-
-# How many windows before the confirmed one the onset of a fault may be placed in: a fault that
-# starts inside a window opened by a false alarm often fails that window's test and the next.
-LOOKBACK_WINDOWS = 2
-
-
-def history_length(window: int) -> int:
-    """Innovations the FDI keeps: the confirmed window (N+1) and LOOKBACK_WINDOWS windows before it."""
-    return (LOOKBACK_WINDOWS + 1) * window + 1
-
-
-def signature_horizon(window: int) -> int:
-    """Largest age k − t a signature is needed for: the longest isolation window (history_length),
-    the refinement window after it (N+1), and one sample for the actuator alignment."""
-    return history_length(window) + window + 1
-
-
-# A hypothesis whose signature has less energy than this over the window cannot be estimated.
-MIN_SIGNATURE_ENERGY = 1e-12
-
-
-def signatures(
-    phi: np.ndarray, gamma: np.ndarray, c: np.ndarray, k: np.ndarray, horizon: int, kind: FaultType,
-    disturbance_gain: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Fault signatures G (horizon+1, r, dim) and J (horizon+1, n, dim) of a predictor with gain k.
-
-    For a bias b e_f starting at t, a predictor x̂(k+1) = Φ x̂ + Γ u + K (y − C x̂) sees
-    E[e(k)] − e_nofault(k) = b G(k−t) e_f and x̂(k) − x̂_nofault-aligned = b J(k−t) e_f:
-
-        sensor:      G = I − C J,  J(s+1) = Φ J + K G          (y biased)
-        actuator:    G = −C J,     J(s+1) = Φ J + K G − Γ      (plant input biased)
-        disturbance: G = I − C J,  J(s+1) = Φ J + K G − Kd     (innovation shifted, entering via Kd and I)
-
-    with J(0) = 0; dim is r, m, r. Works for any (Φa, Γa, Ca, Ka), e.g. a controller's
-    augmented predictor or an open-loop model (k = 0), whose J corrects its own state.
-    Kd (`disturbance_gain`, default k) is the plant's K in that predictor's state
-    coordinates; for the model's own predictor Kd = K and J_d ≡ 0.
-    """
-    phi, gamma, c, k = (np.asarray(a, dtype=float) for a in (phi, gamma, c, k))
-    n, r = phi.shape[0], c.shape[0]
-    if kind == "actuator":
-        dim, direct, forcing = gamma.shape[1], np.zeros((r, gamma.shape[1])), -gamma
-    elif kind == "sensor":
-        dim, direct, forcing = r, np.eye(r), np.zeros((n, r))
-    elif kind == "disturbance":
-        dim, direct = r, np.eye(r)
-        forcing = -(k if disturbance_gain is None else np.asarray(disturbance_gain, dtype=float))
-    else:
-        raise ValueError(f"kind: {kind!r} is not one of {FAULT_TYPES}")
-    if horizon < 0:
-        raise ValueError(f"horizon: must be ≥ 0, got {horizon}")
-    G = np.empty((horizon + 1, r, dim))
-    J = np.empty((horizon + 1, n, dim))
-    j = np.zeros((n, dim))
-    for s in range(horizon + 1):
-        J[s] = j
-        G[s] = direct - c @ j
-        j = phi @ j + k @ G[s] + forcing
-    return G, J
-
-
 # ---------------------------------------------------------------------------------------------
-# Configuration
-
-
-class FtcsConfig(BaseModel):
-    """FDI parameters. `enabled`: hypotheses to test ("sensor:<name>", "actuator:<name>",
-    "disturbance:<name>"); None means every sensor and actuator, plus every innovation
-    channel when `disturbance_hypothesis` is on; [] means detection only."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    window: int = Field(100, ge=1, description="N: the FCT window is N+1 innovations")
-    alpha_fdt: float = Field(0.2, gt=0, lt=1)
-    alpha_fct: float = Field(0.01, gt=0, lt=1)
-    alpha_isolation: float = Field(0.01, gt=0, lt=1, description="isolation significance of max T vs χ²(1)")
-    disturbance_hypothesis: bool = False
-    refine: bool = Field(True, description="after an isolation, watch one more window of the same "
-                         "hypothesis and combine both into the ML estimate over the two windows")
-    separation: bool = Field(True, description="also require the best hypothesis to beat the runner-up "
-                             "by the isolation threshold (T₁ − T₂); off: the paper's argmax alone")
-    confirmation: Literal["chi2", "chi2_or_glr"] = Field(
-        "chi2_or_glr", description="chi2: the FCT as METHOD.md §4 states it (Σ ε over the window against "
-        "δ); chi2_or_glr: also confirm when the largest GLR statistic over the window (its first "
-        "innovation left out) exceeds χ²₁ at αFCT/H, H the number of hypotheses (Bonferroni), so the "
-        "false-confirmation rate stays ≤ 2 αFCT while faults whose signature the predictor absorbs "
-        "within the window are still found (docs/ftcs.md)")
-    enabled: list[str] | None = None
-
-    @field_validator("enabled")
-    @classmethod
-    def _locations(cls, v: list[str] | None) -> list[str] | None:
-        for loc in v or []:
-            kind, sep, name = loc.partition(":")
-            if not sep or kind not in FAULT_TYPES or not name:
-                raise ValueError(f"{loc!r} is not a location '<{'|'.join(FAULT_TYPES)}>:<signal name>'")
-        if v is not None and len(set(v)) != len(v):
-            raise ValueError("locations must be unique")
-        return v
-
-    @classmethod
-    def csth(cls, **overrides: Any) -> FtcsConfig:
-        """The paper's CSTH settings: N 100, αFDT 0.2, αFCT 0.01."""
-        return cls(**{"window": 100, "alpha_fdt": 0.2, "alpha_fct": 0.01, **overrides})
-
-    @classmethod
-    def scp(cls, **overrides: Any) -> FtcsConfig:
-        """The paper's Shell control problem settings: N 50, αFDT 0.75, αFCT 0.01."""
-        return cls(**{"window": 50, "alpha_fdt": 0.75, "alpha_fct": 0.01, **overrides})
-
-
-# ---------------------------------------------------------------------------------------------
-# Events
-
-
-class Location(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    type: FaultType
-    signal: str
-
-    @property
-    def key(self) -> str:
-        return f"{self.type}:{self.signal}"
-
-
-class _Event(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    t_s: float = Field(description="time of the scan that produced the event")
-    scan: int = Field(description="index of that scan (number of updates before it)")
-
-
-class FdtAlarm(_Event):
-    kind: Literal["fdt_alarm"] = "fdt_alarm"
-    operator_visible: Literal[False] = False
-    epsilon: float
-    threshold: float
-
-
-class FctRejected(_Event):
-    """The FCT did not confirm the candidate: a false FDT alarm (frequent by design)."""
-
-    kind: Literal["fct_rejected"] = "fct_rejected"
-    operator_visible: Literal[False] = False
-    candidate_s: float
-    fct_sum: float
-    threshold: float
-
-
-class FaultConfirmed(_Event):
-    kind: Literal["fault_confirmed"] = "fault_confirmed"
-    operator_visible: Literal[True] = True
-    occurred_s: float
-    fct_sum: float
-    threshold: float
-
-
-class FaultIsolated(_Event):
-    """occurred_s: the scan whose innovation first showed the fault (for an actuator the
-    biased command is the one applied over the sample before it)."""
-
-    kind: Literal["fault_isolated"] = "fault_isolated"
-    operator_visible: Literal[True] = True
-    location: Location
-    magnitude: float
-    glr: dict[str, float]
-    occurred_s: float
-    confirmed_s: float
-
-
-class FaultUnisolated(_Event):
-    kind: Literal["fault_unisolated"] = "fault_unisolated"
-    operator_visible: Literal[True] = True
-    glr: dict[str, float]
-    threshold: float
-    occurred_s: float
-    confirmed_s: float
-
-
-class CompensationApplied(_Event):
-    kind: Literal["compensation_applied"] = "compensation_applied"
-    operator_visible: Literal[True] = True
-    location: Location
-    delta: float
-    cumulative: float
-
-
-class CompensationReset(_Event):
-    kind: Literal["compensation_reset"] = "compensation_reset"
-    operator_visible: Literal[True] = True
-    location: Location
-    previous: float
-
-
-FtcsEvent = Annotated[
-    FdtAlarm | FctRejected | FaultConfirmed | FaultIsolated | FaultUnisolated | CompensationApplied
-    | CompensationReset,
-    Field(discriminator="kind"),
-]
-EVENT_ADAPTER: TypeAdapter[Any] = TypeAdapter(FtcsEvent)
-
-
-# ---------------------------------------------------------------------------------------------
-# Scan results
-
-
-@dataclass(frozen=True)
-class StateCorrection:
-    """Correct a predictor for the isolation delay: x̂ += −magnitude · J[age][:, index] of `kind`."""
-
-    location: Location
-    index: int
-    magnitude: float
-    age: int
-
-
-def state_correction(
-    corrections: list[StateCorrection], j_sensor: np.ndarray, j_actuator: np.ndarray
-) -> np.ndarray:
-    """The state increment dx = −Σ b̂ J_f(age) e_f for a predictor whose signatures are
-    j_sensor, j_actuator (from `signatures`, horizon ≥ signature_horizon(N))."""
-    dx = np.zeros(j_sensor.shape[1])
-    for corr in corrections:
-        j = j_sensor if corr.location.type == "sensor" else j_actuator
-        dx -= corr.magnitude * j[corr.age][:, corr.index]
-    return dx
+# Scan results and the detector's named state
 
 
 @dataclass(frozen=True)
@@ -325,21 +113,23 @@ class RetainedState(BaseModel):
 # The FDI
 
 
-@dataclass(frozen=True)
-class _Hypotheses:
-    """Enabled hypotheses, with signatures aligned to the first innovation that shows the fault:
-    row j is the signature of the j-th innovation from the onset (G(j), actuator G(j+1))."""
+class Candidate(NamedTuple):
+    """The window being watched: opened by the FDT alarm at `scan` (time `t_s`), or moved to a
+    fault's onset found inside the window it opened."""
 
-    locations: tuple[Location, ...]
-    index: np.ndarray  # component of e_f
-    shift: np.ndarray  # 1 for actuators (G_u(0) = 0), else 0: age of row j is j + shift
-    weighted: np.ndarray  # (signature_horizon, r, H): Ve⁻¹ g_h(j + shift)
-    energy_cum: np.ndarray  # (signature_horizon, H): c_h = Σ g_hᵀ Ve⁻¹ g_h over rows 0…j
+    scan: int
+    t_s: float
 
-    def statistic(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """d_h = Σ_j g_hᵀ Ve⁻¹ e(j) and c_h for a window whose first innovation is the onset's."""
-        n = window.shape[0]
-        return np.einsum("jah,ja->h", self.weighted[:n], window), self.energy_cum[n - 1]
+
+class Refinement(NamedTuple):
+    """The window watched after an isolation (config.refine): hypothesis `hypothesis` (its index in
+    the enabled hypotheses), whose window began at scan `start` with signature row `first_row` (the
+    isolation window's length L), and d = Σ g(L + j)ᵀ Ve⁻¹ e(j) over the window so far."""
+
+    hypothesis: int
+    start: int
+    first_row: int
+    d: float
 
 
 class FaultTolerance:
@@ -365,7 +155,7 @@ class FaultTolerance:
         }
         self._names = {"sensor": model.output_names, "actuator": model.input_names,
                        "disturbance": model.output_names}
-        self._hyp = self._hypotheses()
+        self._hyp = build_hypotheses(config, self._names, self.signature, self._ve_inv)
         self.glr_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / max(len(self._hyp.locations), 1), 1))
         self._y_comp = np.zeros(r)
         self._u_comp = np.zeros(model.m)
@@ -379,44 +169,10 @@ class FaultTolerance:
         self._ring = np.zeros((history_length(N), r))
         self._ring_pos = 0
         self._clean_since = 0  # first scan whose innovation is consistent with the compensation in force
-        self._candidate: tuple[int, float] | None = None  # (scan, t_s) of the FDT alarm
+        self._candidate: Candidate | None = None
         self._reanchored = False  # the candidate was moved to a later onset once already
-        # Refinement of the last isolation: (hypothesis, first scan of its window, its first
-        # signature row = the isolation window's length, Σ d so far).
-        self._refine: tuple[int, int, int, float] | None = None
+        self._refine: Refinement | None = None  # of the last isolation
         self._fct_sum = 0.0
-
-    def _hypotheses(self) -> _Hypotheses:
-        cfg, N = self.config, self.config.window
-        all_locs = [Location(type=t, signal=s) for t in ("sensor", "actuator") for s in self._names[t]]
-        if cfg.disturbance_hypothesis:
-            all_locs += [Location(type="disturbance", signal=s) for s in self._names["disturbance"]]
-        by_key = {loc.key: loc for loc in all_locs}
-        if cfg.enabled is None:
-            locs = all_locs
-        else:
-            for key in cfg.enabled:
-                if key not in by_key:
-                    hint = " (set disturbance_hypothesis)" if key.startswith("disturbance:") else ""
-                    raise ValueError(f"enabled: {key!r} is not a location of this model{hint}")
-            locs = [by_key[key] for key in cfg.enabled]
-        rows = signature_horizon(N)  # ages shift … shift + signature_horizon − 1
-        cols, index, shift = [], [], []
-        for loc in locs:
-            i = self._names[loc.type].index(loc.signal)
-            s = 1 if loc.type == "actuator" else 0
-            cols.append(self.signature[loc.type][0][s : s + rows, :, i])
-            index.append(i)
-            shift.append(s)
-        g = np.stack(cols, axis=2) if cols else np.zeros((rows, self.model.r, 0))
-        weighted = np.einsum("ab,jbh->jah", self._ve_inv, g)
-        energy_cum = np.cumsum(np.einsum("jah,jah->jh", g, weighted), axis=0)
-        for loc, c in zip(locs, energy_cum[N], strict=True):
-            if c < MIN_SIGNATURE_ENERGY:
-                raise ValueError(f"enabled: {loc.key} has no signature over the window (c = {c:.3g}); "
-                                 "disable it")
-        return _Hypotheses(tuple(locs), np.array(index, dtype=int), np.array(shift, dtype=int),
-                           weighted, energy_cum)
 
     # -- compensation ---------------------------------------------------------------------
 
@@ -507,7 +263,7 @@ class FaultTolerance:
         if self._candidate is None:
             # A window opens only on an innovation computed with the compensation in force.
             if eps > self.fdt_threshold and scan >= self._clean_since:
-                self._candidate, self._fct_sum = (scan, t_s), eps
+                self._candidate, self._fct_sum = Candidate(scan, t_s), eps
                 events.append(FdtAlarm(t_s=t_s, scan=scan, epsilon=eps, threshold=self.fdt_threshold))
             return FtcsStep(events, e, eps, self.fdt_threshold,
                             self._fct_sum if self._candidate else None, self.fct_threshold, corrections=refined)
@@ -529,7 +285,7 @@ class FaultTolerance:
             # (Once per candidate: the next search, over that window, isolates where it lands —
             # the first may have missed an onset too close to the window's end to be searched.)
             tail = self._history(N + 1 - onset)
-            self._candidate = (cand_scan + onset, cand_t + onset * self.sample_time_s)
+            self._candidate = Candidate(cand_scan + onset, cand_t + onset * self.sample_time_s)
             self._fct_sum = float(np.einsum("ja,ab,jb->", tail, self._ve_inv, tail))
             self._reanchored = True
             return FtcsStep(events, e, eps, self.fdt_threshold, self._fct_sum, self.fct_threshold,
@@ -546,7 +302,9 @@ class FaultTolerance:
         corrections = refined + corrections
         return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, glr, corrections)
 
-    def _refine_step(self, e: np.ndarray, y: np.ndarray, t_s: float, scan: int, events: list[Any]) -> list:
+    def _refine_step(
+        self, e: np.ndarray, y: np.ndarray, t_s: float, scan: int, events: list[Any]
+    ) -> list[StateCorrection]:
         """Accumulate the window after an isolation; at its end, combine it with the first.
 
         After accommodation with b̂₁ the innovations carry the residual b − b̂₁, which has acted since
@@ -565,7 +323,7 @@ class FaultTolerance:
         j = scan - start
         d += float(np.einsum("a,a->", hyp.weighted[first + j, :, h], e))
         if j < N:
-            self._refine = (h, start, first, d)
+            self._refine = self._refine._replace(d=d)
             return []
         self._refine = None
         c1 = float(hyp.energy_cum[first - 1, h])
@@ -664,7 +422,7 @@ class FaultTolerance:
             return glr, []
         corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events)
         if self.config.refine:
-            self._refine = (h, scan + 1, length, 0.0)
+            self._refine = Refinement(h, scan + 1, length, 0.0)
         return glr, corrections
 
     # -- restart survival -------------------------------------------------------------------

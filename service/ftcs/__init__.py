@@ -1,0 +1,44 @@
+"""Fault detection, isolation and accommodation (FTCS): GLR on the innovations of the model's
+predictor (METHOD.md §4; docs/ftcs.md). Pure: no clock, no I/O; time stamps are passed in.
+
+One module per concept:
+
+- `locations`: the fault kinds and `Location` ("<kind>:<signal>");
+- `signatures`: G and J of any predictor, and the state correction they imply;
+- `hypotheses`: the enabled hypotheses, aligned to a fault's onset, and the window geometry;
+- `config`: `FtcsConfig`, the parameters and presets;
+- `events`: the typed events and their union (`EVENT_ADAPTER`);
+- `detector`: `FaultTolerance`, the scan-by-scan FDI, with its step result and retained state.
+
+The package re-exports the public names of the former single module `service/ftcs.py`.
+"""
+
+from service.ftcs.config import FtcsConfig
+from service.ftcs.detector import FaultTolerance, FtcsStep, RetainedState
+from service.ftcs.events import (
+    EVENT_ADAPTER,
+    CompensationApplied,
+    CompensationReset,
+    FaultConfirmed,
+    FaultIsolated,
+    FaultUnisolated,
+    FctRejected,
+    FdtAlarm,
+    FtcsEvent,
+)
+from service.ftcs.hypotheses import (
+    LOOKBACK_WINDOWS,
+    MIN_SIGNATURE_ENERGY,
+    history_length,
+    signature_horizon,
+)
+from service.ftcs.locations import FAULT_TYPES, FaultType, Location
+from service.ftcs.signatures import StateCorrection, signatures, state_correction
+
+__all__ = [
+    "EVENT_ADAPTER", "FAULT_TYPES", "LOOKBACK_WINDOWS", "MIN_SIGNATURE_ENERGY", "CompensationApplied",
+    "CompensationReset", "FaultConfirmed", "FaultIsolated", "FaultTolerance", "FaultType",
+    "FaultUnisolated", "FctRejected", "FdtAlarm", "FtcsConfig", "FtcsEvent", "FtcsStep", "Location",
+    "RetainedState", "StateCorrection", "history_length", "signature_horizon", "signatures",
+    "state_correction",
+]

@@ -1,0 +1,54 @@
+"""FTCS parameters (`FtcsConfig`): window, significance levels, hypotheses and the rules beyond
+METHOD.md §4, with the paper's presets. Extra fields are rejected; docs/ftcs.md explains each."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from service.ftcs.locations import parse_location
+
+
+class FtcsConfig(BaseModel):
+    """FDI parameters. `enabled`: hypotheses to test ("sensor:<name>", "actuator:<name>",
+    "disturbance:<name>"); None means every sensor and actuator, plus every innovation
+    channel when `disturbance_hypothesis` is on; [] means detection only."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    window: int = Field(100, ge=1, description="N: the FCT window is N+1 innovations")
+    alpha_fdt: float = Field(0.2, gt=0, lt=1)
+    alpha_fct: float = Field(0.01, gt=0, lt=1)
+    alpha_isolation: float = Field(0.01, gt=0, lt=1, description="isolation significance of max T vs χ²(1)")
+    disturbance_hypothesis: bool = False
+    refine: bool = Field(True, description="after an isolation, watch one more window of the same "
+                         "hypothesis and combine both into the ML estimate over the two windows")
+    separation: bool = Field(True, description="also require the best hypothesis to beat the runner-up "
+                             "by the isolation threshold (T₁ − T₂); off: the paper's argmax alone")
+    confirmation: Literal["chi2", "chi2_or_glr"] = Field(
+        "chi2_or_glr", description="chi2: the FCT as METHOD.md §4 states it (Σ ε over the window against "
+        "δ); chi2_or_glr: also confirm when the largest GLR statistic over the window (its first "
+        "innovation left out) exceeds χ²₁ at αFCT/H, H the number of hypotheses (Bonferroni), so the "
+        "false-confirmation rate stays ≤ 2 αFCT while faults whose signature the predictor absorbs "
+        "within the window are still found (docs/ftcs.md)")
+    enabled: list[str] | None = None
+
+    @field_validator("enabled")
+    @classmethod
+    def _locations(cls, v: list[str] | None) -> list[str] | None:
+        for loc in v or []:
+            parse_location(loc)
+        if v is not None and len(set(v)) != len(v):
+            raise ValueError("locations must be unique")
+        return v
+
+    @classmethod
+    def csth(cls, **overrides: Any) -> FtcsConfig:
+        """The paper's CSTH settings: N 100, αFDT 0.2, αFCT 0.01."""
+        return cls(**{"window": 100, "alpha_fdt": 0.2, "alpha_fct": 0.01, **overrides})
+
+    @classmethod
+    def scp(cls, **overrides: Any) -> FtcsConfig:
+        """The paper's Shell control problem settings: N 50, αFDT 0.75, αFCT 0.01."""
+        return cls(**{"window": 50, "alpha_fdt": 0.75, "alpha_fct": 0.01, **overrides})

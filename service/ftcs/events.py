@@ -1,0 +1,91 @@
+"""The FTCS's typed events: one pydantic model per kind, and their discriminated union.
+
+Every event carries `kind`, `t_s`, `scan` and `operator_visible`; `model_dump(mode="json")` is the
+record the service logs and publishes, and `EVENT_ADAPTER` parses one back (discriminated on
+`kind`). The table of kinds and fields is in docs/ftcs.md.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+from service.ftcs.locations import Location
+
+
+class _Event(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    t_s: float = Field(description="time of the scan that produced the event")
+    scan: int = Field(description="index of that scan (number of updates before it)")
+
+
+class FdtAlarm(_Event):
+    kind: Literal["fdt_alarm"] = "fdt_alarm"
+    operator_visible: Literal[False] = False
+    epsilon: float
+    threshold: float
+
+
+class FctRejected(_Event):
+    """The FCT did not confirm the candidate: a false FDT alarm (frequent by design)."""
+
+    kind: Literal["fct_rejected"] = "fct_rejected"
+    operator_visible: Literal[False] = False
+    candidate_s: float
+    fct_sum: float
+    threshold: float
+
+
+class FaultConfirmed(_Event):
+    kind: Literal["fault_confirmed"] = "fault_confirmed"
+    operator_visible: Literal[True] = True
+    occurred_s: float
+    fct_sum: float
+    threshold: float
+
+
+class FaultIsolated(_Event):
+    """occurred_s: the scan whose innovation first showed the fault (for an actuator the
+    biased command is the one applied over the sample before it)."""
+
+    kind: Literal["fault_isolated"] = "fault_isolated"
+    operator_visible: Literal[True] = True
+    location: Location
+    magnitude: float
+    glr: dict[str, float]
+    occurred_s: float
+    confirmed_s: float
+
+
+class FaultUnisolated(_Event):
+    kind: Literal["fault_unisolated"] = "fault_unisolated"
+    operator_visible: Literal[True] = True
+    glr: dict[str, float]
+    threshold: float
+    occurred_s: float
+    confirmed_s: float
+
+
+class CompensationApplied(_Event):
+    kind: Literal["compensation_applied"] = "compensation_applied"
+    operator_visible: Literal[True] = True
+    location: Location
+    delta: float
+    cumulative: float
+
+
+class CompensationReset(_Event):
+    kind: Literal["compensation_reset"] = "compensation_reset"
+    operator_visible: Literal[True] = True
+    location: Location
+    previous: float
+
+
+FtcsEvent = Annotated[
+    FdtAlarm | FctRejected | FaultConfirmed | FaultIsolated | FaultUnisolated | CompensationApplied
+    | CompensationReset,
+    Field(discriminator="kind"),
+]
+EVENT_ADAPTER: TypeAdapter[Any] = TypeAdapter(FtcsEvent)
