@@ -20,6 +20,8 @@ from service.ftcs import (
     EVENT_ADAPTER,
     FaultTolerance,
     FtcsConfig,
+    Location,
+    StateCorrection,
     signatures,
     state_correction,
 )
@@ -143,6 +145,25 @@ def test_signature_equals_simulated_response(kind, gain):
 
 # ------------------------------------------------------------------------------------------
 # Isolation, estimation, accommodation
+
+
+def test_state_correction_uses_each_kinds_own_j_and_refuses_any_other_kind():
+    """A sensor correction uses J_y, an actuator correction J_u; a kind without a J here (a
+    disturbance, which the FDI never corrects, or an unknown kind) raises instead of being
+    corrected with the actuator's J."""
+    model = make_model(*MODELS["3out"])
+    horizon = 8
+    j_sensor = signatures(model.phi, model.gamma, model.c, model.k, horizon, "sensor")[1]
+    j_actuator = signatures(model.phi, model.gamma, model.c, model.k, horizon, "actuator")[1]
+    sensor = StateCorrection(Location(type="sensor", signal=model.output_names[2]), 2, 1.5, 4)
+    actuator = StateCorrection(Location(type="actuator", signal=model.input_names[1]), 1, -0.5, 6)
+    np.testing.assert_array_equal(state_correction([sensor], j_sensor, j_actuator), -1.5 * j_sensor[4][:, 2])
+    np.testing.assert_array_equal(state_correction([actuator], j_sensor, j_actuator), 0.5 * j_actuator[6][:, 1])
+    others = (Location(type="disturbance", signal=model.output_names[0]),
+              Location.model_construct(type="valve", signal=model.input_names[0]))
+    for loc in others:
+        with pytest.raises(ValueError, match=f"{loc.type}"):
+            state_correction([StateCorrection(loc, 0, 1.0, 3)], j_sensor, j_actuator)
 
 
 def hypotheses(model):

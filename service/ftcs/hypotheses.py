@@ -14,6 +14,7 @@ import numpy as np
 
 from service.ftcs.config import FtcsConfig
 from service.ftcs.locations import FaultType, Location
+from service.ftcs.signatures import FIRST_VISIBLE_AGE
 
 # How many windows before the confirmed one the onset of a fault may be placed in: a fault that
 # starts inside a window opened by a false alarm often fails that window's test and the next.
@@ -74,7 +75,7 @@ def build_hypotheses(
     cols, index, shift = [], [], []
     for loc in locs:
         i = names[loc.type].index(loc.signal)
-        s = 1 if loc.type == "actuator" else 0
+        s = FIRST_VISIBLE_AGE[loc.type]
         cols.append(signature[loc.type][0][s : s + rows, :, i])
         index.append(i)
         shift.append(s)

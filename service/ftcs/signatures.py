@@ -56,6 +56,11 @@ def signatures(
     return G, J
 
 
+# Age of a fault's first visible innovation: an actuator bias on the command applied over (t−1, t]
+# first shows in e(t) with G_u(1), as G_u(0) = 0; a sensor bias or a disturbance with G(0).
+FIRST_VISIBLE_AGE: dict[FaultType, int] = {"sensor": 0, "actuator": 1, "disturbance": 0}
+
+
 @dataclass(frozen=True)
 class StateCorrection:
     """Correct a predictor for the isolation delay: x̂ += −magnitude · J[age][:, index] of `kind`."""
@@ -71,8 +76,12 @@ def state_correction(
 ) -> np.ndarray:
     """The state increment dx = −Σ b̂ J_f(age) e_f for a predictor whose signatures are
     j_sensor, j_actuator (from `signatures`, horizon ≥ signature_horizon(N))."""
+    j_of_kind = {"sensor": j_sensor, "actuator": j_actuator}
     dx = np.zeros(j_sensor.shape[1])
     for corr in corrections:
-        j = j_sensor if corr.location.type == "sensor" else j_actuator
+        j = j_of_kind.get(corr.location.type)
+        if j is None:
+            raise ValueError(f"state correction: {corr.location.type!r} ({corr.location.signal}) has no J "
+                             "here; only sensor and actuator biases correct a predictor's state")
         dx -= corr.magnitude * j[corr.age][:, corr.index]
     return dx
