@@ -10,18 +10,21 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.linalg as sla
 from scipy.stats import chi2
 
+from service import model as model_io
 from service.ftcs import (
     EVENT_ADAPTER,
     FaultTolerance,
     FtcsConfig,
     Location,
     StateCorrection,
+    default_compensation_bounds,
     signatures,
     state_correction,
 )
@@ -412,6 +415,109 @@ def test_config_presets_and_errors():
     ftcs = FaultTolerance(model, FtcsConfig(window=10, enabled=["actuator:u2"]))
     assert ftcs.fdt_threshold == pytest.approx(chi2.ppf(0.8, 2))
     assert ftcs.fct_threshold == pytest.approx(chi2.ppf(0.99, 22))
+
+
+# ------------------------------------------------------------------------------------------
+# Compensation bounds
+
+
+def test_a_bias_beyond_its_bound_raises_one_alarm_and_is_never_compensated():
+    """A persistent sensor bias of twice its location's bound: every confirmed window isolates it
+    again, none is compensated, the alarm is raised once (not every window) and again only after
+    the operator's reset; the FDI predictor stays, scan by scan, the plain Kalman predictor on the
+    raw data (computed here on its own), as no compensation and no state correction happened."""
+    model = make_model(*MODELS["2x2"])
+    energy, _ = window_energy(model, "sensor", 1, WINDOW)
+    b = SNR / np.sqrt(energy)
+    bound = b / 2
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=["sensor:y2"],
+                                            compensation_bounds={"sensor:y2": bound}))
+    rng, excite = np.random.default_rng(4), np.random.default_rng(99)
+    x, xhat, u_prev, events = np.zeros(model.n), np.zeros(model.n), np.zeros(model.m), []
+    reset_at = 6 * WINDOW
+    for k in range(10 * WINDOW):
+        e = rng.multivariate_normal(np.zeros(model.r), model.ve)
+        y = model.c @ x + e + np.array([0.0, b])
+        if k == reset_at:
+            events += ftcs.reset("sensor:y2", float(k))
+        events += ftcs.update(y, u_prev, float(k)).events
+        np.testing.assert_allclose(ftcs.state_estimate, xhat, rtol=0, atol=1e-9)
+        u = excite.normal(size=model.m)
+        x = model.phi @ x + model.gamma @ u + model.k @ e
+        xhat = model.phi @ xhat + model.gamma @ u + model.k @ (y - model.c @ xhat)
+        u_prev = u
+    isolated = [ev for ev in events if ev.kind == "fault_isolated"]
+    alarms = [ev for ev in events if ev.kind == "compensation_beyond_bound"]
+    assert len([ev for ev in isolated if ev.t_s < reset_at]) >= 3
+    assert all(abs(ev.magnitude) > bound for ev in isolated)
+    assert not [ev for ev in events if ev.kind == "compensation_applied"]
+    assert ftcs.compensation == {"sensor:y1": 0.0, "sensor:y2": 0.0, "actuator:u1": 0.0, "actuator:u2": 0.0}
+    assert [(ev.t_s < reset_at, ev.location.key, ev.step, ev.cumulative, ev.bound) for ev in alarms] == [
+        (True, "sensor:y2", "isolation", 0.0, bound), (False, "sensor:y2", "isolation", 0.0, bound)]
+    first_after_reset = next(ev for ev in isolated if ev.t_s >= reset_at)
+    assert [ev.estimate for ev in alarms] == [isolated[0].magnitude, first_after_reset.magnitude]
+    assert alarms[0].operator_visible and EVENT_ADAPTER.validate_python(alarms[0].model_dump(mode="json")) == alarms[0]
+
+
+def test_a_bias_within_its_bound_is_compensated_exactly_as_without_bounds():
+    """Bounds above the estimates change nothing: the same events, compensation and state."""
+    model, unbounded, recs = _faulty_ftcs()
+    b = unbounded.compensation["sensor:y2"]
+    bounds = {key: 2 * abs(b) for key in unbounded.compensation}
+    bounded = FaultTolerance(model, FtcsConfig(window=WINDOW, disturbance_hypothesis=True,
+                                               compensation_bounds=bounds))
+    energy, _ = window_energy(model, "sensor", 1, WINDOW)
+    again = simulate(bounded, model, 3 * WINDOW, [("sensor", 1, SNR / np.sqrt(energy), 0)], np.random.default_rng(4))
+    assert len(events_of(recs, "compensation_applied")) == 2  # the isolation and its refinement
+    assert [ev for r_ in again for ev in r_["step"].events] == [ev for r_ in recs for ev in r_["step"].events]
+    assert bounded.compensation == unbounded.compensation
+    np.testing.assert_array_equal(bounded.state_estimate, unbounded.state_estimate)
+
+
+def test_a_refinement_beyond_its_bound_is_not_applied():
+    """The isolation (11.03) fits under the bound, its refinement (to 11.62) would not: the isolation
+    is compensated, the refinement raises the alarm with its increment and changes nothing."""
+    model, _, recs = _faulty_ftcs()
+    (first, second) = events_of(recs, "compensation_applied")
+    assert 0 < first.cumulative < second.cumulative  # this realisation's refinement grows the estimate
+    bound = (first.cumulative + second.cumulative) / 2
+    bounded = FaultTolerance(model, FtcsConfig(window=WINDOW, disturbance_hypothesis=True,
+                                               compensation_bounds={"sensor:y2": bound}))
+    energy, _ = window_energy(model, "sensor", 1, WINDOW)
+    again = simulate(bounded, model, 3 * WINDOW, [("sensor", 1, SNR / np.sqrt(energy), 0)], np.random.default_rng(4))
+    assert events_of(again, "compensation_applied") == [first]
+    (alarm,) = events_of(again, "compensation_beyond_bound")
+    assert (alarm.scan, alarm.step, alarm.estimate, alarm.cumulative, alarm.bound) == (
+        second.scan, "refinement", second.delta, first.cumulative, bound)
+    assert bounded.compensation["sensor:y2"] == first.cumulative
+    assert again[second.scan]["step"].corrections == []  # no state correction either
+
+
+def test_compensation_bounds_config_errors():
+    for bounds, match in (({"disturbance:y1": 1.0}, "only sensor and actuator"), ({"sensor:y1": 0.0}, "> 0"),
+                          ({"sensor:y1": float("nan")}, "finite"), ({"sensor:y1": float("inf")}, "finite"),
+                          ({"valve:u1": 1.0}, "not a location")):
+        with pytest.raises(ValueError, match=match):
+            FtcsConfig(compensation_bounds=bounds)
+    with pytest.raises(ValueError, match="compensation_bounds: 'actuator:u9'"):
+        FaultTolerance(make_model(*MODELS["2x2"]), FtcsConfig(window=WINDOW, compensation_bounds={"actuator:u9": 1.0}))
+
+
+def test_default_compensation_bounds_are_fractions_of_range_and_span():
+    ranges = {"level": (0.0, 25.0), "temperature": (3.6, 21.0)}
+    limits = {"level_setpoint": (4.0, 20.0), "steam_valve": (4.0, None)}
+    assert default_compensation_bounds(ranges, limits) == {
+        "sensor:level": 0.25 * 25.0, "sensor:temperature": 0.25 * (21.0 - 3.6), "actuator:level_setpoint": 0.25 * 16.0}
+    assert default_compensation_bounds(ranges, limits, sensor_fraction=0.1, actuator_fraction=0.5) == {
+        "sensor:level": 0.1 * 25.0, "sensor:temperature": 0.1 * (21.0 - 3.6), "actuator:level_setpoint": 0.5 * 16.0}
+    with pytest.raises(ValueError, match="level"):
+        default_compensation_bounds({"level": (5.0, 5.0)}, {})
+    with pytest.raises(ValueError, match="sensor_fraction"):
+        default_compensation_bounds(ranges, limits, sensor_fraction=0.0)
+    # what a service passes: its model's transmitter ranges and input limits
+    model = model_io.load(Path(__file__).resolve().parents[1] / "models" / "csth.json")
+    bounds = default_compensation_bounds(ranges, dict.fromkeys(model.input_names, (4.0, 20.0)))
+    FaultTolerance(model, FtcsConfig.csth(compensation_bounds=bounds))
 
 
 # ------------------------------------------------------------------------------------------

@@ -7,17 +7,25 @@ One module per concept:
 - `signatures`: G and J of any predictor, and the state correction they imply;
 - `hypotheses`: the enabled hypotheses, aligned to a fault's onset, and the window geometry;
 - `config`: `FtcsConfig`, the parameters and presets;
+- `bounds`: per-location compensation bounds and their defaults from the instrument;
 - `events`: the typed events and their union (`EVENT_ADAPTER`);
 - `detector`: `FaultTolerance`, the scan-by-scan FDI, with its step result and retained state.
 
-The package re-exports the public names of the former single module `service/ftcs.py`.
+The package re-exports the public names of the former single module `service/ftcs.py`, and the
+bounds' (`default_compensation_bounds`, `CompensationBeyondBound`).
 """
 
+from service.ftcs.bounds import (
+    ACTUATOR_SPAN_FRACTION,
+    SENSOR_RANGE_FRACTION,
+    default_compensation_bounds,
+)
 from service.ftcs.config import FtcsConfig
 from service.ftcs.detector import FaultTolerance, FtcsStep, RetainedState
 from service.ftcs.events import (
     EVENT_ADAPTER,
     CompensationApplied,
+    CompensationBeyondBound,
     CompensationReset,
     FaultConfirmed,
     FaultIsolated,
@@ -36,9 +44,31 @@ from service.ftcs.locations import FAULT_TYPES, FaultType, Location
 from service.ftcs.signatures import StateCorrection, signatures, state_correction
 
 __all__ = [
-    "EVENT_ADAPTER", "FAULT_TYPES", "LOOKBACK_WINDOWS", "MIN_SIGNATURE_ENERGY", "CompensationApplied",
-    "CompensationReset", "FaultConfirmed", "FaultIsolated", "FaultTolerance", "FaultType",
-    "FaultUnisolated", "FctRejected", "FdtAlarm", "FtcsConfig", "FtcsEvent", "FtcsStep", "Location",
-    "RetainedState", "StateCorrection", "history_length", "signature_horizon", "signatures",
+    "ACTUATOR_SPAN_FRACTION",
+    "EVENT_ADAPTER",
+    "FAULT_TYPES",
+    "LOOKBACK_WINDOWS",
+    "MIN_SIGNATURE_ENERGY",
+    "SENSOR_RANGE_FRACTION",
+    "CompensationApplied",
+    "CompensationBeyondBound",
+    "CompensationReset",
+    "FaultConfirmed",
+    "FaultIsolated",
+    "FaultTolerance",
+    "FaultType",
+    "FaultUnisolated",
+    "FctRejected",
+    "FdtAlarm",
+    "FtcsConfig",
+    "FtcsEvent",
+    "FtcsStep",
+    "Location",
+    "RetainedState",
+    "StateCorrection",
+    "default_compensation_bounds",
+    "history_length",
+    "signature_horizon",
+    "signatures",
     "state_correction",
 ]

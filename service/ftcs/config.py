@@ -1,5 +1,6 @@
-"""FTCS parameters (`FtcsConfig`): window, significance levels, hypotheses and the rules beyond
-METHOD.md §4, with the paper's presets. Extra fields are rejected; docs/ftcs.md explains each."""
+"""FTCS parameters (`FtcsConfig`): window, significance levels, hypotheses, the rules beyond
+METHOD.md §4 and the compensation bounds, with the paper's presets. Extra fields are rejected;
+docs/ftcs.md explains each."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from service.ftcs.bounds import parse_bound
 from service.ftcs.locations import parse_location
 
 
@@ -33,6 +35,11 @@ class FtcsConfig(BaseModel):
         "false-confirmation rate stays ≤ 2 αFCT while faults whose signature the predictor absorbs "
         "within the window are still found (docs/ftcs.md)")
     enabled: list[str] | None = None
+    compensation_bounds: dict[str, float] = Field(
+        default_factory=dict, description="largest |cumulative compensation| per location, \"sensor:<output>\" "
+        "or \"actuator:<input>\", in engineering units of the deviation; an isolation or refinement "
+        "that would go beyond it is not compensated but raises compensation_beyond_bound; a location "
+        "without one is unbounded (service/ftcs/bounds.py: default_compensation_bounds)")
 
     @field_validator("enabled")
     @classmethod
@@ -41,6 +48,13 @@ class FtcsConfig(BaseModel):
             parse_location(loc)
         if v is not None and len(set(v)) != len(v):
             raise ValueError("locations must be unique")
+        return v
+
+    @field_validator("compensation_bounds")
+    @classmethod
+    def _bounds(cls, v: dict[str, float]) -> dict[str, float]:
+        for key, bound in v.items():
+            parse_bound(key, bound)
         return v
 
     @classmethod

@@ -26,20 +26,13 @@ Choices where the sources are silent:
   window length and multiply the false confirmation rate; the paper's FAI figures
   (≈ αFCT per window) imply non-overlapping windows. After a confirmation watching
   restarts at the next scan.
-- Signatures are in plant time (J(t;t) = 0): a sensor bias from scan t shows in e(t);
-  an actuator bias on the command applied over (t−1, t] first shows in e(t) too,
-  because G_u(0) = 0. The onset scan t is the first innovation that shows the
-  fault, so over an isolation window of L innovations the actuator hypothesis uses
-  G_u(1..L) and its state correction has age L (sensor and disturbance: G(0..L−1),
-  age L−1); L = N+1 when the onset is the alarm scan.
-- Disturbance hypothesis: a step b e_i in the innovation, entering the state through
-  K and the output through I. Then x̂ − x obeys δ(k+1) = (Φ − KC) δ(k) with δ(t) = 0:
-  J_d ≡ 0, G_d ≡ I (a permanent mean shift; the sensor's G_y = I − C J_y decays as
-  the predictor absorbs the bias). The predictor's state stays right, so there is no
-  state correction and no compensation; instead the FDI keeps a cumulative innovation
-  offset that it subtracts from e(k) before its tests so that they see white
-  innovations again (the state update keeps using the raw innovation, which is the
-  plant's true driving term).
+- Alignment of the signatures to the onset, and the disturbance hypothesis's J_d ≡ 0:
+  service/ftcs/signatures.py. A disturbance isolation changes no compensation and no
+  state; the FDI keeps a cumulative innovation offset that it subtracts from e(k) before
+  its tests so that they see white innovations again (the state update keeps using the
+  raw innovation, which is the plant's true driving term).
+- An estimate beyond its location's compensation bound changes nothing but raises an
+  alarm (service/ftcs/bounds.py).
 - At a confirmation the onset is estimated as well (`_onset`: GLR over onsets from
   LOOKBACK_WINDOWS windows before the alarm scan to near the window's end): with a high αFDT a
   fault usually begins inside, or just before, a window opened by a false alarm.
@@ -56,9 +49,11 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.stats import chi2
 
+from service.ftcs.bounds import CompensationBounds
 from service.ftcs.config import FtcsConfig
 from service.ftcs.events import (
     CompensationApplied,
+    CompensationBeyondBound,
     CompensationReset,
     FaultConfirmed,
     FaultIsolated,
@@ -66,18 +61,14 @@ from service.ftcs.events import (
     FctRejected,
     FdtAlarm,
 )
-from service.ftcs.hypotheses import (
-    MIN_SIGNATURE_ENERGY,
-    build_hypotheses,
-    history_length,
-    signature_horizon,
-)
+from service.ftcs.hypotheses import build_hypotheses, history_length, signature_horizon
 from service.ftcs.locations import FAULT_TYPES, Location
+from service.ftcs.refinement import Refinement
 from service.ftcs.signatures import StateCorrection, signatures, state_correction
 from service.model import InnovationsModel
 
 # ---------------------------------------------------------------------------------------------
-# Scan results and the detector's named state
+# Scan results and retained state
 
 
 @dataclass(frozen=True)
@@ -110,7 +101,7 @@ class RetainedState(BaseModel):
 
 
 # ---------------------------------------------------------------------------------------------
-# The FDI
+# The FDI (the refinement's state is a `Refinement`, service/ftcs/refinement.py)
 
 
 class Candidate(NamedTuple):
@@ -119,17 +110,6 @@ class Candidate(NamedTuple):
 
     scan: int
     t_s: float
-
-
-class Refinement(NamedTuple):
-    """The window watched after an isolation (config.refine): hypothesis `hypothesis` (its index in
-    the enabled hypotheses), whose window began at scan `start` with signature row `first_row` (the
-    isolation window's length L), and d = Σ g(L + j)ᵀ Ve⁻¹ e(j) over the window so far."""
-
-    hypothesis: int
-    start: int
-    first_row: int
-    d: float
 
 
 class FaultTolerance:
@@ -156,6 +136,7 @@ class FaultTolerance:
         self._names = {"sensor": model.output_names, "actuator": model.input_names,
                        "disturbance": model.output_names}
         self._hyp = build_hypotheses(config, self._names, self.signature, self._ve_inv)
+        self._bounds = CompensationBounds(config.compensation_bounds, self._names)
         self.glr_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / max(len(self._hyp.locations), 1), 1))
         self._y_comp = np.zeros(r)
         self._u_comp = np.zeros(model.m)
@@ -222,6 +203,7 @@ class FaultTolerance:
         store, i = self._store(loc)
         previous = float(store[i])
         store[i] = 0.0
+        self._bounds.rearm(loc)
         self._refine = None  # the instrument was recalibrated: nothing left to refine
         self._changed_compensation(self._scan)
         return [CompensationReset(t_s=t_s, scan=self._scan, location=loc, previous=previous)]
@@ -305,42 +287,40 @@ class FaultTolerance:
     def _refine_step(
         self, e: np.ndarray, y: np.ndarray, t_s: float, scan: int, events: list[Any]
     ) -> list[StateCorrection]:
-        """Accumulate the window after an isolation; at its end, combine it with the first.
-
-        After accommodation with b̂₁ the innovations carry the residual b − b̂₁, which has acted since
-        the onset: over the next window its signature is the tail g(L+j), L the isolation window's
-        length. The ML estimate over both windows is b̂₁ + c₂ r̂ / (c₁ + c₂), r̂ = d₂ / c₂ the tail
-        window's estimate of the residual.
-
-        The refinement is skipped when the tail window does not fit the isolated fault alone: under
-        it d₂ ~ N(c₂ r, c₂) with r ~ N(0, 1/c₁), so d₂² / (c₂ (1 + c₂/c₁)) is χ²₁; beyond the
-        isolation threshold another fault has most likely begun in the window, and folding it into
-        this estimate would mis-size both (the FDI finds the new one from its own onset)."""
+        """Accumulate the window after an isolation; at its end, apply the ML increment over both
+        windows (service/ftcs/refinement.py)."""
         if self._refine is None:
             return []
-        h, start, first, d = self._refine
-        hyp, N = self._hyp, self.config.window
-        j = scan - start
-        d += float(np.einsum("a,a->", hyp.weighted[first + j, :, h], e))
-        if j < N:
-            self._refine = self._refine._replace(d=d)
+        refinement, N = self._refine.observe(self._hyp, scan, e), self.config.window
+        if scan - refinement.start < N:
+            self._refine = refinement
             return []
         self._refine = None
-        c1 = float(hyp.energy_cum[first - 1, h])
-        c2 = float(hyp.energy_cum[first + N, h]) - c1
-        if c2 < MIN_SIGNATURE_ENERGY or d * d / (c2 * (1 + c2 / c1)) > self.isolation_threshold:
+        delta = refinement.increment(self._hyp, N, self.isolation_threshold)
+        if delta is None:
             return []
-        delta = d / (c1 + c2)  # = c₂ r̂ / (c₁ + c₂)
-        return self._accommodate(h, delta, first + N + int(hyp.shift[h]), y, t_s, scan, events)
+        return self._accommodate(refinement.hypothesis, delta, refinement.age(self._hyp, N), y, t_s, scan, events,
+                                 "refinement")
 
     def _accommodate(self, h: int, delta: float, age: int, y: np.ndarray, t_s: float, scan: int,
-                     events: list[Any]) -> list[StateCorrection]:
+                     events: list[Any], step: Literal["isolation", "refinement"]) -> list[StateCorrection]:
         """Add `delta` to hypothesis h's cumulative compensation and correct the predictor's state
-        for a bias that has acted for `age` samples; returns the correction for the controller."""
+        for a bias that has acted for `age` samples; returns the correction for the controller.
+
+        Beyond the location's bound nothing changes (no compensation, no state correction: the
+        predictor stays the one of the compensation in force, as after an unisolated fault) and
+        the alarm is raised, once until that location's compensation changes; returns []."""
         hyp = self._hyp
         loc, i = hyp.locations[h], int(hyp.index[h])
         store, _ = self._store(loc)
+        bound = self._bounds.exceeded(loc, float(store[i] + delta))
+        if bound is not None:
+            if self._bounds.annunciate(loc):
+                events.append(CompensationBeyondBound(t_s=t_s, scan=scan, location=loc, step=step, estimate=delta,
+                                                      cumulative=float(store[i]), bound=bound))
+            return []
         store[i] += delta
+        self._bounds.rearm(loc)
         events.append(CompensationApplied(t_s=t_s, scan=scan, location=loc, delta=delta,
                                           cumulative=float(store[i])))
         corrections = [StateCorrection(loc, i, delta, age)]
@@ -361,17 +341,13 @@ class FaultTolerance:
         is left out: it exceeded the FDT threshold by selection and would bias T upward."""
         if self.config.confirmation != "chi2_or_glr" or not self._hyp.locations:
             return False
-        hyp, N = self._hyp, self.config.window
-        d = np.einsum("jah,ja->h", hyp.weighted[1 : N + 1], self._history(N))
-        energy = np.maximum(hyp.energy_cum[N] - hyp.energy_cum[0], MIN_SIGNATURE_ENERGY)
-        return bool(np.max(d * d / energy) > self.glr_confirm_threshold)
+        return self._hyp.max_statistic_after_alarm(self._history(self.config.window)) > self.glr_confirm_threshold
 
     def _onset(self, cand_scan: int) -> int:
         """Offset (scans from the FDT alarm) of the fault's onset, when another onset explains the
         innovations up to now significantly better than the alarm scan does; 0 otherwise.
 
-        GLR maximised over the onset as well as the hypothesis (Willsky–Jones). Later onsets leave at
-        least a tenth of the window to carry the signature; earlier ones reach back at most
+        Later onsets leave at least a tenth of the window to carry the signature; earlier ones reach back at most
         LOOKBACK_WINDOWS · N scans, and never before the last change of compensation (older
         innovations were computed with another one; no window opens before it either). Another
         onset wins only if its statistic exceeds the alarm scan's by the isolation threshold.
@@ -379,16 +355,10 @@ class FaultTolerance:
         hyp, N = self._hyp, self.config.window
         if not hyp.locations:
             return 0
-        back = history_length(N) - (N + 1)
+        back = history_length(N) - (N + 1)  # the alarm scan's innovation in the history
         first = -min(back, max(cand_scan - self._clean_since, 0))
         last = N - max(N // 10, 1)
-        history = self._history(history_length(N))
-        best = np.empty(last - first + 1)
-        for o in range(first, last + 1):
-            d, c = hyp.statistic(history[back + o :])
-            best[o - first] = np.max(d * d / c)
-        o = int(np.argmax(best)) + first
-        return o if best[o - first] - best[-first] > self.isolation_threshold else 0
+        return hyp.best_onset(self._history(history_length(N)), back, first, last, self.isolation_threshold)
 
     def _isolate(
         self, y: np.ndarray, t_s: float, scan: int, onset_t: float, length: int, events: list[Any]
@@ -420,8 +390,8 @@ class FaultTolerance:
             store[i] += b
             self._changed_compensation(scan + 1)
             return glr, []
-        corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events)
-        if self.config.refine:
+        corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events, "isolation")
+        if self.config.refine and corrections:  # nothing to refine when the estimate was beyond its bound
             self._refine = Refinement(h, scan + 1, length, 0.0)
         return glr, corrections
 
@@ -453,4 +423,5 @@ class FaultTolerance:
         self._e = np.array(s.e)
         self._primed, self._scan = s.primed, s.scan
         self._changed_compensation(s.scan)
+        self._bounds.rearm()
         self._refine = None

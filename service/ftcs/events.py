@@ -83,9 +83,24 @@ class CompensationReset(_Event):
     previous: float
 
 
+class CompensationBeyondBound(_Event):
+    """An estimate would take the location's cumulative compensation beyond its bound
+    (FtcsConfig.compensation_bounds): it is not compensated; the compensation in force,
+    `cumulative`, is unchanged. `step`: the isolation's estimate, or a refinement's increment.
+    Raised once per location until that location's compensation changes (service/ftcs/bounds.py)."""
+
+    kind: Literal["compensation_beyond_bound"] = "compensation_beyond_bound"
+    operator_visible: Literal[True] = True
+    location: Location
+    step: Literal["isolation", "refinement"]
+    estimate: float
+    cumulative: float
+    bound: float
+
+
 FtcsEvent = Annotated[
     FdtAlarm | FctRejected | FaultConfirmed | FaultIsolated | FaultUnisolated | CompensationApplied
-    | CompensationReset,
+    | CompensationReset | CompensationBeyondBound,
     Field(discriminator="kind"),
 ]
 EVENT_ADAPTER: TypeAdapter[Any] = TypeAdapter(FtcsEvent)

@@ -51,6 +51,25 @@ class Hypotheses:
         n = window.shape[0]
         return np.einsum("jah,ja->h", self.weighted[:n], window), self.energy_cum[n - 1]
 
+    def max_statistic_after_alarm(self, window: np.ndarray) -> float:
+        """max_h T_h over the N innovations after an alarm's (rows 1…N): the alarm's own innovation
+        exceeded the FDT threshold by selection and would bias T upward."""
+        n = window.shape[0]
+        d = np.einsum("jah,ja->h", self.weighted[1 : n + 1], window)
+        energy = np.maximum(self.energy_cum[n] - self.energy_cum[0], MIN_SIGNATURE_ENERGY)
+        return float(np.max(d * d / energy))
+
+    def best_onset(self, history: np.ndarray, alarm: int, first: int, last: int, margin: float) -> int:
+        """The onset offset o ∈ [first, last] from the alarm's innovation history[alarm] whose window
+        history[alarm + o:] has the largest max_h T_h, when it beats the alarm's (o = 0) by `margin`;
+        0 otherwise (GLR maximised over the onset as well as the hypothesis, Willsky–Jones)."""
+        best = np.empty(last - first + 1)
+        for o in range(first, last + 1):
+            d, c = self.statistic(history[alarm + o :])
+            best[o - first] = np.max(d * d / c)
+        o = int(np.argmax(best)) + first
+        return o if best[o - first] - best[-first] > margin else 0
+
 
 def build_hypotheses(
     config: FtcsConfig, names: Mapping[FaultType, Sequence[str]],

@@ -4,6 +4,16 @@ For a bias b e_f from scan t, E[e(k)] = b G(k−t) e_f and E[x̂(k|k−1) − x(
 `signatures` computes G and J for any predictor (the FDI's own, a controller's augmented one, an
 open-loop model), and `state_correction` turns the FDI's `StateCorrection`s into the increment of
 such a predictor's state. Pure numerics; derivations in docs/ftcs.md.
+
+- Signatures are in plant time (J(t;t) = 0): a sensor bias from scan t shows in e(t); an
+  actuator bias on the command applied over (t−1, t] first shows in e(t) too, because
+  G_u(0) = 0 (`FIRST_VISIBLE_AGE`). The onset scan t is the first innovation that shows the
+  fault, so over an isolation window of L innovations the actuator hypothesis uses G_u(1..L)
+  and its state correction has age L (sensor and disturbance: G(0..L−1), age L−1).
+- Disturbance: a step b e_i in the innovation, entering the state through K and the output
+  through I. Then x̂ − x obeys δ(k+1) = (Φ − KC) δ(k) with δ(t) = 0: J_d ≡ 0, G_d ≡ I (a
+  permanent mean shift; the sensor's G_y = I − C J_y decays as the predictor absorbs the bias).
+  The FDI's predictor state stays right, so a disturbance has no state correction.
 """
 
 from __future__ import annotations
