@@ -507,7 +507,7 @@ def test_default_compensation_bounds_are_fractions_of_range_and_span():
     ranges = {"level": (0.0, 25.0), "temperature": (3.6, 21.0)}
     limits = {"level_setpoint": (4.0, 20.0), "steam_valve": (4.0, None)}
     assert default_compensation_bounds(ranges, limits) == {
-        "sensor:level": 0.25 * 25.0, "sensor:temperature": 0.25 * (21.0 - 3.6), "actuator:level_setpoint": 0.25 * 16.0}
+        "sensor:level": 0.25 * 25.0, "sensor:temperature": 0.25 * (21.0 - 3.6), "actuator:level_setpoint": 0.5 * 16.0}
     assert default_compensation_bounds(ranges, limits, sensor_fraction=0.1, actuator_fraction=0.5) == {
         "sensor:level": 0.1 * 25.0, "sensor:temperature": 0.1 * (21.0 - 3.6), "actuator:level_setpoint": 0.5 * 16.0}
     with pytest.raises(ValueError, match="level"):

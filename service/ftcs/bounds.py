@@ -19,12 +19,14 @@ from collections.abc import Mapping, Sequence
 
 from service.ftcs.locations import FaultType, Location, parse_location
 
-# A transmitter bias of a quarter of its range, or a valve bias of a quarter of its span, is far
-# beyond calibration drift (typically well under 1 % of span a year) and beyond the paper's faults
-# (0.4 mA on a 25 mA range, 2–3 mA on a 16 mA span, docs/ftcs.md): it is a failure, not a bias.
-# Compensating an actuator by more would also leave the controller little of the input's span.
+# A transmitter bias of a quarter of its range is far beyond calibration drift (well under 1 % of
+# span a year) and 14 times the paper's 0.4 mA temperature bias (estimates ≤ 0.45 mA on a 25 mA
+# range): it is a failure, not a bias. An actuator's estimates run larger against its span (the
+# paper's 3 mA steam-valve bias, 19 % of the 16 mA span, is estimated up to 3.84 mA), so its bound
+# is half the span: twice those estimates, and compensating more would leave the controller little
+# of the input's range. Measured in docs/ftcs.md (compensation bounds).
 SENSOR_RANGE_FRACTION = 0.25
-ACTUATOR_SPAN_FRACTION = 0.25
+ACTUATOR_SPAN_FRACTION = 0.5
 
 BOUNDED_TYPES: tuple[FaultType, ...] = ("sensor", "actuator")
 
@@ -62,7 +64,7 @@ def default_compensation_bounds(
                 continue
             if not low < high:
                 raise ValueError(f"{kind} {name}: need low < high, got [{low}, {high}]")
-            bounds[f"{kind}:{name}"] = fraction * (high - low)
+            bounds[f"{kind}:{name}"] = float(fraction * (high - low))
     return bounds
 
 
