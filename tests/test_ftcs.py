@@ -496,7 +496,8 @@ def test_a_refinement_beyond_its_bound_is_not_applied():
 def test_compensation_bounds_config_errors():
     for bounds, match in (({"disturbance:y1": 1.0}, "only sensor and actuator"), ({"sensor:y1": 0.0}, "> 0"),
                           ({"sensor:y1": float("nan")}, "finite"), ({"sensor:y1": float("inf")}, "finite"),
-                          ({"valve:u1": 1.0}, "not a location")):
+                          ({"valve:u1": 1.0}, "not a location"), ({"sensor:y1": True}, "float"),
+                          ({"sensor:y1": "4"}, "float")):
         with pytest.raises(ValueError, match=match):
             FtcsConfig(compensation_bounds=bounds)
     with pytest.raises(ValueError, match="compensation_bounds: 'actuator:u9'"):

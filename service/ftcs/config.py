@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator
 
 from service.ftcs.bounds import parse_bound
 from service.ftcs.locations import parse_location
@@ -35,11 +35,12 @@ class FtcsConfig(BaseModel):
         "false-confirmation rate stays ≤ 2 αFCT while faults whose signature the predictor absorbs "
         "within the window are still found (docs/ftcs.md)")
     enabled: list[str] | None = None
-    compensation_bounds: dict[str, float] = Field(
+    compensation_bounds: dict[str, StrictFloat] = Field(
         default_factory=dict, description="largest |cumulative compensation| per location, \"sensor:<output>\" "
         "or \"actuator:<input>\", in engineering units of the deviation; an isolation or refinement "
         "that would go beyond it is not compensated but raises compensation_beyond_bound; a location "
-        "without one is unbounded (service/ftcs/bounds.py: default_compensation_bounds)")
+        "without one is unbounded (service/ftcs/bounds.py: default_compensation_bounds); numbers only, "
+        "not true or \"4\"")
 
     @field_validator("enabled")
     @classmethod
