@@ -537,7 +537,7 @@ def bench_ftcs(scans: int = 20000) -> None:
     window = np.zeros((101, 2))
     t = time.perf_counter()
     for _ in range(1000):
-        np.einsum("jah,ja->h", ftcs._hyp.weighted, window)
+        ftcs._hyp.statistic(window)
     glr = (time.perf_counter() - t) / 1000
     print(f"update(): {per * 1e6:.1f} µs/scan mean over {scans} scans; GLR evaluation at confirmation "
           f"{glr * 1e6:.1f} µs")
