@@ -97,9 +97,13 @@ class MpcConfig(BaseModel):
 
         The paper ran it unconstrained; the input limits here are the transmitter
         range 4–20 mA, so that nothing outside the hardware range is ever commanded.
+        Qβ = Qη = 1e-3 I rather than the paper's 1e-5 I: with our identified model the
+        paper's value left SSMPC-B worse than CMPC on temperature (regulatory run, ISE
+        17.1 against 13.5 over 20 seeds); at 1e-3 it is better on both outputs in 20 of 20
+        seeds (REPORT.md, the Table 10 tuning study). CMPC does not use it.
         """
         base = dict(prediction_horizon=150, control_horizon=10, we=[0.1, 1.0], wu=[0.5, 0.6],
-                    q_disturbance=1e-5, u_low=[4.0, 4.0], u_high=[20.0, 20.0])
+                    q_disturbance=1e-3, u_low=[4.0, 4.0], u_high=[20.0, 20.0])
         return cls(**(base | overrides))
 
     @classmethod
