@@ -9,17 +9,16 @@ and validation belong to `service.wire`.
 from __future__ import annotations
 
 import argparse
-import json
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
 
 from service.runtime.dropqueue import DropOldestQueue
+from service.settings import ZenohSettings
 
 # Re-exported for type hints elsewhere, so that no other module imports zenoh.
 Publisher = zenoh.Publisher
@@ -55,49 +54,6 @@ def zenoh_settings_from_args(args: argparse.Namespace, base: ZenohSettings | Non
     if args.no_multicast:
         given["multicast_scouting"] = False
     return ZenohSettings(**given)
-
-
-class ZenohSettings(BaseModel):
-    """How to open a session. A `config_file` is loaded first; the fields set explicitly here
-    then override it (unset fields leave the file's values alone)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    mode: Literal["peer", "client", "router"] = "peer"
-    connect: list[str] = Field(default_factory=list)
-    listen: list[str] = Field(default_factory=list)
-    multicast_scouting: bool = True
-    config_file: Path | None = None
-    user: str | None = None
-    password: SecretStr | None = None
-
-    def effective(self) -> dict[str, Any]:
-        """Mode, endpoints and scouting as the session will use them (file values, then fields)."""
-        conf = self.to_config()
-        paths = {"mode": "mode", "connect": "connect/endpoints", "listen": "listen/endpoints",
-                 "multicast_scouting": "scouting/multicast/enabled"}
-        return {name: json.loads(conf.get_json(path)) for name, path in paths.items()}
-
-    def to_config(self) -> zenoh.Config:
-        conf = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
-        explicit = self.model_fields_set if self.config_file else set(type(self).model_fields)
-        paths = {
-            "mode": "mode",
-            "connect": "connect/endpoints",
-            "listen": "listen/endpoints",
-            "multicast_scouting": "scouting/multicast/enabled",
-        }
-        for field, path in paths.items():
-            value = getattr(self, field)
-            # An empty endpoint list leaves zenoh's default (a peer listens on a random port).
-            if field in explicit and value != []:
-                conf.insert_json5(path, json.dumps(value))
-        if self.user is not None and self.password is not None:
-            conf.insert_json5(
-                "transport/auth/usrpwd",
-                json.dumps({"user": self.user, "password": self.password.get_secret_value()}),
-            )
-        return conf
 
 
 class Inbox(DropOldestQueue[bytes]):

@@ -3,7 +3,8 @@
 `apc serve` without `--config` runs `ServiceConfig.builtin_csth()`: the CSTH with the
 shipped model and the paper's tuning. Environment variables override deployment
 settings: APC_ZENOH_CONNECT / APC_ZENOH_LISTEN (comma-separated endpoints),
-APC_ZENOH_MODE, APC_STATE_DIR.
+APC_ZENOH_MODE, APC_STATE_DIR; the shipped model is found through APC_MODELS_DIR
+(`service.paths`). The [zenoh] and [rerun] tables are `service.settings`.
 """
 
 from __future__ import annotations
@@ -16,14 +17,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from service.bus import ZenohSettings
 from service.errors import describe
 from service.ftcs import FtcsConfig
 from service.mpc import MpcConfig
-from service.traces import RerunSettings
-
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
-MODELS_DIR = Path(os.environ.get("APC_MODELS_DIR", PROJECT_ROOT / "models"))
+from service.paths import shipped_model_path
+from service.settings import RerunSettings, ZenohSettings
 
 
 class ConfigError(ValueError):
@@ -61,7 +59,7 @@ class ServiceConfig(BaseModel):
 
     plant_id: str = Field("csth", pattern=r"^[A-Za-z0-9_.-]+$")
     namespace: str = ""
-    model: Path = MODELS_DIR / "csth.json"
+    model: Path = Field(default_factory=lambda: shipped_model_path("csth"))
     period_s: float = Field(1.0, gt=0)
     state_dir: Path = Path("state")
     controller: MpcConfig = Field(default_factory=MpcConfig.csth)

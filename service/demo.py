@@ -21,10 +21,10 @@ from pathlib import Path
 from typing import Any
 
 from plant_emulator.scenario import load_scenario
-from service.config import PROJECT_ROOT
+from service.paths import PROJECT_ROOT, SCENARIOS_DIR
 from service.runtime.eventlog import read_all
 
-SCENARIO = PROJECT_ROOT / "scenarios" / "csth-sequential.toml"
+SCENARIO = SCENARIOS_DIR / "csth-sequential.toml"
 OPERATOR_EVENTS = ("fault_isolated", "fault_unisolated", "compensation_applied", "fallback_entered", "fallback_left")
 
 

@@ -28,7 +28,6 @@ from urllib.parse import quote
 
 import numpy as np
 import rerun as rr
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from dashboards.operator import (
     EVENTS,
@@ -46,6 +45,7 @@ from dashboards.operator import (
     prediction_path,
 )
 from service.identification.validation import ValidationCurves
+from service.settings import RerunSettings
 
 _log = logging.getLogger(__name__)
 
@@ -89,39 +89,6 @@ class TraceEvent:
     t_s: float
     level: str
     text: str
-
-
-class RerunSettings(BaseModel):
-    """The [rerun] table of the service configuration. Any combination of sinks may be on.
-    With `file_max_bytes` the file is written as numbered parts `<stem>.<n>.rrd` next to `file`,
-    a new part begun once the current one reaches that size, and only the newest `keep_files`
-    parts kept; without it `file` itself is written."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    application_id: str = Field("apc", min_length=1)
-    recording_id: str | None = None
-    file: Path | None = None
-    file_max_bytes: int | None = Field(None, gt=0)
-    keep_files: int = Field(5, ge=1)
-    # Scans per flush to the file: each flush writes one chunk per entity, so batching many
-    # scans keeps the file small (about 30 kB per flush); it is also what a crash can lose.
-    file_flush_scans: int = Field(30, ge=1)
-    connect_grpc: str | None = None
-    serve_web: bool = False
-    web_port: int = Field(9090, ge=1, le=65535)
-    grpc_port: int = Field(9876, ge=1, le=65535)
-    # What the served gRPC server buffers for late viewers; the oldest data goes first.
-    server_memory_limit: str = "512MiB"
-    queue_max: int = Field(1000, ge=1)
-
-    @model_validator(mode="after")
-    def _check(self) -> RerunSettings:
-        if self.file_max_bytes is not None and self.file is None:
-            raise ValueError("file_max_bytes: set only together with file")
-        if self.serve_web and self.web_port == self.grpc_port:
-            raise ValueError("web_port: must differ from grpc_port")
-        return self
 
 
 def served_grpc_url(settings: RerunSettings, host: str = "127.0.0.1") -> str:

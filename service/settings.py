@@ -1,0 +1,100 @@
+"""The settings tables of the service configuration that describe an edge: [zenoh] and [rerun].
+
+They live here, beside `service.config`, so that reading or validating a configuration loads
+neither zenoh nor rerun: the numeric core and the supervisor import `service.config`, and
+must stay free of the adapters. `ZenohSettings.to_config` builds the session configuration
+for `service.bus` and imports zenoh only when it is called (that is, when a session opens).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, model_validator
+
+if TYPE_CHECKING:
+    import zenoh
+
+# ZenohSettings field -> its path in a Zenoh configuration.
+_ZENOH_CONFIG_PATHS = {
+    "mode": "mode",
+    "connect": "connect/endpoints",
+    "listen": "listen/endpoints",
+    "multicast_scouting": "scouting/multicast/enabled",
+}
+
+
+class ZenohSettings(BaseModel):
+    """How to open a session. A `config_file` is loaded first; the fields set explicitly here
+    then override it (unset fields leave the file's values alone)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = True
+    config_file: Path | None = None
+    user: str | None = None
+    password: SecretStr | None = None
+
+    def effective(self) -> dict[str, Any]:
+        """Mode, endpoints and scouting as the session will use them (file values, then fields)."""
+        conf = self.to_config()
+        return {name: json.loads(conf.get_json(path)) for name, path in _ZENOH_CONFIG_PATHS.items()}
+
+    def to_config(self) -> zenoh.Config:
+        import zenoh  # the adapter's library, loaded only when a session is configured
+
+        conf = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
+        explicit = self.model_fields_set if self.config_file else set(type(self).model_fields)
+        for field, path in _ZENOH_CONFIG_PATHS.items():
+            value = getattr(self, field)
+            # An empty endpoint list leaves zenoh's default (a peer listens on a random port).
+            if field in explicit and value != []:
+                conf.insert_json5(path, json.dumps(value))
+        if self.user is not None and self.password is not None:
+            conf.insert_json5(
+                "transport/auth/usrpwd",
+                json.dumps({"user": self.user, "password": self.password.get_secret_value()}),
+            )
+        return conf
+
+
+class RerunSettings(BaseModel):
+    """The [rerun] table of the service configuration. Any combination of sinks may be on.
+    With `file_max_bytes` the file is written as numbered parts `<stem>.<n>.rrd` next to `file`,
+    a new part begun once the current one reaches that size, and only the newest `keep_files`
+    parts kept; without it `file` itself is written."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    application_id: str = Field("apc", min_length=1)
+    recording_id: str | None = None
+    file: Path | None = None
+    file_max_bytes: int | None = Field(None, gt=0)
+    keep_files: int = Field(5, ge=1)
+    # Scans per flush to the file: each flush writes one chunk per entity, so batching many
+    # scans keeps the file small (about 30 kB per flush); it is also what a crash can lose.
+    file_flush_scans: int = Field(30, ge=1)
+    connect_grpc: str | None = None
+    serve_web: bool = False
+    web_port: int = Field(9090, ge=1, le=65535)
+    grpc_port: int = Field(9876, ge=1, le=65535)
+    # What the served gRPC server buffers for late viewers; the oldest data goes first.
+    server_memory_limit: str = "512MiB"
+    queue_max: int = Field(1000, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> RerunSettings:
+        if self.file_max_bytes is not None and self.file is None:
+            raise ValueError("file_max_bytes: set only together with file")
+        if self.serve_web and self.web_port == self.grpc_port:
+            raise ValueError("web_port: must differ from grpc_port")
+        return self
+
+    def with_file(self, file: Path) -> RerunSettings:
+        """These settings with the file sink (also) writing `file`; the other sinks unchanged."""
+        return RerunSettings.model_validate(self.model_dump(exclude_unset=True) | {"file": file})
