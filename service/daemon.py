@@ -30,8 +30,10 @@ from service.runtime.clock import ScanClock
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
 from service.runtime.watchdog import Watchdog
+from service.scan_trace import ScanTrace, scan_trace, trace_event
+from service.settings import RerunSettings
 from service.supervisor import ScanOutcome, Supervisor
-from service.traces import RerunSettings, ScanTrace, TraceEvent, make_sink
+from service.traces import make_sink
 from service.wire import Command, Keys, Truth, WireError, decode, encode
 
 
@@ -40,7 +42,11 @@ class StateWriter:
 
     def __init__(self, store: RetainedStore, log: EventLog, publish_event, maxsize: int = 10_000) -> None:
         self.store, self.log, self.publish_event = store, log, publish_event
-        self._queue: queue.Queue = queue.Queue(maxsize=maxsize)
+        # Unbounded, so that no put ever waits (it runs under the scan lock); `maxsize` bounds
+        # what state snapshots may queue. Events always go in: while the disk stalls they grow
+        # by the few records of each scan, and `errors` reports the failing writes.
+        self._queue: queue.Queue = queue.Queue()
+        self._maxsize = maxsize
         self.dropped_states = 0
         self.errors = 0
         self._thread = threading.Thread(target=self._run, name="apc-writer", daemon=True)
@@ -49,13 +55,14 @@ class StateWriter:
         self._thread.start()
 
     def submit(self, state: dict[str, Any] | None, events: list[dict[str, Any]]) -> None:
-        """Never blocks: a full queue drops the state snapshot (a later one follows), never events."""
-        try:
-            self._queue.put_nowait((state, events))
-        except queue.Full:
+        """Never blocks: with `maxsize` items waiting the state snapshot is dropped (a later one
+        follows), never events."""
+        if self._queue.qsize() >= self._maxsize:
             self.dropped_states += 1
-            if events:  # events must not be lost: wait for room
-                self._queue.put((None, events))
+            if not events:
+                return
+            state = None
+        self._queue.put_nowait((state, events))
 
     def _run(self) -> None:
         stopping = False
@@ -147,7 +154,7 @@ class Daemon:
             reply, events, retain = self.sup.handle_op(payload)
             self.writer.submit(self.sup.retained_state() if retain else None, events)
         for ev in events:
-            self.sink.event(TraceEvent(self.sup.counters.scans, self.sup.last_t_s, ev["level"], _text(ev)))
+            self.sink.event(trace_event(ev, self.sup.counters.scans, self.sup.last_t_s))
         return json.dumps(reply).encode()
 
     # -- the loop ----------------------------------------------------------------------------
@@ -192,7 +199,7 @@ class Daemon:
             trace = self._trace(out, truths, jitter_ms)
         self.sink.submit(trace)
         for ev in out.events:
-            self.sink.event(TraceEvent(trace.scan, trace.t_s, ev["level"], _text(ev)))
+            self.sink.event(trace_event(ev, trace.scan, trace.t_s))
 
     def _trace(self, out: ScanOutcome, truths: list[bytes], jitter_ms: float) -> ScanTrace:
         for payload in truths:
@@ -200,30 +207,16 @@ class Daemon:
                 self.truth = decode(Truth, payload)
             except WireError:
                 continue
-        sup, res = self.sup, out.result
         names = self.model.output_names
         truth = None
         if self.truth is not None and all(n in self.truth.outputs for n in names):
             truth = np.array([self.truth.outputs[n] for n in names])
         measured = None if out.measurement is None else np.array([out.measurement.values[n] for n in names])
-        step = res.ftcs if res is not None else None
-        command = sup.last_command
-        alpha = sup.core.problem.alpha  # first point of the filtered reference: y + (1 − α)(r − y)
-        return ScanTrace(
-            scan=sup.counters.scans, t_s=sup.last_t_s, output_names=names, input_names=self.model.input_names,
-            measured=measured, compensated=None if res is None else res.y_compensated, truth=truth,
-            setpoint=sup.setpoints.copy(),
-            reference=None if res is None else res.y_compensated + (1 - alpha) * (sup.setpoints - res.y_compensated),
-            command=command.copy(), input_true=command.copy() if res is None else res.u_true,
-            predicted=sup.core.predicted_outputs() if res is not None and res.mpc is not None else None,
-            innovation=None if res is None else res.innovation,
-            fdt_stat=None if step is None else step.epsilon, fdt_threshold=None if step is None else step.fdt_threshold,
-            fct_sum=None if step is None else step.fct_sum, fct_threshold=None if step is None else step.fct_threshold,
-            glr=None if step is None else step.glr,
-            compensation=sup.core.ftcs.compensation if sup.core.ftcs is not None else {},
-            scan_ms=self.clock.stats.last_scan_ms, jitter_ms=jitter_ms, overruns=self.clock.stats.overruns,
-            mode=sup.mode,
-        )
+        sup = self.sup
+        return scan_trace(sup.core, out.result, scan=sup.counters.scans, t_s=sup.last_t_s, measured=measured,
+                          truth=truth, setpoint=sup.setpoints, command=sup.last_command, mode=sup.mode,
+                          scan_ms=self.clock.stats.last_scan_ms, jitter_ms=jitter_ms,
+                          overruns=self.clock.stats.overruns)
 
     def close(self) -> None:
         with self.lock:
@@ -238,11 +231,6 @@ class Daemon:
             s = self.clock.stats.as_dict() | {k: v for k, v in self.sup.status().items()
                                                 if k in ("late_samples", "rejected", "mode")}
             print("apc serve: " + " ".join(f"{k}={v}" for k, v in s.items()), flush=True)
-
-
-def _text(ev: dict[str, Any]) -> str:
-    skip = {"kind", "t_s", "scan", "level", "operator_visible", "id"}
-    return f"{ev['kind']}: " + ", ".join(f"{k}={v}" for k, v in ev.items() if k not in skip)
 
 
 # -- CLI ---------------------------------------------------------------------------------------
@@ -270,7 +258,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         updates["plant_id"] = args.plant_id
     updates["zenoh"] = zenoh_settings_from_args(args, cfg.zenoh)
     if args.rrd is not None:
-        updates["rerun"] = RerunSettings(file=args.rrd)
+        updates["rerun"] = (cfg.rerun or RerunSettings()).with_file(args.rrd)  # "also": other sinks stay
     Keys(updates.get("plant_id", cfg.plant_id))  # raises ValueError naming plant_id if unusable
     return cfg.model_copy(update=updates)
 

@@ -37,6 +37,11 @@ _LEVELS = {"fdt_alarm": "DEBUG", "fct_rejected": "DEBUG", "fault_confirmed": "WA
            "fault_unisolated": "WARN", "compensation_applied": "INFO", "compensation_reset": "INFO"}
 
 
+def ftcs_event_level(kind: str) -> str:
+    """The log level (INFO | WARN | ERROR | DEBUG) of an FTCS event of this kind."""
+    return _LEVELS.get(kind, "INFO")
+
+
 # -- operator requests -------------------------------------------------------------------------
 
 class _Op(BaseModel):
@@ -203,7 +208,7 @@ class Supervisor:
             for ev in result.events:
                 d = ev.model_dump(mode="json")
                 d["scan"] = scan_no  # the service's scan count (the FTCS counts its own updates)
-                d["level"] = _LEVELS.get(d["kind"], "INFO")
+                d["level"] = ftcs_event_level(d["kind"])
                 c.fdt_alarms += d["kind"] == "fdt_alarm"
                 c.fct_rejections += d["kind"] == "fct_rejected"
                 retain |= d["kind"] in ("compensation_applied", "compensation_reset")

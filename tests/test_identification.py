@@ -196,8 +196,8 @@ def test_validation_recording_holds_the_held_out_data_and_the_tests(tmp_path, sy
     """`apc identify --rrd`: read the recording back and compare with the arrays that went in."""
     from rerun.chunk import RrdReader
 
+    from dashboards.identification import write_identification_recording
     from service.identification.validation import validation_curves
-    from service.traces import write_identification_recording
 
     u, y = synthetic
     exact = model_io.InnovationsModel.from_arrays(PHI, GAMMA, C, K, VE, input_names=["a", "b"],

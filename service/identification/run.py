@@ -21,8 +21,7 @@ from service.identification import gobf, subspace
 from service.identification.excitation import ExcitationSpec, design, run_experiment
 from service.identification.validation import Validation, dc_gain, summary, validate, validation_curves
 from service.model import InnovationsModel, ModelFileError
-
-REPO = Path(__file__).resolve().parents[2]
+from service.paths import models_dir
 
 
 def _log(msg: str) -> None:
@@ -232,7 +231,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rrd", type=Path, help="also write a Rerun recording of the validation: held-out "
                         "data against one-step, multi-step and simulated predictions, residual "
                         "autocorrelation with its bound, step responses")
-    parser.add_argument("--models-dir", type=Path, default=REPO / "models")
+    parser.add_argument("--models-dir", type=Path, default=models_dir())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -268,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
         print(summary(model, results))
         _log(f"wrote {args.out}")
         if args.rrd:
-            from service.traces import write_identification_recording  # the Rerun adapter, only when asked
+            from dashboards.identification import write_identification_recording  # Rerun, only when asked
 
             held_out = data.split(1.0 - spec.validation_fraction)[1] if spec.validation_fraction else data
             write_identification_recording(args.rrd, validation_curves(model, held_out), summary(model, results))

@@ -1,0 +1,114 @@
+"""What one scan shows the operator (`ScanTrace`, `TraceEvent`), and the one way to build them.
+
+Plain numbers and arrays, no Rerun: the daemon and the lock-step simulator both build their
+traces with `scan_trace` and their event lines with `trace_event`, and hand them to an adapter
+(`service.traces`) that maps them onto the operator view.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal, get_args
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from service.controller import ControlCore, ScanResult
+
+TraceLevel = Literal["INFO", "WARN", "ERROR", "DEBUG"]
+TRACE_LEVELS: tuple[str, ...] = get_args(TraceLevel)
+# Fields of an event record that the text line does not repeat (shown elsewhere, or bookkeeping).
+_NOT_IN_TEXT = {"kind", "t_s", "scan", "level", "operator_visible", "id"}
+
+
+@dataclass(frozen=True)
+class ScanTrace:
+    """What one scan shows the operator; plain numbers and arrays in absolute engineering units.
+    Arrays are ordered as `output_names` / `input_names`; None means "not available this scan"
+    (nothing is logged, so the plot has no point there)."""
+
+    scan: int
+    t_s: float
+    output_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+    measured: np.ndarray | None
+    compensated: np.ndarray | None
+    truth: np.ndarray | None
+    setpoint: np.ndarray
+    reference: np.ndarray | None
+    command: np.ndarray
+    input_true: np.ndarray
+    predicted: np.ndarray | None  # (p, r): ŷ(k+j|k), j = 1..p
+    innovation: np.ndarray | None
+    fdt_stat: float | None
+    fdt_threshold: float | None
+    fct_sum: float | None
+    fct_threshold: float | None
+    glr: dict[str, float] | None
+    compensation: dict[str, float]
+    scan_ms: float
+    jitter_ms: float
+    overruns: int
+    mode: str
+
+
+@dataclass(frozen=True)
+class TraceEvent:
+    """One line of the operator/diagnostic text log."""
+
+    scan: int
+    t_s: float
+    level: TraceLevel
+    text: str
+
+    def __post_init__(self) -> None:
+        if self.level not in TRACE_LEVELS:
+            raise ValueError(f"level: {self.level!r} is not one of {', '.join(TRACE_LEVELS)}")
+
+
+def scan_trace(
+    core: ControlCore,
+    result: ScanResult | None,
+    *,
+    scan: int,
+    t_s: float,
+    measured: np.ndarray | None,
+    truth: np.ndarray | None,
+    setpoint: np.ndarray,
+    command: np.ndarray,
+    mode: str,
+    scan_ms: float = 0.0,
+    jitter_ms: float = 0.0,
+    overruns: int = 0,
+) -> ScanTrace:
+    """The trace of the scan `core` has just run; `result` is None when it held the command
+    (no usable measurement, fallback). Call it before the next scan: the predictions are
+    those of the core's current plan."""
+    model = core.model
+    step = result.ftcs if result is not None else None
+    yc = None if result is None else result.y_compensated
+    alpha = core.problem.alpha  # first point of the filtered reference: y + (1 − α)(r − y)
+    return ScanTrace(
+        scan=scan, t_s=t_s, output_names=model.output_names, input_names=model.input_names,
+        measured=measured, compensated=yc, truth=truth, setpoint=np.array(setpoint, dtype=float),
+        reference=None if yc is None else yc + (1 - alpha) * (setpoint - yc),
+        command=np.array(command, dtype=float),
+        input_true=np.array(command, dtype=float) if result is None else result.u_true,
+        predicted=core.predicted_outputs() if result is not None and result.mpc is not None else None,
+        innovation=None if result is None else result.innovation,
+        fdt_stat=None if step is None else step.epsilon, fdt_threshold=None if step is None else step.fdt_threshold,
+        fct_sum=None if step is None else step.fct_sum, fct_threshold=None if step is None else step.fct_threshold,
+        glr=None if step is None else step.glr,
+        compensation=core.ftcs.compensation if core.ftcs is not None else {},
+        scan_ms=scan_ms, jitter_ms=jitter_ms, overruns=overruns, mode=mode,
+    )
+
+
+def event_text(event: dict[str, Any]) -> str:
+    """The text line of an event record: "<kind>: field=value, ..."."""
+    return f"{event['kind']}: " + ", ".join(f"{k}={v}" for k, v in event.items() if k not in _NOT_IN_TEXT)
+
+
+def trace_event(event: dict[str, Any], scan: int, t_s: float) -> TraceEvent:
+    """The text-log line of an event record (a dict with "kind" and "level") at scan `scan`."""
+    return TraceEvent(scan, t_s, event["level"], event_text(event))
