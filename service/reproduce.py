@@ -23,9 +23,8 @@ from plant_emulator.scenario import Scenario, load_scenario, parse_scenario
 from service import model as model_io
 from service import simulate as sim
 from service.estimator import Formulation
+from service.paths import PROJECT_ROOT, SCENARIOS_DIR
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = ROOT / "scenarios"
 QUICK_TRIALS = 4
 FULL_TRIALS = 30
 
@@ -90,7 +89,7 @@ def _ms(d: dict[str, float] | None, digits: int = 3) -> str:
 def scp_controllers(st: Studies) -> list[str]:
     lines = ["### Table 2 — case 1, controller comparison (FTCS off, one realisation, seed 1)", "",
              "| controller | J ours | J paper | max abs y1 ours | paper |", "|---|---|---|---|---|"]
-    scen = load_scenario(SCENARIOS / "scp-case1.toml")
+    scen = load_scenario(SCENARIOS_DIR / "scp-case1.toml")
     for f in Formulation:
         m = st.run(f"scp-case1-{f.value}", scen, f, False, 1)["metrics"]
         pj, py = PAPER_TABLE2[f.value]
@@ -105,7 +104,7 @@ def scp_controllers(st: Studies) -> list[str]:
               "| case | J CMPC ours | paper | J SSMPC-B ours | paper | input clips CMPC / SSMPC-B |",
               "|---|---|---|---|---|---|"]
     for case in (2, 3, 4, 5):
-        scen = load_scenario(SCENARIOS / f"scp-case{case}.toml")
+        scen = load_scenario(SCENARIOS_DIR / f"scp-case{case}.toml")
         docs = [st.run(f"scp-case{case}-{f.value}", scen, f, False, 1) for f in (Formulation.CMPC,
                                                                                 Formulation.SSMPC_B)]
         pc, pb = PAPER_TABLE3[case]
@@ -120,7 +119,7 @@ def scp_ftcs(st: Studies) -> list[str]:
              "| b1 | b̂ (σ) ours | paper | PST ours | paper | FAI ours | paper | PI y1, y2, y3 ours | paper |",
              "|---|---|---|---|---|---|---|---|---|"]
     for b, (pb, ps, ppst, pfai, ppi) in PAPER_SENSOR.items():
-        scen = _variant(SCENARIOS / "scp-sensor1-bias.toml", magnitude=b)
+        scen = _variant(SCENARIOS_DIR / "scp-sensor1-bias.toml", magnitude=b)
         s = st.run(f"scp-sensor1-bias-{b}", scen, Formulation.CMPC, True, nt)["summary"]
         pi = ", ".join(_f(v["mean"]) for v in s["pi"].values())
         lines.append(f"| {b} | {_ms(s['bias_estimate'])} | {pb} ({ps}) | {s['pst']:.0f} | {ppst} | "
@@ -128,10 +127,10 @@ def scp_ftcs(st: Studies) -> list[str]:
     lines += ["", f"### Table 7 — sequential: actuator-1 bias at sample 1, sensor-2 bias 0.042 at 250 (NT = {nt})",
               "", "| b_u | PST actuator ours | paper | PST sensor ours | paper | FAI ours | paper |",
               "|---|---|---|---|---|---|---|"]
-    base = load_scenario(SCENARIOS / "scp-sequential.toml").model_dump(exclude_none=True)["faults"]
+    base = load_scenario(SCENARIOS_DIR / "scp-sequential.toml").model_dump(exclude_none=True)["faults"]
     for bu, (pa, psn, pfai) in PAPER_SEQUENTIAL.items():
         faults = [base[0] | {"magnitude": bu}, base[1]]
-        scen = _variant(SCENARIOS / "scp-sequential.toml", faults=faults)
+        scen = _variant(SCENARIOS_DIR / "scp-sequential.toml", faults=faults)
         s = st.run(f"scp-sequential-{bu}", scen, Formulation.CMPC, True, nt)["summary"]
         by = s["pst_by_fault"]
         lines.append(f"| {bu} | {by['actuator:top_draw']:.0f} | {pa} | {by['sensor:side_end_point']:.0f} | "
@@ -140,7 +139,7 @@ def scp_ftcs(st: Studies) -> list[str]:
               "| a | FAI ours | paper | FAI with disturbance hypothesis | PST (classified as disturbance) | "
               "PI y1, y2, y3 ours (paper ≈ 1) |", "|---|---|---|---|---|---|"]
     for a, pfai in PAPER_DISTURBANCE.items():
-        scen = _variant(SCENARIOS / "scp-case1.toml", at_s=240.0, magnitude=a)
+        scen = _variant(SCENARIOS_DIR / "scp-case1.toml", at_s=240.0, magnitude=a)
         s = st.run(f"scp-disturbance-{a}", scen, Formulation.CMPC, True, nt)["summary"]
         h = st.run(f"scp-disturbance-{a}-hypothesis", scen, Formulation.CMPC, True, nt, hypothesis=True)["summary"]
         pi = ", ".join(_f(v["mean"]) for v in s["pi"].values())
@@ -152,7 +151,7 @@ def csth(st: Studies) -> list[str]:
     lines = ["### Table 10 — regulatory run (hot-water setpoint +1 mA at 500 s, FTCS off)", "",
              "| controller | max abs level | paper (cm) | max abs T | paper (°C) | ISE level | paper | ISE T | paper "
              "| J (mA²) | paper |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    scen = load_scenario(SCENARIOS / "csth-regulatory.toml")
+    scen = load_scenario(SCENARIOS_DIR / "csth-regulatory.toml")
     y0 = dict(zip(st.models["csth"].output_names, st.models["csth"].y0, strict=True))
     # The paper reports level in cm and temperature in °C: our mA figures through the transmitter
     # tables' local slope at the operating point (both tables are close to linear there).
@@ -168,7 +167,7 @@ def csth(st: Studies) -> list[str]:
                      f"{ise['temperature'] * slope['temperature'] ** 2:.1f} °C² | {p[3]} | {m['J']:.2f} | {p[4]} |")
     lines += ["", "### CSTH fault runs (CMPC with FTCS, scenario seed 7)", ""]
     for name, paper in PAPER_CSTH_RUNS.items():
-        doc = st.run(name, load_scenario(SCENARIOS / f"{name}.toml"), Formulation.CMPC, True, 1)
+        doc = st.run(name, load_scenario(SCENARIOS_DIR / f"{name}.toml"), Formulation.CMPC, True, 1)
         found = [f"{e['location']['type']}:{e['location']['signal']} b̂ {e['magnitude']:.3f} (from "
                  f"{e['occurred_s']:.0f} s, confirmed {e['confirmed_s']:.0f} s)"
                  for e in doc["events"] if e["kind"] == "fault_isolated"]
@@ -177,8 +176,10 @@ def csth(st: Studies) -> list[str]:
                      f"{'; unisolated confirmations at ' + ', '.join(unisolated) if unisolated else ''}. "
                      f"Paper: {paper}.")
         try:
-            sim.write_rrd(sim.make_setup(load_scenario(SCENARIOS / f"{name}.toml"), st.models["csth"]),
-                          True, 7, st.out / f"{name}.rrd")
+            from service.simulate.recording import write_rrd  # the Rerun adapter, only here
+
+            write_rrd(sim.make_setup(load_scenario(SCENARIOS_DIR / f"{name}.toml"), st.models["csth"]),
+                      True, 7, st.out / f"{name}.rrd")
         except (ImportError, OSError, ValueError, TypeError) as err:
             lines.append(f"  (recording not written: {err})")
     return lines
@@ -237,8 +238,8 @@ NOTES = """## Differences that matter
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_TRIALS} trials per Monte Carlo study")
     parser.add_argument("--trials", type=int, help=f"trials per Monte Carlo study (default {FULL_TRIALS})")
-    parser.add_argument("--out", type=Path, default=ROOT / "reproduce-out", help="JSON and recordings")
-    parser.add_argument("--report", type=Path, default=ROOT / "REPORT.md")
+    parser.add_argument("--out", type=Path, default=PROJECT_ROOT / "reproduce-out", help="JSON and recordings")
+    parser.add_argument("--report", type=Path, default=PROJECT_ROOT / "REPORT.md")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quiet", action="store_true")
 

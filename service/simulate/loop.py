@@ -1,0 +1,89 @@
+"""The lock-step closed loop: a scenario's plant (plant_emulator.scenario) and the very same
+`ControlCore` the service runs, stepped together (no bus, no clock), so a run is a pure
+function of its setup and seed.
+
+- Setpoints are the model's operating point y0 for the whole run; Δu(0) is taken from u0 (the
+  plant starts at its nominal inputs, as the core's u_prev does).
+- A scan in which a controlled output is absent (sensor dropout) holds the last command
+  (`ControlCore.hold`); such scans are counted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from plant_emulator.scenario import ScenarioPlant
+from service.controller import ControlCore
+from service.model import InnovationsModel
+from service.scan_trace import ScanTrace, TraceEvent, scan_trace, trace_event
+from service.simulate.setup import Setup
+from service.supervisor import ftcs_event_level
+
+
+@dataclass
+class ClosedLoopRun:
+    """What one closed-loop run produced: arrays per scan k = 0 … K−1 (absolute engineering
+    units), the FTCS events, and, when recorded, the operator traces of each computed scan."""
+
+    t_s: np.ndarray  # (K,)
+    y_true: np.ndarray  # (K, r) noise- and fault-free controlled outputs
+    setpoint: np.ndarray  # (K, r)
+    u: np.ndarray  # (K, m) commands
+    events: list[dict[str, Any]]
+    held_scans: int = 0
+    clipped: int = 0
+    traces: list[ScanTrace] = field(default_factory=list)
+    trace_events: list[TraceEvent] = field(default_factory=list)
+
+
+def _check_fit(model: InnovationsModel, sp: ScenarioPlant) -> None:
+    spec = sp.spec
+    if tuple(model.input_names) != spec.input_names:
+        raise ValueError(f"model inputs {list(model.input_names)} are not the plant's {list(spec.input_names)}")
+    missing = [n for n in model.output_names if n not in spec.measurement_names]
+    if missing:
+        raise ValueError(f"model outputs {missing} are not measurements of the {spec.kind} plant")
+    if not math.isclose(model.sample_time_s, spec.sample_time_s):
+        raise ValueError(f"model sample time {model.sample_time_s} s, plant {spec.sample_time_s} s")
+
+
+def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) -> ClosedLoopRun:
+    """Run the scenario once in closed loop with plant seed `seed`. `record` also keeps the
+    operator traces and event lines of the computed scans (for recordings)."""
+    model = setup.model
+    sp = ScenarioPlant(setup.scenario, seed=seed)
+    _check_fit(model, sp)
+    core = ControlCore(model, setup.mpc, setup.ftcs, ftcs_enabled)
+    names = model.output_names
+    n = sp.n_samples
+    run = ClosedLoopRun(np.zeros(n), np.zeros((n, model.r)), np.tile(model.y0, (n, 1)), np.zeros((n, model.m)), [])
+    setpoint = model.y0
+    u = model.u0.copy()
+    s = sp.sample()
+    for k in range(n):
+        y = np.array([s.measured.get(name, np.nan) for name in names])
+        if np.all(np.isfinite(y)):
+            res = core.scan(y, setpoint, s.t_s)
+            u = res.u
+            events = [e.model_dump(mode="json") for e in res.events]
+            run.events.extend(events)
+            if record:
+                truth = np.array([s.true_outputs[name] for name in names])
+                run.traces.append(scan_trace(core, res, scan=k, t_s=s.t_s, measured=y, truth=truth,
+                                             setpoint=setpoint, command=u, mode="auto"))
+                run.trace_events.extend(trace_event(e | {"level": ftcs_event_level(e["kind"])}, k, s.t_s)
+                                        for e in events)
+        else:
+            core.hold(u)
+            run.held_scans += 1
+        run.t_s[k] = s.t_s
+        run.y_true[k] = [s.true_outputs[name] for name in names]
+        run.u[k] = u
+        if k < n - 1:
+            s = sp.apply(u)
+    run.clipped = sp.clipped
+    return run
