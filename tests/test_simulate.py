@@ -161,3 +161,22 @@ def test_scp_case1_ssmpc_b_ahead_of_cmpc_on_j() -> None:
         setup = sim.make_setup(scen, model, f)
         j[f] = sim.run_metrics(setup, sim.simulate(setup, False, 1))["J"]
     assert j[Formulation.SSMPC_B] < j[Formulation.CMPC]
+
+
+def test_recording_uses_the_service_levels_and_texts(tmp_path: Path) -> None:
+    """The simulator's recording is built as the service builds its traces: event levels are the
+    supervisor's (INFO | WARN | ERROR | DEBUG, not 'warning'/'info'), texts the event log's."""
+    from test_traces import read_rrd
+
+    from service.simulate.recording import write_rrd
+    from service.supervisor import ftcs_event_level
+
+    setup = sim.make_setup(_csth_bias(650, seed=8), model_io.load(ROOT / "models" / "csth.json"))
+    temporal, _, _ = read_rrd(write_rrd(setup, True, 8, tmp_path / "run.rrd"))
+    events = sim.simulate(setup, True, 8).events
+    log = temporal["/events"]
+    assert [v[0] for _, _, v in log["TextLog:level"]] == [ftcs_event_level(e["kind"]) for e in events]
+    assert {v[0] for _, _, v in log["TextLog:level"]} == {"DEBUG", "WARN", "INFO"}
+    assert [v[0].split(":")[0] for _, _, v in log["TextLog:text"]] == [e["kind"] for e in events]
+    # The reference and the predictions, as in the service's recording.
+    assert temporal["/outputs/temperature/reference"] and temporal["/predictions/temperature"]

@@ -4,13 +4,17 @@ whose viewer is not there."""
 
 from __future__ import annotations
 
-from collections import defaultdict
+import multiprocessing
+import threading
+import time
+from collections import defaultdict, deque
 from pathlib import Path
 
 import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from service.scan_trace import TRACE_LEVELS
 from service.traces import (
     NullSink,
     RerunSettings,
@@ -21,6 +25,7 @@ from service.traces import (
     web_viewer_url,
     write_recording,
 )
+from service.traces import sink as trace_sink
 
 OUT = ("temperature", "level")
 INP = ("steam valve", "flow")  # a space: names are escaped into one path part
@@ -230,23 +235,130 @@ def test_full_queue_drops_the_oldest(tmp_path: Path) -> None:
     assert _file_scans(tmp_path / "q.rrd") == [3, 4, 5, 6, 7]
 
 
-def test_absent_viewer_does_not_block(free_port, tmp_path: Path) -> None:
-    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"  # nothing listens there
-    settings = RerunSettings(connect_grpc=url, file=tmp_path / "also.rrd", queue_max=100)
+def _wait_until(condition, what: str, timeout_s: float = 120.0) -> None:
+    """Wait for another thread or process to get somewhere; the bound only stops a hung test."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"gave up waiting for {what}"
+        time.sleep(0.01)
+
+
+def _scans_written(path: Path) -> list[int] | None:
+    """The scans a file part holds so far; None while it cannot be read (not there, mid-write)."""
+    try:
+        return _file_scans(path)
+    except Exception:
+        return None
+
+
+def _produce(sink: TraceSink, items: list[ScanTrace], after_each=None) -> threading.Thread:
+    """Submit `items` from a thread of their own (the scan's place); returns it, started."""
+
+    def produce() -> None:
+        for tr in items:
+            sink.submit(tr)
+            if after_each is not None:
+                after_each()
+
+    producer = threading.Thread(target=produce, name="producer")
+    producer.start()
+    return producer
+
+
+def test_a_viewer_that_never_answers_blocks_neither_the_producer_nor_the_file_sink(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The live sink is held inside its set-up (as Rerun holds it for a viewer that is not there)
+    for the whole test: the producer still returns from every submit, the live queue holds
+    exactly its newest `queue_max` items and counts the rest as dropped, and the file sink logs
+    and closes on its own thread meanwhile."""
+    entered, release = threading.Event(), threading.Event()
+
+    def viewer_never_answers(*_args: object) -> None:
+        entered.set()
+        release.wait()
+        raise ConnectionError("the viewer never answered")
+
+    monkeypatch.setattr(trace_sink, "live_logger", viewer_never_answers)
+    settings = RerunSettings(connect_grpc="rerun+http://127.0.0.1:9/proxy", file=tmp_path / "also.rrd",
+                             queue_max=100)
+    sink = TraceSink(settings, OUT, INP, HYP)
+    file, live = sink.workers
+    sink.start()
+    try:
+        assert entered.wait(120)
+        pending = []
+        producer = _produce(sink, [synthetic(1)[0]] * 1000, lambda: pending.append(live.pending()))
+        producer.join(120)
+        assert not producer.is_alive()  # every submit returned while the live sink was stuck
+        assert max(pending) == 100 and (live.pending(), live.dropped, live.logged) == (100, 900, 0)
+        file.stop(30.0)
+        file.join(120)
+        assert not file.alive and not release.is_set()  # closed while the live sink was still stuck
+        assert file.logged + file.dropped == 1000 and file.errors == deque() and _file_scans(tmp_path / "also.rrd")
+    finally:
+        release.set()
+    live.stop(5.0)
+    live.join(120)
+    # It never started: what was queued for it is counted, not silently lost.
+    assert not sink.running and (live.logged, live.dropped) == (0, 1000)
+    assert [e.split(":")[0] for e in sink.errors] == ["live"]
+
+
+def test_absent_viewer_every_item_logged_or_counted(free_port) -> None:
+    """Against Rerun itself (nothing listens at the URL): the live sink gives up on its own
+    thread, and each item was either logged or counted as dropped."""
+    settings = RerunSettings(connect_grpc=f"rerun+http://127.0.0.1:{free_port()}/proxy", queue_max=100)
     sink = TraceSink(settings, OUT, INP, HYP)
     sink.start()
-    trace = synthetic(1)[0]
-    for _ in range(1000):
-        sink.submit(trace)
-        assert sink.pending() <= 100
+    for tr in [synthetic(1)[0]] * 1000:
+        sink.submit(tr)
     sink.close(timeout_s=2.0)
-    file, live = sink.workers
-    # The file sink does not wait for the viewer (whose set-up alone takes Rerun 5 s).
-    assert not file.alive and _file_scans(tmp_path / "also.rrd")
-    live.join(30.0)  # the live sink gives up on the viewer on its own thread
+    (live,) = sink.workers
+    live.join(120)
+    assert not sink.running and live.logged + live.dropped + live.failed == 1000
+
+
+def test_a_sink_that_failed_to_start_counts_what_it_drops() -> None:
+    sink = TraceSink(RerunSettings(connect_grpc="not a url", queue_max=100), OUT, INP)
+    sink.start()
+    for tr in synthetic(30):
+        sink.submit(tr)
+    sink.close(timeout_s=60.0)
     assert not sink.running
-    for worker in sink.workers:  # each item was either logged or counted as dropped
-        assert worker.logged + worker.dropped == 1000
+    assert sink.dropped == 30 and len(sink.errors) == 1 and "not a url" in sink.errors[0]
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the killed part was never closed
+def test_a_file_part_process_that_died_is_replaced(tmp_path: Path) -> None:
+    """Its pipe then reads EOF: the next item starts a new part (reported once), and every
+    item after it is logged there."""
+    settings = RerunSettings(file=tmp_path / "trace.rrd", file_max_bytes=10**9, file_flush_scans=1)
+    sink = TraceSink(settings, OUT, INP)
+    (file,) = sink.workers
+    traces = synthetic(20)
+    sink.start()
+    for tr in traces[:10]:
+        sink.submit(tr)
+    first = tmp_path / "trace.000001.rrd"
+    _wait_until(lambda: _scans_written(first) == list(range(10)), "the first part to hold 10 scans")
+    (child,) = [p for p in multiprocessing.active_children() if p.name == "rerun-file-part"]
+    child.kill()
+    child.join(120)
+    for tr in traces[10:]:
+        sink.submit(tr)
+    sink.close(timeout_s=60.0)
+    assert (file.logged, file.failed, file.dropped) == (19, 1, 0)
+    assert len(sink.errors) == 1 and "started a new part" in sink.errors[0]
+    parts = sorted(tmp_path.glob("trace.*.rrd"))
+    assert [p.name for p in parts] == ["trace.000001.rrd", "trace.000002.rrd"]
+    assert _file_scans(parts[0]) == list(range(10)) and _file_scans(parts[1]) == list(range(11, 20))
+
+
+def test_levels_outside_the_contract_are_refused() -> None:
+    with pytest.raises(ValueError, match="level"):
+        TraceEvent(scan=1, t_s=1.0, level="warning", text="x")
+    assert TRACE_LEVELS == ("INFO", "WARN", "ERROR", "DEBUG")
 
 
 def test_settings_and_null_sink() -> None:
