@@ -1,0 +1,70 @@
+"""The daemon's edges that need no bus: the state/event writer's queue, and how `apc serve`
+flags change the configuration."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from pathlib import Path
+
+from service import daemon
+from service.runtime.eventlog import EventLog, read_all
+from service.runtime.retain import RetainedStore
+
+
+class StalledStore(RetainedStore):
+    """A retained store whose disk stalls: `save` waits until released."""
+
+    def __init__(self, directory: Path) -> None:
+        super().__init__(directory)
+        self.entered, self.release = threading.Event(), threading.Event()
+
+    def save(self, state: dict) -> None:
+        self.entered.set()
+        self.release.wait()
+        super().save(state)
+
+
+def test_writer_submit_never_waits_on_a_stalled_disk(tmp_path: Path) -> None:
+    """`submit` runs under the scan lock: with the writer stuck on the disk and more than
+    `maxsize` scans' worth waiting, it still returns at once; state snapshots beyond the bound
+    are dropped (counted), no event is lost."""
+    store = StalledStore(tmp_path)
+    writer = daemon.StateWriter(store, EventLog(tmp_path), publish_event=lambda rec: None, maxsize=3)
+    writer.start()
+    scans = 50
+    done = threading.Event()
+
+    def scan_thread() -> None:
+        for k in range(scans):
+            writer.submit({"scan": k}, [{"kind": "x", "scan": k}])
+        done.set()
+
+    try:
+        writer.submit({"scan": -1}, [])
+        assert store.entered.wait(60)  # the writer is inside save() and stays there
+        threading.Thread(target=scan_thread, daemon=True).start()
+        assert done.wait(60) and not store.release.is_set()  # every submit returned meanwhile
+    finally:
+        store.release.set()
+    writer.close()
+    assert [r["scan"] for r in read_all(tmp_path)] == list(range(scans))
+    assert writer.dropped_states == scans - 3 and writer.errors == 0
+    assert store.load() == {"scan": 2}  # the newest snapshot that was queued
+
+
+def _serve_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    daemon.add_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_rrd_flag_adds_the_file_sink_and_keeps_the_configured_ones(tmp_path: Path) -> None:
+    config = tmp_path / "service.toml"
+    config.write_text('[rerun]\nserve_web = true\nweb_port = 9091\nqueue_max = 50\n')
+    cfg = daemon.config_from_args(_serve_args("--config", str(config), "--rrd", str(tmp_path / "also.rrd")))
+    assert cfg.rerun.file == tmp_path / "also.rrd"
+    assert (cfg.rerun.serve_web, cfg.rerun.web_port, cfg.rerun.queue_max) == (True, 9091, 50)
+    # Without a [rerun] table the flag alone configures the file sink.
+    alone = daemon.config_from_args(_serve_args("--rrd", str(tmp_path / "only.rrd"))).rerun
+    assert alone.file == tmp_path / "only.rrd" and not alone.serve_web and alone.connect_grpc is None
