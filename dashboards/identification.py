@@ -9,15 +9,32 @@ from __future__ import annotations
 
 import uuid
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import rerun as rr
 
 from dashboards.style import PALETTE
-from service.identification.validation import ValidationCurves
 
 
-def write_identification_recording(path: str | Path, curves: ValidationCurves, summary_text: str,
+class ValidationPlot(Protocol):
+    """What the recording draws; `service.identification.validation.ValidationCurves` is one.
+    Declared here, so that the identification code (whose `apc identify --rrd` calls this
+    module) and the recording are tied one way only."""
+
+    output_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+    measured: np.ndarray  # (N, r)
+    one_step: np.ndarray  # (N, r)
+    multi_step: np.ndarray  # (N, r)
+    multi_steps: int
+    simulated: np.ndarray  # (N, r)
+    autocorrelation: np.ndarray  # (lags + 1, r), lag 0 first
+    bound: float
+    step: np.ndarray  # (samples, r, m)
+
+
+def write_identification_recording(path: str | Path, curves: ValidationPlot, summary_text: str,
                                    application_id: str = "apc-identify") -> Path:
     """Write `curves` and `summary_text` to the .rrd at `path`; returns the path."""
     path = Path(path)
