@@ -180,3 +180,19 @@ def test_recording_uses_the_service_levels_and_texts(tmp_path: Path) -> None:
     assert [v[0].split(":")[0] for _, _, v in log["TextLog:text"]] == [e["kind"] for e in events]
     # The reference and the predictions, as in the service's recording.
     assert temporal["/outputs/temperature/reference"] and temporal["/predictions/temperature"]
+
+
+def test_models_dir_from_the_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The simulator and the service find the shipped models in APC_MODELS_DIR when it is set
+    (an installed package has no models/ beside it); the simulator used to ignore it."""
+    from service.config import ServiceConfig
+
+    (tmp_path / "csth.json").write_bytes((ROOT / "models" / "csth.json").read_bytes())
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('[plant]\nkind = "csth"\nseed = 3\nduration_s = 20\n')
+    monkeypatch.setenv("APC_MODELS_DIR", str(tmp_path))
+    settings = sim.SimulationSettings(scenario=scenario)
+    assert sim.document(settings, sim.setup_from_settings(settings))["model"] == str(tmp_path / "csth.json")
+    assert ServiceConfig().model == tmp_path / "csth.json"
+    monkeypatch.delenv("APC_MODELS_DIR")
+    assert sim.default_model_path("scp") == ROOT / "models" / "scp.json"
