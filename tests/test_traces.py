@@ -330,17 +330,20 @@ def test_a_sink_that_failed_to_start_counts_what_it_drops() -> None:
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the killed part was never closed
-def test_a_file_part_process_that_died_is_replaced(tmp_path: Path) -> None:
-    """Its pipe then reads EOF: the next item starts a new part (reported once), and every
-    item after it is logged there."""
-    settings = RerunSettings(file=tmp_path / "trace.rrd", file_max_bytes=10**9, file_flush_scans=1)
+@pytest.mark.parametrize("rollover", [True, False])
+def test_a_file_part_process_that_died_is_replaced(tmp_path: Path, rollover: bool) -> None:
+    """Its pipe then reads EOF: the next item starts a new part (reported once), and every item
+    after it is logged there. Without rollover the new part is numbered too, so that it does not
+    overwrite the file the dead one wrote."""
+    settings = RerunSettings(file=tmp_path / "trace.rrd", file_max_bytes=10**9 if rollover else None,
+                             file_flush_scans=1)
     sink = TraceSink(settings, OUT, INP)
     (file,) = sink.workers
     traces = synthetic(20)
     sink.start()
     for tr in traces[:10]:
         sink.submit(tr)
-    first = tmp_path / "trace.000001.rrd"
+    first = tmp_path / ("trace.000001.rrd" if rollover else "trace.rrd")
     _wait_until(lambda: _scans_written(first) == list(range(10)), "the first part to hold 10 scans")
     (child,) = [p for p in multiprocessing.active_children() if p.name == "rerun-file-part"]
     child.kill()
@@ -350,9 +353,9 @@ def test_a_file_part_process_that_died_is_replaced(tmp_path: Path) -> None:
     sink.close(timeout_s=60.0)
     assert (file.logged, file.failed, file.dropped) == (19, 1, 0)
     assert len(sink.errors) == 1 and "started a new part" in sink.errors[0]
-    parts = sorted(tmp_path.glob("trace.*.rrd"))
-    assert [p.name for p in parts] == ["trace.000001.rrd", "trace.000002.rrd"]
-    assert _file_scans(parts[0]) == list(range(10)) and _file_scans(parts[1]) == list(range(11, 20))
+    then = tmp_path / ("trace.000002.rrd" if rollover else "trace.000001.rrd")
+    assert sorted(tmp_path.iterdir()) == sorted([first, then])
+    assert _file_scans(first) == list(range(10)) and _file_scans(then) == list(range(11, 20))
 
 
 def test_levels_outside_the_contract_are_refused() -> None:

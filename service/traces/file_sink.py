@@ -25,9 +25,12 @@ _FULL = "full"
 
 class RollingFile:
     """Numbered parts beside `settings.file`, a new part (with its own blueprint and styling, so
-    each part opens on its own) once the current one reaches file_max_bytes."""
+    each part opens on its own) once the current one reaches file_max_bytes. Without
+    file_max_bytes `file` itself is written, unless `numbered`: a part that continues one
+    whose process died is numbered, so that it does not overwrite what that one wrote."""
 
-    def __init__(self, settings: RerunSettings, recording_id: str, names: Names, single_part: bool = False) -> None:
+    def __init__(self, settings: RerunSettings, recording_id: str, names: Names, single_part: bool = False,
+                 numbered: bool = False) -> None:
         assert settings.file is not None
         self.single_part = single_part
         self._s = settings
@@ -35,7 +38,7 @@ class RollingFile:
         self._names = names
         self._logger: TraceLogger | None = None
         self.path: Path = settings.file
-        self._open(self._next_index() if settings.file_max_bytes else None)
+        self._open(self._next_index() if settings.file_max_bytes or numbered else None)
 
     def _parts(self) -> list[tuple[int, Path]]:
         base = self._s.file
@@ -91,10 +94,11 @@ class RollingFile:
         self._logger.close(timeout_s)
 
 
-def _file_part_main(conn: Connection, settings: RerunSettings, recording_id: str, names: Names) -> None:
+def _file_part_main(conn: Connection, settings: RerunSettings, recording_id: str, names: Names,
+                    numbered: bool) -> None:
     """Child process: log what arrives on `conn` into one file part; say "full" once it reaches
     file_max_bytes, and end when the parent sends None."""
-    part = RollingFile(settings, recording_id, names, single_part=True)
+    part = RollingFile(settings, recording_id, names, single_part=True, numbered=numbered)
     told = False
     while (item := conn.recv()) is not None:
         part.scan(item) if isinstance(item, ScanTrace) else part.event(item)
@@ -117,11 +121,11 @@ class FilePartProcess:
         self._conn: Connection | None = None
         self._start()
 
-    def _start(self) -> None:
+    def _start(self, after_death: bool = False) -> None:
         ctx = multiprocessing.get_context("spawn")  # no fork of a process that runs Zenoh threads
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_file_part_main, args=(child, *self._args), name="rerun-file-part",
-                                 daemon=True)
+        self._proc = ctx.Process(target=_file_part_main, args=(child, *self._args, after_death),
+                                 name="rerun-file-part", daemon=True)
         self._proc.start()
         child.close()
 
@@ -147,7 +151,7 @@ class FilePartProcess:
             self._start()
         elif not self._proc.is_alive():  # died: a new part, not a dead sink
             self._end_part(0.0)
-            self._start()
+            self._start(after_death=True)
             raise RuntimeError("file part process had ended; started a new part")
         self._conn.send(item)
 
