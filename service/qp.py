@@ -19,14 +19,29 @@ variable scale) and the same active set.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
 from service.estimator import AugmentedModel
 
-if TYPE_CHECKING:  # service.mpc builds the QP with this module
-    from service.mpc import MpcProblem
+
+class ProblemData(Protocol):
+    """What the QP is built from (`service.mpc.MpcProblem`): deviation-variable weights and limits."""
+
+    p: int
+    q: int
+    we: np.ndarray
+    wu: np.ndarray
+    ws: np.ndarray
+    alpha: np.ndarray
+    u_low: np.ndarray
+    u_high: np.ndarray
+    du_max: np.ndarray
+    y_low: np.ndarray
+    y_high: np.ndarray
+    slack_linear: float
+    slack_quadratic: float
 
 
 def prediction_matrices(aug: AugmentedModel, p: int, q: int) -> tuple[np.ndarray, np.ndarray]:
@@ -85,8 +100,8 @@ class CondensedQp:
         return self.psi_low.shape[0]
 
 
-def condense(aug: AugmentedModel, prob: MpcProblem) -> CondensedQp:
-    """Assemble the QP of `prob` (an `MpcProblem`: deviation-variable weights and limits) on `aug`."""
+def condense(aug: AugmentedModel, prob: ProblemData) -> CondensedQp:
+    """Assemble the QP of `prob` on `aug`."""
     p, q = prob.p, prob.q
     r, m = aug.c.shape[0], aug.gamma.shape[1]
     qm = q * m
