@@ -35,6 +35,12 @@ class MpcStatus(StrEnum):
     FALLBACK = "fallback"  # solver did not return a usable solution: previous plan's next move
 
 
+# Qβ (SSMPC-A, -B) / Qη (SSMPC-C) for the CSTH with the shipped model: the lowest mean J of the
+# regulatory run over 20 seeds in a sweep of decades (REPORT.md, SSMPC tuning study). CMPC has none.
+CSTH_Q_DISTURBANCE = {Formulation.CMPC: DEFAULT_Q_DISTURBANCE, Formulation.SSMPC_A: 1e-4,
+                      Formulation.SSMPC_B: 1e-3, Formulation.SSMPC_C: 1e-6}
+
+
 class MpcConfig(BaseModel):
     """Controller tuning and limits, in engineering units (absolute, not deviation).
 
@@ -97,13 +103,13 @@ class MpcConfig(BaseModel):
 
         The paper ran it unconstrained; the input limits here are the transmitter
         range 4–20 mA, so that nothing outside the hardware range is ever commanded.
-        Qβ = Qη = 1e-3 I rather than the paper's 1e-5 I: with our identified model the
-        paper's value left SSMPC-B worse than CMPC on temperature (regulatory run, ISE
-        17.1 against 13.5 over 20 seeds); at 1e-3 it is better on both outputs in 20 of 20
-        seeds (REPORT.md, the Table 10 tuning study). CMPC does not use it.
+        Qβ / Qη per formulation (`CSTH_Q_DISTURBANCE`) rather than the paper's 1e-5 I for all:
+        with our identified model the paper's value left SSMPC-B worse than CMPC on
+        temperature in the regulatory run (REPORT.md, the SSMPC tuning study).
         """
+        formulation = Formulation(overrides.get("formulation", Formulation.CMPC))
         base = dict(prediction_horizon=150, control_horizon=10, we=[0.1, 1.0], wu=[0.5, 0.6],
-                    q_disturbance=1e-3, u_low=[4.0, 4.0], u_high=[20.0, 20.0])
+                    q_disturbance=CSTH_Q_DISTURBANCE[formulation], u_low=[4.0, 4.0], u_high=[20.0, 20.0])
         return cls(**(base | overrides))
 
     @classmethod

@@ -11,6 +11,7 @@ go to `--out`.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import json
 import sys
@@ -23,6 +24,9 @@ from plant_emulator.scenario import Scenario, load_scenario, parse_scenario
 from service import model as model_io
 from service import simulate as sim
 from service.estimator import Formulation
+from service.model import InnovationsModel
+from service.model_error import ERRORS
+from service.mpc import CSTH_Q_DISTURBANCE
 from service.paths import PROJECT_ROOT, SCENARIOS_DIR
 
 QUICK_TRIALS = 4
@@ -65,8 +69,12 @@ class Studies:
         self.scans_per_s: list[float] = []
 
     def run(self, name: str, scenario: Scenario, controller: Formulation, ftcs: bool, trials: int,
-            hypothesis: bool = False) -> dict[str, Any]:
-        setup = sim.make_setup(scenario, self.models[scenario.plant.kind], controller, hypothesis)
+            hypothesis: bool = False, model: InnovationsModel | None = None,
+            q_disturbance: float | None = None) -> dict[str, Any]:
+        """One study; `model` replaces the plant's shipped model (model error), `q_disturbance` the preset's."""
+        setup = sim.make_setup(scenario, model or self.models[scenario.plant.kind], controller, hypothesis)
+        if q_disturbance is not None:
+            setup = dataclasses.replace(setup, mpc=setup.mpc.model_copy(update={"q_disturbance": q_disturbance}))
         doc, rate = sim.study(setup, trials, ftcs, self.workers, self.progress, label=f"{name}: ")
         self.scans_per_s.append(rate)
         self.docs[name] = doc
@@ -185,6 +193,62 @@ def csth(st: Studies) -> list[str]:
     return lines
 
 
+def ssmpc_tuning(st: Studies) -> list[str]:
+    """Qβ / Qη of each SSMPC formulation on the CSTH regulatory run, against CMPC over the same seeds."""
+    nt = st.trials
+    scen = load_scenario(SCENARIOS_DIR / "csth-regulatory.toml")
+    lines = [f"### SSMPC tuning on the CSTH — regulatory run, FTCS off, NT = {nt} (seeds 7 …)", "",
+             "Qβ (SSMPC-A, -B) or Qη (SSMPC-C) × I, in decades; the shipped value is marked. \"better on both\" "
+             "counts the seeds whose ISE of level and of temperature are both at most CMPC's.", "",
+             "| controller | Qβ / Qη | ISE level (mA²) | ISE T (mA²) | J | better than CMPC on both |",
+             "|---|---|---|---|---|---|"]
+
+    def ise(doc: dict[str, Any]) -> list[tuple[float, float]]:
+        return [(t["ise"]["level"], t["ise"]["temperature"]) for t in doc["per_trial"]]
+
+    base = st.run("csth-tuning-cmpc", scen, Formulation.CMPC, False, nt)
+    s = base["summary"]
+    lines.append(f"| cmpc | — | {s['ise']['level']['mean']:.2f} | {s['ise']['temperature']['mean']:.2f} | "
+                 f"{s['J']['mean']:.2f} | — |")
+    for f in (Formulation.SSMPC_A, Formulation.SSMPC_B, Formulation.SSMPC_C):
+        for q in (1e-6, 1e-5, 1e-4, 1e-3, 1e-2):
+            doc = st.run(f"csth-tuning-{f.value}-{q:g}", scen, f, False, nt, q_disturbance=q)
+            s = doc["summary"]
+            wins = sum(a[0] <= b[0] and a[1] <= b[1] for a, b in zip(ise(doc), ise(base), strict=True))
+            mark = " (shipped)" if q == CSTH_Q_DISTURBANCE[f] else ""
+            lines.append(f"| {f.value} | {q:g}{mark} | {s['ise']['level']['mean']:.2f} | "
+                         f"{s['ise']['temperature']['mean']:.2f} | {s['J']['mean']:.2f} | {wins} of {nt} |")
+    return lines
+
+
+def model_error(st: Studies) -> list[str]:
+    """Each formulation with a wrong model: J without FTCS, PST and FAI of a sensor bias with it."""
+    nt = max(st.trials // 3, 2)
+    cases = {"scp": ("scp-case1.toml", "scp-sensor1-bias.toml", "sensor-1 bias 0.087 from the first sample"),
+             "csth": ("csth-regulatory.toml", "csth-temperature-bias.toml", "temperature bias 0.4 mA at 500 s")}
+    lines = ["### Model error — each formulation with a wrong model (the plant unchanged)", "",
+             "Each cell: J of the controller comparison run (FTCS off, one realisation: SCP case 1, CSTH "
+             f"regulatory) · PST · FAI of a sensor bias with FTCS (NT = {nt}). Model errors from "
+             "`service.model_error`: the plant's gains 30 % above or below the model's; the plant's inputs acting "
+             "one sample later (+1) or earlier (−1) than the model's."]
+    for plant, (regular, fault, fault_text) in cases.items():
+        fault_scen = load_scenario(SCENARIOS_DIR / fault)
+        if plant == "scp":
+            fault_scen = _variant(SCENARIOS_DIR / fault, magnitude=0.087)
+        lines += ["", f"**{plant.upper()}** ({fault_text}):", "",
+                  "| model | " + " | ".join(f.value for f in Formulation) + " |", "|---" * 5 + "|"]
+        for label, wrong in {"exact (shipped)": None, **ERRORS}.items():
+            model = None if wrong is None else wrong(st.models[plant])
+            cells = []
+            for f in Formulation:
+                key = f"model-error-{plant}-{label.split(' (')[0].replace(' ', '-')}-{f.value}"
+                j = st.run(key, load_scenario(SCENARIOS_DIR / regular), f, False, 1, model=model)["metrics"]["J"]
+                s = st.run(f"{key}-ftcs", fault_scen, f, True, nt, model=model)["summary"]
+                cells.append(f"{j:.3g} · {s['pst']:.0f} · {s['fai']:.3f}")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _slope(table, at: float, half_width: float = 0.5) -> float:
     """d(table)/d(mA) at `at`, by a central difference over ±half_width mA."""
     return (table(at + half_width) - table(at - half_width)) / (2 * half_width)
@@ -260,7 +324,8 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     st = Studies(trials, args.workers, args.out, not args.quiet)
     start = time.perf_counter()
-    body = ["## Shell control problem", "", *scp_controllers(st), "", *scp_ftcs(st), "", "## CSTH", "", *csth(st)]
+    body = ["## Shell control problem", "", *scp_controllers(st), "", *scp_ftcs(st), "", "## CSTH", "", *csth(st),
+            "", "## Beyond the paper", "", *ssmpc_tuning(st), "", *model_error(st)]
     elapsed = time.perf_counter() - start
     st.save()
     command = "apc reproduce" + (" --quick" if args.quick else "") + (f" --trials {args.trials}" if args.trials

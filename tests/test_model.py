@@ -60,3 +60,21 @@ def test_unreadable_file_is_refused(tmp_path):
     path.write_text("{not json")
     with pytest.raises(ModelFileError, match="cannot read model file"):
         load(path)
+
+
+def test_model_errors_shift_or_scale_the_markov_parameters():
+    from service.model_error import delay_error, gain_error
+
+    model = random_stable_model(np.random.default_rng(3), n=4, m=2, r=2)
+
+    def markov(mod, count=6):
+        return [mod.c @ np.linalg.matrix_power(mod.phi, i) @ mod.gamma for i in range(count)]
+
+    h = markov(model, 7)
+    np.testing.assert_allclose(markov(gain_error(model, 1.3)), [x / 1.3 for x in h[:6]], atol=1e-12)
+    np.testing.assert_allclose(markov(delay_error(model, 1)), h[1:7], atol=1e-12)  # responds one sample early
+    late = markov(delay_error(model, -1))
+    np.testing.assert_allclose(late[0], 0.0, atol=1e-15)
+    np.testing.assert_allclose(late[1:], h[:5], atol=1e-12)  # one sample of delay more
+    with pytest.raises(ValueError, match="samples"):
+        delay_error(model, 2)
