@@ -35,9 +35,6 @@ from plant_emulator.csth.tables import (
     ENERGY_TO_C,
     HW_FLOW_M3_S,
     HW_FLOW_TABLE,
-    HW_TX_REF_L_S,
-    HW_TX_REF_MA,
-    HW_TX_SLOPE_L_S_PER_MA,
     LEVEL_MA,
     STEAM_TABLE,
     TEMPERATURE_MA,
@@ -48,15 +45,11 @@ from plant_emulator.csth.tables import (
 from plant_emulator.csth.tank import (
     CW_VALVE_DELAY_S,
     CW_VALVE_TAU_S,
-    DRAIN_A,
-    DRAIN_B,
-    DRAIN_C,
-    E_COLD,
-    E_HOT,
     OUTLET_DELAY_S,
     TEMPERATURE_SENSOR_DELAY_S,
     V_MAX_M3,
     V_MIN_M3,
+    tank_rhs,
 )
 
 
@@ -194,51 +187,49 @@ class CsthPlant:
     def disturbances(self) -> np.ndarray:
         return np.array([self._d_hw])
 
-    def step(self, u, d_offset=None) -> None:
-        """Advance one 1 s sample with true inputs u (clipped to their ranges) and d_offset added
-        to the hot-water disturbance (setpoint, or manual valve in the published model)."""
+    def _hold_inputs(self, u, d_offset) -> tuple[float, float, float]:
+        """Clip this sample's inputs to their ranges and hold them over it; advance the stochastic
+        hot-water disturbance. Returns the level setpoint, the temperature setpoint (used only with
+        the temperature loop closed; otherwise u[1] is the steam valve) and the hot-water disturbance."""
         k = self.constants
         u = np.asarray(u, dtype=float).reshape(-1)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             raise ValueError(f"u: expected 2 finite inputs {self.spec.input_names}, got {u}")
         d_off = 0.0 if d_offset is None else float(np.asarray(d_offset, dtype=float).reshape(-1)[0])
-        lo, hi = SETPOINT_RANGE_MA
-        sp_level = min(max(float(u[0]), lo), hi)
-        u2 = float(u[1])
-        if k.temperature_loop:
-            sp_temp = min(max(u2, TEMPERATURE_MA[0]), TEMPERATURE_MA[-1])
-        else:
-            self._steam = min(max(u2, VALVE_RANGE_MA[0]), VALVE_RANGE_MA[1])
+        sp_level = min(max(float(u[0]), SETPOINT_RANGE_MA[0]), SETPOINT_RANGE_MA[1])
+        sp_temp = min(max(float(u[1]), TEMPERATURE_MA[0]), TEMPERATURE_MA[-1])
+        if not k.temperature_loop:
+            self._steam = min(max(float(u[1]), VALVE_RANGE_MA[0]), VALVE_RANGE_MA[1])
         if self.config.noise != "off" and k.disturbance_scale > 0:
             self._dist = k.disturbance_pole * self._dist + k.disturbance_scale * self._w_hw()
         self._d_hw = d_hw = k.hot_water_nominal_ma + self._dist + d_off
         if not k.hot_water_loop:
             self._hw_valve = min(max(d_hw, HW_MANUAL_RANGE_MA[0]), HW_MANUAL_RANGE_MA[1])
             self._f_hw = HW_FLOW_TABLE(self._hw_valve)
+        return sp_level, sp_temp, d_hw
 
-        # Locals for the inner loop.
+    def step(self, u, d_offset=None) -> None:
+        """Advance one 1 s sample with true inputs u (clipped to their ranges) and d_offset added
+        to the hot-water disturbance (setpoint, or manual valve in the published model)."""
+        sp_level, sp_temp, d_hw = self._hold_inputs(u, d_offset)
+        k = self.constants
+
+        # Locals for the inner loop (it runs `substeps` times per sample: the plant's whole cost).
         dt, half = self._dt, 0.5 * self._dt
-        dscale = k.drain_scale
-        noise = self._noise
-        dv_noise = LEVEL_NOISE_M3_PER_MA * noise.level
-        d_cw, n_t = noise.cold_water, noise.temperature
+        drain_scale = k.drain_scale
+        dv_noise = LEVEL_NOISE_M3_PER_MA * self._noise.level
+        d_cw, n_t = self._noise.cold_water, self._noise.temperature
         eb, ne, n_out, n_meas = self._eb, len(self._eb), self._n_outlet, self._n_meas
         cwb, ncw = self._cwb, self._n_cw
         lag_h, lag_f = self._lag_half, self._lag_full
         level_pi, cw_pi, t_pi, hw_pi = self._level_pi, self._cw_pi, self._t_pi, self._hw_pi
-        lvl_tab, cm_tab, meter_tab, cwf_tab, hwf_tab = (
-            VOLUME_TO_LEVEL_MA, VOLUME_TO_CM, CW_METER_TABLE, CW_FLOW_TABLE, HW_FLOW_TABLE)
-        steam_tab, e2c, c2ma = STEAM_TABLE, ENERGY_TO_C, C_TO_TEMPERATURE_MA
-        sqrt = math.sqrt
-        HW_TX_SLOPE = HW_TX_SLOPE_L_S_PER_MA
-        ka, kb, kc = dscale * 1e-4 * DRAIN_A, DRAIN_B, dscale * 1e-4 * DRAIN_C
-        vmax = V_MAX_M3
+        lvl_tab, meter_tab, cwf_tab, hwf_tab = VOLUME_TO_LEVEL_MA, CW_METER_TABLE, CW_FLOW_TABLE, HW_FLOW_TABLE
+        steam_tab, e2c, c2ma, rhs = STEAM_TABLE, ENERGY_TO_C, C_TO_TEMPERATURE_MA, tank_rhs
         hw_loop, t_loop = k.hot_water_loop, k.temperature_loop
         v, h, z, p, q = self._v, self._h, self._z, self._p, self._q
         f_hw, hw_valve = self._f_hw, self._hw_valve
         steam = self._steam
         w = steam_tab(steam)
-        e_cold, e_hot = E_COLD, E_HOT
 
         for _ in range(self._n):
             # --- the rig's loops, executed at the internal step (inputs then held over it) ---
@@ -250,7 +241,7 @@ class CsthPlant:
             if q == ncw:
                 q = 0
             if hw_loop:
-                hw_valve = hw_pi(d_hw - (HW_TX_REF_MA + (f_hw * 1e3 - HW_TX_REF_L_S) / HW_TX_SLOPE))
+                hw_valve = hw_pi(d_hw - hw_flow_to_ma(f_hw))
                 f_hw = hwf_tab(hw_valve)
             if t_loop:
                 t_meas = c2ma(e2c(eb[(p - n_meas) % ne])) + n_t
@@ -263,39 +254,16 @@ class CsthPlant:
             ed0 = eb[(p - n_out) % ne]
             ed1 = eb[(p - n_out + 1) % ne]
             edh = 0.5 * (ed0 + ed1)
-            src0 = w + fc0 * e_cold + f_hw * e_hot
-            srch = w + fch * e_cold + f_hw * e_hot
-            src1 = w + fc1 * e_cold + f_hw * e_hot
-            fi0, fih, fi1 = fc0 + f_hw, fch + f_hw, fc1 + f_hw
-            # stage 1
-            fo = ka * sqrt(kb + cm_tab(v)) + kc
-            if v >= vmax and fi0 > fo:
-                fo = fi0
-            k1v, k1h = fi0 - fo, src0 - fo * ed0
-            # stage 2
-            v2 = v + half * k1v
-            fo = ka * sqrt(kb + cm_tab(v2)) + kc
-            if v2 >= vmax and fih > fo:
-                fo = fih
-            k2v, k2h = fih - fo, srch - fo * edh
-            # stage 3
-            v3 = v + half * k2v
-            fo = ka * sqrt(kb + cm_tab(v3)) + kc
-            if v3 >= vmax and fih > fo:
-                fo = fih
-            k3v, k3h = fih - fo, srch - fo * edh
-            # stage 4
-            v4 = v + dt * k3v
-            fo = ka * sqrt(kb + cm_tab(v4)) + kc
-            if v4 >= vmax and fi1 > fo:
-                fo = fi1
-            k4v, k4h = fi1 - fo, src1 - fo * ed1
+            k1v, k1h = rhs(v, fc0, f_hw, w, ed0, drain_scale)
+            k2v, k2h = rhs(v + half * k1v, fch, f_hw, w, edh, drain_scale)
+            k3v, k3h = rhs(v + half * k2v, fch, f_hw, w, edh, drain_scale)
+            k4v, k4h = rhs(v + dt * k3v, fc1, f_hw, w, ed1, drain_scale)
             v += dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
             h += dt / 6.0 * (k1h + 2.0 * k2h + 2.0 * k3h + k4h)
             z = z_f
-            if v > vmax:  # overflow: the surplus leaves at the tank's energy density
-                h *= vmax / v
-                v = vmax
+            if v > V_MAX_M3:  # overflow: the surplus leaves at the tank's energy density
+                h *= V_MAX_M3 / v
+                v = V_MAX_M3
             elif v < V_MIN_M3:  # guard: keep the last energy density, floor the volume
                 h, v = V_MIN_M3 * eb[p], V_MIN_M3
             p += 1

@@ -10,7 +10,7 @@ equilibrium solves it for rest (equilibrium.py).
 
 from __future__ import annotations
 
-import math
+from math import sqrt
 
 from plant_emulator.csth.tables import VOLUME_TO_CM, energy_density
 
@@ -30,7 +30,7 @@ E_HOT = energy_density(T_HOT_C)
 
 def drain_flow(v_m3: float, drain_scale: float) -> float:
     """Outflow through the bottom pipe, m³/s (before overflow)."""
-    return drain_scale * 1e-4 * (DRAIN_A * math.sqrt(DRAIN_B + VOLUME_TO_CM(v_m3)) + DRAIN_C)
+    return drain_scale * 1e-4 * (DRAIN_A * sqrt(DRAIN_B + VOLUME_TO_CM(v_m3)) + DRAIN_C)
 
 
 def tank_rhs(v: float, f_cw: float, f_hw: float, w_kw: float, e_out: float, drain_scale: float):
