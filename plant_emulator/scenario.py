@@ -1,4 +1,4 @@
-"""Scenarios: the TOML schema, the plant factory, and fault/disturbance injection around a plant.
+"""Scenarios: the TOML schema, and fault/disturbance injection around a plant (built by plants.py).
 
 A scenario names a plant (`[plant]`) and a list of timed faults (`[[faults]]`). `ScenarioPlant`
 wraps the plant and applies the faults; the emulator process and the lock-step simulator both
@@ -30,6 +30,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from plant_emulator.base import Plant, PlantSpec
+from plant_emulator.plants import build_plant
 from service.errors import describe
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -68,6 +69,16 @@ class PlantSection(BaseModel):
         if self.kind == "scp" and self.noise == "replayed":
             raise ValueError("plant.noise: 'replayed' is only for csth plants (scp: 'generated' or 'off')")
         return self
+
+    def build(self, seed: int | None = None) -> Plant:
+        """The plant this section describes (seed overrides the section's, e.g. for Monte Carlo)."""
+        try:
+            return build_plant(
+                self.kind, self.seed if seed is None else seed, noise=self.noise, case=self.case,
+                sample_time_min=self.sample_time_min, preset=self.config, operating_point=self.operating_point,
+            )
+        except ValidationError as err:
+            raise ScenarioError(f"plant ({self.kind} configuration): {describe(err)}") from None
 
 
 class _Fault(BaseModel):
@@ -121,7 +132,7 @@ class Scenario(BaseModel):
 
     @model_validator(mode="after")
     def _signals(self) -> Scenario:
-        check_faults(self.faults, build_plant(self.plant).spec, self.plant.duration_s)
+        check_faults(self.faults, self.plant.build().spec, self.plant.duration_s)
         return self
 
 
@@ -164,31 +175,6 @@ def load_scenario(path: str | Path) -> Scenario:
     return parse_scenario(data, str(path))
 
 
-def build_plant(section: PlantSection, seed: int | None = None) -> Plant:
-    """The plant a `[plant]` section describes (seed overrides the section's, e.g. for Monte Carlo)."""
-    seed = section.seed if seed is None else seed
-    if section.kind == "scp":
-        from plant_emulator.scp import ScpConfig, ScpPlant
-
-        options = {"case": section.case, "sample_time_min": section.sample_time_min, "noise": section.noise}
-        return ScpPlant(ScpConfig(**{k: v for k, v in options.items() if v is not None}), seed)
-    return _build_csth(section, seed)
-
-
-def _build_csth(section: PlantSection, seed: int) -> Plant:
-    # Imported lazily: the CSTH model is a separate module with its own configuration.
-    try:
-        from plant_emulator import csth
-    except ImportError as err:
-        raise ScenarioError(f"plant.kind: the csth plant is not available ({err})") from None
-    options = {"preset": section.config, "operating_point": section.operating_point, "noise": section.noise}
-    try:
-        config = csth.CsthConfig(**{k: v for k, v in options.items() if v is not None})
-    except ValidationError as err:
-        raise ScenarioError(f"plant (csth configuration): {describe(err)}") from None
-    return csth.CsthPlant(config, seed)
-
-
 @dataclass(frozen=True)
 class Sample:
     """One sample of a scenario run.
@@ -223,7 +209,7 @@ class ScenarioPlant:
         """Wrap `plant`, or the plant the scenario describes (with `seed` overriding its seed)."""
         self.scenario = scenario
         if plant is None:
-            plant = build_plant(scenario.plant, seed)
+            plant = scenario.plant.build(seed)
         else:
             try:
                 check_faults(scenario.faults, plant.spec, scenario.plant.duration_s)

@@ -9,6 +9,9 @@ import pytest
 from pydantic import TypeAdapter
 
 from plant_emulator.base import PlantSpec, Signal
+from plant_emulator.csth.config import CsthConfig
+from plant_emulator.csth.plant import CsthPlant
+from plant_emulator.plants import build_plant
 from plant_emulator.scenario import (
     Fault,
     PlantSection,
@@ -171,6 +174,10 @@ def test_injected_plant_checks_fault_signals() -> None:
         ),
         ({"plant": {"kind": "scp", "duration_s": 10, "case": 6}}, r"plant\.case"),
         (
+            {"plant": {"kind": "csth", "duration_s": 10, "config": "seed", "operating_point": "OP2"}},
+            r"plant \(csth configuration\): .*operating_point applies to the published preset only",
+        ),
+        (
             {
                 "plant": {"kind": "scp", "duration_s": 10},
                 "faults": [{"kind": "melt", "signal": "top_draw", "at_s": 1}],
@@ -221,6 +228,25 @@ def test_validation_errors_name_the_key(data: dict, message: str) -> None:
         parse_scenario(data)
 
 
+def test_plant_factory_builds_the_configured_plant_and_refuses_foreign_options() -> None:
+    # The identification experiments' plants: csth in its seed preset, scp case 1, noise on.
+    csth, direct = build_plant("csth", 5), CsthPlant(CsthConfig(), 5)
+    u = csth.spec.nominal_inputs + np.array([0.5, -0.5])
+    for _ in range(50):
+        csth.step(u, np.zeros(1))
+        direct.step(u, np.zeros(1))
+    np.testing.assert_array_equal(csth.measure()[0], direct.measure()[0])
+    published = build_plant("csth", 0, preset="published", operating_point="OP2", noise="off")
+    assert published.config == CsthConfig(preset="published", operating_point="OP2", noise="off")
+    scp = build_plant("scp", 3, case=2, sample_time_min=2.0)
+    assert scp.config == ScpConfig(case=2, sample_time_min=2.0)
+    np.testing.assert_array_equal(scp.gain, ScpPlant(ScpConfig(case=2), 3).gain)
+    with pytest.raises(ValueError, match="unknown kind 'foo'"):
+        build_plant("foo", 0)
+    with pytest.raises(ValueError, match="case not an option of the csth plant"):
+        build_plant("csth", 0, case=2)
+
+
 def test_toml_errors_name_the_file(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\nkind = 'scp'\nduration_s = 10\nspeed = 3\n")
@@ -249,17 +275,14 @@ def test_shipped_scp_case_files_follow_the_case_table(case: int) -> None:
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.name)
 def test_shipped_scenarios_load(path: Path) -> None:
-    if path.name.startswith("csth"):
-        pytest.importorskip("plant_emulator.csth")
     scenario = load_scenario(path)
     assert scenario.faults
 
 
 def test_csth_temperature_bias_changes_measurement_not_truth() -> None:
-    csth = pytest.importorskip("plant_emulator.csth")
     scenario = load_scenario(SCENARIOS / "csth-temperature-bias.toml")
     sp = ScenarioPlant(scenario)
-    reference = csth.CsthPlant(csth.CsthConfig(), scenario.plant.seed)
+    reference = CsthPlant(CsthConfig(), scenario.plant.seed)
     u = reference.spec.nominal_inputs
     for _ in range(520):
         s = sp.apply(u)

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from plant_emulator.plants import build_plant
 from service import model as model_io
 from service.identification import data as data_io
 from service.identification import gobf, subspace
@@ -97,21 +98,8 @@ def identify_dataset(data: data_io.Dataset, spec: MethodSpec, u0: np.ndarray | N
 
 
 # ---------------------------------------------------------------------------------------------
-# Plants and the shipped-model recipes
+# The shipped-model recipes
 # ---------------------------------------------------------------------------------------------
-
-
-def make_plant(kind: str, seed: int):
-    """The emulator of `kind` ("csth": seed configuration; "scp": case 1), noise on."""
-    if kind == "csth":
-        from plant_emulator.csth import CsthConfig, CsthPlant
-
-        return CsthPlant(CsthConfig(), rng=seed)
-    if kind == "scp":
-        from plant_emulator.scp import ScpConfig, ScpPlant
-
-        return ScpPlant(ScpConfig(), seed=seed)
-    raise ValueError(f"plant: unknown kind {kind!r} (csth or scp)")
 
 
 class Recipe(BaseModel):
@@ -149,7 +137,7 @@ SHIPPED: dict[str, Recipe] = {
 
 
 def experiment(recipe: Recipe) -> data_io.Dataset:
-    plant = make_plant(recipe.plant, recipe.plant_seed)
+    plant = build_plant(recipe.plant, recipe.plant_seed)
     exc = design(recipe.excitation, len(plant.spec.inputs))
     step = max(1, recipe.excitation.samples // 10)
 
@@ -164,7 +152,7 @@ def experiment(recipe: Recipe) -> data_io.Dataset:
 def identify_recipe(recipe: Recipe, data: data_io.Dataset | None = None) -> tuple[InnovationsModel, list[Validation]]:
     """Run the recipe's experiment (or use `data`, the same experiment already run) and identify."""
     data = experiment(recipe) if data is None else data
-    spec = make_plant(recipe.plant, recipe.plant_seed).spec
+    spec = build_plant(recipe.plant, recipe.plant_seed).spec
     prov = {"tool": "apc identify", "plant": recipe.plant, "plant_seed": recipe.plant_seed,
             "experiment": recipe.excitation.model_dump()}
     units = [s.unit for s in spec.inputs], [s.unit for s in spec.outputs]
@@ -250,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
             **({"noise_poles": args.noise_poles} if args.noise_poles else {}),
         )
         if args.plant:
-            plant_spec = make_plant(args.plant, args.plant_seed).spec
+            plant_spec = build_plant(args.plant, args.plant_seed).spec
             amp = args.amplitude or [0.05 * (s.high - s.low) for s in plant_spec.inputs]
             exc = ExcitationSpec(kind=args.excitation, samples=args.samples, amplitude=amp,
                                  switch_time=args.switch_time, warmup=args.warmup, seed=args.seed)
