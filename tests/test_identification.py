@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 from scipy import linalg
 
+from plant_emulator.csth.config import CsthConfig
+from plant_emulator.csth.plant import CsthPlant
 from service import model as model_io
 from service.identification import data as data_io
 from service.identification import gobf, reduction, run, subspace
@@ -227,8 +229,6 @@ def test_validation_recording_holds_the_held_out_data_and_the_tests(tmp_path, sy
 
 def csth_step_gains(delta=(0.5, 1.5), settle=1500):
     """Steady-state gains of the emulator, noise off, central differences about the point."""
-    from plant_emulator.csth import CsthConfig, CsthPlant
-
     def steady(du):
         p = CsthPlant(CsthConfig(noise="off"))
         for _ in range(settle):
@@ -245,7 +245,6 @@ def csth_step_gains(delta=(0.5, 1.5), settle=1500):
 
 @pytest.fixture(scope="module")
 def csth_model():
-    pytest.importorskip("plant_emulator.csth")
     return run.identify_recipe(run.SHIPPED["csth"])
 
 
