@@ -90,7 +90,7 @@ class ResidualTests:
     """Whiteness (autocorrelation lags 1…L) and residual–input independence (lags 0…L)."""
 
     lags: int
-    bound: float  # 2.58/√N
+    bound: float  # Z99/√N
     auto_outside: tuple[int, ...]  # per output, number of lags outside ±bound
     auto_max: tuple[float, ...]
     ljung_box_p: tuple[float, ...]  # per output
@@ -224,7 +224,7 @@ class ValidationCurves:
     multi_steps: int
     simulated: np.ndarray  # (N, r)
     autocorrelation: np.ndarray  # (lags + 1, r), lag 0 first
-    bound: float  # ±2.58/√N
+    bound: float  # ±Z99/√N
     step: np.ndarray  # (samples, r, m)
 
 
@@ -242,5 +242,5 @@ def validation_curves(model: InnovationsModel, data: Dataset, multi_steps: int =
         measured=y + model.y0, one_step=y - e + model.y0,
         multi_step=k_step_prediction(model, u, y, multi_steps) + model.y0, multi_steps=multi_steps,
         simulated=k_step_prediction(model, u, y, n) + model.y0,
-        autocorrelation=auto, bound=2.58 / np.sqrt(n), step=step_response(model, settle),
+        autocorrelation=auto, bound=Z99 / np.sqrt(n), step=step_response(model, settle),
     )
