@@ -1,4 +1,4 @@
-"""The emulator process: a scenario plant on the Zenoh bus, paced by a monotonic clock.
+"""The emulator process: a scenario plant on the Zenoh bus, paced by the runtime's ScanClock.
 
 Per sample it publishes the measurement on `plant/<id>/meas` and the ground truth on
 `plant/<id>/truth`; it holds the latest command from `plant/<id>/cmd` (zero-order hold) and
@@ -22,6 +22,7 @@ from pathlib import Path
 
 from plant_emulator.scenario import Sample, ScenarioError, ScenarioPlant, clip_to_ranges, load_scenario
 from service.bus import Bus, BusError, Inbox, Publisher, add_zenoh_arguments, zenoh_settings_from_args
+from service.runtime.clock import ScanClock
 from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
 
 
@@ -133,16 +134,19 @@ def run(args: argparse.Namespace) -> int:
                 f"T = {plant.sample_time_s} s, time scale {args.time_scale}",
                 flush=True,
             )
-        period = plant.sample_time_s / args.time_scale
-        start = time.monotonic()
+        clock = ScanClock(plant.sample_time_s / args.time_scale, sleep=stop.wait)  # a signal ends the wait
+        clock.wait_next()  # starts the clock: sample 0 is due now
         sample = plant.sample()
         while True:
             _publish(meas_pub, truth_pub, keys, sample)
             published += 1
             if sample.seq + 1 >= plant.n_samples:
                 break
-            # Absolute deadlines: lateness of one sample does not shift the next ones.
-            if stop.wait(max(0.0, start + (sample.seq + 1) * period - time.monotonic())):
+            # Sample k is due at the clock's k-th deadline: a late sample does not shift the next
+            # ones, and none is skipped (a plant catches up), hence no scan_done, which skips.
+            clock.k = sample.seq + 1
+            clock.wait_next()
+            if stop.is_set():
                 break
             for payload in inbox.drain():
                 hold.take(payload)
