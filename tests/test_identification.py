@@ -3,7 +3,8 @@ the building blocks against closed forms, data checks, and the CSTH emulator."""
 
 from __future__ import annotations
 
-import filecmp
+import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -277,8 +278,75 @@ def test_shipped_models_load_and_carry_their_provenance():
     assert np.all(np.abs(dc_gain(scp) - nominal) < 0.10 * np.abs(nominal).max(axis=1, keepdims=True))
 
 
+# "Same system": a regenerated model may differ from the shipped one by floating-point rounding
+# (another CPU or BLAS kernel), never by more. Measured differences from rounding: SCP 5e-5 of
+# an output's largest noise Markov parameter, 3e-6 for the input ones, 2e-7 on the DC gain (this
+# 2-core machine against the shipped file); CSTH 2e-13. A different plant seed (the estimate's
+# own spread) moves them by 1.6 % (CSTH Ve) to 98 % (SCP noise path) (CSTH seed 13, SCP seed 23).
+# 1e-3 sits 20× above rounding and 16× below the smallest seed effect (docs/identification.md).
+SAME_SYSTEM_TOL = 1e-3
+
+
+def same_system_differences(new: model_io.InnovationsModel, shipped: model_io.InnovationsModel) -> dict[str, float]:
+    """How far `new` is from `shipped` as a system, each as a fraction of its output's scale:
+    Markov parameters of the input and noise paths over the time the slowest mode takes to decay
+    to 1e-3, DC gain, Ve and y0 (state coordinates and order may differ)."""
+    assert (new.input_names, new.output_names, new.sample_time_s) == (
+        shipped.input_names, shipped.output_names, shipped.sample_time_s)
+    np.testing.assert_allclose(new.u0, shipped.u0, rtol=1e-9)
+    rho = np.max(np.abs(np.linalg.eigvals(shipped.phi)))
+    count = int(np.ceil(np.log(1e-3) / np.log(rho)))
+    out = {}
+    for label, path in (("input Markov", "gamma"), ("noise Markov", "k")):
+        a = markov(shipped.phi, getattr(shipped, path), shipped.c, count)
+        b = markov(new.phi, getattr(new, path), new.c, count)
+        out[label] = float(np.max(np.abs(b - a).max(axis=(0, 2)) / np.abs(a).max(axis=(0, 2))))
+    g_new, g_shipped = dc_gain(new), dc_gain(shipped)
+    out["DC gain"] = float(np.max(np.abs(g_new - g_shipped) / np.abs(g_shipped).max(axis=1, keepdims=True)))
+    sd = np.sqrt(np.diag(shipped.ve))
+    out["Ve"] = float(np.max(np.abs(new.ve - shipped.ve) / np.outer(sd, sd)))
+    out["y0"] = float(np.max(np.abs(new.y0 - shipped.y0) / sd))
+    return out
+
+
+def assert_same_system(new: model_io.InnovationsModel, shipped: model_io.InnovationsModel) -> None:
+    differences = same_system_differences(new, shipped)
+    assert max(differences.values()) <= SAME_SYSTEM_TOL, differences
+
+
+def _readme_without_figures(text: str) -> list[str]:
+    """models/README.md with the numbers of the model summaries masked (the models are compared
+    as systems above); the prose and the recipe lines stay exact."""
+    lines, in_summary = [], False
+    for line in text.splitlines():
+        if line.startswith("```"):
+            in_summary = not in_summary
+        lines.append(re.sub(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?", "#", line) if in_summary else line)
+    return lines
+
+
+def test_same_system_check_tells_rounding_from_a_different_system():
+    shipped = model_io.load(run.REPO / "models" / "scp.json")
+    rounded = dataclasses.replace(shipped, k=shipped.k * (1 + 1e-6), gamma=shipped.gamma * (1 - 1e-6))
+    assert_same_system(rounded, shipped)
+    with pytest.raises(AssertionError):  # a 1 % gain change is a different system
+        assert_same_system(dataclasses.replace(shipped, gamma=shipped.gamma * 1.01), shipped)
+    # Another realisation of the same system (a similarity transform) is the same system.
+    t = np.random.default_rng(0).standard_normal((shipped.n, shipped.n)) + 3 * np.eye(shipped.n)
+    ti = np.linalg.inv(t)
+    similar = dataclasses.replace(shipped, phi=t @ shipped.phi @ ti, gamma=t @ shipped.gamma,
+                                  k=t @ shipped.k, c=shipped.c @ ti)
+    assert_same_system(similar, shipped)
+
+
 @pytest.mark.slow
-def test_regenerate_shipped_is_bit_for_bit(tmp_path):
+def test_regenerate_shipped_gives_the_same_systems(tmp_path):
     assert run.regenerate_shipped(tmp_path) == 0
-    for name in ("csth.json", "scp.json", "README.md"):
-        assert filecmp.cmp(tmp_path / name, run.REPO / "models" / name, shallow=False), name
+    shipped = run.REPO / "models"
+    for name in ("csth", "scp"):
+        differences = same_system_differences(model_io.load(tmp_path / f"{name}.json"),
+                                              model_io.load(shipped / f"{name}.json"))
+        print(f"{name}: regenerated against models/ (fraction of scale): {differences}")
+        assert max(differences.values()) <= SAME_SYSTEM_TOL, (name, differences)
+    new, old = (_readme_without_figures((d / "README.md").read_text(encoding="utf-8")) for d in (tmp_path, shipped))
+    assert new == old

@@ -163,8 +163,10 @@ def identify_recipe(recipe: Recipe, data: data_io.Dataset | None = None) -> tupl
 def regenerate_shipped(models_dir: Path) -> int:
     models_dir.mkdir(parents=True, exist_ok=True)
     readme = ["# Shipped models", "",
-              "Produced by `apc identify --regenerate-shipped` (`make models`), bit for bit from the fixed",
-              "seeds below. Deviation variables about (u0, y0); see docs/identification.md.", ""]
+              "Produced by `apc identify --regenerate-shipped` (`make models`) from the fixed seeds below:",
+              "the same systems on any machine (Markov parameters, DC gains and Ve agree to 1e-3 of their",
+              "scale; the arrays differ by rounding across CPUs and BLAS kernels), bit for bit on one",
+              "machine. Deviation variables about (u0, y0); see docs/identification.md.", ""]
     for name, recipe in SHIPPED.items():
         model, results = identify_recipe(recipe)
         path = models_dir / f"{name}.json"
