@@ -8,7 +8,8 @@ same plant everywhere.
 from __future__ import annotations
 
 from plant_emulator.base import Plant
-from plant_emulator.csth import CsthConfig, CsthPlant
+from plant_emulator.csth.config import CsthConfig
+from plant_emulator.csth.plant import CsthPlant
 from plant_emulator.scp import ScpConfig, ScpPlant
 
 PLANT_KINDS = ("scp", "csth")

@@ -1,4 +1,4 @@
-"""Tests of the CSTH plant emulator (plant_emulator/csth.py).
+"""Tests of the CSTH plant emulator (the plant_emulator/csth package).
 
 Steady states, step responses against independent checks (mass/energy balances at the new
 steady state, an independently integrated energy balance, a scipy linearisation of the tank
@@ -15,18 +15,11 @@ import pytest
 from pydantic import ValidationError
 from scipy.optimize import approx_fprime, brentq
 
-from plant_emulator import csth
-from plant_emulator.csth import (
-    SEED_CONSTANTS,
-    CsthConfig,
-    CsthConstants,
-    CsthPlant,
-    equilibrium,
-    level_cm_to_ma,
-    level_ma_to_cm,
-    temperature_c_to_ma,
-    temperature_ma_to_c,
-)
+from plant_emulator.csth import calibration, config, noise, tables, tank
+from plant_emulator.csth.config import SEED_CONSTANTS, CsthConfig, CsthConstants
+from plant_emulator.csth.equilibrium import equilibrium
+from plant_emulator.csth.plant import CsthPlant
+from plant_emulator.csth.tables import level_cm_to_ma, level_ma_to_cm, temperature_c_to_ma, temperature_ma_to_c
 
 ZERO = np.zeros(1)
 
@@ -62,10 +55,10 @@ def test_config_forbids_extras_and_checks_substeps():
 
 
 def test_seed_constants_differ_from_published_only_where_documented():
-    pub = csth.PUBLISHED_CONSTANTS.model_dump()
+    pub = config.PUBLISHED_CONSTANTS.model_dump()
     seed = SEED_CONSTANTS.model_dump()
     changed = {k for k in pub if pub[k] != seed[k]}
-    assert changed <= set(csth.SEED_CHANGES)
+    assert changed <= set(config.SEED_CHANGES)
     assert seed["drain_scale"] == pytest.approx(2.19)
     assert seed["level_kp"] == 3.0 and seed["level_ki"] == 0.1  # seed eq. (6.1)
     assert seed["hw_kc"] == 0.1 and seed["hw_ti_s"] == 7.5  # seed eq. (6.2)
@@ -115,8 +108,8 @@ def test_conversions():
 
 def test_scalar_tables_match_np_interp():
     rng = np.random.default_rng(0)
-    tables = (csth.VOLUME_TO_CM, csth.CW_METER_TABLE, csth.CW_FLOW_TABLE, csth.STEAM_TABLE, csth.ENERGY_TO_C)
-    for tab in tables:
+    lookups = (tables.VOLUME_TO_CM, tables.CW_METER_TABLE, tables.CW_FLOW_TABLE, tables.STEAM_TABLE, tables.ENERGY_TO_C)
+    for tab in lookups:
         x = rng.uniform(tab.x0 - 1.0 * (tab.xn - tab.x0) * 0.1, tab.xn * 1.1, 500)
         np.testing.assert_allclose([tab(v) for v in x], np.interp(x, tab.x, tab.y), rtol=1e-12, atol=1e-15)
 
@@ -124,8 +117,8 @@ def test_scalar_tables_match_np_interp():
 def test_temperature_from_energy_density_solves_the_implicit_equation():
     # h = H/(V ρ(T)) with T from the enthalpy table: e = ρ(T) h(T) inverted exactly
     for t in (24.0, 31.7, 42.517, 45.7, 50.0, 63.2):
-        e = csth.energy_density(t)
-        assert csth.ENERGY_TO_C(e) == pytest.approx(t, abs=1e-6)
+        e = tables.energy_density(t)
+        assert tables.ENERGY_TO_C(e) == pytest.approx(t, abs=1e-6)
 
 
 # --------------------------------------------------------------------------------------------
@@ -150,11 +143,11 @@ def test_published_operating_points_solved(op, cw_sp, cw_valve, steam):
 
 def test_published_time_constants_by_linearisation():
     """CSTH.md: residence time ≈ 37 s, open-loop level time constant ≈ 270 s (published OP)."""
-    eq = equilibrium(csth.PUBLISHED_CONSTANTS)
+    eq = equilibrium(config.PUBLISHED_CONSTANTS)
     e = eq.enthalpy_kj / eq.volume_m3
 
     def dvdt(x):
-        return csth.tank_rhs(x[0] * 1e-3, eq.f_cw_m3_s, eq.f_hw_m3_s, 0.0, e, 1.0)[0] * 1e3
+        return tank.tank_rhs(x[0] * 1e-3, eq.f_cw_m3_s, eq.f_hw_m3_s, 0.0, e, 1.0)[0] * 1e3
 
     jac = approx_fprime(np.array([eq.volume_m3 * 1e3]), dvdt, 1e-6)[0]
     assert -1.0 / jac == pytest.approx(270.0, rel=0.03)
@@ -171,9 +164,9 @@ def test_seed_equilibrium():
     assert eq.steam_valve_ma == pytest.approx(11.8, abs=0.02)  # seed, October: 11.8 mA (48.75 %)
     assert 12.0 < eq.cw_valve_ma < 13.0  # CSTH.md: ≈ 12.6 mA
     # independent energy balance at that point
-    w = csth.STEAM_TABLE(eq.steam_valve_ma)
-    e_in = w + eq.f_cw_m3_s * csth.energy_density(24.0) + eq.f_hw_m3_s * csth.energy_density(50.0)
-    assert e_in == pytest.approx(eq.f_out_m3_s * csth.energy_density(eq.temperature_c), rel=1e-9)
+    w = tables.STEAM_TABLE(eq.steam_valve_ma)
+    e_in = w + eq.f_cw_m3_s * tables.energy_density(24.0) + eq.f_hw_m3_s * tables.energy_density(50.0)
+    assert e_in == pytest.approx(eq.f_out_m3_s * tables.energy_density(eq.temperature_c), rel=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -207,7 +200,7 @@ def test_steam_step_matches_independent_energy_balance():
     u = p.spec.nominal_inputs + np.array([0.0, du])
     n = 120
     y = run(p, n, u)
-    dw = csth.STEAM_TABLE(eq.steam_valve_ma + du) - csth.STEAM_TABLE(eq.steam_valve_ma)
+    dw = tables.STEAM_TABLE(eq.steam_valve_ma + du) - tables.STEAM_TABLE(eq.steam_valve_ma)
     h = 1e-3
     steps = int(n / h)
     lag = int(0.5 / h)
@@ -218,7 +211,7 @@ def test_steam_step_matches_independent_energy_balance():
     e0 = eq.enthalpy_kj / eq.volume_m3
     t = np.arange(1, n + 1)
     e_at = np.where(t - 8 >= 0, de[np.clip((t - 8) * 1000, 0, steps)], 0.0) + e0
-    t_ma = np.array([csth.C_TO_TEMPERATURE_MA(csth.ENERGY_TO_C(x)) for x in e_at])
+    t_ma = np.array([tables.C_TO_TEMPERATURE_MA(tables.ENERGY_TO_C(x)) for x in e_at])
     np.testing.assert_allclose(y[:, 1], t_ma, atol=2e-4)
     np.testing.assert_allclose(y[:, 0], 12.0, atol=1e-12)  # level untouched
     # final value: ΔT from ΔW / (f_out de/dT)
@@ -231,16 +224,16 @@ def test_level_setpoint_step_new_steady_state():
     sp = 12.6
     y = run(p, 1500, [sp, eq.steam_valve_ma])
     # independent mass and energy balance at the new steady state
-    v = inv(lambda x: csth.VOLUME_TO_LEVEL_MA(x), sp, 1e-3, 7e-3)
-    f_out = 2.19e-4 * (0.1013 * math.sqrt(55.0 + csth.VOLUME_TO_CM(v)) + 0.0237)
+    v = inv(lambda x: tables.VOLUME_TO_LEVEL_MA(x), sp, 1e-3, 7e-3)
+    f_out = 2.19e-4 * (0.1013 * math.sqrt(55.0 + tables.VOLUME_TO_CM(v)) + 0.0237)
     f_hw = 0.1111e-3
     f_cw = f_out - f_hw
-    w = csth.STEAM_TABLE(eq.steam_valve_ma)
-    e = (w + f_cw * csth.energy_density(24) + f_hw * csth.energy_density(50)) / f_out
-    t_c = inv(csth.energy_density, e, 20, 80)
-    valve = inv(csth.CW_FLOW_TABLE, f_cw, 4.0, 20.0)
+    w = tables.STEAM_TABLE(eq.steam_valve_ma)
+    e = (w + f_cw * tables.energy_density(24) + f_hw * tables.energy_density(50)) / f_out
+    t_c = inv(tables.energy_density, e, 20, 80)
+    valve = inv(tables.CW_FLOW_TABLE, f_cw, 4.0, 20.0)
     np.testing.assert_allclose(
-        y[-1], [sp, float(temperature_c_to_ma(t_c)), csth.CW_METER_TABLE(valve), 7.0], atol=1e-4
+        y[-1], [sp, float(temperature_c_to_ma(t_c)), tables.CW_METER_TABLE(valve), 7.0], atol=1e-4
     )
     assert np.ptp(y[-100:], axis=0).max() < 1e-5  # settled
 
@@ -251,12 +244,12 @@ def test_hot_water_setpoint_step_new_steady_state():
     y = run(p, 2000, d=1.0)  # the calibrated regulatory step
     f_hw = (0.1111 + 0.0321) * 1e-3
     f_cw = eq.f_out_m3_s - f_hw  # level back at its setpoint: same drain
-    w = csth.STEAM_TABLE(eq.steam_valve_ma)
-    e = (w + f_cw * csth.energy_density(24) + f_hw * csth.energy_density(50)) / eq.f_out_m3_s
-    t_c = inv(csth.energy_density, e, 20, 80)
-    valve = inv(csth.CW_FLOW_TABLE, f_cw, 4.0, 20.0)
+    w = tables.STEAM_TABLE(eq.steam_valve_ma)
+    e = (w + f_cw * tables.energy_density(24) + f_hw * tables.energy_density(50)) / eq.f_out_m3_s
+    t_c = inv(tables.energy_density, e, 20, 80)
+    valve = inv(tables.CW_FLOW_TABLE, f_cw, 4.0, 20.0)
     np.testing.assert_allclose(
-        y[-1], [12.0, float(temperature_c_to_ma(t_c)), csth.CW_METER_TABLE(valve), 8.0], atol=1e-4
+        y[-1], [12.0, float(temperature_c_to_ma(t_c)), tables.CW_METER_TABLE(valve), 8.0], atol=1e-4
     )
     assert t_c - eq.temperature_c == pytest.approx(4.2, abs=0.1)
     np.testing.assert_allclose(p.disturbances(), [8.0])
@@ -269,10 +262,10 @@ def test_published_temperature_loop_tracks_setpoint():
     # the steam valve went to the energy-balance value at 10.8 mA
     eq = p.eq
     t_c = float(temperature_ma_to_c(10.8))
-    w = eq.f_out_m3_s * csth.energy_density(t_c) - eq.f_cw_m3_s * csth.energy_density(24) - eq.f_hw_m3_s * (
-        csth.energy_density(50)
+    w = eq.f_out_m3_s * tables.energy_density(t_c) - eq.f_cw_m3_s * tables.energy_density(24) - eq.f_hw_m3_s * (
+        tables.energy_density(50)
     )
-    assert p.internals()["steam_valve_ma"] == pytest.approx(inv(csth.STEAM_TABLE, w, 4.0, 20.0), abs=1e-3)
+    assert p.internals()["steam_valve_ma"] == pytest.approx(inv(tables.STEAM_TABLE, w, 4.0, 20.0), abs=1e-3)
 
 
 def test_internal_step_convergence():
@@ -321,9 +314,9 @@ def test_overflow_caps_the_volume():
     p = CsthPlant(CsthConfig(preset="published", noise="off"))
     y = run(p, 1500, [20.0, 10.5], d=12.0)  # hot-water valve wide open, level setpoint 20 mA
     it = p.internals()
-    assert it["volume_m3"] == pytest.approx(csth.V_MAX_M3)
-    assert y[-1, 0] == pytest.approx(csth.LEVEL_MA[-1])
-    assert np.all(y[:, 0] <= csth.LEVEL_MA[-1] + 1e-12)
+    assert it["volume_m3"] == pytest.approx(tank.V_MAX_M3)
+    assert y[-1, 0] == pytest.approx(tables.LEVEL_MA[-1])
+    assert np.all(y[:, 0] <= tables.LEVEL_MA[-1] + 1e-12)
 
 
 # --------------------------------------------------------------------------------------------
@@ -377,18 +370,18 @@ def test_noise_enters_the_measurements_as_documented():
         nz = p.noise()
         assert meas[1] - true[1] == pytest.approx(nz["temperature"], abs=1e-12)
         v = p.internals()["volume_m3"]
-        assert meas[0] == pytest.approx(csth.VOLUME_TO_LEVEL_MA(v + 0.371e-3 * nz["level"]), abs=1e-12)
+        assert meas[0] == pytest.approx(tables.VOLUME_TO_LEVEL_MA(v + 0.371e-3 * nz["level"]), abs=1e-12)
         assert meas[2] == true[2] and meas[3] == true[3]  # flows: no measurement noise
 
 
 def test_recorded_sequences_have_the_stated_statistics():
-    rec = csth.load_recorded_noise()
+    rec = noise.load_recorded_noise()
     assert all(len(v) == 2500 for v in rec.values())
     assert_published_noise_statistics(rec, std_rel=0.03, lag_abs=0.01, level_lag_bound=0.05)
 
 
 def test_replay_reproduces_the_recordings_and_wraps():
-    rec = csth.load_recorded_noise()
+    rec = noise.load_recorded_noise()
     start = 2300
     p = CsthPlant(CsthConfig(noise="replayed", replay_start=start, seed=0))
     s = collect_noise(p, 400)  # samples 1..400 after the start: wraps past 2500
@@ -429,7 +422,7 @@ def test_determinism_for_a_seed():
 
 def test_seed_disturbance_moves_level_1cm_and_temperature_3C():
     """Seed Fig. 5: with the MPC inputs held, level ±1 cm and temperature ±3 °C."""
-    f = csth.calibration_figures(SEED_CONSTANTS.disturbance_scale, seeds=range(4), n=2000)
+    f = calibration.calibration_figures(SEED_CONSTANTS.disturbance_scale, seeds=range(4), n=2000)
     assert 0.7 < f["max_abs_level_cm"] < 1.4
     assert 2.2 < f["max_abs_temperature_c"] < 4.2
 
@@ -438,7 +431,7 @@ def test_regulatory_step_is_absorbed_by_the_cold_water_loop():
     step = SEED_CONSTANTS.regulatory_step_ma
     assert step == 1.0
     for seed in range(3):
-        r = csth.held_input_run(CsthConfig(seed=seed), 2000, step, 500)
+        r = calibration.held_input_run(CsthConfig(seed=seed), 2000, step, 500)
         cmd = r["cw_valve"][:, 0]
         assert cmd.min() > 4.0 and cmd.max() < 20.0  # never shut, never wide open
         assert abs(r["level_cm"][-300:].mean()) < 0.2  # level back at its setpoint
