@@ -132,3 +132,17 @@ def test_drop_oldest_queue_keeps_newest_counts_drops_and_wakes_on_close():
     q.close()
     consumer.join(timeout=2)
     assert got == [None] and not consumer.is_alive()
+
+
+def test_event_log_ids_continue_after_a_record_longer_than_any_read_block(tmp_path):
+    """The last id is found however long the last record is (it was read from the last 64 KiB
+    only: a 200 KB record made the next start number from 1 again)."""
+    log = EventLog(tmp_path)
+    log.append([{"kind": "x"}, {"kind": "x"}])
+    log.append([{"kind": "big", "reason": "r" * 200_000}])
+    log.close()
+    log = EventLog(tmp_path)
+    assert log.last_id == 3
+    log.append([{"kind": "y"}])
+    log.close()
+    assert [r["id"] for r in read_all(tmp_path)] == [1, 2, 3, 4]

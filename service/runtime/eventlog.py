@@ -1,8 +1,9 @@
 """Append-only event log: JSON lines, fsynced, rotated by size, numbered so nothing repeats.
 
 Every record gets `id` = previous id + 1; on start the log finds the last id it wrote
-(current file, else the newest rotated one), so a restarted service continues the
-sequence instead of writing anything twice. Rotation renames the full file
+(current file, else the newest rotated one) by reading backwards to the last complete line,
+however long that record is, so a restarted service continues the sequence instead of
+writing anything twice. Rotation renames the full file
 (events.jsonl → events.1.jsonl → …, keeping `keep` files) after its last record was
 fsynced, so no record is lost across a rotation.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +41,7 @@ class EventLog:
 
     def _find_last_id(self) -> int:
         for path in [self.path] + [self.rotated(i) for i in range(1, self.keep + 1)]:
-            for line in reversed(_tail_lines(path)):
+            for line in _lines_backwards(path):
                 try:
                     return int(json.loads(line)["id"])
                 except (ValueError, KeyError, TypeError):
@@ -84,18 +86,28 @@ class EventLog:
         self._file.close()
 
 
-def _tail_lines(path: Path) -> list[str]:
-    """The non-empty lines of the last 64 KiB of a file (the last records)."""
+def _lines_backwards(path: Path, block: int = 65536) -> Iterator[bytes]:
+    """The non-empty lines of a file, last first, read in blocks from the end: a line is
+    yielded whole whatever its length (only the lines read so far are held)."""
     try:
-        with open(path, "rb") as f:
-            f.seek(0, os.SEEK_END)
-            size = f.tell()
-            block = min(size, 65536)
-            f.seek(size - block)
-            tail = f.read(block).decode(errors="replace")
+        f = open(path, "rb")  # noqa: SIM115 - closed below, also when the caller stops early
     except FileNotFoundError:
-        return []
-    return [ln for ln in tail.split("\n") if ln.strip()]
+        return
+    with f:
+        pos = f.seek(0, os.SEEK_END)
+        partial = b""
+        while pos > 0:
+            step = min(block, pos)
+            pos -= step
+            f.seek(pos)
+            chunk = f.read(step) + partial
+            lines = chunk.split(b"\n")
+            partial = lines[0]  # may continue in the previous block
+            for line in reversed(lines[1:]):
+                if line.strip():
+                    yield line
+        if partial.strip():
+            yield partial
 
 
 def read_all(directory: Path, name: str = "events", keep: int = 10) -> list[dict[str, Any]]:
