@@ -131,8 +131,13 @@ class Bus:
     def subscribe(self, key: str, maxlen: int = 1024) -> Inbox:
         """Payloads published on `key` (may hold wildcards) from now on, into a bounded inbox."""
         inbox = Inbox(maxlen)
-        self._keep(self._session.declare_subscriber(key, lambda s: inbox.push(s.payload.to_bytes())))
+        self.on_payload(key, inbox.push)
         return inbox
+
+    def on_payload(self, key: str, callback: Callable[[bytes], None]) -> None:
+        """Call `callback(payload)` on Zenoh's callback thread for each publication on `key`
+        (it must be quick and never block: admission checks, a drop-oldest push)."""
+        self._keep(self._session.declare_subscriber(key, lambda s: callback(s.payload.to_bytes())))
 
     def queryable(self, key: str, handler: Callable[[bytes], bytes]) -> None:
         """Answer queries on `key` with handler(query payload) (empty bytes when the query has none)."""

@@ -70,7 +70,12 @@ class ServiceConfig(BaseModel):
     measurement_ranges: dict[str, tuple[float, float]] = Field(
         default_factory=dict, description="transmitter range per measured output; outside it a sample is invalid"
     )
-    max_sample_age_periods: float = Field(1.0, gt=0, description="a sample older than this is stale")
+    max_sample_age_periods: float = Field(
+        1.0, gt=0, description="a sample published since the previous scan is fresh; this many periods "
+        "before it (or ahead of now: clock offset) still count; beyond, it is stale (or future)")
+    max_seq_step: int = Field(
+        2, ge=1, description="largest sequence-number step of a sample that continues the stream directly; "
+        "a larger one (lost samples, a restarted plant) is taken once the next sample follows it")
     fallback: FallbackPolicy = Field(default_factory=FallbackPolicy)
     watchdog_periods: float = Field(3.0, gt=0, description="a scan stuck this long raises a watchdog event")
     retain_every_scans: int = Field(60, ge=1, description="estimator state is retained this often")
@@ -93,7 +98,10 @@ class ServiceConfig(BaseModel):
 
 # What the built-in configuration sets beyond the defaults (only this counts as "set", so a
 # --zenoh-config file keeps its own mode and scouting).
-BUILTIN_CSTH: dict[str, Any] = {"measurement_ranges": {"level": (0.0, 25.0), "temperature": (0.0, 25.0)}}
+# NAMUR NE 43: on a 4–20 mA loop a signal below 3.6 mA or above 21 mA is a failure signal
+# (broken wire, short circuit, transmitter fault), never a measurement.
+NAMUR_NE43_MA = (3.6, 21.0)
+BUILTIN_CSTH: dict[str, Any] = {"measurement_ranges": {"level": NAMUR_NE43_MA, "temperature": NAMUR_NE43_MA}}
 
 
 def load_config(path: Path | None, env: dict[str, str] | None = None) -> ServiceConfig:

@@ -1,12 +1,14 @@
 """The control service: the 1 s scan loop over Zenoh (`apc serve`).
 
-The scan thread only computes: it drains the measurement inbox (filled by Zenoh's
-callback thread), runs `Supervisor.scan`, puts the command (Zenoh put with
-congestion control "drop" never blocks) and hands events, retained state and
-traces to bounded queues. A writer thread appends events to the log and fsyncs
-before it publishes them, and writes the retained state; the trace sink has its
-own thread. Operator queries are answered on Zenoh's threads under a lock shared
-with the scan, so a request is applied between scans, never in the middle of one.
+The scan thread only computes: it drains the measurement inbox (Zenoh's callback
+thread admits each payload first: size, schema, plant id), runs `Supervisor.scan`,
+puts the command (Zenoh put with congestion control "drop" never blocks) and hands
+events, retained state and traces to bounded queues. A writer thread writes the
+retained state (every scan; fsynced when it changed) and appends events to the log
+and fsyncs before it publishes them; the trace sink has its own thread. Operator
+requests are size-capped and parsed on Zenoh's threads, applied under a lock shared
+with the scan (so between scans, never in the middle of one), and answered once the
+change is on disk.
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ import signal
 import sys
 import threading
 import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,19 +31,27 @@ import numpy as np
 from service import model as model_io
 from service.bus import Bus, BusError, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
+from service.events import Restarted, ScanError, WatchdogStall, clip, event_text, level_of, record
 from service.runtime.clock import ScanClock
+from service.runtime.dropqueue import DropOldestQueue
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
 from service.runtime.watchdog import Watchdog
-from service.supervisor import ScanOutcome, Supervisor
+from service.supervisor import Freshness, ScanOutcome, Supervisor, admit, parse_op
 from service.traces import RerunSettings, ScanTrace, TraceEvent, make_sink
-from service.wire import Command, Keys, Truth, WireError, decode, encode
+from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
 
 
 class StateWriter:
-    """Background writer: retained state (latest wins) and events (log + fsync, then publish)."""
+    """Background writer: retained state (latest wins) and events (log + fsync, then publish).
 
-    def __init__(self, store: RetainedStore, log: EventLog, publish_event, maxsize: int = 10_000) -> None:
+    Each submission may ask for durability (`durable=True`: the state and the log are fsynced
+    before `done` is set) or not (the per-scan state: an atomic rename without fsync, which a
+    kill -9 cannot undo). Group commit: one write per batch of whatever is waiting.
+    """
+
+    def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None],
+                 maxsize: int = 10_000) -> None:
         self.store, self.log, self.publish_event = store, log, publish_event
         self._queue: queue.Queue = queue.Queue(maxsize=maxsize)
         self.dropped_states = 0
@@ -48,14 +61,18 @@ class StateWriter:
     def start(self) -> None:
         self._thread.start()
 
-    def submit(self, state: dict[str, Any] | None, events: list[dict[str, Any]]) -> None:
-        """Never blocks: a full queue drops the state snapshot (a later one follows), never events."""
+    def submit(self, state: dict[str, Any] | None, events: list[Any], durable: bool = False,
+               done: threading.Event | None = None) -> None:
+        """Never blocks for a state alone: a full queue drops the snapshot (a later one follows);
+        events and durable submissions wait for room, they must not be lost."""
+        item = _Submission(state, [record(ev) for ev in events], durable or bool(events), done)
         try:
-            self._queue.put_nowait((state, events))
+            self._queue.put_nowait(item)
         except queue.Full:
-            self.dropped_states += 1
-            if events:  # events must not be lost: wait for room
-                self._queue.put((None, events))
+            if item.events or item.done is not None:
+                self._queue.put(item)
+            else:
+                self.dropped_states += 1
 
     def _run(self) -> None:
         stopping = False
@@ -68,17 +85,23 @@ class StateWriter:
                     break
             stopping = None in batch
             items = [item for item in batch if item is not None]
-            states = [state for state, _ in items if state is not None]
-            events = [ev for _, evs in items for ev in evs]
+            states = [item.state for item in items if item.state is not None]
+            events = [ev for item in items for ev in item.events]
             try:
                 # State first: a compensation the log reports is then always back after a restart.
                 if states:
-                    self.store.save(states[-1])
-                for rec in self.log.append(events):
-                    self.publish_event(rec)
+                    self.store.save(states[-1], durable=any(item.durable for item in items))
+                published = self.log.append(events)
             except Exception as err:  # a full disk must not kill the loop; it is reported
                 self.errors += 1
                 print(f"apc: state/event write failed: {err}", file=sys.stderr)
+                published = []
+            else:
+                for item in items:
+                    if item.done is not None:
+                        item.done.set()
+            for rec in published:
+                self.publish_event(rec)
 
     def close(self) -> None:
         self._queue.put(None)
@@ -86,7 +109,49 @@ class StateWriter:
         self.log.close()
 
 
+@dataclass(frozen=True)
+class _Submission:
+    state: dict[str, Any] | None
+    events: list[dict[str, Any]]
+    durable: bool
+    done: threading.Event | None
+
+
+class MeasurementInbox:
+    """The newest admitted samples of this plant. Zenoh's callback thread admits each payload
+    (size, schema, plant id: `supervisor.admit`) before it may take a place, so junk, however
+    much of it, never evicts a valid sample; refusals are counted by reason."""
+
+    def __init__(self, plant_id: str, maxlen: int) -> None:
+        self.plant_id = plant_id
+        self._queue: DropOldestQueue[Measurement] = DropOldestQueue(maxlen)
+        self._lock = threading.Lock()
+        self._refused: Counter[str] = Counter()
+
+    def push(self, payload: bytes) -> None:
+        admitted = admit(payload, self.plant_id)
+        if isinstance(admitted, str):
+            with self._lock:
+                self._refused[admitted] += 1
+        else:
+            self._queue.push(admitted)
+
+    def drain(self) -> list[Measurement]:
+        return self._queue.drain()
+
+    @property
+    def dropped(self) -> int:
+        return self._queue.dropped
+
+    def refused(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._refused)
+
+
 class Daemon:
+    # How long an operator request waits for its change to be on disk before the reply says it is not.
+    DURABLE_WAIT_S = 2.0
+
     def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
         self.config = config
         self.time_scale = time_scale
@@ -95,7 +160,7 @@ class Daemon:
         self.sup = Supervisor(config, self.model)
         self.keys = Keys(config.plant_id, config.namespace)
         self.period_wall = config.period_s / time_scale
-        self.max_age_s = config.max_sample_age_periods * self.period_wall
+        self.age_allowance_s = config.max_sample_age_periods * self.period_wall
         self.store = RetainedStore(config.state_dir)
         retained = self.store.load()
         self.restored = retained is not None
@@ -107,12 +172,14 @@ class Daemon:
         self.stop_event = threading.Event()
         self.truth: Truth | None = None
         self.scan_errors = 0
+        self.previous_scan_wall: float | None = None
 
     # -- edges ------------------------------------------------------------------------------
 
     def _open(self) -> None:
         self.bus = Bus(self.config.zenoh)
-        self.meas_inbox = self.bus.subscribe(self.keys.meas, maxlen=64)
+        self.meas_inbox = MeasurementInbox(self.config.plant_id, maxlen=16)
+        self.bus.on_payload(self.keys.meas, self.meas_inbox.push)
         self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64)
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
         self.events_pub = self.bus.publisher(self.keys.events)
@@ -128,8 +195,8 @@ class Daemon:
         self.watchdog.start()
 
     def _on_stall(self, stuck_s: float) -> None:
-        ev = self.sup.event("watchdog", self.sup.last_t_s, self.sup.counters.scans, "ERROR",
-                             reason=f"scan stuck for {stuck_s:.3f} s")
+        ev = WatchdogStall(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
+                           reason=f"scan stuck for {stuck_s:.3f} s")
         self.writer.submit(None, [ev])
 
     def _on_status(self, _payload: bytes) -> bytes:
@@ -140,14 +207,21 @@ class Daemon:
                        "meas_dropped": self.meas_inbox.dropped, "trace_dropped": self.sink.dropped,
                        "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
                        "period_s": self.config.period_s, "time_scale": self.time_scale}
+        # Refused on arrival and refused at the scan: one count per reason.
+        status["rejected"] = dict(Counter(status["rejected"]) + Counter(self.meas_inbox.refused()))
         return json.dumps(status).encode()
 
     def _on_ops(self, payload: bytes) -> bytes:
+        parsed = parse_op(payload)  # size cap and parsing outside the scan lock
         with self.lock:
-            reply, events, retain = self.sup.handle_op(payload)
-            self.writer.submit(self.sup.retained_state() if retain else None, events)
+            reply, events, retain = self.sup.apply_op(parsed)
+            state = self.sup.retained_state() if retain else None
+        # "accepted" means on disk: wait for the fsync of the state and the events (group commit).
+        done = threading.Event()
+        self.writer.submit(state, events, durable=True, done=done)
+        reply["durable"] = done.wait(self.DURABLE_WAIT_S)
         for ev in events:
-            self.sink.event(TraceEvent(self.sup.counters.scans, self.sup.last_t_s, ev["level"], _text(ev)))
+            self.sink.event(TraceEvent(ev.scan, ev.t_s, level_of(ev), event_text(ev)))
         return json.dumps(reply).encode()
 
     # -- the loop ----------------------------------------------------------------------------
@@ -156,8 +230,8 @@ class Daemon:
         self._open()
         try:
             if self.restored:
-                ev = self.sup.event("restarted", self.sup.last_t_s, 0, "INFO", mode=self.sup.mode,
-                                     compensation=self.sup.status()["compensation"])
+                ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
+                               compensation=self.sup.status()["compensation"])
                 self.writer.submit(None, [ev])
             while not self.stop_event.is_set() and (max_scans is None or self.sup.counters.scans < max_scans):
                 jitter_ms = self.clock.wait_next()
@@ -166,8 +240,8 @@ class Daemon:
                     self._scan(jitter_ms)
                 except Exception as err:  # a defect must not stop the runtime: report, hold, go on
                     self.scan_errors += 1
-                    ev = self.sup.event("scan_error", self.sup.last_t_s, self.sup.counters.scans, "ERROR",
-                                        reason=f"{type(err).__name__}: {err}", command="held (not republished)")
+                    ev = ScanError(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
+                                   reason=clip(f"{type(err).__name__}: {err}"), command="held (not republished)")
                     self.writer.submit(None, [ev])
                 self.watchdog.kick()
                 self.clock.scan_done(started, jitter_ms)
@@ -175,25 +249,29 @@ class Daemon:
             self.close()
         return 0
 
+    def _freshness(self, now_wall: float) -> Freshness:
+        previous = self.previous_scan_wall if self.previous_scan_wall is not None else now_wall - self.period_wall
+        self.previous_scan_wall = now_wall
+        return Freshness.since_previous_scan(previous, now_wall, self.age_allowance_s)
+
     def _scan(self, jitter_ms: float) -> None:
-        payloads = self.meas_inbox.drain()
+        samples = self.meas_inbox.drain()
         truths = self.truth_inbox.drain()
         with self.lock:
-            out = self.sup.scan(payloads, time.time(), self.max_age_s)
+            out = self.sup.scan(samples, self._freshness(time.time()))
             if out.command is not None:  # answers the sample it was computed from, or the last one
                 seq, t_s = (out.measurement.seq, out.measurement.t_s) if out.measurement is not None \
                     else (max(self.sup.last_seq, 0), self.sup.last_t_s)
                 self.cmd_pub.put(encode(Command(plant_id=self.config.plant_id, seq=seq, t_s=t_s,
                                                 values=out.command, source="apc")))
-            periodic = self.sup.counters.scans % self.config.retain_every_scans == 0
-            state = self.sup.retained_state() if (out.retain or periodic) else None
-            if state is not None or out.events:
-                self.writer.submit(state, out.events)
+            # The state goes out every scan (so a restart resumes from this scan's command, no
+            # bump); fsynced when it changed or every `retain_every_scans`.
+            durable = out.retain or self.sup.counters.scans % self.config.retain_every_scans == 0
+            self.writer.submit(self.sup.retained_state(), out.events, durable=durable)
             trace = self._trace(out, truths, jitter_ms)
         self.sink.submit(trace)
         for ev in out.events:
-            self.sink.event(TraceEvent(trace.scan, trace.t_s, ev["level"], _text(ev)))
-
+            self.sink.event(TraceEvent(trace.scan, trace.t_s, level_of(ev), event_text(ev)))
     def _trace(self, out: ScanOutcome, truths: list[bytes], jitter_ms: float) -> ScanTrace:
         for payload in truths:
             try:
@@ -238,11 +316,6 @@ class Daemon:
             s = self.clock.stats.as_dict() | {k: v for k, v in self.sup.status().items()
                                                 if k in ("late_samples", "rejected", "mode")}
             print("apc serve: " + " ".join(f"{k}={v}" for k, v in s.items()), flush=True)
-
-
-def _text(ev: dict[str, Any]) -> str:
-    skip = {"kind", "t_s", "scan", "level", "operator_visible", "id"}
-    return f"{ev['kind']}: " + ", ".join(f"{k}={v}" for k, v in ev.items() if k not in skip)
 
 
 # -- CLI ---------------------------------------------------------------------------------------

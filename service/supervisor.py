@@ -26,33 +26,48 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from service.config import ServiceConfig
 from service.controller import ControlCore, ScanResult
 from service.errors import describe
+from service.events import (
+    CommandRejected,
+    FallbackEntered,
+    FallbackLeft,
+    ModeChanged,
+    OpApplied,
+    OpRejected,
+    SolverFallback,
+    clip,
+)
 from service.model import InnovationsModel
 from service.mpc import MpcStatus
-from service.wire import Measurement, WireError, decode
+from service.wire import Measurement, Name, WireError, decode
 
 Mode = Literal["auto", "manual", "fallback"]
 
-# FTCS events that are diagnostics (traces and counters), not operator alarms.
-_LEVELS = {"fdt_alarm": "DEBUG", "fct_rejected": "DEBUG", "fault_confirmed": "WARN", "fault_isolated": "WARN",
-           "fault_unisolated": "WARN", "compensation_applied": "INFO", "compensation_reset": "INFO"}
+# An operator request is a few hundred bytes; a larger one is refused before it is parsed.
+MAX_REQUEST_BYTES = 4096
+# How far a sample's plant time may be from sequence step × period (a factor either way).
+T_S_STEP_FACTOR = 2.0
 
 
 # -- operator requests -------------------------------------------------------------------------
 
 class _Op(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # Strict: a number is a JSON number (not a bool or a string), a switch is true or false.
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
 
 class SetSetpoint(_Op):
     op: Literal["set_setpoint"]
-    signal: str
-    value: float = Field(allow_inf_nan=False)
+    signal: Name
+    value: StrictFinite
 
 
 class SetMode(_Op):
     op: Literal["set_mode"]
     mode: Literal["auto", "manual"]
-    outputs: dict[str, Annotated[float, Field(allow_inf_nan=False)]] | None = None
+    outputs: Annotated[dict[Name, StrictFinite], Field(max_length=64)] | None = None
 
 
 class SetFtcs(_Op):
@@ -62,18 +77,84 @@ class SetFtcs(_Op):
 
 class ResetCompensation(_Op):
     op: Literal["reset_compensation"]
-    location: str
+    location: Annotated[str, Field(max_length=200)]
 
 
 OpRequest = TypeAdapter(Annotated[SetSetpoint | SetMode | SetFtcs | ResetCompensation, Field(discriminator="op")])
 
+
+@dataclass(frozen=True)
+class ParsedOp:
+    """An operator request after parsing (outside the scan lock): the request, or why it is refused."""
+
+    request: SetSetpoint | SetMode | SetFtcs | ResetCompensation | None
+    error: str | None
+    echo: str  # the start of the payload, for the event of a refused request
+
+
+def parse_op(payload: bytes) -> ParsedOp:
+    """Size cap, then strict parsing. Pure: safe on any thread, needs no lock."""
+    echo = payload[:200].decode(errors="replace")
+    if len(payload) > MAX_REQUEST_BYTES:
+        return ParsedOp(None, f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}", echo)
+    try:
+        return ParsedOp(OpRequest.validate_json(payload), None, echo)
+    except ValidationError as err:
+        return ParsedOp(None, clip(f"malformed request: {describe(err)}"), echo)
+
+
+class RetainedSupervisor(BaseModel):
+    """The supervisor's retained state (the core's own part is checked by the core)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: Literal["apc-retained/1"]
+    plant_id: str
+    mode: Mode
+    setpoints: list[Annotated[float, Field(allow_inf_nan=False)]]
+    manual_outputs: list[Annotated[float, Field(allow_inf_nan=False)]]
+    last_command: list[Annotated[float, Field(allow_inf_nan=False)]]
+    has_command: bool = False
+    ftcs_enabled: bool | None = None
+    core: dict[str, Any]
+
+
+# -- measurements --------------------------------------------------------------------------------
+
+def admit(payload: bytes, plant_id: str) -> Measurement | str:
+    """What may enter the measurement inbox (checked on Zenoh's callback thread, before any
+    queue): a payload of bounded size that is a well-formed `Measurement` of this plant. Returns
+    the sample or the reason it was refused (a `WireError` reason or "plant_id")."""
+    try:
+        msg = decode(Measurement, payload)
+    except WireError as err:
+        return err.reason
+    return msg if msg.plant_id == plant_id else "plant_id"
+
+
+@dataclass(frozen=True)
+class Freshness:
+    """The wall-time window a sample's `wall_time` must fall in.
+
+    A sample published since the previous scan is fresh: a periodic plant and a scan of the
+    same period, at any phase, deliver every sample between two scans. `allowance_s` (the
+    config's `max_sample_age_periods` periods) is added on both sides: a sample up to that
+    much older than the previous scan, or that much ahead of now (clock offset), still counts.
+    """
+
+    not_before: float
+    not_after: float
+
+    @classmethod
+    def since_previous_scan(cls, previous_scan_wall: float, now_wall: float, allowance_s: float) -> Freshness:
+        return cls(previous_scan_wall - allowance_s, now_wall + allowance_s)
 
 @dataclass
 class ScanOutcome:
     """What the daemon publishes after a scan."""
 
     command: dict[str, float] | None  # None: nothing safe to publish (never happens after the first good scan)
-    events: list[dict[str, Any]]
+    events: list[Any]  # service.events models
     result: ScanResult | None  # the core's scan, None when it did not run (no valid sample)
     measurement: Measurement | None
     retain: bool  # retained state changed: write it
@@ -107,6 +188,7 @@ class Supervisor:
         self.counters = Counters()
         self.last_seq = -1
         self.last_t_s = 0.0
+        self._candidate: Measurement | None = None  # a sample off the stream, kept to see whether one follows it
         self.bad_scans = 0
         self.good_scans = 0
         self.ranges = {n: config.measurement_ranges.get(n, (-math.inf, math.inf)) for n in self.outputs}
@@ -117,23 +199,25 @@ class Supervisor:
     def _reject(self, reason: str) -> None:
         self.counters.rejected[reason] += 1
 
-    def _validate(self, payload: bytes, now_wall: float, max_age_s: float) -> Measurement | None:
-        try:
-            msg = decode(Measurement, payload)
-        except WireError as err:
-            self._reject(err.reason)
-            return None
-        if msg.plant_id != self.config.plant_id:
-            self._reject("plant_id")
-            return None
-        if msg.seq == self.last_seq:
-            self._reject("replayed")
-            return None
-        if msg.seq < self.last_seq and self.bad_scans < self.config.fallback.after_scans:
-            self._reject("out_of_order")
-            return None
-        # (An older sequence number after the plant was silent long enough for a fallback is a
-        # restarted publisher: a new stream, accepted.)
+    def _follows(self, msg: Measurement, seq: int, t_s: float) -> bool:
+        """Whether `msg` plausibly continues a stream whose last sample was (seq, t_s): the
+        sequence number moves on by 1 … max_seq_step and the plant time by about that many
+        periods (within a factor T_S_STEP_FACTOR either way)."""
+        step = msg.seq - seq
+        if not 1 <= step <= self.config.max_seq_step:
+            return False
+        dt, expected = msg.t_s - t_s, step * self.config.period_s
+        return expected / T_S_STEP_FACTOR <= dt <= expected * T_S_STEP_FACTOR
+
+    def _validate(self, sample: bytes | Measurement, window: Freshness | None, new_stream: bool) -> Measurement | None:
+        if isinstance(sample, Measurement):
+            msg = sample  # admitted on arrival (size, schema, plant id)
+        else:
+            admitted = admit(sample, self.config.plant_id)
+            if isinstance(admitted, str):
+                self._reject(admitted)
+                return None
+            msg = admitted
         missing = [n for n in self.outputs if n not in msg.values]
         if missing:
             self._reject("missing_signal")
@@ -143,49 +227,74 @@ class Supervisor:
             if not lo <= msg.values[n] <= hi:
                 self._reject("out_of_range")
                 return None
-        if msg.wall_time is not None and now_wall - msg.wall_time > max_age_s:
-            self._reject("stale")
-            return None
-        return msg
+        if window is not None and msg.wall_time is not None:
+            if msg.wall_time < window.not_before:
+                self._reject("stale")
+                return None
+            if msg.wall_time > window.not_after:
+                self._reject("future")
+                return None
+        return msg if new_stream or self._in_sequence(msg) else None
 
-    def newest_valid(self, payloads: list[bytes], now_wall: float, max_age_s: float) -> Measurement | None:
+    def _in_sequence(self, msg: Measurement) -> bool:
+        """Sequence and plant-time plausibility: two-sided, bounded steps. A sample off the
+        stream is refused but kept as a candidate; the next sample that follows it plausibly
+        starts a new stream (a restarted plant, lost samples), so one implausible sample
+        (forged seq + 10⁹, t_s 1e308) never locks the stream out, and it alone changes nothing."""
+        if msg.seq == self.last_seq:
+            self._reject("replayed")
+            return False
+        if self._follows(msg, self.last_seq, self.last_t_s):
+            return True
+        cand, self._candidate = self._candidate, msg
+        if cand is not None and self._follows(msg, cand.seq, cand.t_s):
+            return True
+        self._reject("out_of_order" if msg.seq < self.last_seq else "implausible_step")
+        return False
+
+    def newest_valid(self, samples: list[bytes | Measurement], window: Freshness | None) -> Measurement | None:
         """The newest acceptable sample among those that arrived since the last scan."""
+        # No stream yet, or silent long enough for a fallback: the first valid sample starts a new one.
+        new_stream = self.last_seq < 0 or self.bad_scans >= self.config.fallback.after_scans
         best = None
-        for payload in payloads:
-            msg = self._validate(payload, now_wall, max_age_s)
+        for sample in samples:
+            msg = self._validate(sample, window, new_stream)
             if msg is not None:
-                best = msg
-                self.last_seq = msg.seq
+                best, new_stream = msg, False
+                self.last_seq, self.last_t_s = msg.seq, msg.t_s
+                self._candidate = None
         return best
 
     # -- the scan -----------------------------------------------------------------------------
 
-    def scan(self, payloads: list[bytes], now_wall: float, max_age_s: float) -> ScanOutcome:
+    def scan(self, samples: list[bytes | Measurement], window: Freshness | None = None) -> ScanOutcome:
+        """One scan over the samples (raw payloads, or samples already admitted) that arrived
+        since the last one; `window`: the wall-time freshness window (None: not checked)."""
         c = self.counters
         c.scans += 1
         scan_no = c.scans
-        events: list[dict[str, Any]] = []
+        events: list[Any] = []
         retain = False
-        msg = self.newest_valid(payloads, now_wall, max_age_s)
-        t_s = msg.t_s if msg is not None else self.last_t_s
+        t_before = self.last_t_s
+        msg = self.newest_valid(samples, window)
+        t_s = msg.t_s if msg is not None else t_before
         if msg is None:
             c.late_samples += 1
             self.bad_scans += 1
             self.good_scans = 0
         else:
-            self.last_t_s = msg.t_s
             self.bad_scans = 0
             self.good_scans += 1
 
         # Mode transitions driven by data health.
         fb = self.config.fallback
         if self.mode == "auto" and self.has_command and self.bad_scans >= fb.after_scans:
-            events.append(self.event("fallback_entered", t_s, scan_no, "ERROR", reason="measurements missing or "
-                                      f"invalid for {self.bad_scans} scans", action=fb.action))
+            events.append(FallbackEntered(t_s=t_s, scan=scan_no, reason="measurements missing or invalid for "
+                                          f"{self.bad_scans} scans", action=fb.action))
             self.mode = "fallback"
             retain = True
         elif self.mode == "fallback" and fb.recover == "auto" and self.good_scans >= fb.recover_after_scans:
-            events.append(self.event("fallback_left", t_s, scan_no, "INFO", healthy_scans=self.good_scans))
+            events.append(FallbackLeft(t_s=t_s, scan=scan_no, healthy_scans=self.good_scans))
             self.mode = "auto"
             retain = True
 
@@ -198,16 +307,13 @@ class Supervisor:
             command = result.u
             if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
                 c.solver_fallbacks += 1
-                events.append(self.event("solver_fallback", t_s, scan_no, "WARN",
-                                          solver_status=result.mpc.solver_status))
+                events.append(SolverFallback(t_s=t_s, scan=scan_no, solver_status=result.mpc.solver_status))
             for ev in result.events:
-                d = ev.model_dump(mode="json")
-                d["scan"] = scan_no  # the service's scan count (the FTCS counts its own updates)
-                d["level"] = _LEVELS.get(d["kind"], "INFO")
-                c.fdt_alarms += d["kind"] == "fdt_alarm"
-                c.fct_rejections += d["kind"] == "fct_rejected"
-                retain |= d["kind"] in ("compensation_applied", "compensation_reset")
-                events.append(d)
+                c.fdt_alarms += ev.kind == "fdt_alarm"
+                c.fct_rejections += ev.kind == "fct_rejected"
+                retain |= ev.kind in ("compensation_applied", "compensation_reset")
+                # The service's scan count (the FTCS counts its own updates).
+                events.append(ev.model_copy(update={"scan": scan_no}))
         elif self.has_command or msg is None:
             # No fresh data, or in fallback: never compute from stale data; hold or ramp.
             command = self._fallback_command() if self.mode == "fallback" else self.last_command.copy()
@@ -217,7 +323,7 @@ class Supervisor:
 
         # 5. guard: never publish NaN or a value outside the limits.
         if not np.all(np.isfinite(command)):
-            events.append(self.event("command_rejected", t_s, scan_no, "ERROR", reason="non-finite command"))
+            events.append(CommandRejected(t_s=t_s, scan=scan_no, reason="non-finite command"))
             command = self.last_command.copy()
         command = self.core.clip_command(command)
         publish = self.has_command or msg is not None
@@ -235,33 +341,31 @@ class Supervisor:
         step = np.clip(target - self.last_command, -fb.ramp_per_scan, fb.ramp_per_scan)
         return self.last_command + step
 
-    @staticmethod
-    def event(kind: str, t_s: float, scan: int, level: str, **fields: Any) -> dict[str, Any]:
-        return {"kind": kind, "t_s": t_s, "scan": scan, "level": level,
-                "operator_visible": level != "DEBUG", **fields}
-
     # -- operator requests ----------------------------------------------------------------------
 
-    def handle_op(self, payload: bytes) -> tuple[dict[str, Any], list[dict[str, Any]], bool]:
-        """Apply one request; returns (reply, events, retain). A rejected request changes nothing."""
+    def handle_op(self, payload: bytes) -> tuple[dict[str, Any], list[Any], bool]:
+        """Parse and apply one request (the daemon parses outside its lock: `parse_op`, then `apply_op`)."""
+        return self.apply_op(parse_op(payload))
+
+    def apply_op(self, parsed: ParsedOp) -> tuple[dict[str, Any], list[Any], bool]:
+        """Apply a parsed request; returns (reply, events, retain). A rejected request changes nothing."""
         t_s, scan = self.last_t_s, self.counters.scans
-        try:
-            req = OpRequest.validate_json(payload)
-        except ValidationError as err:
-            return self._op_rejected(f"malformed request: {describe(err)}", payload, t_s, scan)
+        req = parsed.request
+        if req is None:
+            return self._op_rejected(parsed.error or "malformed request", parsed.echo, t_s, scan)
         try:
             reason, events = self._apply(req, t_s, scan)
         except ValueError as err:
-            return self._op_rejected(str(err), payload, t_s, scan)
-        events.insert(0, self.event("op_applied", t_s, scan, "INFO", request=req.model_dump(mode="json")))
+            return self._op_rejected(clip(str(err)), parsed.echo, t_s, scan)
+        events.insert(0, OpApplied(t_s=t_s, scan=scan, request=req.model_dump(mode="json")))
         return {"accepted": True, "reason": reason}, events, True
 
-    def _op_rejected(self, reason: str, payload: bytes, t_s: float, scan: int):
-        text = payload[:500].decode(errors="replace")
-        ev = self.event("op_rejected", t_s, scan, "WARN", reason=reason, request=text)
-        return {"accepted": False, "reason": reason}, [ev], False
+    @staticmethod
+    def _op_rejected(reason: str, echo: str, t_s: float, scan: int) -> tuple[dict[str, Any], list[Any], bool]:
+        return {"accepted": False, "reason": reason}, [OpRejected(t_s=t_s, scan=scan, reason=reason,
+                                                                  request=echo)], False
 
-    def _apply(self, req: Any, t_s: float, scan: int) -> tuple[str, list[dict[str, Any]]]:
+    def _apply(self, req: Any, t_s: float, scan: int) -> tuple[str, list[Any]]:
         if isinstance(req, SetSetpoint):
             if req.signal not in self.outputs:
                 raise ValueError(f"signal: {req.signal!r} is not a controlled output {list(self.outputs)}")
@@ -289,15 +393,14 @@ class Supervisor:
             elif self.mode == "fallback" and self.bad_scans > 0:
                 raise ValueError("mode: measurements are not healthy yet; staying in fallback")
             previous, self.mode = self.mode, req.mode
-            return f"mode {previous} -> {req.mode}", [self.event("mode_changed", t_s, scan, "INFO",
-                                                                  previous=previous, mode=req.mode)]
+            return f"mode {previous} -> {req.mode}", [ModeChanged(t_s=t_s, scan=scan, previous=previous,
+                                                                  mode=req.mode)]
         if isinstance(req, SetFtcs):
             if self.core.ftcs is None:
                 raise ValueError("enabled: FTCS is not configured for this service")
             self.core.set_ftcs(req.enabled)
             return f"ftcs {'on' if req.enabled else 'off'}", []
-        events = [ev.model_dump(mode="json") | {"level": "INFO"} for ev in self.core.reset_compensation(req.location,
-                                                                                                       t_s)]
+        events = [ev.model_copy(update={"scan": scan}) for ev in self.core.reset_compensation(req.location, t_s)]
         return f"compensation {req.location} reset", events
 
     # -- status and retained state -------------------------------------------------------------
@@ -316,25 +419,29 @@ class Supervisor:
         }
 
     def retained_state(self) -> dict[str, Any]:
-        return {
-            "format": "apc-retained/1", "plant_id": self.config.plant_id, "mode": self.mode,
-            "setpoints": self.setpoints.tolist(), "manual_outputs": self.manual_outputs.tolist(),
-            "last_command": self.last_command.tolist(), "has_command": self.has_command,
-            "ftcs_enabled": self.core.ftcs_enabled, "core": self.core.retained_state(),
-        }
+        return RetainedSupervisor(
+            format="apc-retained/1", plant_id=self.config.plant_id, mode=self.mode,
+            setpoints=self.setpoints.tolist(), manual_outputs=self.manual_outputs.tolist(),
+            last_command=self.last_command.tolist(), has_command=self.has_command,
+            ftcs_enabled=self.core.ftcs_enabled, core=self.core.retained_state(),
+        ).model_dump()
 
     def restore(self, state: dict[str, Any]) -> None:
         """Restore after a restart. Raises ValueError if the state does not fit this configuration."""
-        if state.get("format") != "apc-retained/1" or state.get("plant_id") != self.config.plant_id:
-            raise ValueError("retained state: format or plant_id does not match this service")
+        try:
+            kept = RetainedSupervisor.model_validate(state)
+        except ValidationError as err:
+            raise ValueError(f"retained state: {describe(err)}") from None
+        if kept.plant_id != self.config.plant_id:
+            raise ValueError(f"retained state: plant_id {kept.plant_id!r} is not {self.config.plant_id!r}")
         r, m = len(self.outputs), len(self.inputs)
-        sp, mo, lc = (np.asarray(state[k], dtype=float) for k in ("setpoints", "manual_outputs", "last_command"))
+        sp, mo, lc = (np.asarray(v, dtype=float) for v in (kept.setpoints, kept.manual_outputs, kept.last_command))
         if sp.shape != (r,) or mo.shape != (m,) or lc.shape != (m,):
             raise ValueError("retained state: setpoints/outputs do not fit the model")
-        self.core.restore(state["core"])
+        self.core.restore(kept.core)
         self.setpoints, self.manual_outputs = sp, self.core.clip_command(mo)
         self.last_command = self.core.clip_command(lc)
-        self.has_command = bool(state.get("has_command", False))
-        self.core.set_ftcs(bool(state.get("ftcs_enabled", self.core.ftcs_enabled)))
+        self.has_command = kept.has_command
+        self.core.set_ftcs(self.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
         # A restarted service has no fresh data yet: auto resumes through the fallback path.
-        self.mode = "manual" if state.get("mode") == "manual" else "fallback"
+        self.mode = "manual" if kept.mode == "manual" else "fallback"

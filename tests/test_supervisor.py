@@ -8,7 +8,7 @@ import pytest
 from plant_emulator.csth import CsthConfig, CsthPlant
 from service import model as model_io
 from service.config import ServiceConfig
-from service.supervisor import Supervisor
+from service.supervisor import Freshness, Supervisor
 from service.wire import Measurement, encode
 
 
@@ -26,12 +26,12 @@ GOOD = {"level": 12.0, "temperature": 11.0}
 
 
 def test_bad_samples_are_rejected_by_reason_and_never_give_nan(sup):
-    out = sup.scan([meas(5, GOOD)], 0.0, 1.0)
+    out = sup.scan([meas(5, GOOD)])
     assert out.command is not None
     payloads = [b"not json", b'{"plant_id": "csth"}', b'{"plant_id":"csth","seq":9,"t_s":1,"values":{"level":NaN}}',
                 meas(5, GOOD), meas(3, GOOD), meas(9, {"level": 12.0}), meas(10, {"level": 99.0, "temperature": 11}),
                 meas(11, GOOD, plant_id="other")]
-    out = sup.scan(payloads, 0.0, 1.0)
+    out = sup.scan(payloads)
     assert dict(sup.counters.rejected) == {"json": 1, "non_finite": 1, "schema": 1, "replayed": 1, "out_of_order": 1,
                                            "missing_signal": 1, "out_of_range": 1, "plant_id": 1}
     assert out.result is None and sup.counters.late_samples == 1
@@ -43,7 +43,7 @@ def closed_loop(sup, plant, scans, start_seq=0, drop=()):
     for k in range(start_seq, start_seq + scans):
         measured, _ = plant.measure()
         payload = [] if k in drop else [meas(k, dict(zip(names[:2], map(float, measured[:2]), strict=True)))]
-        out = sup.scan(payload, 0.0, 1.0)
+        out = sup.scan(payload)
         assert out.command is not None
         u = np.array([out.command[n] for n in plant.spec.input_names])
         assert np.all(np.isfinite(u)) and np.all(u >= sup.core.u_low) and np.all(u <= sup.core.u_high)
@@ -57,7 +57,7 @@ def test_missing_data_falls_back_holds_and_recovers(sup):
     held = sup.last_command.copy()
     out = closed_loop(sup, plant, 3, start_seq=20, drop=range(20, 23))
     assert sup.mode == "fallback" and np.array_equal(sup.last_command, held)
-    assert any(e["kind"] == "fallback_entered" and e["level"] == "ERROR" for e in out.events)
+    assert any(e.kind == "fallback_entered" and e.level == "ERROR" for e in out.events)
     closed_loop(sup, plant, 5, start_seq=24)
     assert sup.mode == "auto"
 
@@ -71,7 +71,7 @@ def test_operator_requests_are_validated_and_bad_ones_change_nothing(sup):
                      (b'{"op": "reset_compensation", "location": "sensor:pressure"}', "not a location")]:
         reply, events, _ = sup.handle_op(bad)
         assert reply["accepted"] is False and why in reply["reason"], reply
-        assert events[0]["kind"] == "op_rejected"
+        assert events[0].kind == "op_rejected"
     assert sup.retained_state() == before
     reply, _, _ = sup.handle_op(json.dumps({"op": "set_setpoint", "signal": "temperature", "value": 11.5}).encode())
     assert reply["accepted"] and sup.setpoints[1] == 11.5
@@ -138,7 +138,7 @@ def test_fallback_ramps_to_safe_outputs_at_the_configured_rate():
     start = sup.last_command.copy()
     commands = []
     for _ in range(20):  # silence
-        out = sup.scan([], 0.0, 1.0)
+        out = sup.scan([])
         commands.append([out.command["level_setpoint"], out.command["steam_valve"]])
     commands = np.array(commands)
     assert sup.mode == "fallback"
@@ -158,4 +158,155 @@ def test_operator_recovery_policy_waits_for_the_operator():
     assert sup.mode == "fallback"  # healthy data alone does not bring it back
     reply, events, _ = sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')
     assert reply["accepted"] and sup.mode == "auto"
-    assert events[-1]["kind"] == "mode_changed" and events[-1]["previous"] == "fallback"
+    assert events[-1].kind == "mode_changed" and events[-1].previous == "fallback"
+
+
+# -- strict, bounded operator requests ---------------------------------------------------------
+
+NOT_STRICT = [
+    b'{"op": "set_setpoint", "signal": "level", "value": true}',
+    b'{"op": "set_setpoint", "signal": "level", "value": "11.5"}',
+    b'{"op": "set_setpoint", "signal": "level", "value": "1e1"}',
+    b'{"op": "set_ftcs", "enabled": "no"}',
+    b'{"op": "set_ftcs", "enabled": 0}',
+    b'{"op": "set_ftcs", "enabled": "off"}',
+    b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": "12"}}',
+]
+
+
+@pytest.mark.parametrize("payload", NOT_STRICT, ids=range(len(NOT_STRICT)))
+def test_requests_are_strict_a_number_is_a_number_and_a_switch_a_bool(sup, payload):
+    before = sup.retained_state()
+    reply, _, retain = sup.handle_op(payload)
+    assert reply["accepted"] is False and "malformed" in reply["reason"], reply
+    assert not retain and sup.retained_state() == before
+
+
+def test_a_json_integer_is_still_a_number(sup):
+    reply, _, _ = sup.handle_op(b'{"op": "set_setpoint", "signal": "level", "value": 12}')
+    assert reply["accepted"] and sup.setpoints[0] == 12.0
+
+
+def test_huge_requests_are_refused_unparsed_and_echoed_text_is_clipped(sup):
+    from service.events import MAX_TEXT
+    from service.supervisor import MAX_REQUEST_BYTES
+
+    huge = json.dumps({"op": "reset_compensation", "location": "x" * 10_000_000}).encode()
+    reply, events, _ = sup.handle_op(huge)
+    assert reply["accepted"] is False and f"> {MAX_REQUEST_BYTES}" in reply["reason"]
+    many_keys = json.dumps({"op": "set_mode", "mode": "manual",
+                            "outputs": {f"k{i}": "x" for i in range(300)}}).encode()
+    long_name = json.dumps({"op": "set_setpoint", "signal": "s" * 3000, "value": 1}).encode()
+    unknown = json.dumps({"op": "reset_compensation", "location": "sensor:" + "p" * 190}).encode()
+    for payload in (huge, many_keys, long_name, unknown):
+        reply, events, _ = sup.handle_op(payload)
+        assert reply["accepted"] is False
+        text = json.dumps(reply) + json.dumps(events[0].model_dump())
+        assert len(text) < 2 * MAX_TEXT + 600, len(text)
+
+
+# -- measurement plausibility -------------------------------------------------------------------
+
+def feed(sup, plant, seqs, forged=None):
+    """One real sample per scan (seq k at t_s k); `forged[k]`: payloads injected before sample k."""
+    forged = forged or {}
+    names = plant.spec.measurement_names
+    modes = []
+    for k in seqs:
+        measured, _ = plant.measure()
+        real = meas(k, dict(zip(names[:2], map(float, measured[:2]), strict=True)))
+        out = sup.scan([*forged.get(k, []), real])
+        u = np.array([out.command[n] for n in plant.spec.input_names])
+        plant.step(u, np.zeros(1))
+        modes.append(sup.mode)
+    return modes
+
+
+@pytest.mark.parametrize("forged", [
+    meas(10**9 + 20, GOOD),  # seq + 10⁹
+    meas(21, GOOD, t_s=1.7e308),  # absurd plant time
+    meas(21, GOOD, t_s=5e-324),  # plant time going back
+    encode(Measurement(plant_id="csth", seq=21, t_s=21.0, values=GOOD, wall_time=1e12)),  # from the future
+], ids=["seq+1e9", "t_s-1.7e308", "t_s-5e-324", "future-wall-time"])
+def test_one_implausible_sample_is_refused_and_never_locks_out_the_stream(sup, forged):
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    feed(sup, plant, range(20))
+    before = sum(sup.counters.rejected.values())
+    window = Freshness.since_previous_scan(0.0, 0.0, 1.0)  # real samples carry no wall time
+    sup.scan([forged], window)
+    modes = feed(sup, plant, range(20, 40))
+    assert set(modes) == {"auto"} and sup.last_seq == 39 and sup.last_t_s == 39.0
+    assert sum(sup.counters.rejected.values()) == before + 1
+
+
+def test_lost_samples_and_a_restarted_plant_start_a_new_stream_without_fallback(sup):
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    feed(sup, plant, range(20))
+    modes = feed(sup, plant, range(120, 140))  # 100 samples lost
+    modes += feed(sup, plant, range(0, 20))  # the plant restarted: seq and t_s from 0
+    assert set(modes) == {"auto"} and sup.last_seq == 19
+    assert sup.counters.rejected == {"implausible_step": 1, "out_of_order": 1}  # one sample each
+
+
+def test_a_sample_published_since_the_previous_scan_is_fresh_at_any_phase():
+    """A periodic plant and a scan of the same period: with any phase and jitter, the newest
+    sample is up to a period old at the scan, and at most one arrives per scan; none is stale.
+    (Staleness measured from the scan itself, at 1 period, rejected about half of them.)"""
+    cfg = ServiceConfig.builtin_csth()
+    rng = np.random.default_rng(1)
+    period = 0.05
+    for phase in np.linspace(0.0, 0.99, 12):
+        s = Supervisor(cfg, model_io.load(cfg.model))
+        previous = 0.0
+        for k in range(1, 60):
+            now = k * period + rng.uniform(0, 0.3) * period  # scan start with jitter
+            published = (k - 1 + phase) * period  # the sample published since the previous scan
+            values = {"level": 12.0, "temperature": 11.0}
+            payload = encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=values, wall_time=published))
+            window = Freshness.since_previous_scan(previous, now, cfg.max_sample_age_periods * period)
+            s.scan([payload], window)
+            previous = now
+        assert dict(s.counters.rejected) == {}, (phase, s.counters.rejected)
+    late = Freshness.since_previous_scan(1.0, 1.0, 0.05)
+    assert late.not_before == pytest.approx(0.95) and late.not_after == pytest.approx(1.05)
+
+
+def test_admission_refuses_junk_and_other_plants_before_the_inbox():
+    from service.supervisor import admit
+
+    good = meas(1, GOOD)
+    assert isinstance(admit(good, "csth"), Measurement)
+    assert admit(meas(1, GOOD, plant_id="other"), "csth") == "plant_id"
+    assert admit(b"x" * 70_000, "csth") == "size"
+    assert admit(b"junk", "csth") == "json"
+    assert admit(b'{"plant_id": "csth"}', "csth") == "schema"
+
+
+def test_retained_state_is_validated_and_errors_name_the_field(sup):
+    state = sup.retained_state()
+    for bad, field in [({"format": "x"}, "format"), ({"mode": "panic"}, "mode"),
+                       ({"setpoints": ["a", 1]}, "setpoints"), ({"extra": 1}, "extra"),
+                       ({"plant_id": "other"}, "plant_id")]:
+        with pytest.raises(ValueError, match=field):
+            sup.restore(state | bad)
+
+
+def test_every_event_kind_round_trips_through_its_record():
+    from service.events import EVENT, event_text, parse_record, record
+    from service.ftcs import Location
+
+    loc = Location(type="sensor", signal="temperature")
+    examples = [
+        {"kind": "fault_isolated", "t_s": 1.0, "scan": 2, "location": loc, "magnitude": 0.4, "glr": {"a": 1.0},
+         "occurred_s": 0.5, "confirmed_s": 1.0},
+        {"kind": "fdt_alarm", "t_s": 1.0, "scan": 2, "epsilon": 3.0, "threshold": 2.0},
+        {"kind": "fallback_entered", "t_s": 1.0, "scan": 2, "reason": "r", "action": "hold"},
+        {"kind": "op_rejected", "t_s": 1.0, "scan": 2, "reason": "r", "request": "{"},
+        {"kind": "restarted", "t_s": 1.0, "scan": 0, "mode": "fallback", "compensation": {}},
+    ]
+    for fields in examples:
+        ev = EVENT.validate_python(fields)
+        rec = json.loads(json.dumps(record(ev) | {"id": 7}))
+        assert parse_record(rec) == ev
+    assert record(EVENT.validate_python(examples[1]))["level"] == "DEBUG"
+    assert event_text(EVENT.validate_python(examples[0])).startswith("fault_isolated: location=sensor:temperature")

@@ -2,6 +2,9 @@
 
 Write: temporary file in the same directory → fsync → rename over the old one → fsync the
 directory. A reader therefore sees either the old or the new document, never a torn one.
+`save(state, durable=False)` skips both fsyncs: the rename is still atomic and the page cache
+outlives a killed process (kill -9), so only a power loss or a kernel crash can take the
+document back to the last durable one. That makes it cheap enough for every scan.
 """
 
 from __future__ import annotations
@@ -29,16 +32,19 @@ class RetainedStore:
             raise ValueError(f"{self.path}: retained state must be a JSON object")
         return data
 
-    def save(self, state: dict[str, Any]) -> None:
+    def save(self, state: dict[str, Any], durable: bool = True) -> None:
         tmp = self.path.with_suffix(".tmp")
         data = json.dumps(state, sort_keys=True).encode()
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         try:
             os.write(fd, data)
-            os.fsync(fd)
+            if durable:
+                os.fsync(fd)
         finally:
             os.close(fd)
         os.replace(tmp, self.path)
+        if not durable:
+            return
         dfd = os.open(self.directory, os.O_RDONLY)
         try:
             os.fsync(dfd)

@@ -1,0 +1,156 @@
+"""The service's events: one pydantic model per kind (the FTCS's and the supervisor's), one union.
+
+The event log, the bus (`apc/<id>/events`) and the operator view share these types:
+`record(ev)` is the JSON-able dict that is logged and published (the log adds `id`),
+`parse_record(rec)` reads one back, `event_text(ev)` is the one line of text an operator
+sees. Every kind has one fixed level (INFO | WARN | ERROR | DEBUG); DEBUG events are
+diagnostics (traces and counters), not operator alarms. Free text that can echo outside
+input (`reason`, `request`) is clipped to `MAX_TEXT` characters before it gets here.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+from service.ftcs import (
+    CompensationApplied,
+    CompensationReset,
+    FaultConfirmed,
+    FaultIsolated,
+    FaultUnisolated,
+    FctRejected,
+    FdtAlarm,
+)
+
+Level = Literal["INFO", "WARN", "ERROR", "DEBUG"]
+
+# Longest free text (a reason, an echoed request) kept in an event or a reply.
+MAX_TEXT = 300
+
+# The FTCS's events carry no level of their own: it follows from the kind.
+FTCS_LEVELS: dict[str, Level] = {
+    "fdt_alarm": "DEBUG", "fct_rejected": "DEBUG", "fault_confirmed": "WARN", "fault_isolated": "WARN",
+    "fault_unisolated": "WARN", "compensation_applied": "INFO", "compensation_reset": "INFO",
+}
+
+
+def clip(text: str, limit: int = MAX_TEXT) -> str:
+    """`text` cut to `limit` characters, saying how much was cut."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}… ({len(text) - limit} more characters)"
+
+
+class _ServiceEvent(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    t_s: float = Field(description="plant time of the last valid sample when the event happened")
+    scan: int = Field(description="the service's scan count")
+    operator_visible: Literal[True] = True
+
+
+class FallbackEntered(_ServiceEvent):
+    kind: Literal["fallback_entered"] = "fallback_entered"
+    level: Literal["ERROR"] = "ERROR"
+    reason: str
+    action: str
+
+
+class FallbackLeft(_ServiceEvent):
+    kind: Literal["fallback_left"] = "fallback_left"
+    level: Literal["INFO"] = "INFO"
+    healthy_scans: int
+
+
+class SolverFallback(_ServiceEvent):
+    kind: Literal["solver_fallback"] = "solver_fallback"
+    level: Literal["WARN"] = "WARN"
+    solver_status: str
+
+
+class CommandRejected(_ServiceEvent):
+    kind: Literal["command_rejected"] = "command_rejected"
+    level: Literal["ERROR"] = "ERROR"
+    reason: str
+
+
+class OpApplied(_ServiceEvent):
+    kind: Literal["op_applied"] = "op_applied"
+    level: Literal["INFO"] = "INFO"
+    request: dict[str, Any]
+
+
+class OpRejected(_ServiceEvent):
+    kind: Literal["op_rejected"] = "op_rejected"
+    level: Literal["WARN"] = "WARN"
+    reason: str
+    request: str = Field(description="the start of the request as received")
+
+
+class ModeChanged(_ServiceEvent):
+    kind: Literal["mode_changed"] = "mode_changed"
+    level: Literal["INFO"] = "INFO"
+    previous: str
+    mode: str
+
+
+class WatchdogStall(_ServiceEvent):
+    kind: Literal["watchdog"] = "watchdog"
+    level: Literal["ERROR"] = "ERROR"
+    reason: str
+
+
+class ScanError(_ServiceEvent):
+    kind: Literal["scan_error"] = "scan_error"
+    level: Literal["ERROR"] = "ERROR"
+    reason: str
+    command: str
+
+
+class Restarted(_ServiceEvent):
+    kind: Literal["restarted"] = "restarted"
+    level: Literal["INFO"] = "INFO"
+    mode: str
+    compensation: dict[str, float]
+
+
+FtcsEvent = FdtAlarm | FctRejected | FaultConfirmed | FaultIsolated | FaultUnisolated | CompensationApplied \
+    | CompensationReset
+ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
+    | ModeChanged | WatchdogStall | ScanError | Restarted
+Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
+EVENT: TypeAdapter[Any] = TypeAdapter(Event)
+
+
+def level_of(ev: BaseModel) -> Level:
+    return getattr(ev, "level", None) or FTCS_LEVELS[ev.kind]  # type: ignore[attr-defined]
+
+
+def record(ev: BaseModel) -> dict[str, Any]:
+    """The logged and published form: the event's fields and its level."""
+    return ev.model_dump(mode="json") | {"level": level_of(ev)}
+
+
+def parse_record(rec: dict[str, Any]) -> Any:
+    """The event a record (as logged or published) holds; raises pydantic.ValidationError."""
+    fields = {k: v for k, v in rec.items() if k != "id"}
+    if fields.get("kind") in FTCS_LEVELS:
+        fields.pop("level", None)
+    return EVENT.validate_python(fields)
+
+
+def event_text(ev: BaseModel) -> str:
+    """'kind: field=value, …' without the fields every event has (a location as type:signal)."""
+    common = {"kind", "t_s", "scan", "level", "operator_visible"}
+    parts = []
+    for name, value in ev.model_dump(mode="json").items():
+        if name in common:
+            continue
+        if name == "location":
+            value = f"{value['type']}:{value['signal']}"
+        elif isinstance(value, float):
+            value = f"{value:.4g}"
+        parts.append(f"{name}={value}")
+    return f"{ev.kind}: " + ", ".join(parts)  # type: ignore[attr-defined]
