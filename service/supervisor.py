@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
@@ -160,6 +160,11 @@ class ScanOutcome:
     retain: bool  # retained state changed: write it
 
 
+class Accepted(NamedTuple):
+    sample: Measurement
+    lost: int  # samples of this stream lost just before it
+
+
 @dataclass
 class Counters:
     scans: int = 0
@@ -252,18 +257,21 @@ class Supervisor:
         self._reject("out_of_order" if msg.seq < self.last_seq else "implausible_step")
         return False
 
-    def newest_valid(self, samples: list[bytes | Measurement], window: Freshness | None) -> Measurement | None:
-        """The newest acceptable sample among those that arrived since the last scan."""
+    def valid_samples(self, samples: list[bytes | Measurement], window: Freshness | None) -> list[Accepted]:
+        """The acceptable samples among those that arrived since the last scan, oldest first,
+        each with the number of samples lost just before it (0 when it starts a new stream)."""
         # No stream yet, or silent long enough for a fallback: the first valid sample starts a new one.
         new_stream = self.last_seq < 0 or self.bad_scans >= self.config.fallback.after_scans
-        best = None
+        accepted = []
         for sample in samples:
             msg = self._validate(sample, window, new_stream)
             if msg is not None:
-                best, new_stream = msg, False
+                lost = 0 if new_stream or msg.seq < self.last_seq else msg.seq - self.last_seq - 1
+                accepted.append(Accepted(msg, lost))
+                new_stream = False
                 self.last_seq, self.last_t_s = msg.seq, msg.t_s
                 self._candidate = None
-        return best
+        return accepted
 
     # -- the scan -----------------------------------------------------------------------------
 
@@ -276,7 +284,8 @@ class Supervisor:
         events: list[Any] = []
         retain = False
         t_before = self.last_t_s
-        msg = self.newest_valid(samples, window)
+        accepted = self.valid_samples(samples, window)
+        msg = accepted[-1].sample if accepted else None
         t_s = msg.t_s if msg is not None else t_before
         if msg is None:
             c.late_samples += 1
@@ -293,6 +302,8 @@ class Supervisor:
                                           f"{self.bad_scans} scans", action=fb.action))
             self.mode = "fallback"
             retain = True
+            for _ in range(self.bad_scans - 1):  # the silent scans the core waited through: time passed
+                self.core.hold(self.last_command)
         elif self.mode == "fallback" and fb.recover == "auto" and self.good_scans >= fb.recover_after_scans:
             events.append(FallbackLeft(t_s=t_s, scan=scan_no, healthy_scans=self.good_scans))
             self.mode = "auto"
@@ -300,25 +311,34 @@ class Supervisor:
 
         result = None
         if msg is not None and self.mode != "fallback":
-            # 2–4. compensate → estimate → optimise (inside the core).
-            y = np.array([msg.values[n] for n in self.outputs])
+            # 2–4. compensate → estimate → optimise (inside the core), once per sample, in order:
+            # the core steps with the plant's samples, not with the scans. A sample that came late
+            # is caught up (not held for), a lost one is a step with the last command held.
             manual = self.manual_outputs if self.mode == "manual" else None
-            result = self.core.scan(y, self.setpoints, msg.t_s, manual)
+            for sample, lost in accepted:
+                for _ in range(lost):
+                    self.core.hold(self.last_command)
+                y = np.array([sample.values[n] for n in self.outputs])
+                result = self.core.scan(y, self.setpoints, sample.t_s, manual)
+                if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
+                    c.solver_fallbacks += 1
+                    events.append(SolverFallback(t_s=sample.t_s, scan=scan_no,
+                                                 solver_status=result.mpc.solver_status))
+                for ev in result.events:
+                    c.fdt_alarms += ev.kind == "fdt_alarm"
+                    c.fct_rejections += ev.kind == "fct_rejected"
+                    retain |= ev.kind in ("compensation_applied", "compensation_reset")
+                    # The service's scan count (the FTCS counts its own updates).
+                    events.append(ev.model_copy(update={"scan": scan_no}))
             command = result.u
-            if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
-                c.solver_fallbacks += 1
-                events.append(SolverFallback(t_s=t_s, scan=scan_no, solver_status=result.mpc.solver_status))
-            for ev in result.events:
-                c.fdt_alarms += ev.kind == "fdt_alarm"
-                c.fct_rejections += ev.kind == "fct_rejected"
-                retain |= ev.kind in ("compensation_applied", "compensation_reset")
-                # The service's scan count (the FTCS counts its own updates).
-                events.append(ev.model_copy(update={"scan": scan_no}))
-        elif self.has_command or msg is None:
-            # No fresh data, or in fallback: never compute from stale data; hold or ramp.
-            command = self._fallback_command() if self.mode == "fallback" else self.last_command.copy()
+        elif self.mode == "fallback" and (self.has_command or msg is None):
+            # In fallback: never compute from stale data; hold or ramp, the predictor runs open loop.
+            command = self._fallback_command()
             self.core.hold(command)
         else:
+            # No sample yet this scan (or none published yet): hold the command. The core waits for
+            # the sample (a late one is caught up next scan; a lost one is held for when the next
+            # sample shows the gap).
             command = self.last_command.copy()
 
         # 5. guard: never publish NaN or a value outside the limits.

@@ -310,3 +310,27 @@ def test_every_event_kind_round_trips_through_its_record():
         assert parse_record(rec) == ev
     assert record(EVENT.validate_python(examples[1]))["level"] == "DEBUG"
     assert event_text(EVENT.validate_python(examples[0])).startswith("fault_isolated: location=sensor:temperature")
+
+
+def test_a_late_sample_is_caught_up_so_the_run_equals_the_on_time_run():
+    """The core steps with the plant's samples, not the scans: a sample that misses its scan and
+    arrives with the next one gives the same commands as on time (before, the empty scan
+    stepped the predictor open loop and every later command differed); a lost sample is
+    a step with the command held, as an empty scan was."""
+    cfg = ServiceConfig.builtin_csth()
+    rng = np.random.default_rng(3)
+    samples = [meas(k, {"level": 12.0 + rng.normal(0, 0.05), "temperature": 11.0 + rng.normal(0, 0.05)})
+               for k in range(40)]
+
+    def run(batches):
+        s = Supervisor(cfg, model_io.load(cfg.model))
+        return [s.scan(batch).command for batch in batches][-1], s
+
+    on_time, _ = run([[p] for p in samples])
+    late = [[p] for p in samples[:20]] + [[], samples[20:22]] + [[p] for p in samples[22:]]
+    caught_up, s = run(late)
+    assert caught_up == on_time and s.counters.late_samples == 1
+    # Sample 20 lost: the same commands whether or not its scan happened (the gap is the step).
+    lost_in_its_scan, _ = run([[p] for p in samples[:20]] + [[]] + [[p] for p in samples[21:]])
+    lost_no_scan, _ = run([[p] for p in samples[:20]] + [[p] for p in samples[21:]])
+    assert lost_in_its_scan == lost_no_scan != on_time
