@@ -6,16 +6,25 @@ compensation back and the event log exactly once, operator requests, garbage on 
 measurement topic, and fallback/recovery when the plant goes silent and comes back.
 
 The size of an isolated bias is checked twice: against the lock-step simulator (the same core
-and plant seed without bus or clock, so the distributed run must give its numbers: 1 %), and
-against the bias introduced, within 15 %: about two standard deviations of the GLR estimate
-over plant seeds on the CSTH (7 %, `apc simulate --trials 8`), so a single seed's estimate may
-be 10 % off and still right.
+and plant seed without bus or clock), and against the bias introduced, within 15 %: about two
+standard deviations of the GLR estimate over plant seeds on the CSTH (7 %, `apc simulate
+--trials 8`), so a single seed's estimate may be 10 % off and still right.
+
+The distributed run equals the lock-step one only while the plant got every command in time.
+On a loaded machine a late scan leaves the plant on the previous command for a period, and
+from there the real-time trajectory is another realisation of the same experiment. So the
+runs are compared sample by sample on the plant's noise-free outputs (the emulator's truth
+against the simulator's): up to the first sample where they differ the lock-step numbers must
+be met (1 %, and the same isolations); a figure taken after it is held to the spread of the
+estimate instead (15 % of the bias, two standard deviations), and extra isolations are
+allowed only after it.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -29,7 +38,7 @@ from plant_emulator.scenario import load_scenario
 from service import model as model_io
 from service.bus import Bus, ZenohSettings
 from service.runtime.eventlog import read_all
-from service.simulate import default_model_path, make_setup, simulate
+from service.simulate import Run, default_model_path, make_setup, simulate
 from service.wire import Keys, Measurement, Truth, decode
 
 pytestmark = pytest.mark.hil
@@ -106,21 +115,52 @@ class Watcher:
 
 
 @functools.cache
-def lockstep_events(scenario: str) -> tuple[dict, ...]:
-    """The FTCS events of the scenario run in lock-step at its own seed (one run per scenario)."""
+def lockstep(scenario: str) -> Run:
+    """The scenario run in lock-step at its own seed (one run per scenario)."""
     sc = load_scenario(ROOT / "scenarios" / scenario)
-    return tuple(simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed).events)
+    return simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed)
 
 
 def lockstep_compensation(scenario: str, t_s: float) -> dict[str, float]:
     """The cumulative compensation after the scan at t_s when the scenario runs in lock-step."""
     return {f"{e['location']['type']}:{e['location']['signal']}": e["cumulative"]
-            for e in lockstep_events(scenario) if e["kind"] == "compensation_applied" and e["t_s"] <= t_s}
+            for e in lockstep(scenario).events if e["kind"] == "compensation_applied" and e["t_s"] <= t_s}
 
 
-def check_bias(value: float, reference: float, introduced: float) -> None:
-    assert abs(value - reference) <= 0.01 * introduced, (value, reference)
+def divergence_s(scenario: str, truths: list[Truth]) -> float:
+    """Plant time of the first sample whose noise-free outputs differ from the lock-step run's
+    (inf: none did). Before it the plant got exactly the lock-step commands."""
+    run = lockstep(scenario)
+    names = model_io.load(default_model_path("csth")).output_names
+    for t in truths:
+        k = round((t.t_s - run.t_s[0]) / (run.t_s[1] - run.t_s[0]))
+        if k >= len(run.t_s) or any(abs(t.outputs[n] - run.y_true[k, i]) > 1e-9 for i, n in enumerate(names)):
+            return t.t_s
+    return math.inf
+
+
+def first_run(truths: list[Truth]) -> list[Truth]:
+    """The truths up to the emulator's first restart (its plant time starts again from 0)."""
+    end = next((i for i in range(1, len(truths)) if truths[i].t_s < truths[i - 1].t_s), len(truths))
+    return truths[:end]
+
+
+def check_bias(value: float, reference: float, introduced: float, same_run: bool) -> None:
+    """Lock-step's figure within 1 % while the runs are the same one, else within the estimate's
+    spread (15 %, see the module docstring); the bias introduced within 15 %."""
+    assert abs(value - reference) <= (0.01 if same_run else 0.15) * introduced, (value, reference, same_run)
     assert abs(value - introduced) <= 0.15 * introduced, (value, introduced)
+
+
+def check_isolations(scenario: str, logged: list[dict], diverged_s: float) -> None:
+    """Before the runs part, the service isolates what lock-step does; after, more may come."""
+    def where(events):
+        return [(e["location"]["type"], e["location"]["signal"]) for e in events]
+
+    print(f"{scenario}: distributed run = lock-step run up to plant time {diverged_s} s")
+    expected = [e for e in isolations(list(lockstep(scenario).events)) if e["t_s"] < diverged_s]
+    early = [e for e in logged if e["t_s"] < diverged_s]
+    assert where(early) == where(expected), (early, expected, diverged_s)
 
 
 def isolations(events: list[dict]) -> list[dict]:
@@ -189,7 +229,9 @@ def test_sensor_bias_through_router_with_kill9_restart_ops_and_garbage(router, t
         status = watch.status()
         comp = status["compensation"]
         reference = lockstep_compensation("csth-temperature-bias.toml", status["plant_time_s"])
-        check_bias(comp["sensor:temperature"], reference["sensor:temperature"], 0.4)
+        watch.pump()
+        same_run = divergence_s("csth-temperature-bias.toml", watch.truths) > status["plant_time_s"]
+        check_bias(comp["sensor:temperature"], reference["sensor:temperature"], 0.4, same_run)
         service.send_signal(signal.SIGKILL)
         service.wait(timeout=10)
         service = start_service(state, zenoh_args("client", router))
@@ -210,7 +252,8 @@ def test_sensor_bias_through_router_with_kill9_restart_ops_and_garbage(router, t
     ids = [e["id"] for e in log]
     assert ids == list(range(1, len(ids) + 1)), "event log ids must be contiguous, each event once"
     iso = isolations(log)
-    assert [e["location"] for e in iso] == [{"type": "sensor", "signal": "temperature"}]
+    check_isolations("csth-temperature-bias.toml", iso, divergence_s("csth-temperature-bias.toml", watch.truths))
+    assert iso[0]["location"] == {"type": "sensor", "signal": "temperature"}
     assert 400 <= iso[0]["occurred_s"] <= 520
     # Everything the operators were sent is in the log, exactly once.
     logged = {e["id"]: e for e in log}
@@ -237,7 +280,9 @@ def test_actuator_bias_peer_to_peer_then_plant_silence_and_recovery(free_port, t
         watch.wait_plant_time(900, 80)
         status = watch.status()
         reference = lockstep_compensation("csth-steam-valve-bias-3ma.toml", status["plant_time_s"])
-        check_bias(status["compensation"]["actuator:steam_valve"], reference["actuator:steam_valve"], 3.0)
+        watch.pump()
+        same_run = divergence_s("csth-steam-valve-bias-3ma.toml", watch.truths) > status["plant_time_s"]
+        check_bias(status["compensation"]["actuator:steam_valve"], reference["actuator:steam_valve"], 3.0, same_run)
         setpoint = status["setpoints"]["temperature"]
         emulator.send_signal(signal.SIGKILL)
         emulator.wait(timeout=10)
@@ -265,13 +310,14 @@ def test_actuator_bias_peer_to_peer_then_plant_silence_and_recovery(free_port, t
     assert fallback["level"] == "ERROR"
     iso = isolations(log)
     assert iso and iso[0]["location"] == {"type": "actuator", "signal": "steam_valve"}
+    # The emulator's first run: its truths, and what the service logged before the plant went silent.
+    truths = first_run(watch.truths)
+    diverged_s = divergence_s("csth-steam-valve-bias-3ma.toml", truths)
+    check_isolations("csth-steam-valve-bias-3ma.toml", [e for e in iso if e["id"] < fallback["id"]], diverged_s)
     check_bias(iso[0]["magnitude"], lockstep_compensation("csth-steam-valve-bias-3ma.toml", iso[0]["t_s"])[
-        "actuator:steam_valve"], 3.0)
-    # The first run's truth after accommodation: temperature back at setpoint.
-    first_run = [t for t in watch.truths[: next((i for i in range(1, len(watch.truths))
-                                                  if watch.truths[i].t_s < watch.truths[i - 1].t_s),
-                                                 len(watch.truths))]]
-    tail = np.array([t.outputs["temperature"] for t in first_run if t.t_s >= 600])
+        "actuator:steam_valve"], 3.0, diverged_s > iso[0]["t_s"])
+    # After accommodation: temperature back at setpoint.
+    tail = np.array([t.outputs["temperature"] for t in truths if t.t_s >= 600])
     assert tail.size > 100 and abs(tail.mean() - setpoint) < 0.12, (tail.mean(), setpoint)
 
     # The operators' recording, read back: one value per scan that had a measurement, the
