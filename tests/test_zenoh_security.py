@@ -12,6 +12,8 @@ have preceded.
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -220,3 +222,148 @@ def test_only_the_plant_can_announce_plant_liveliness(connect: Callable[[str], B
     assert service.wait_for_token(KEYS.plant_alive, timeout=WAIT_S)
     service.token(KEYS.apc_alive)
     assert operator.wait_for_token(KEYS.apc_alive, timeout=WAIT_S)
+
+
+# -- TLS (docs/security.md "TLS"): certificates made here with the openssl CLI ------------------
+
+def _openssl(*args: str) -> None:
+    subprocess.run(["openssl", *args], check=True, capture_output=True)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A CA; a router and a client certificate it signed (SAN localhost, 127.0.0.1); and a client
+    certificate from another CA."""
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is not installed")
+    d = tmp_path_factory.mktemp("pki")
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes")
+    for ca in ("ca", "rogue-ca"):
+        _openssl("req", "-x509", *ec, "-keyout", str(d / f"{ca}-key.pem"), "-out", str(d / f"{ca}.pem"),
+                 "-days", "2", "-subj", f"/CN=apc {ca}", "-addext", "basicConstraints=critical,CA:TRUE",
+                 "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    (d / "leaf.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
+                                "extendedKeyUsage=serverAuth,clientAuth\n")
+    for leaf, ca in (("router", "ca"), ("client", "ca"), ("rogue", "rogue-ca")):
+        _openssl("req", *ec, "-keyout", str(d / f"{leaf}-key.pem"), "-out", str(d / f"{leaf}.csr"),
+                 "-subj", f"/CN={leaf}")
+        _openssl("x509", "-req", "-in", str(d / f"{leaf}.csr"), "-CA", str(d / f"{ca}.pem"),
+                 "-CAkey", str(d / f"{ca}-key.pem"), "-CAcreateserial", "-out", str(d / f"{leaf}-cert.pem"),
+                 "-days", "2", "-extfile", str(d / "leaf.cnf"))
+    return d
+
+
+def _router_tls(pki: Path, mtls: bool) -> dict[str, object]:
+    """The router's `transport.link.tls` section as docs/security.md shows it."""
+    return {"listen_private_key": str(pki / "router-key.pem"), "listen_certificate": str(pki / "router-cert.pem"),
+            "root_ca_certificate": str(pki / "ca.pem"), "enable_mtls": mtls}
+
+
+def _client_tls(pki: Path, ca: str = "ca", cert: str | None = None) -> dict[str, object]:
+    """A client's `transport.link.tls` section: trust `ca`; with `cert`, present it (mTLS)."""
+    tls: dict[str, object] = {"root_ca_certificate": str(pki / f"{ca}.pem")}
+    if cert is not None:
+        tls |= {"enable_mtls": True, "connect_private_key": str(pki / f"{cert}-key.pem"),
+                "connect_certificate": str(pki / f"{cert}-cert.pem")}
+    return tls
+
+
+def _plain_router(endpoint: str, tls: dict[str, object]) -> zenoh.Session:
+    return zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "router", "listen": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": tls}}})))
+
+
+def _tls_client(endpoint: str, tls: dict[str, object]) -> zenoh.Session:
+    return zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": tls}}})))
+
+
+def test_tls_client_must_trust_the_routers_certificate(pki: Path, free_port: Callable[[], int]) -> None:
+    endpoint = f"tls/localhost:{free_port()}"
+    router = _plain_router(endpoint, _router_tls(pki, mtls=False))
+    try:
+        with pytest.raises(zenoh.ZError):  # the router's certificate is not signed by the CA it trusts
+            _tls_client(endpoint, _client_tls(pki, ca="rogue-ca"))
+        with pytest.raises(zenoh.ZError):  # a plain TCP client cannot talk to a TLS endpoint
+            zenoh.open(_config(endpoint.replace("tls/", "tcp/"), None))
+        session = _tls_client(endpoint, _client_tls(pki))
+        assert len(list(session.info.routers_zid())) == 1
+        session.close()
+    finally:
+        router.close()
+
+
+@pytest.mark.parametrize("cert", [None, "rogue"], ids=["no-certificate", "certificate-of-another-ca"])
+def test_mtls_refuses_a_client_without_a_certificate_signed_by_its_ca(
+    pki: Path, free_port: Callable[[], int], cert: str | None
+) -> None:
+    endpoint = f"tls/localhost:{free_port()}"
+    router = _plain_router(endpoint, _router_tls(pki, mtls=True))
+    try:
+        with pytest.raises(zenoh.ZError):
+            _tls_client(endpoint, _client_tls(pki, cert=cert))
+        session = _tls_client(endpoint, _client_tls(pki, cert="client"))  # the control: signed by the CA
+        assert len(list(session.info.routers_zid())) == 1
+        session.close()
+    finally:
+        router.close()
+
+
+@pytest.fixture
+def tls_router(pki: Path, free_port: Callable[[], int]) -> Iterator[str]:
+    """The shipped secured router (usrpwd + ACL) listening on TLS with mTLS; yields its endpoint."""
+    endpoint = f"tls/localhost:{free_port()}"
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / "zenoh-router.json5"))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(ZENOH_DIR / "credentials.txt")))
+    conf.insert_json5("transport/link/tls", json.dumps(_router_tls(pki, mtls=True)))
+    router = zenoh.open(conf)
+    try:
+        yield endpoint
+    finally:
+        router.close()
+
+
+@pytest.fixture
+def tls_connect(tls_router: str, pki: Path, tmp_path: Path) -> Iterator[Callable[[str], Bus]]:
+    """tls_connect(identity): a Bus with that identity's shipped client config over TLS, with the
+    client certificate (mTLS), to the secured TLS router."""
+    endpoint = tls_router
+    opened: list[Bus] = []
+
+    def open_as(identity: str) -> Bus:
+        # The shipped client file plus the TLS section of docs/security.md, written out as a file.
+        conf = zenoh.Config.from_file(str(ZENOH_DIR / f"zenoh-{identity}.json5"))
+        conf.insert_json5("transport/link/tls", json.dumps(_client_tls(pki, cert="client")))
+        path = tmp_path / f"zenoh-{identity}-tls.json5"
+        path.write_text(str(conf))
+        bus = Bus(ZenohSettings(config_file=path, connect=[endpoint]))
+        opened.append(bus)
+        return bus
+
+    yield open_as
+    for bus in reversed(opened):
+        bus.close()
+
+
+def test_usrpwd_and_acl_hold_over_mtls(tls_connect: Callable[[str], Bus], pki: Path) -> None:
+    """The secured profile over TLS: the allowed flows pass, a forged command is not delivered,
+    and a client with a valid certificate but no credentials is still refused."""
+    service, plant, operator = tls_connect("service"), tls_connect("plant"), tls_connect("operator")
+    service.queryable(KEYS.ops, lambda payload: b"ok")
+    _wait_answered(operator, KEYS.ops)
+    cmd_in, meas_in = plant.subscribe(KEYS.cmd), service.subscribe(KEYS.meas)
+    _publish_when_matched(plant, KEYS.meas, b"meas-1")
+    assert meas_in.get(WAIT_S) == b"meas-1"
+
+    def barrier() -> None:
+        assert operator.query(KEYS.ops) == [b"ok"]
+
+    _assert_not_delivered(cmd_in, lambda: operator.publisher(KEYS.cmd).put(b"forged"), barrier, service, KEYS.cmd)
+
+
+def test_a_valid_certificate_without_credentials_is_refused(tls_router: str, pki: Path) -> None:
+    with pytest.raises(zenoh.ZError):
+        _tls_client(tls_router, _client_tls(pki, cert="client"))
