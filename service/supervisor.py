@@ -168,7 +168,8 @@ class Accepted(NamedTuple):
 @dataclass
 class Counters:
     scans: int = 0
-    late_samples: int = 0
+    late_samples: int = 0  # scans without a valid sample
+    valid_samples: int = 0  # samples accepted (a late one is caught up in the next scan)
     rejected: Counter = field(default_factory=Counter)
     fdt_alarms: int = 0
     fct_rejections: int = 0
@@ -286,6 +287,7 @@ class Supervisor:
         t_before = self.last_t_s
         accepted = self.valid_samples(samples, window)
         msg = accepted[-1].sample if accepted else None
+        c.valid_samples += len(accepted)
         t_s = msg.t_s if msg is not None else t_before
         if msg is None:
             c.late_samples += 1
@@ -434,6 +436,7 @@ class Supervisor:
             "manual_outputs": dict(zip(self.inputs, map(float, self.manual_outputs), strict=True)),
             "last_command": dict(zip(self.inputs, map(float, self.last_command), strict=True)),
             "compensation": comp, "scans": c.scans, "late_samples": c.late_samples,
+            "valid_samples": c.valid_samples,
             "rejected": dict(c.rejected), "fdt_alarms": c.fdt_alarms, "fct_rejections": c.fct_rejections,
             "solver_fallbacks": c.solver_fallbacks, "last_seq": self.last_seq, "plant_time_s": self.last_t_s,
         }

@@ -61,16 +61,17 @@ def events_of(state: Path, kind: str) -> list[dict]:
 class Loop:
     """Service + emulator peer to peer on loopback, and the test's own session."""
 
-    def __init__(self, tmp_path: Path, endpoint: str, scenario: str = SCENARIO) -> None:
-        self.state, self.endpoint, self.scenario = tmp_path / "state", endpoint, scenario
-        self.service = start_service(self.state, zenoh_args("listen", endpoint))
+    def __init__(self, tmp_path: Path, endpoint: str, scenario: str = SCENARIO,
+                 duration_s: float | None = None, scale: float = 25.0) -> None:
+        self.state, self.endpoint, self.scenario, self.scale = tmp_path / "state", endpoint, scenario, scale
+        self.service = start_service(self.state, zenoh_args("listen", endpoint), scale=scale)
         time.sleep(1.5)
         self.watch = Watcher(ZenohSettings(connect=[endpoint], multicast_scouting=False))
         self.cmds = self.watch.bus.subscribe(KEYS.cmd, maxlen=1_000_000)
-        self.emulator = start_emulator(scenario, zenoh_args("connect", endpoint))
+        self.emulator = start_emulator(scenario, zenoh_args("connect", endpoint), duration_s, scale)
 
     def restart_service(self) -> None:
-        self.service = start_service(self.state, zenoh_args("listen", self.endpoint))
+        self.service = start_service(self.state, zenoh_args("listen", self.endpoint), scale=self.scale)
 
     def close(self) -> None:
         stop(self.service)  # first: a plant that stops first is a plant loss (a fallback)
@@ -122,8 +123,10 @@ def test_measurement_fuzzing(tmp_path, free_port):
         before = loop.watch.status()
         sent = 0
         while sent < n:
-            loop.watch.pump()
-            real = decode(Measurement, loop.watch.raw_meas[-1])
+            loop.watch.pump()  # (the watcher also sees its own forgeries: the truth says what is real)
+            truth = loop.watch.truths[-1]
+            real = Measurement(plant_id=truth.plant_id, seq=truth.seq, t_s=truth.t_s, wall_time=time.time(),
+                               values={n: truth.outputs[n] for n in ("level", "temperature")})
             for _ in range(5):  # five forgeries per real sample, spread over the run
                 loop.watch.meas_pub.put(forged_measurements(real, rng))
                 sent += 1
@@ -211,11 +214,16 @@ print(n)
 
 
 def test_junk_flood(tmp_path, free_port):
+    """At time scale 10 (100 ms periods), as the issue's campaign: the flooder takes one of the
+    two cores, and at ×25 the plant's own samples then often missed their scan (all were still
+    used, caught up a scan later)."""
     duration = 10.0 * SIZE
-    loop = Loop(tmp_path, f"tcp/127.0.0.1:{free_port()}")
+    loop = Loop(tmp_path, f"tcp/127.0.0.1:{free_port()}", scale=10.0)
     try:
-        loop.watch.wait_plant_time(60, 60)
+        loop.watch.wait_plant_time(20, 60)
         before = loop.watch.status()
+        loop.watch.pump()
+        seq0 = loop.watch.truths[-1].seq
         flood = subprocess.Popen([sys.executable, "-c", FLOOD, loop.endpoint, KEYS.meas, str(duration)],
                                  stdout=subprocess.PIPE, text=True)
         latencies = []
@@ -226,22 +234,26 @@ def test_junk_flood(tmp_path, free_port):
             time.sleep(0.05)
         flooded = int(flood.stdout.read().strip() or 0)
         after = loop.watch.status()
+        loop.watch.pump()
+        published = loop.watch.truths[-1].seq - seq0
     finally:
         loop.close()
     scans = after["scans"] - before["scans"]
     late = after["late_samples"] - before["late_samples"]
     fallbacks = len(events_of(loop.state, "fallback_entered"))
     lat_ms = np.array(latencies) * 1e3
+    used = after["valid_samples"] - before["valid_samples"]
     report("flood", duration_s=duration, junk_messages=flooded, scans=scans, scans_without_valid_sample=late,
+           plant_samples=published, valid_samples_used=used,
            fallbacks=fallbacks, status_p50_ms=round(float(np.median(lat_ms)), 1),
            status_p99_ms=round(float(np.percentile(lat_ms, 99)), 1), status_queries=len(lat_ms))
-    assert fallbacks == 0 and late <= 0.05 * scans
+    assert fallbacks == 0 and late <= 0.05 * scans and used >= 0.95 * published
     assert np.percentile(lat_ms, 99) <= 50.0
 
 
 def test_random_kill9(tmp_path, free_port):
     cycles = max(2, int(20 * SIZE))
-    loop = Loop(tmp_path, f"tcp/127.0.0.1:{free_port()}", "csth-sequential.toml")
+    loop = Loop(tmp_path, f"tcp/127.0.0.1:{free_port()}", "csth-sequential.toml", duration_s=100_000)
     rng = random.Random(15)
     bumps, moves, lost, setpoint = [], [], 0, None
     try:

@@ -55,16 +55,17 @@ def zenoh_args(mode: str, endpoint: str) -> list[str]:
     return [*mode_flag, flag, endpoint, "--no-multicast"]
 
 
-def start_service(state: Path, zenoh: list[str], rrd: Path | None = None) -> subprocess.Popen:
+def start_service(state: Path, zenoh: list[str], rrd: Path | None = None, scale: float = SCALE) -> subprocess.Popen:
     extra = ["--rrd", str(rrd)] if rrd else []
-    return subprocess.Popen([*APC, "serve", "--time-scale", str(SCALE), "--state-dir", str(state), "--quiet",
+    return subprocess.Popen([*APC, "serve", "--time-scale", str(scale), "--state-dir", str(state), "--quiet",
                              *extra, *zenoh], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def start_emulator(scenario: str, zenoh: list[str], duration_s: float | None = None) -> subprocess.Popen:
+def start_emulator(scenario: str, zenoh: list[str], duration_s: float | None = None,
+                   scale: float = SCALE) -> subprocess.Popen:
     extra = ["--duration-s", str(duration_s)] if duration_s else []
     return subprocess.Popen([*APC, "emulate", "--scenario", str(ROOT / "scenarios" / scenario), "--time-scale",
-                             str(SCALE), "--quiet", *extra, *zenoh], cwd=ROOT, stdout=subprocess.PIPE,
+                             str(scale), "--quiet", *extra, *zenoh], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
 
 
