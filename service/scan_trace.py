@@ -8,17 +8,18 @@ traces with `scan_trace` and their event lines with `trace_event`, and hand them
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal, get_args
+from typing import TYPE_CHECKING, get_args
 
 import numpy as np
+from pydantic import BaseModel
+
+from service.events import Level, event_text, level_of
 
 if TYPE_CHECKING:
     from service.controller import ControlCore, ScanResult
 
-TraceLevel = Literal["INFO", "WARN", "ERROR", "DEBUG"]
+TraceLevel = Level
 TRACE_LEVELS: tuple[str, ...] = get_args(TraceLevel)
-# Fields of an event record that the text line does not repeat (shown elsewhere, or bookkeeping).
-_NOT_IN_TEXT = {"kind", "t_s", "scan", "level", "operator_visible", "id"}
 
 
 @dataclass(frozen=True)
@@ -104,11 +105,6 @@ def scan_trace(
     )
 
 
-def event_text(event: dict[str, Any]) -> str:
-    """The text line of an event record: "<kind>: field=value, ..."."""
-    return f"{event['kind']}: " + ", ".join(f"{k}={v}" for k, v in event.items() if k not in _NOT_IN_TEXT)
-
-
-def trace_event(event: dict[str, Any], scan: int, t_s: float) -> TraceEvent:
-    """The text-log line of an event record (a dict with "kind" and "level") at scan `scan`."""
-    return TraceEvent(scan, t_s, event["level"], event_text(event))
+def trace_event(event: BaseModel, scan: int, t_s: float) -> TraceEvent:
+    """The text-log line of a typed event (service.events) at scan `scan`: its level and its one text."""
+    return TraceEvent(scan, t_s, level_of(event), event_text(event))

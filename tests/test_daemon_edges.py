@@ -8,6 +8,7 @@ import threading
 from pathlib import Path
 
 from service import daemon
+from service.events import SolverFallback
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
 
@@ -19,10 +20,10 @@ class StalledStore(RetainedStore):
         super().__init__(directory)
         self.entered, self.release = threading.Event(), threading.Event()
 
-    def save(self, state: dict) -> None:
+    def save(self, state: dict, durable: bool = True) -> None:
         self.entered.set()
         self.release.wait()
-        super().save(state)
+        super().save(state, durable=durable)
 
 
 def test_writer_submit_never_waits_on_a_stalled_disk(tmp_path: Path) -> None:
@@ -37,7 +38,7 @@ def test_writer_submit_never_waits_on_a_stalled_disk(tmp_path: Path) -> None:
 
     def scan_thread() -> None:
         for k in range(scans):
-            writer.submit({"scan": k}, [{"kind": "x", "scan": k}])
+            writer.submit({"scan": k}, [SolverFallback(t_s=float(k), scan=k, solver_status="test")])
         done.set()
 
     try:

@@ -17,6 +17,7 @@ from service.identification import data as data_io
 from service.identification import gobf, reduction, run, subspace
 from service.identification.excitation import ExcitationSpec, design, gbn, mls, prbs
 from service.identification.validation import correlation, dc_gain, residual_tests, step_response
+from service.paths import models_dir
 
 # A known 2 × 2 innovations model, n = 3: a complex pair 0.9 ± 0.2j and a real pole 0.6;
 # predictor poles −0.137, 0.563, 0.674.
@@ -268,9 +269,9 @@ def test_csth_model_is_stable_white_and_has_the_emulators_gains(csth_model):
 
 def test_shipped_models_load_and_carry_their_provenance():
     for name in ("csth", "scp"):
-        m = model_io.load(run.REPO / "models" / f"{name}.json")
+        m = model_io.load(models_dir() / f"{name}.json")
         assert m.provenance["plant"] == name and m.provenance["validation"]
-    scp = model_io.load(run.REPO / "models" / "scp.json")
+    scp = model_io.load(models_dir() / "scp.json")
     assert scp.sample_time_s == 240.0
     # SCP case 1: the identified DC gain against the problem's nominal gains (SCP.md), within
     # 10 % of each output's largest (measured: 3.4 % at most).
@@ -326,7 +327,7 @@ def _readme_without_figures(text: str) -> list[str]:
 
 
 def test_same_system_check_tells_rounding_from_a_different_system():
-    shipped = model_io.load(run.REPO / "models" / "scp.json")
+    shipped = model_io.load(models_dir() / "scp.json")
     rounded = dataclasses.replace(shipped, k=shipped.k * (1 + 1e-6), gamma=shipped.gamma * (1 - 1e-6))
     assert_same_system(rounded, shipped)
     with pytest.raises(AssertionError):  # a 1 % gain change is a different system
@@ -342,7 +343,7 @@ def test_same_system_check_tells_rounding_from_a_different_system():
 @pytest.mark.slow
 def test_regenerate_shipped_gives_the_same_systems(tmp_path):
     assert run.regenerate_shipped(tmp_path) == 0
-    shipped = run.REPO / "models"
+    shipped = models_dir()
     for name in ("csth", "scp"):
         differences = same_system_differences(model_io.load(tmp_path / f"{name}.json"),
                                               model_io.load(shipped / f"{name}.json"))

@@ -168,14 +168,14 @@ def test_recording_uses_the_service_levels_and_texts(tmp_path: Path) -> None:
     supervisor's (INFO | WARN | ERROR | DEBUG, not 'warning'/'info'), texts the event log's."""
     from test_traces import read_rrd
 
+    from service.events import FTCS_LEVELS
     from service.simulate.recording import write_rrd
-    from service.supervisor import ftcs_event_level
 
     setup = sim.make_setup(_csth_bias(650, seed=8), model_io.load(ROOT / "models" / "csth.json"))
     temporal, _, _ = read_rrd(write_rrd(setup, True, 8, tmp_path / "run.rrd"))
     events = sim.simulate(setup, True, 8).events
     log = temporal["/events"]
-    assert [v[0] for _, _, v in log["TextLog:level"]] == [ftcs_event_level(e["kind"]) for e in events]
+    assert [v[0] for _, _, v in log["TextLog:level"]] == [FTCS_LEVELS[e["kind"]] for e in events]
     assert {v[0] for _, _, v in log["TextLog:level"]} == {"DEBUG", "WARN", "INFO"}
     assert [v[0].split(":")[0] for _, _, v in log["TextLog:text"]] == [e["kind"] for e in events]
     # The reference and the predictions, as in the service's recording.

@@ -21,7 +21,6 @@ from service.controller import ControlCore
 from service.model import InnovationsModel
 from service.scan_trace import ScanTrace, TraceEvent, scan_trace, trace_event
 from service.simulate.setup import Setup
-from service.supervisor import ftcs_event_level
 
 
 @dataclass
@@ -69,14 +68,12 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
         if np.all(np.isfinite(y)):
             res = core.scan(y, setpoint, s.t_s)
             u = res.u
-            events = [e.model_dump(mode="json") for e in res.events]
-            run.events.extend(events)
+            run.events.extend(e.model_dump(mode="json") for e in res.events)
             if record:
                 truth = np.array([s.true_outputs[name] for name in names])
                 run.traces.append(scan_trace(core, res, scan=k, t_s=s.t_s, measured=y, truth=truth,
                                              setpoint=setpoint, command=u, mode="auto"))
-                run.trace_events.extend(trace_event(e | {"level": ftcs_event_level(e["kind"])}, k, s.t_s)
-                                        for e in events)
+                run.trace_events.extend(trace_event(e, k, s.t_s) for e in res.events)
         else:
             core.hold(u)
             run.held_scans += 1
