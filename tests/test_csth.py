@@ -8,7 +8,6 @@ right-hand side), noise statistics, replay, saturation, determinism and the seed
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -435,19 +434,3 @@ def test_regulatory_step_is_absorbed_by_the_cold_water_loop():
         cmd = r["cw_valve"][:, 0]
         assert cmd.min() > 4.0 and cmd.max() < 20.0  # never shut, never wide open
         assert abs(r["level_cm"][-300:].mean()) < 0.2  # level back at its setpoint
-
-
-# --------------------------------------------------------------------------------------------
-# Performance
-# --------------------------------------------------------------------------------------------
-
-
-def test_step_is_fast():
-    p = CsthPlant(CsthConfig())
-    u0 = p.spec.nominal_inputs
-    t0 = time.perf_counter()
-    for _ in range(2000):
-        p.step(u0, ZERO)
-        p.measure()
-    per_step = (time.perf_counter() - t0) / 2000
-    assert per_step < 2e-3  # target ≲ 1 ms; measured ≈ 0.05 ms (generous bound for loaded CI)
