@@ -23,20 +23,24 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("--scales", type=float, nargs="*", default=[0.09, 0.15, 0.2, 0.25, 0.3])
     c.add_argument("--seeds", type=int, default=8)
     c.add_argument("--samples", type=int, default=2000)
-    b = sub.add_parser("bench", help="time per 1 s sample")
-    b.add_argument("--samples", type=int, default=5000)
+    b = sub.add_parser("bench", help="CPU time per 1 s sample (step + measure), best of --repeats runs")
+    b.add_argument("--samples", type=int, default=3000)
+    b.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args(argv)
 
     if a.cmd == "bench":
+        # CPU time, best of several runs: what the plant costs, not what other processes take.
         for cfg in (CsthConfig(), CsthConfig(preset="published", noise="generated")):
-            p = CsthPlant(cfg)
-            u0, d0 = p.spec.nominal_inputs, np.zeros(1)
-            t0 = time.perf_counter()
-            for _ in range(a.samples):
-                p.step(u0, d0)
-                p.measure()
-            dt = (time.perf_counter() - t0) / a.samples
-            print(f"{cfg.preset:9s} substeps {cfg.substeps}: {dt * 1e6:.1f} µs per sample (step + measure)")
+            best = float("inf")
+            for _ in range(a.repeats):
+                p = CsthPlant(cfg)
+                u0, d0 = p.spec.nominal_inputs, np.zeros(1)
+                t0 = time.process_time()
+                for _ in range(a.samples):
+                    p.step(u0, d0)
+                    p.measure()
+                best = min(best, (time.process_time() - t0) / a.samples)
+            print(f"{cfg.preset:9s} substeps {cfg.substeps}: {best * 1e6:.1f} µs CPU per sample (step + measure)")
         return
 
     eq = equilibrium(SEED_CONSTANTS)
