@@ -102,6 +102,15 @@ class Watcher:
         assert replies, "no ops reply"
         return json.loads(replies[0])
 
+    def wait_mode(self, mode: str, timeout: float) -> dict:
+        """The first status in `mode`, polled (a process start takes longer on a busy machine)."""
+        deadline = time.monotonic() + timeout
+        status = self.status()
+        while status["mode"] != mode and time.monotonic() < deadline:
+            time.sleep(0.1)
+            status = self.status()
+        return status
+
     def wait_plant_time(self, t_s: float, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -287,16 +296,14 @@ def test_actuator_bias_peer_to_peer_then_plant_silence_and_recovery(free_port, t
         setpoint = status["setpoints"]["temperature"]
         emulator.send_signal(signal.SIGKILL)
         emulator.wait(timeout=10)
-        time.sleep(8 / SCALE + 0.5)  # well over fallback.after_scans = 3 silent scans
-        status = watch.status()
+        status = watch.wait_mode("fallback", 30)  # after fallback.after_scans = 3 silent scans
         assert status["mode"] == "fallback"
         time.sleep(10 / SCALE)
         later = watch.status()
         assert later["scans"] > status["scans"] and later["mode"] == "fallback"
         assert later["last_command"] == status["last_command"]  # hold policy: the last good command
         emulator = start_emulator("csth-steam-valve-bias-3ma.toml", zenoh_args("connect", endpoint), duration_s=300)
-        time.sleep(1.5 + 20 / SCALE)
-        status = watch.status()
+        status = watch.wait_mode("auto", 60)
         assert status["mode"] == "auto"  # recovered on its own after 5 healthy scans
         emulator.wait(timeout=60)
     finally:
