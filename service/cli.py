@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("service.simulate", "lock-step closed-loop simulation and Monte Carlo studies"),
     "reproduce": ("service.reproduce", "reproduce the paper's studies and write REPORT.md"),
     "demo": ("service.demo", "the demo: emulator + service over Zenoh, sequential CSTH faults"),
+    "state": ("service.state_cli", "show or reset the service's retained state (apc state show|reset --state-dir DIR)"),
     "bench": ("service.bench", "benchmarks that print figures (apc bench core)"),
 }
 

@@ -1,7 +1,12 @@
 """The service configuration: a TOML file validated with pydantic; every error names its field.
 
 `apc serve` without `--config` runs `ServiceConfig.builtin_csth()`: the CSTH with the
-shipped model and the paper's tuning. Environment variables override deployment
+shipped model and the paper's tuning. A config file names what it controls: `plant_id`,
+`model` (a path relative to the file, or `shipped:<name>` for a shipped model) and the
+controller's input limits (`[controller] u_low`, `u_high`) are required, so a user's plant never
+runs on the CSTH's defaults. `check_against_model` checks the file against its model (every
+signal name and vector size, setpoints within limits and ranges, the sample time) and returns the
+warnings; every error names the file, the section and the field. Environment variables override deployment
 settings: APC_ZENOH_CONNECT / APC_ZENOH_LISTEN (comma-separated endpoints),
 APC_ZENOH_MODE, APC_STATE_DIR; the shipped model is found through APC_MODELS_DIR
 (`service.paths`). The [zenoh] and [rerun] tables are `service.settings`.
@@ -15,10 +20,12 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
 from service.errors import describe
 from service.ftcs import FtcsConfig
+from service.ftcs.locations import parse_location
+from service.model import InnovationsModel
 from service.mpc import MpcConfig
 from service.paths import shipped_model_path
 from service.settings import RerunSettings, ZenohSettings
@@ -32,6 +39,15 @@ class FtcsSection(FtcsConfig):
     """FTCS parameters plus whether it starts switched on (operators can switch it at run time)."""
 
     active: bool = True
+    settle_scans: int | None = Field(
+        None, ge=0, description="after a start, a restart and every return to auto the FDI predictor only "
+        "tracks the plant for this many scans (no detection), so its initial state settles without an "
+        "alarm; None: one window (`window` scans)")
+
+    @property
+    def settling(self) -> int:
+        """Scans of tracking only before detection starts."""
+        return self.window if self.settle_scans is None else self.settle_scans
 
 
 class FallbackPolicy(BaseModel):
@@ -80,6 +96,12 @@ class ServiceConfig(BaseModel):
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     rerun: RerunSettings | None = None
     eventlog: EventLogSettings = Field(default_factory=EventLogSettings)
+    # Where the config came from, for error messages ("the built-in configuration" or the file).
+    _source: str = PrivateAttr("the built-in configuration")
+
+    @property
+    def source(self) -> str:
+        return self._source
 
     @model_validator(mode="after")
     def _check(self) -> ServiceConfig:
@@ -98,8 +120,20 @@ class ServiceConfig(BaseModel):
 # --zenoh-config file keeps its own mode and scouting).
 # NAMUR NE 43: on a 4–20 mA loop a signal below 3.6 mA or above 21 mA is a failure signal
 # (broken wire, short circuit, transmitter fault), never a measurement.
+# No FTCS settling: the shipped model's operating point is the emulator's initial steady state,
+# so there is nothing to settle, and the service stays scan for scan the lock-step simulator's run.
 NAMUR_NE43_MA = (3.6, 21.0)
-BUILTIN_CSTH: dict[str, Any] = {"measurement_ranges": {"level": NAMUR_NE43_MA, "temperature": NAMUR_NE43_MA}}
+BUILTIN_CSTH: dict[str, Any] = {"measurement_ranges": {"level": NAMUR_NE43_MA, "temperature": NAMUR_NE43_MA},
+                                "ftcs": FtcsConfig.csth().model_dump() | {"settle_scans": 0}}
+
+# What a config file must say itself (section, field, why).
+REQUIRED_IN_FILE: tuple[tuple[str | None, str, str], ...] = (
+    (None, "plant_id", "the plant this service controls (keys plant/<id>/...)"),
+    (None, "model", "the model file (a path relative to this file, or shipped:<name>)"),
+    ("controller", "u_low", "the lowest command per input, in engineering units"),
+    ("controller", "u_high", "the highest command per input, in engineering units"),
+)
+SHIPPED_PREFIX = "shipped:"
 
 
 def load_config(path: Path | None, env: dict[str, str] | None = None) -> ServiceConfig:
@@ -114,6 +148,13 @@ def load_config(path: Path | None, env: dict[str, str] | None = None) -> Service
         except (OSError, tomllib.TOMLDecodeError) as err:
             raise ConfigError(f"{path}: cannot read config: {err}") from None
         base = Path(path).resolve().parent
+        missing = [(section, name, why) for section, name, why in REQUIRED_IN_FILE
+                   if name not in (data if section is None else data.get(section) or {})]
+        if missing:
+            raise ConfigError("; ".join(f"{field_path(path, section, name)}: required ({why})"
+                                        for section, name, why in missing))
+        if str(data["model"]).startswith(SHIPPED_PREFIX):
+            data["model"] = str(shipped_model_path(str(data["model"])[len(SHIPPED_PREFIX):]))
     zenoh = dict(data.get("zenoh") or {})
     if "APC_ZENOH_CONNECT" in env:
         zenoh["connect"] = [e for e in env["APC_ZENOH_CONNECT"].split(",") if e]
@@ -132,4 +173,91 @@ def load_config(path: Path | None, env: dict[str, str] | None = None) -> Service
     # Relative model paths are relative to the config file.
     if path is not None and not cfg.model.is_absolute():
         cfg = cfg.model_copy(update={"model": base / cfg.model})
+    if path is not None:
+        cfg._source = str(path)
     return cfg
+
+
+def field_path(source: str | Path, section: str | None, name: str) -> str:
+    """How an error names a field: `FILE [section] name` (`FILE name` at the top level)."""
+    return f"{source} [{section}] {name}" if section else f"{source} {name}"
+
+
+def _names(kind: str, names: tuple[str, ...] | list[str]) -> str:
+    return f"{len(names)} {kind}{'s' if len(names) != 1 else ''} ({', '.join(names)})"
+
+
+def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str]:
+    """Cross-field checks of a configuration against its model. Raises ConfigError listing every
+    error (each naming file, section and field); returns the warnings (things that work but that
+    an engineer should have decided on purpose)."""
+    src = cfg.source
+    outputs, inputs = list(model.output_names), list(model.input_names)
+    errors: list[str] = []
+    warnings: list[str] = []
+
+    def err(section: str | None, name: str, text: str) -> None:
+        errors.append(f"{field_path(src, section, name)}: {text}")
+
+    def known(section: str | None, name: str, keys: Any, signals: list[str], kind: str) -> None:
+        for key in keys:
+            if key not in signals:
+                err(section, f"{name}.{key}" if name else key,
+                    f"{key!r} is not {'an' if kind[0] in 'aeiou' else 'a'} {kind} of the model "
+                    f"({', '.join(signals)})")
+
+    known(None, "setpoints", cfg.setpoints, outputs, "output")
+    known(None, "measurement_ranges", cfg.measurement_ranges, outputs, "output")
+    known("fallback", "safe_outputs", cfg.fallback.safe_outputs, inputs, "input")
+    ctl = cfg.controller
+    sized = {"output": (outputs, ("we", "setpoint_filter", "y_low", "y_high")),
+             "input": (inputs, ("wu", "ws", "u_low", "u_high", "du_max"))}
+    for kind, (signals, fields) in sized.items():
+        for name in fields:
+            v = getattr(ctl, name)
+            if v is not None and len(v) != len(signals):
+                err("controller", name, f"{len(v)} entr{'y' if len(v) == 1 else 'ies'}, the model has "
+                    f"{_names(kind, signals)}")
+    if cfg.ftcs is not None:
+        signals = {"sensor": outputs, "actuator": inputs, "disturbance": outputs}
+        for field, keys in (("enabled", cfg.ftcs.enabled or []), ("compensation_bounds", cfg.ftcs.compensation_bounds)):
+            for key in keys:
+                loc = parse_location(key)
+                if loc.signal not in signals[loc.type]:
+                    err("ftcs", field, f"{key!r}: {loc.signal!r} is not a{'n' if loc.type == 'actuator' else ''} "
+                        f"{'input' if loc.type == 'actuator' else 'output'} of the model "
+                        f"({', '.join(signals[loc.type])})")
+    if not math.isclose(cfg.period_s, model.sample_time_s, rel_tol=1e-9):
+        err(None, "period_s", f"{cfg.period_s} s, but the model {cfg.model} is sampled at {model.sample_time_s} s "
+            "(the predictor steps once per scan; identify the model at the scan period)")
+    if errors:
+        raise ConfigError("\n".join(errors))
+
+    def limit(values: list[float | None] | None, i: int, missing: float) -> float:
+        return missing if values is None or values[i] is None else float(values[i])
+
+    for i, name in enumerate(outputs):
+        lo = max(limit(ctl.y_low, i, -math.inf), cfg.measurement_ranges.get(name, (-math.inf, math.inf))[0])
+        hi = min(limit(ctl.y_high, i, math.inf), cfg.measurement_ranges.get(name, (-math.inf, math.inf))[1])
+        if name in cfg.setpoints and not lo <= cfg.setpoints[name] <= hi:
+            err(None, f"setpoints.{name}", f"{cfg.setpoints[name]} outside [{lo}, {hi}] (controller y_low/y_high "
+                "and measurement_ranges)")
+        if name not in cfg.setpoints and not lo <= model.y0[i] <= hi:
+            err(None, f"setpoints.{name}", f"not set, and the default (the model's y0 {model.y0[i]:.6g}) is "
+                f"outside [{lo}, {hi}]")
+        if name not in cfg.measurement_ranges:
+            warnings.append(f"{field_path(src, None, 'measurement_ranges')}: no range for {name!r}: a sample is "
+                            "not checked against a transmitter range")
+    for i, name in enumerate(inputs):
+        lo, hi = limit(ctl.u_low, i, -math.inf), limit(ctl.u_high, i, math.inf)
+        if not lo <= model.u0[i] <= hi:
+            err("controller", "u_low", f"the model's operating point {name} = {model.u0[i]:.6g} is outside "
+                f"[{lo}, {hi}]")
+        if name in cfg.fallback.safe_outputs and not lo <= cfg.fallback.safe_outputs[name] <= hi:
+            err("fallback", f"safe_outputs.{name}", f"{cfg.fallback.safe_outputs[name]} outside [{lo}, {hi}]")
+        if math.isinf(lo) or math.isinf(hi):
+            warnings.append(f"{field_path(src, 'controller', 'u_low' if math.isinf(lo) else 'u_high')}: "
+                            f"no limit for {name!r}")
+    if errors:
+        raise ConfigError("\n".join(errors))
+    return warnings

@@ -48,7 +48,7 @@ class ControlCore:
 
     def __init__(
         self, model: InnovationsModel, mpc_config: MpcConfig, ftcs_config: FtcsConfig | None = None,
-        ftcs_enabled: bool = True,
+        ftcs_enabled: bool = True, ftcs_settle_scans: int = 0,
     ) -> None:
         self.model = model
         self.mpc_config = mpc_config
@@ -65,6 +65,14 @@ class ControlCore:
             self._j_actuator = signatures(a.phi, a.gamma, a.c, a.k, horizon, "actuator")[1]
         self.u_prev = np.zeros(model.m)  # last applied command, deviation
         self._bu = np.zeros(model.m)  # actuator compensation in force in the MPC
+        self.ftcs_settle_scans = ftcs_settle_scans
+        self.settling = ftcs_settle_scans  # scans left in which the FDI predictor only tracks
+
+    def start_settling(self) -> None:
+        """From now on the FDI predictor tracks the plant for `ftcs_settle_scans` scans before it
+        tests anything (a start, a restart, a return to auto): its initial state, or the one the
+        manual or fallback period left, settles without raising an alarm."""
+        self.settling = self.ftcs_settle_scans
 
     # -- limits and compensation --------------------------------------------------------
 
@@ -119,7 +127,11 @@ class ControlCore:
         r_dev = np.asarray(setpoint, dtype=float) - model.y0
         events: list[Any] = []
         step = None
-        if self.ftcs_enabled:
+        if self.ftcs_enabled and self.settling > 0:
+            self.settling -= 1
+            self.ftcs.track(y_dev, self.u_prev)
+            yc = self.ftcs.compensate_measurement(y_dev)
+        elif self.ftcs_enabled:
             step = self.ftcs.update(y_dev, self.u_prev, t_s)
             events.extend(step.events)
             if step.corrections:

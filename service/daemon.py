@@ -171,7 +171,7 @@ class Daemon:
         retained = self.store.load()
         self.restored = retained is not None
         if retained is not None:
-            self.sup.restore(retained)
+            self.sup.restore(retained, str(self.store.path), str(config.state_dir))
         self.log = EventLog(config.state_dir, config.eventlog.max_bytes, config.eventlog.keep)
         self.lock = threading.Lock()
         self.clock = ScanClock(self.period_wall)
@@ -324,7 +324,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rrd", type=Path, help="also write the operator traces to this Rerun file")
     parser.add_argument("--max-scans", type=int, help="stop after this many scans (tests, demos)")
     parser.add_argument("--quiet", action="store_true", help="no summary line on exit")
-    parser.add_argument("--check", action="store_true", help="validate config and model, print them, exit")
+    parser.add_argument("--check", action="store_true", help="build everything serve builds (model, controller "
+                        "and its QP, FTCS, retained-state compatibility) without Zenoh; print the config, warnings "
+                        "and what is in force (config or retained); exit 2 on any error")
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
@@ -345,10 +347,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
         if args.check:
-            model_io.load(cfg.model)
-            shown = json.loads(cfg.model_dump_json(exclude={"zenoh"})) | {"zenoh": cfg.zenoh.effective()}
-            print(json.dumps(shown, indent=1))
-            return 0
+            from service.check import check_service  # the --check path: no Zenoh, no state written
+
+            return check_service(cfg)
         daemon = Daemon(cfg, args.time_scale, args.quiet)
     except (ConfigError, model_io.ModelFileError, ValueError) as err:
         print(f"apc serve: {err}", file=sys.stderr)

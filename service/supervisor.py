@@ -15,6 +15,8 @@ an operator asks, as configured).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -23,7 +25,7 @@ from typing import Annotated, Any, Literal, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from service.config import ServiceConfig
+from service.config import ServiceConfig, check_against_model
 from service.controller import ControlCore, ScanResult
 from service.errors import describe
 from service.events import (
@@ -116,7 +118,25 @@ class RetainedSupervisor(BaseModel):
     last_command: list[Annotated[float, Field(allow_inf_nan=False)]]
     has_command: bool = False
     ftcs_enabled: bool | None = None
+    fingerprint: dict[str, str] | None = None  # what the state was computed for (`fingerprint`); None: older file
     core: dict[str, Any]
+
+
+def _digest(data: Any) -> str:
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def fingerprint(config: ServiceConfig, model: InnovationsModel) -> dict[str, str]:
+    """What retained state is valid for, part by part: the model (its arrays, operating point,
+    signal names and sample time), the plant id, the controller's estimator (formulation: the
+    augmented state) and the FTCS's detection settings (window, hypotheses, bounds). Tuning that
+    the state does not depend on (weights, limits, horizons) is not in it."""
+    m = model.to_file().model_dump(exclude={"provenance", "input_units", "output_units"})
+    ftcs = None if config.ftcs is None else config.ftcs.model_dump(mode="json", exclude={"active", "settle_scans"})
+    return {"model": _digest(m), "plant_id": config.plant_id,
+            "controller": _digest({"formulation": str(config.controller.formulation),
+                                   "q_disturbance": config.controller.q_disturbance}),
+            "ftcs": _digest(ftcs)}
 
 
 # -- measurements --------------------------------------------------------------------------------
@@ -180,12 +200,12 @@ class Supervisor:
     def __init__(self, config: ServiceConfig, model: InnovationsModel) -> None:
         self.config = config
         self.model = model
+        self.config_warnings = check_against_model(config, model)  # ConfigError naming file, section, field
         ftcs_cfg = config.ftcs
-        self.core = ControlCore(model, config.controller, ftcs_cfg, ftcs_enabled=bool(ftcs_cfg and ftcs_cfg.active))
+        self.core = ControlCore(model, config.controller, ftcs_cfg, ftcs_enabled=bool(ftcs_cfg and ftcs_cfg.active),
+                                ftcs_settle_scans=ftcs_cfg.settling if ftcs_cfg else 0)
+        self.fingerprint = fingerprint(config, model)
         self.outputs, self.inputs = model.output_names, model.input_names
-        unknown = set(config.setpoints) - set(self.outputs)
-        if unknown:
-            raise ValueError(f"setpoints: {sorted(unknown)} are not outputs of the model {list(self.outputs)}")
         self.setpoints = np.array([config.setpoints.get(n, y0) for n, y0 in zip(self.outputs, model.y0, strict=True)])
         self.mode: Mode = "auto"
         self.manual_outputs = self.core.clip_command(model.u0.copy())
@@ -309,6 +329,7 @@ class Supervisor:
         elif self.mode == "fallback" and fb.recover == "auto" and self.good_scans >= fb.recover_after_scans:
             events.append(FallbackLeft(t_s=t_s, scan=scan_no, healthy_scans=self.good_scans))
             self.mode = "auto"
+            self.core.start_settling()
             retain = True
 
         result = None
@@ -415,6 +436,8 @@ class Supervisor:
             elif self.mode == "fallback" and self.bad_scans > 0:
                 raise ValueError("mode: measurements are not healthy yet; staying in fallback")
             previous, self.mode = self.mode, req.mode
+            if req.mode == "auto" and previous != "auto":
+                self.core.start_settling()
             return f"mode {previous} -> {req.mode}", [ModeChanged(t_s=t_s, scan=scan, previous=previous,
                                                                   mode=req.mode)]
         if isinstance(req, SetFtcs):
@@ -446,25 +469,38 @@ class Supervisor:
             format="apc-retained/1", plant_id=self.config.plant_id, mode=self.mode,
             setpoints=self.setpoints.tolist(), manual_outputs=self.manual_outputs.tolist(),
             last_command=self.last_command.tolist(), has_command=self.has_command,
-            ftcs_enabled=self.core.ftcs_enabled, core=self.core.retained_state(),
+            ftcs_enabled=self.core.ftcs_enabled, fingerprint=self.fingerprint, core=self.core.retained_state(),
         ).model_dump()
 
-    def restore(self, state: dict[str, Any]) -> None:
-        """Restore after a restart. Raises ValueError if the state does not fit this configuration."""
+    def restore(self, state: dict[str, Any], source: str = "retained state", state_dir: str = "DIR") -> None:
+        """Restore after a restart. Raises ValueError, naming `source` (the file) and the fix, if the
+        state does not fit this configuration: written for another model, plant id, estimator or
+        FTCS (`fingerprint`), or of the wrong shape."""
+        fix = (f"; `apc state show --state-dir {state_dir}` shows it, `apc state reset --state-dir {state_dir}` "
+               "sets it aside so the service starts fresh")
         try:
             kept = RetainedSupervisor.model_validate(state)
         except ValidationError as err:
-            raise ValueError(f"retained state: {describe(err)}") from None
+            raise ValueError(f"{source}: {describe(err)}{fix}") from None
         if kept.plant_id != self.config.plant_id:
-            raise ValueError(f"retained state: plant_id {kept.plant_id!r} is not {self.config.plant_id!r}")
+            raise ValueError(f"{source}: written for plant_id {kept.plant_id!r}, this service controls "
+                             f"{self.config.plant_id!r}{fix}")
+        if kept.fingerprint is not None and kept.fingerprint != self.fingerprint:
+            changed = [k for k in self.fingerprint if kept.fingerprint.get(k) != self.fingerprint[k]]
+            raise ValueError(f"{source}: written for another {', '.join(changed)} (fingerprint "
+                             f"{kept.fingerprint} against {self.fingerprint}){fix}")
         r, m = len(self.outputs), len(self.inputs)
         sp, mo, lc = (np.asarray(v, dtype=float) for v in (kept.setpoints, kept.manual_outputs, kept.last_command))
         if sp.shape != (r,) or mo.shape != (m,) or lc.shape != (m,):
-            raise ValueError("retained state: setpoints/outputs do not fit the model")
-        self.core.restore(kept.core)
+            raise ValueError(f"{source}: setpoints/outputs do not fit the model{fix}")
+        try:
+            self.core.restore(kept.core)
+        except (ValueError, KeyError) as err:
+            raise ValueError(f"{source}: {err}{fix}") from None
         self.setpoints, self.manual_outputs = sp, self.core.clip_command(mo)
         self.last_command = self.core.clip_command(lc)
         self.has_command = kept.has_command
         self.core.set_ftcs(self.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
         # A restarted service has no fresh data yet: auto resumes through the fallback path.
         self.mode = "manual" if kept.mode == "manual" else "fallback"
+        self.core.start_settling()

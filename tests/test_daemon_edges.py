@@ -62,7 +62,8 @@ def _serve_args(*argv: str) -> argparse.Namespace:
 
 def test_rrd_flag_adds_the_file_sink_and_keeps_the_configured_ones(tmp_path: Path) -> None:
     config = tmp_path / "service.toml"
-    config.write_text('[rerun]\nserve_web = true\nweb_port = 9091\nqueue_max = 50\n')
+    example = Path(daemon.__file__).resolve().parents[1] / "examples" / "csth-service.toml"
+    config.write_text(example.read_text() + '[rerun]\nserve_web = true\nweb_port = 9091\nqueue_max = 50\n')
     cfg = daemon.config_from_args(_serve_args("--config", str(config), "--rrd", str(tmp_path / "also.rrd")))
     assert cfg.rerun.file == tmp_path / "also.rrd"
     assert (cfg.rerun.serve_web, cfg.rerun.web_port, cfg.rerun.queue_max) == (True, 9091, 50)

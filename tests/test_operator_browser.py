@@ -180,7 +180,8 @@ def test_running_service_serves_the_operator_view(free_port, tmp_path: Path) -> 
     root = Path(__file__).resolve().parents[1]
     web, grpc, zport = free_port(), free_port(), free_port()
     config = tmp_path / "service.toml"
-    config.write_text(f"[rerun]\nserve_web = true\nweb_port = {web}\ngrpc_port = {grpc}\n")
+    config.write_text((root / "examples" / "csth-service.toml").read_text()
+                      + f"[rerun]\nserve_web = true\nweb_port = {web}\ngrpc_port = {grpc}\n")
     endpoint = f"tcp/127.0.0.1:{zport}"
     apc = [sys.executable, "-m", "service.cli"]
     service = subprocess.Popen([*apc, "serve", "--config", str(config), "--time-scale", "10", "--quiet",

@@ -1,6 +1,7 @@
 """The scan with modes, validation and operator requests, driven in-process against the CSTH emulator."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -104,23 +105,28 @@ def test_restart_restores_compensation_setpoints_and_resumes_via_fallback(sup):
     assert again.setpoints[0] == 12.5 and again.mode == "fallback"
 
 
+CSTH_CONFIG = (Path(__file__).resolve().parents[1] / "examples" / "csth-service.toml").read_text()
+HEAD = 'plant_id = "csth"\nmodel = "shipped:csth"\n'
+CONTROLLER = "[controller]\nwe = [1, 1]\nwu = [1, 1]\nu_low = [4, 4]\nu_high = [20, 20]\n"
+
+
 def test_config_errors_name_the_field(tmp_path):
     from service.config import ConfigError, load_config
 
-    cases = {
-        'colour = "red"\n': "colour",
-        "[controller]\nprediction_horizon = 0\nwe = [1, 1]\nwu = [1, 1]\n": "controller.prediction_horizon",
-        "[fallback]\naction = \"panic\"\n": "fallback.action",
-        "[measurement_ranges]\nlevel = [5, 1]\n": "measurement_ranges.level",
-        "period_s = -1\n": "period_s",
+    cases = {  # config text → the field its error names
+        HEAD + 'colour = "red"\n' + CONTROLLER: "colour",
+        HEAD + CONTROLLER + "prediction_horizon = 0\n": "controller.prediction_horizon",
+        HEAD + CONTROLLER + "[fallback]\naction = \"panic\"\n": "fallback.action",
+        HEAD + CONTROLLER + "[measurement_ranges]\nlevel = [5, 1]\n": "measurement_ranges.level",
+        HEAD + "period_s = -1\n" + CONTROLLER: "period_s",
     }
+    path = tmp_path / "bad.toml"
     for text, field in cases.items():
-        path = tmp_path / "bad.toml"
         path.write_text(text)
         with pytest.raises(ConfigError) as err:
             load_config(path, env={})
         assert field in str(err.value) and str(path) in str(err.value), str(err.value)
-    path.write_text('plant_id = "csth"\n')
+    path.write_text(CSTH_CONFIG)
     cfg = load_config(path, env={"APC_ZENOH_CONNECT": "tcp/10.0.0.1:7447", "APC_STATE_DIR": "/var/lib/x"})
     assert cfg.zenoh.connect == ["tcp/10.0.0.1:7447"] and str(cfg.state_dir) == "/var/lib/x"
 

@@ -23,13 +23,21 @@ class RetainedStore:
 
     def load(self) -> dict[str, Any] | None:
         """The last document written, or None when there is none (first start)."""
+        return self.read(self.path)
+
+    @staticmethod
+    def read(path: Path) -> dict[str, Any] | None:
+        """The document at `path` without creating anything (`apc serve --check`, `apc state`)."""
         try:
-            text = self.path.read_text()
+            text = Path(path).read_text()
         except FileNotFoundError:
             return None
-        data = json.loads(text)  # a torn file cannot exist; a corrupt one is an error to report
+        try:
+            data = json.loads(text)  # a torn file cannot exist; a corrupt one is an error to report
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}: retained state is not JSON ({err})") from None
         if not isinstance(data, dict):
-            raise ValueError(f"{self.path}: retained state must be a JSON object")
+            raise ValueError(f"{path}: retained state must be a JSON object")
         return data
 
     def save(self, state: dict[str, Any], durable: bool = True) -> None:

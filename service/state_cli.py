@@ -1,0 +1,63 @@
+"""`apc state show|reset --state-dir DIR`: look at, or set aside, the service's retained state.
+
+`show` prints what a restart would resume from (plant id, the fingerprint it was written for,
+mode, setpoints, manual outputs, last command, FTCS switch and compensation in force) and the
+event log files; `reset` renames `retained.json` to `retained.json.reset-<UTC time>` (kept for
+inspection; the event log is untouched), so the next `apc serve` starts fresh from its config.
+Stop the service first: a running service writes the file every scan.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from service.runtime.retain import RetainedStore
+
+STATE_FILE = "retained.json"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("action", choices=("show", "reset"), help="show: print the retained state; reset: set it "
+                        "aside so the next start uses the config")
+    parser.add_argument("--state-dir", type=Path, default=os.environ.get("APC_STATE_DIR", "state"),
+                        help="the service's state directory (default: APC_STATE_DIR, else ./state)")
+    parser.add_argument("--json", action="store_true", help="show: print the whole document as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.state_dir) / STATE_FILE
+    try:
+        state = RetainedStore.read(path)
+    except ValueError as err:
+        state = None
+        if args.action == "show":
+            print(f"apc state: {err}", file=sys.stderr)
+            return 2
+    if args.action == "reset":
+        if not path.exists():
+            print(f"apc state: {path}: no retained state; nothing to reset")
+            return 0
+        aside = path.with_name(f"{STATE_FILE}.reset-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}")
+        os.replace(path, aside)
+        print(f"apc state: {path} moved to {aside}; the next start uses the config")
+        return 0
+    if state is None:
+        print(f"apc state: {path}: no retained state (a start uses the config)")
+        return 0
+    if args.json:
+        print(json.dumps(state, indent=1, sort_keys=True))
+        return 0
+    ftcs = state.get("core", {}).get("ftcs", {})
+    comp = {k: v for k, v in (ftcs.get("compensation") or {}).items() if v}
+    print(f"{path}")
+    for key in ("plant_id", "fingerprint", "mode", "setpoints", "manual_outputs", "last_command", "ftcs_enabled"):
+        print(f"  {key}: {state.get(key)}")
+    print(f"  compensation in force: {comp or 'none'}")
+    logs = sorted(p.name for p in Path(args.state_dir).glob("events*.jsonl*"))
+    print(f"  event log: {', '.join(logs) or 'none'}")
+    return 0
