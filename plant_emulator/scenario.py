@@ -47,7 +47,7 @@ class PlantSection(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["scp", "csth"]
+    kind: Literal["scp", "csth", "model", "python"]
     seed: int = Field(0, ge=0)
     duration_s: Finite = Field(gt=0)
     noise: Literal["generated", "replayed", "off"] = "generated"
@@ -58,13 +58,19 @@ class PlantSection(BaseModel):
     # "published", its operating point
     config: Literal["seed", "published"] | None = None
     operating_point: Literal["OP1", "OP2"] | None = None
+    # model only: an innovations model file as the plant (relative to the scenario file)
+    model: str | None = None
+    # python only: a user's plant class, "module:Class" or "file.py:Class" (plant_emulator/user_plant.py)
+    plant_class: str | None = Field(None, alias="class")
 
     @model_validator(mode="after")
     def _kind_keys(self) -> PlantSection:
-        only = {"scp": ("case", "sample_time_min"), "csth": ("config", "operating_point")}
+        only = {"scp": ("case", "sample_time_min"), "csth": ("config", "operating_point"), "model": ("model",),
+                "python": ("plant_class",)}
         for kind, keys in only.items():
             for key in keys:
                 if self.kind != kind and getattr(self, key) is not None:
+                    key = "class" if key == "plant_class" else key
                     raise ValueError(f"plant.{key}: only for kind = {kind!r} plants, not {self.kind!r}")
         if self.kind == "scp" and self.noise == "replayed":
             raise ValueError("plant.noise: 'replayed' is only for csth plants (scp: 'generated' or 'off')")
@@ -76,9 +82,12 @@ class PlantSection(BaseModel):
             return build_plant(
                 self.kind, self.seed if seed is None else seed, noise=self.noise, case=self.case,
                 sample_time_min=self.sample_time_min, preset=self.config, operating_point=self.operating_point,
+                model=self.model, plant_class=self.plant_class,
             )
         except ValidationError as err:
             raise ScenarioError(f"plant ({self.kind} configuration): {describe(err)}") from None
+        except ValueError as err:  # a user's model file or plant class
+            raise ScenarioError(f"plant: {err}") from None
 
 
 class _Fault(BaseModel):
@@ -172,6 +181,14 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as err:
         raise ScenarioError(f"{path}: {err}") from None
+    # A user's model file or plant file is relative to the scenario file.
+    plant = data.get("plant")
+    if isinstance(plant, dict):
+        if isinstance(plant.get("model"), str):
+            plant["model"] = str(path.parent / plant["model"])
+        ref = plant.get("class")
+        if isinstance(ref, str) and ref.rpartition(":")[0].endswith(".py"):
+            plant["class"] = str(path.parent / ref)
     return parse_scenario(data, str(path))
 
 

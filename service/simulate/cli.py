@@ -10,8 +10,8 @@ from typing import Any
 
 from plant_emulator.scenario import ScenarioError
 from service.estimator import Formulation
-from service.paths import shipped_model_path
-from service.simulate.setup import Setup, SimulationSettings, setup_from_settings
+from service.config import load_config
+from service.simulate.setup import Setup, SimulationSettings, model_path, setup_from_settings
 from service.simulate.study import study
 
 
@@ -27,7 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ftcs", type=_on_off, default=True, metavar="on|off")
     parser.add_argument("--disturbance-hypothesis", type=_on_off, default=False, metavar="on|off")
     parser.add_argument("--trials", type=int, default=1, help="Monte Carlo trials (seed + i for trial i)")
-    parser.add_argument("--model", type=Path, help="innovations model (default: models/<plant>.json)")
+    parser.add_argument("--model", type=Path, help="innovations model (default: the config's, else "
+                        "models/<plant>.json)")
+    parser.add_argument("--config", type=Path, help="service TOML: run its controller, FTCS and setpoints "
+                        "(required for a user's plant: [plant] kind = \"model\" or \"python\")")
     parser.add_argument("--seed", type=int, help="plant seed of trial 0 (default: the scenario's)")
     parser.add_argument("--workers", type=int, default=2, help="processes for the trials")
     parser.add_argument("--json", type=Path, metavar="OUT", help="write the results as JSON")
@@ -39,7 +42,7 @@ def settings_from_args(args: argparse.Namespace) -> SimulationSettings:
     return SimulationSettings(
         scenario=args.scenario, controller=args.controller, ftcs=args.ftcs,
         disturbance_hypothesis=args.disturbance_hypothesis, model=args.model, trials=args.trials,
-        seed=args.seed, workers=args.workers,
+        seed=args.seed, workers=args.workers, config=args.config,
     )
 
 
@@ -50,7 +53,9 @@ def document(settings: SimulationSettings, setup: Setup) -> dict[str, Any]:
         "scenario": str(settings.scenario), "plant": setup.scenario.plant.kind,
         "controller": settings.controller.value, "ftcs": settings.ftcs,
         "disturbance_hypothesis": settings.disturbance_hypothesis,
-        "model": str(settings.model or shipped_model_path(setup.scenario.plant.kind)),
+        "model": str(model_path(settings, setup.scenario, None if settings.config is None
+                                else load_config(settings.config))),
+        "config": None if settings.config is None else str(settings.config),
         "seed": setup.base_seed, "sample_time_s": model.sample_time_s,
         "output_names": list(model.output_names), "input_names": list(model.input_names),
         "window": setup.window,

@@ -2,7 +2,7 @@
 `ControlCore` the service runs, stepped together (no bus, no clock), so a run is a pure
 function of its setup and seed.
 
-- Setpoints are the model's operating point y0 for the whole run; Δu(0) is taken from u0 (the
+- Setpoints are the config's (`Setup.setpoint`) or the model's operating point y0 for the whole run; Δu(0) is taken from u0 (the
   plant starts at its nominal inputs, as the core's u_prev does).
 - A scan in which a controlled output is absent (sensor dropout) holds the last command
   (`ControlCore.hold`); such scans are counted.
@@ -10,7 +10,6 @@ function of its setup and seed.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,7 +19,7 @@ from plant_emulator.scenario import ScenarioPlant
 from service.controller import ControlCore
 from service.model import InnovationsModel
 from service.scan_trace import ScanTrace, TraceEvent, scan_trace, trace_event
-from service.simulate.setup import Setup
+from service.simulate.setup import Setup, check_fit
 
 
 @dataclass
@@ -39,28 +38,17 @@ class ClosedLoopRun:
     trace_events: list[TraceEvent] = field(default_factory=list)
 
 
-def _check_fit(model: InnovationsModel, sp: ScenarioPlant) -> None:
-    spec = sp.spec
-    if tuple(model.input_names) != spec.input_names:
-        raise ValueError(f"model inputs {list(model.input_names)} are not the plant's {list(spec.input_names)}")
-    missing = [n for n in model.output_names if n not in spec.measurement_names]
-    if missing:
-        raise ValueError(f"model outputs {missing} are not measurements of the {spec.kind} plant")
-    if not math.isclose(model.sample_time_s, spec.sample_time_s):
-        raise ValueError(f"model sample time {model.sample_time_s} s, plant {spec.sample_time_s} s")
-
-
 def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) -> ClosedLoopRun:
     """Run the scenario once in closed loop with plant seed `seed`. `record` also keeps the
     operator traces and event lines of the computed scans (for recordings)."""
     model = setup.model
     sp = ScenarioPlant(setup.scenario, seed=seed)
-    _check_fit(model, sp)
-    core = ControlCore(model, setup.mpc, setup.ftcs, ftcs_enabled)
+    check_fit(model, sp)
+    core = ControlCore(model, setup.mpc, setup.ftcs, ftcs_enabled, ftcs_settle_scans=setup.settle_scans)
     names = model.output_names
     n = sp.n_samples
-    run = ClosedLoopRun(np.zeros(n), np.zeros((n, model.r)), np.tile(model.y0, (n, 1)), np.zeros((n, model.m)), [])
-    setpoint = model.y0
+    setpoint = model.y0 if setup.setpoint is None else setup.setpoint
+    run = ClosedLoopRun(np.zeros(n), np.zeros((n, model.r)), np.tile(setpoint, (n, 1)), np.zeros((n, model.m)), [])
     u = model.u0.copy()
     s = sp.sample()
     for k in range(n):

@@ -1,15 +1,20 @@
 """What a simulation is asked for (`SimulationSettings`, the CLI's boundary) and what a trial
-needs, resolved (`Setup`: scenario, model, the plant's paper tunings, base seed)."""
+needs, resolved (`Setup`: scenario, model, tunings, base seed). The tunings are the shipped
+plant's paper presets, or, with `config`, the service TOML's controller, FTCS, setpoints and
+settling (the only way for a user's plant: `[plant] kind = "model"` or `"python"`)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from plant_emulator.scenario import Scenario, load_scenario
+from plant_emulator.scenario import Scenario, ScenarioPlant, load_scenario
 from service import model as model_io
+from service.config import ServiceConfig, check_against_model, load_config
 from service.estimator import Formulation
 from service.ftcs import FtcsConfig
 from service.model import InnovationsModel
@@ -30,6 +35,8 @@ class SimulationSettings(BaseModel):
     trials: int = Field(1, ge=1)
     seed: int | None = Field(None, ge=0, description="plant seed of trial 0; None = the scenario's")
     workers: int = Field(2, ge=1)
+    config: Path | None = Field(None, description="service TOML: its model, controller, FTCS and setpoints; "
+                                "None = the shipped plant's paper tuning")
 
 
 @dataclass(frozen=True)
@@ -41,6 +48,8 @@ class Setup:
     mpc: MpcConfig
     ftcs: FtcsConfig
     base_seed: int
+    setpoint: np.ndarray | None = None  # None: the model's y0
+    settle_scans: int = 0  # FTCS tracking-only scans at the start (the service config's ftcs.settle_scans)
 
     @property
     def window(self) -> int:
@@ -58,8 +67,56 @@ def make_setup(
     return Setup(scenario, model, mpc, ftcs, scenario.plant.seed if seed is None else seed)
 
 
+def setup_from_config(scenario: Scenario, cfg: ServiceConfig, model: InnovationsModel,
+                      disturbance_hypothesis: bool = False, seed: int | None = None) -> Setup:
+    """The service's own controller and FTCS (`[controller]`, `[ftcs]`, `setpoints`) on the scenario's plant."""
+    check_against_model(cfg, model)
+    ftcs = cfg.ftcs if cfg.ftcs is not None else FtcsConfig()
+    ftcs = ftcs.model_copy(update={"disturbance_hypothesis": ftcs.disturbance_hypothesis or disturbance_hypothesis})
+    setpoint = np.array([cfg.setpoints.get(n, y0) for n, y0 in zip(model.output_names, model.y0, strict=True)])
+    return Setup(scenario, model, cfg.controller, ftcs, scenario.plant.seed if seed is None else seed,
+                 setpoint=setpoint, settle_scans=cfg.ftcs.settling if cfg.ftcs is not None else 0)
+
+
+def model_path(settings: SimulationSettings, scenario: Scenario, cfg: ServiceConfig | None) -> Path:
+    """--model, else the config's model, else the shipped model of the scenario's plant."""
+    if settings.model is not None:
+        return settings.model
+    if cfg is not None:
+        return cfg.model
+    if scenario.plant.kind not in ("csth", "scp"):
+        raise ValueError(f"{settings.scenario}: a {scenario.plant.kind} plant has no shipped model or tuning: "
+                         "give --config SERVICE.toml (its model, controller and FTCS)")
+    return shipped_model_path(scenario.plant.kind)
+
+
 def setup_from_settings(settings: SimulationSettings) -> Setup:
+    """Resolve the settings; raises ValueError (ScenarioError, ConfigError, ModelFileError) naming
+    what does not fit, before any trial runs."""
     scenario = load_scenario(settings.scenario)
-    path = settings.model or shipped_model_path(scenario.plant.kind)
+    cfg = load_config(settings.config) if settings.config is not None else None
+    path = model_path(settings, scenario, cfg)
     model = model_io.load(path)
+    check_fit(model, ScenarioPlant(scenario), path)
+    if cfg is not None:
+        if settings.controller is not Formulation.CMPC:
+            cfg = cfg.model_copy(update={"controller": cfg.controller.model_copy(
+                update={"formulation": settings.controller})})
+        return setup_from_config(scenario, cfg.model_copy(update={"model": path}), model,
+                                 settings.disturbance_hypothesis, settings.seed)
     return make_setup(scenario, model, settings.controller, settings.disturbance_hypothesis, settings.seed)
+
+
+def check_fit(model: InnovationsModel, sp: ScenarioPlant, path: Path | str = "model") -> None:
+    """The model's signals and sample time are the plant's; raises ValueError naming both."""
+    spec = sp.spec
+    if tuple(model.input_names) != spec.input_names:
+        raise ValueError(f"{path}: model inputs {list(model.input_names)} are not the {spec.kind} plant's "
+                         f"{list(spec.input_names)}")
+    missing = [n for n in model.output_names if n not in spec.measurement_names]
+    if missing:
+        raise ValueError(f"{path}: model outputs {missing} are not measurements of the {spec.kind} plant "
+                         f"({', '.join(spec.measurement_names)})")
+    if not math.isclose(model.sample_time_s, spec.sample_time_s):
+        raise ValueError(f"{path}: model sample time {model.sample_time_s} s, the {spec.kind} plant's "
+                         f"{spec.sample_time_s} s")

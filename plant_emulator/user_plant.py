@@ -1,0 +1,115 @@
+"""Your own plant in the emulator and the simulator: a small protocol and its adapter.
+
+A user's plant is a Python class, named `module:Class` (an importable module) or
+`path/to/file.py:Class` (relative to the scenario file), with
+
+    class MyPlant:
+        input_names: tuple[str, ...]       # manipulated inputs, in command order
+        output_names: tuple[str, ...]      # measurements, in the order step returns them
+        sample_time_s: float               # the period one step covers
+        nominal_inputs: tuple[float, ...]  # the input it rests at (the first period, commands not given)
+        def __init__(self, seed: int): ...           # all randomness from the seed
+        def step(self, u: numpy.ndarray) -> numpy.ndarray: ...  # apply u for one period, return y at its end
+
+and optionally `input_ranges: dict[str, tuple[float, float]]` (what an actuator accepts: commands
+are clipped there, as for the shipped plants; default unlimited) and `truth() -> ndarray` (the
+noise-free outputs at the last step, for the truth channel; default: the measurement).
+The adapter (`ClassPlant`) gives it the emulators' `Plant` interface, so scenario faults
+(sensor bias/freeze/dropout, actuator bias) act around it exactly as around the CSTH. The
+first sample (seq 0) is the measurement after one period at the nominal inputs. A user's plant
+has no disturbance signals (a `disturbance_step` fault has nothing to act on: put the
+disturbance inside the class).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant_emulator.base import PlantSpec, Signal
+
+
+class UserPlantError(ValueError):
+    """A plant class that cannot be loaded or does not follow the protocol; names what is wrong."""
+
+
+def load_class(ref: str) -> type:
+    """The class `module:Class` or `file.py:Class` names."""
+    module_name, sep, class_name = ref.rpartition(":")
+    if not sep or not module_name or not class_name:
+        raise UserPlantError(f"class: {ref!r} is not 'module:Class' or 'path/file.py:Class'")
+    try:
+        if module_name.endswith(".py"):
+            path = Path(module_name)
+            spec = importlib.util.spec_from_file_location(path.stem, path)
+            if spec is None or spec.loader is None or not path.is_file():
+                raise UserPlantError(f"class: {ref!r}: no file {path}")
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+        else:
+            module = importlib.import_module(module_name)
+    except UserPlantError:
+        raise
+    except Exception as err:  # the user's module: any error while importing it is reported, named
+        raise UserPlantError(f"class: {ref!r}: cannot import {module_name}: {type(err).__name__}: {err}") from None
+    cls = getattr(module, class_name, None)
+    if not isinstance(cls, type):
+        raise UserPlantError(f"class: {ref!r}: {module_name} has no class {class_name}")
+    return cls
+
+
+class ClassPlant:
+    """A user's plant class behind the emulators' `Plant` interface (plant_emulator.base)."""
+
+    def __init__(self, ref: str, seed: int = 0) -> None:
+        cls = load_class(ref)
+        try:
+            plant: Any = cls(seed=seed)
+        except Exception as err:
+            raise UserPlantError(f"class: {ref}(seed={seed}) failed: {type(err).__name__}: {err}") from None
+        self.user = plant
+        missing = [a for a in ("input_names", "output_names", "sample_time_s", "nominal_inputs", "step")
+                   if not hasattr(plant, a)]
+        if missing:
+            raise UserPlantError(f"class: {ref} lacks {', '.join(missing)} (plant_emulator/user_plant.py: the protocol)")
+        inputs, outputs = tuple(plant.input_names), tuple(plant.output_names)
+        nominal = np.asarray(plant.nominal_inputs, dtype=float)
+        if nominal.shape != (len(inputs),) or not np.all(np.isfinite(nominal)):
+            raise UserPlantError(f"class: {ref}.nominal_inputs: need {len(inputs)} finite numbers")
+        t = float(plant.sample_time_s)
+        if not (math.isfinite(t) and t > 0):
+            raise UserPlantError(f"class: {ref}.sample_time_s: need a positive period, got {t}")
+        ranges = dict(getattr(plant, "input_ranges", {}) or {})
+        unknown = set(ranges) - set(inputs)
+        if unknown:
+            raise UserPlantError(f"class: {ref}.input_ranges: {sorted(unknown)} are not inputs {list(inputs)}")
+        self.ref = ref
+        self._y = self._call_step(nominal)
+        self.spec = PlantSpec(
+            kind=ref, sample_time_s=t,
+            inputs=tuple(Signal(n, "", *ranges.get(n, (-math.inf, math.inf)), float(u))
+                         for n, u in zip(inputs, nominal, strict=True)),
+            outputs=tuple(Signal(n, "", -math.inf, math.inf, float(y)) for n, y in zip(outputs, self._y, strict=True)),
+            extras=(), disturbances=())
+
+    def _call_step(self, u: np.ndarray) -> np.ndarray:
+        y = np.asarray(self.user.step(np.array(u, dtype=float)), dtype=float)
+        n = len(tuple(self.user.output_names))
+        if y.shape != (n,) or not np.all(np.isfinite(y)):
+            raise UserPlantError(f"class: {self.ref}.step returned {y!r}: need {n} finite numbers")
+        return y
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray]:
+        truth = getattr(self.user, "truth", None)
+        return self._y.copy(), (self._y.copy() if truth is None else np.asarray(truth(), dtype=float))
+
+    def step(self, u: np.ndarray, d_offset: np.ndarray) -> None:
+        self._y = self._call_step(u)
+
+    def disturbances(self) -> np.ndarray:
+        return np.zeros(0)
