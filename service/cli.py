@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("service.daemon", "run the control service: the 1 s MPC + FTCS scan loop over Zenoh"),
     "emulate": ("plant_emulator.process", "run a plant emulator (CSTH or Shell problem) over Zenoh"),
     "identify": ("service.identification.run", "identify an innovations-form model from plant data"),
+    "excite": ("service.excite", "design an identification experiment for any plant, and run it (CSV)"),
     "simulate": ("service.simulate", "lock-step closed-loop simulation and Monte Carlo studies"),
     "reproduce": ("service.reproduce", "reproduce the paper's studies and write REPORT.md"),
     "demo": ("service.demo", "the demo: emulator + service over Zenoh, sequential CSTH faults"),

@@ -1,4 +1,4 @@
-"""Excitation design (PRBS, generalised binary noise) and the lock-step experiment on a plant.
+"""Excitation design (PRBS, generalised binary noise, multisine) and the lock-step experiment on a plant.
 
 Signals are ±amplitude about the operating point, held for multiples of the switching
 time. The experiment drives a `Plant` (plant_emulator.base) one sample at a time with its
@@ -68,6 +68,40 @@ def gbn(samples: int, inputs: int, switch_time: int, rng: np.random.Generator) -
     switches = rng.random((samples, inputs)) < 1.0 / switch_time
     start = np.where(rng.random(inputs) < 0.5, -1.0, 1.0)
     return start * np.cumprod(np.where(switches, -1.0, 1.0), axis=0)
+
+
+def multisine(samples: int, inputs: int, band: tuple[float, float]) -> np.ndarray:
+    """Schroeder-phased multisines, (samples, inputs), peak 1. The harmonics l/samples (cycles per
+    sample) within `band` (fractions of the Nyquist frequency 0.5) are dealt out in turn to the
+    inputs, so every input has its own frequencies: the inputs are uncorrelated over the record and
+    each has a flat spectrum on its lines. Schroeder's phases keep the crest factor low."""
+    lo, hi = band
+    if not 0 < lo < hi <= 1:
+        raise ValueError(f"band: need 0 < low < high ≤ 1 (fractions of Nyquist), got {band}")
+    lines = np.arange(1, samples // 2 + 1)
+    lines = lines[(lines / samples >= lo / 2) & (lines / samples <= hi / 2)]
+    if lines.size < inputs:
+        raise ValueError(f"band: {lines.size} frequencies in {band} for {inputs} inputs; widen it or "
+                         "record longer")
+    t = np.arange(samples)
+    out = np.empty((samples, inputs))
+    for j in range(inputs):
+        own = lines[j::inputs]
+        k = np.arange(1, own.size + 1)
+        phase = -np.pi * k * (k - 1) / own.size
+        x = np.cos(2 * np.pi * np.outer(t, own) / samples + phase).sum(axis=1)
+        out[:, j] = x / np.max(np.abs(x))
+    return out
+
+
+def rate_limited(u: np.ndarray, rate: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """`u` (samples, inputs) followed from `start` with |Δu| ≤ rate per sample (a slew limiter)."""
+    out = np.empty_like(u)
+    prev = np.asarray(start, dtype=float)
+    for k in range(u.shape[0]):
+        prev = prev + np.clip(u[k] - prev, -rate, rate)
+        out[k] = prev
+    return out
 
 
 def design(spec: ExcitationSpec, inputs: int) -> np.ndarray:
