@@ -76,7 +76,8 @@ class ClassPlant:
         missing = [a for a in ("input_names", "output_names", "sample_time_s", "nominal_inputs", "step")
                    if not hasattr(plant, a)]
         if missing:
-            raise UserPlantError(f"class: {ref} lacks {', '.join(missing)} (plant_emulator/user_plant.py: the protocol)")
+            raise UserPlantError(f"class: {ref} lacks {', '.join(missing)} "
+                                 "(plant_emulator/user_plant.py: the protocol)")
         inputs, outputs = tuple(plant.input_names), tuple(plant.output_names)
         nominal = np.asarray(plant.nominal_inputs, dtype=float)
         if nominal.shape != (len(inputs),) or not np.all(np.isfinite(nominal)):

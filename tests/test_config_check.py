@@ -79,7 +79,8 @@ MISTAKES = {  # what the user wrote → what the error must say (file, section, 
     "period": (dict(top="period_s = 2.0"), "period_s: 2.0 s, but the model"),
     "setpoint above y_high": (dict(controller="y_high = [6.0, 8.0]", rest="[setpoints]\nlevel_a = 7.0\n"),
                               "setpoints.level_a: 7.0 outside [0.0, 6.0]"),
-    "setpoint outside range": (dict(rest="[setpoints]\nlevel_b = 11.0\n"), "setpoints.level_b: 11.0 outside [0.0, 10.0]"),
+    "setpoint outside range": (dict(rest="[setpoints]\nlevel_b = 11.0\n"),
+                               "setpoints.level_b: 11.0 outside [0.0, 10.0]"),
     "safe output unknown": (dict(rest="[fallback]\nsafe_outputs = {pump_x = 1.0}\n"),
                             "[fallback] safe_outputs.pump_x"),
 }
@@ -98,7 +99,7 @@ def test_check_catches_every_mistake_serve_would_refuse_or_accept_silently(tmp_p
     assert code == 2 and out == ""
     assert f"{path} {expected}" in err, err
     # serve refuses it the same way (the supervisor runs the same checks)
-    with pytest.raises(ConfigError, match="model|entr|outside|period"):
+    with pytest.raises(ConfigError, match=r"model|entr|outside|period"):
         Supervisor(load_config(path, env={}), tanks_model())
 
 
@@ -135,7 +136,7 @@ def test_state_of_another_model_names_the_file_and_the_fix(tmp_path, capsys):
     (tmp_path / "state").mkdir()
     state_file = tmp_path / "state" / "retained.json"
     state_file.write_text(json.dumps(retained_after_a_scan(path, tanks_model(gain=1.5), 5.0)))  # re-identified since
-    code, out, err = check(path, capsys)
+    code, _, err = check(path, capsys)
     assert code == 2
     assert f"{state_file}: written for another model" in err
     assert f"apc state reset --state-dir {tmp_path / 'state'}" in err
@@ -166,7 +167,8 @@ def run_clean(settle: int, scans: int, seed: int = 3) -> list[str]:
     for k in range(scans):
         e = rng.multivariate_normal(np.zeros(2), model.ve)
         y = model.c @ x + model.y0 + e
-        out = sup.scan([Measurement(plant_id="tanks", seq=k, t_s=float(k), values=dict(zip(model.output_names, y)))])
+        values = dict(zip(model.output_names, y, strict=True))
+        out = sup.scan([Measurement(plant_id="tanks", seq=k, t_s=float(k), values=values)])
         kinds += [ev.kind for ev in out.events]
         u = np.array([out.command[n] for n in model.input_names])
         x = model.phi @ x + model.gamma @ (u - model.u0) + model.k @ e

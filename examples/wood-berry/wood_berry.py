@@ -4,8 +4,10 @@ as a user's plant class for `apc emulate` / `apc simulate` / `apc excite`
 
 Transfer functions, time in minutes, deviation variables:
 
-    top composition XD [mol %]    = 12.8 e^-s  /(16.7 s + 1) R  − 18.9 e^-3s /(21.0 s + 1) S  + 3.8 e^-8.1s/(14.9 s + 1) F
-    bottoms composition XB [mol %] = 6.6 e^-7s /(10.9 s + 1) R  − 19.4 e^-3s /(14.4 s + 1) S  + 4.9 e^-3.4s/(13.2 s + 1) F
+    XD [mol %] = 12.8 e^-s /(16.7 s + 1) R − 18.9 e^-3s /(21.0 s + 1) S + 3.8 e^-8.1s/(14.9 s + 1) F
+    XB [mol %] = 6.6 e^-7s /(10.9 s + 1) R − 19.4 e^-3s /(14.4 s + 1) S + 4.9 e^-3.4s/(13.2 s + 1) F
+
+XD is the top (distillate) composition, XB the bottoms composition.
 
 R reflux and S steam [lb/min] are manipulated; F, the feed flow [lb/min], is an unmeasured
 disturbance. Nominal point R 1.95, S 1.71 lb/min, XD 96.25, XB 0.50 mol %. Sampled at 1 min:
@@ -18,6 +20,7 @@ Our choices (not the paper's): the feed wanders as a first-order autoregression 
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -35,7 +38,7 @@ class WoodBerryColumn:
     output_names = ("top_composition", "bottoms_composition")
     sample_time_s = SAMPLE_TIME_S
     nominal_inputs = NOMINAL_INPUTS
-    input_ranges = {"reflux": (0.0, 4.0), "steam": (0.0, 4.0)}
+    input_ranges: ClassVar[dict[str, tuple[float, float]]] = {"reflux": (0.0, 4.0), "steam": (0.0, 4.0)}
 
     def __init__(self, seed: int = 0) -> None:
         self._rng = np.random.default_rng(seed)

@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from plant_emulator.scenario import ScenarioError
-from service.estimator import Formulation
 from service.config import load_config
+from service.estimator import Formulation
 from service.simulate.setup import Setup, SimulationSettings, model_path, setup_from_settings
 from service.simulate.study import study
 

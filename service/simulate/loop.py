@@ -2,7 +2,8 @@
 `ControlCore` the service runs, stepped together (no bus, no clock), so a run is a pure
 function of its setup and seed.
 
-- Setpoints are the config's (`Setup.setpoint`) or the model's operating point y0 for the whole run; Δu(0) is taken from u0 (the
+- Setpoints are the config's (`Setup.setpoint`) or else the model's operating point y0, for the
+  whole run; Δu(0) is taken from u0 (the
   plant starts at its nominal inputs, as the core's u_prev does).
 - A scan in which a controlled output is absent (sensor dropout) holds the last command
   (`ControlCore.hold`); such scans are counted.
@@ -17,7 +18,6 @@ import numpy as np
 
 from plant_emulator.scenario import ScenarioPlant
 from service.controller import ControlCore
-from service.model import InnovationsModel
 from service.scan_trace import ScanTrace, TraceEvent, scan_trace, trace_event
 from service.simulate.setup import Setup, check_fit
 
