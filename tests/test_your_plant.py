@@ -1,0 +1,158 @@
+"""A plant the product does not ship: the user-plant protocol, a model file as the plant,
+`apc excite`, and `apc simulate --config` with the service's own controller and FTCS, on the
+Wood–Berry column of examples/wood-berry (docs/your-plant.md)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant_emulator.scenario import ScenarioError, ScenarioPlant, load_scenario, parse_scenario
+from plant_emulator.user_plant import ClassPlant, UserPlantError
+from service import model as model_io
+from service.cli import main
+from service.config import load_config
+from service.excite import ExperimentDesign, build_design
+from service.identification.excitation import multisine
+from service.simulate import simulate
+from service.simulate.setup import SimulationSettings, setup_from_settings
+
+REPO = Path(__file__).resolve().parents[1]
+WB = REPO / "examples" / "wood-berry"
+PLANT = f"{WB / 'wood_berry.py'}:WoodBerryColumn"
+
+
+def test_the_column_class_gives_the_transfer_functions_gains_and_dead_times(monkeypatch):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("wood_berry", WB / "wood_berry.py")
+    wb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(wb)
+    monkeypatch.setattr(wb, "NOISE_STD", 0.0)
+    monkeypatch.setattr(wb, "FEED_STD", 0.0)
+    for j, gains, delays in ((0, (12.8, 6.6), (1, 7)), (1, (-18.9, -19.4), (3, 3))):
+        plant = wb.WoodBerryColumn(seed=0)
+        u = np.array(wb.NOMINAL_INPUTS)
+        u[j] += 0.1
+        y = np.array([plant.step(u) for _ in range(400)]) - wb.NOMINAL_OUTPUTS
+        for i in range(2):
+            # the first sample that moves is 1 + dead time after the step (zero-order hold)
+            assert np.flatnonzero(np.abs(y[:, i]) > 1e-12)[0] == delays[i], (i, j)
+            assert y[-1, i] == pytest.approx(0.1 * gains[i], rel=1e-6)  # K after 400 min ≫ τ
+
+
+def test_a_plant_class_that_breaks_the_protocol_is_named():
+    with pytest.raises(UserPlantError, match="not 'module:Class'"):
+        ClassPlant("wood_berry")
+    with pytest.raises(UserPlantError, match="has no class Nope"):
+        ClassPlant(f"{WB / 'wood_berry.py'}:Nope")
+    with pytest.raises(ScenarioError, match="plant: class"):
+        parse_scenario({"plant": {"kind": "python", "class": "no_such_module_xyz:P", "duration_s": 10}})
+    with pytest.raises(ScenarioError, match=r"faults.0..signal: 'reflux' is not a measurement"):
+        parse_scenario({"plant": {"kind": "python", "class": PLANT, "duration_s": 600},
+                        "faults": [{"kind": "sensor_bias", "signal": "reflux", "at_s": 0, "magnitude": 1}]})
+
+
+def test_scenario_faults_act_around_a_user_plant_as_around_the_shipped_ones():
+    scenario = parse_scenario({"plant": {"kind": "python", "class": PLANT, "duration_s": 600, "seed": 4},
+                               "faults": [{"kind": "sensor_bias", "signal": "top_composition", "at_s": 120,
+                                           "magnitude": 0.3}]})
+    clean = ScenarioPlant(parse_scenario({"plant": scenario.plant.model_dump(by_alias=True)}))
+    faulty = ScenarioPlant(scenario)
+    u = {"reflux": 2.0, "steam": 1.7}
+    for k in range(6):
+        a, b = clean.sample(), faulty.sample()
+        bias = b.measured["top_composition"] - a.measured["top_composition"]
+        assert bias == pytest.approx(0.3 if k * 60 >= 120 else 0.0, abs=1e-12)
+        assert a.true_outputs == b.true_outputs
+        clean.apply(u), faulty.apply(u)
+
+
+def test_excitation_designs_keep_amplitudes_rate_and_input_limits():
+    d = ExperimentDesign(input_names=["a", "b", "c"], nominal=[1.0, 2.0, 3.0], sample_time_s=1.0, samples=2000,
+                         signal=["gbn", "prbs", "multisine"], amplitude=[0.5, 0.2, 0.1], hold=[10, 5, 1],
+                         rate_limit=[0.05, 1.0, 1.0], seed=3)
+    u = build_design(d)
+    dev = u - [1.0, 2.0, 3.0]
+    assert np.max(np.abs(np.diff(u[:, 0]))) <= 0.05 + 1e-12  # GBN through its rate limit: ramps
+    assert np.max(np.abs(dev[:, 0])) == pytest.approx(0.5)
+    assert set(np.round(dev[:, 1], 12)) == {-0.2, 0.2}  # PRBS: two levels
+    assert np.max(np.abs(dev[:, 2])) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match=r"takes a above its high limit 1\.2"):
+        build_design(d.model_copy(update={"high": [1.2, 9.0, 9.0]}))
+
+
+def test_multisine_inputs_have_disjoint_lines_in_the_band():
+    x = multisine(1000, 2, (0.02, 0.2))
+    spectra = np.abs(np.fft.rfft(x, axis=0))
+    lines = [set(np.flatnonzero(s > 1e-6 * s.max())) for s in spectra.T]
+    assert lines[0] and lines[1] and not lines[0] & lines[1]
+    f = np.fft.rfftfreq(1000)
+    for own in lines:
+        assert all(0.01 <= f[k] <= 0.1 for k in own)  # within 0.02…0.2 of Nyquist (0.5)
+    assert abs(np.corrcoef(x.T)[0, 1]) < 1e-9
+
+
+def test_a_shipped_scenario_with_another_model_is_a_clear_error(capsys):
+    code = main(["simulate", "--scenario", str(REPO / "scenarios" / "csth-temperature-bias.toml"),
+                 "--model", str(REPO / "models" / "scp.json"), "--quiet"])
+    assert code == 2
+    assert "model inputs ['top_draw', 'side_draw', 'bottoms_reflux_duty'] are not the csth plant's" in \
+        capsys.readouterr().err
+    code = main(["simulate", "--scenario", str(WB / "plant.toml"), "--quiet"])
+    assert code == 2 and "give --config" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory) -> Path:
+    """The tutorial's experiment and identification, into a directory with its service config."""
+    work = tmp_path_factory.mktemp("wb")
+    (work / "service.toml").write_text((WB / "service.toml").read_text())
+    assert main(["excite", "--scenario", str(WB / "plant.toml"), "--signal", "gbn", "--amplitude", "0.1",
+                 "--hold", "30", "--samples", "6000", "--out", str(work / "id.csv")]) == 0
+    assert main(["identify", "--data", str(work / "id.csv"), "--inputs", "reflux,steam", "--outputs",
+                 "top_composition,bottoms_composition", "--method", "subspace",
+                 "--out", str(work / "wood-berry.json")]) == 0
+    return work
+
+
+def test_identified_column_has_the_true_dc_gains(identified):
+    model = model_io.load(identified / "wood-berry.json")
+    gain = model.c @ np.linalg.solve(np.eye(model.n) - model.phi, model.gamma)
+    true = np.array([[12.8, -18.9], [6.6, -19.4]])
+    assert np.max(np.abs(gain - true) / np.abs(true)) < 0.1
+
+
+def test_the_service_config_runs_on_the_column_and_isolates_both_faults(identified):
+    settings = SimulationSettings(scenario=WB / "faults.toml", config=identified / "service.toml")
+    setup = setup_from_settings(settings)
+    cfg = load_config(identified / "service.toml")
+    assert setup.mpc == cfg.controller and setup.settle_scans == cfg.ftcs.window
+    run = simulate(setup, ftcs_enabled=True, seed=setup.base_seed)
+    isolated = [(e["location"]["type"] + ":" + e["location"]["signal"], e["magnitude"], e["t_s"])
+                for e in run.events if e["kind"] == "fault_isolated"]
+    assert [loc for loc, *_ in isolated] == ["sensor:top_composition", "actuator:steam"]
+    (_, sensor, t1), (_, actuator, t2) = isolated
+    assert 18000 < t1 < 18000 + 3 * 6000 and 42000 < t2 < 42000 + 3 * 6000
+    assert sensor == pytest.approx(0.3, rel=0.15) and actuator == pytest.approx(-0.05, rel=0.15)
+    assert not [e for e in run.events if e["kind"] in ("fault_unisolated", "compensation_beyond_bound")]
+    # offset-free: the true compositions at their setpoints over the last 100 min, the faults compensated
+    assert np.abs(run.y_true[-100:].mean(axis=0) - run.setpoint[-1]).max() < 0.05
+    limits = np.array(cfg.controller.u_low), np.array(cfg.controller.u_high)
+    assert np.all(run.u >= limits[0]) and np.all(run.u <= limits[1])
+
+
+def test_a_model_file_as_the_plant(identified):
+    scenario = {"plant": {"kind": "model", "model": str(identified / "wood-berry.json"), "duration_s": 30000,
+                          "seed": 5}}
+    path = identified / "model-plant.toml"
+    path.write_text("[plant]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in scenario["plant"].items()))
+    assert load_scenario(path).plant.kind == "model"
+    run = simulate(setup_from_settings(SimulationSettings(scenario=path, config=identified / "service.toml")),
+                   ftcs_enabled=True, seed=5)
+    # its own model as the plant: no fault found (nothing to settle either: it starts at y0)
+    assert not [e for e in run.events if e["kind"] in ("fault_confirmed", "fault_isolated")]
+    assert np.abs(run.y_true[-100:].mean(axis=0) - run.setpoint[-1]).max() < 0.05
