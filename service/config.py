@@ -206,8 +206,8 @@ def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str
                     f"{key!r} is not {'an' if kind[0] in 'aeiou' else 'a'} {kind} of the model "
                     f"({', '.join(signals)})")
 
-    known(None, "setpoints", cfg.setpoints, outputs, "output")
-    known(None, "measurement_ranges", cfg.measurement_ranges, outputs, "output")
+    known("setpoints", "", cfg.setpoints, outputs, "output")
+    known("measurement_ranges", "", cfg.measurement_ranges, outputs, "output")
     known("fallback", "safe_outputs", cfg.fallback.safe_outputs, inputs, "input")
     ctl = cfg.controller
     sized = {"output": (outputs, ("we", "setpoint_filter", "y_low", "y_high")),
@@ -240,14 +240,14 @@ def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str
         lo = max(limit(ctl.y_low, i, -math.inf), cfg.measurement_ranges.get(name, (-math.inf, math.inf))[0])
         hi = min(limit(ctl.y_high, i, math.inf), cfg.measurement_ranges.get(name, (-math.inf, math.inf))[1])
         if name in cfg.setpoints and not lo <= cfg.setpoints[name] <= hi:
-            err(None, f"setpoints.{name}", f"{cfg.setpoints[name]} outside [{lo}, {hi}] (controller y_low/y_high "
+            err("setpoints", name, f"{cfg.setpoints[name]} outside [{lo}, {hi}] (controller y_low/y_high "
                 "and measurement_ranges)")
         if name not in cfg.setpoints and not lo <= model.y0[i] <= hi:
-            err(None, f"setpoints.{name}", f"not set, and the default (the model's y0 {model.y0[i]:.6g}) is "
+            err("setpoints", name, f"not set, and the default (the model's y0 {model.y0[i]:.6g}) is "
                 f"outside [{lo}, {hi}]")
         if name not in cfg.measurement_ranges:
-            warnings.append(f"{field_path(src, None, 'measurement_ranges')}: no range for {name!r}: a sample is "
-                            "not checked against a transmitter range")
+            warnings.append(f"{field_path(src, 'measurement_ranges', name)}: no range: a sample is not checked "
+                            "against a transmitter range")
     for i, name in enumerate(inputs):
         lo, hi = limit(ctl.u_low, i, -math.inf), limit(ctl.u_high, i, math.inf)
         if not lo <= model.u0[i] <= hi:

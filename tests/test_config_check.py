@@ -71,16 +71,16 @@ MISTAKES = {  # what the user wrote → what the error must say (file, section, 
                       "[controller] u_low: 1 entry, the model has 2 inputs (pump_a, pump_b)"),
     "we 3 entries": (dict(controller="we = [1.0, 1.0, 1.0]"), None),
     "misspelled setpoint": (dict(rest="[setpoints]\nlevel_x = 4.0\n"),
-                            "setpoints.level_x: 'level_x' is not an output of the model (level_a, level_b)"),
+                            "[setpoints] level_x: 'level_x' is not an output of the model (level_a, level_b)"),
     "misspelled range": (dict(rest="level_c = [0.0, 1.0]\n"),
-                         "measurement_ranges.level_c: 'level_c' is not an output of the model"),
+                         "[measurement_ranges] level_c: 'level_c' is not an output of the model"),
     "bad ftcs location": (dict(rest="[ftcs]\nenabled = [\"actuator:pump_c\"]\n"),
                           "[ftcs] enabled: 'actuator:pump_c': 'pump_c' is not an input of the model"),
     "period": (dict(top="period_s = 2.0"), "period_s: 2.0 s, but the model"),
     "setpoint above y_high": (dict(controller="y_high = [6.0, 8.0]", rest="[setpoints]\nlevel_a = 7.0\n"),
-                              "setpoints.level_a: 7.0 outside [0.0, 6.0]"),
+                              "[setpoints] level_a: 7.0 outside [0.0, 6.0]"),
     "setpoint outside range": (dict(rest="[setpoints]\nlevel_b = 11.0\n"),
-                               "setpoints.level_b: 11.0 outside [0.0, 10.0]"),
+                               "[setpoints] level_b: 11.0 outside [0.0, 10.0]"),
     "safe output unknown": (dict(rest="[fallback]\nsafe_outputs = {pump_x = 1.0}\n"),
                             "[fallback] safe_outputs.pump_x"),
 }
@@ -108,7 +108,7 @@ def test_check_passes_a_good_config_and_prints_warnings_and_what_is_in_force(tmp
     path.write_text(path.read_text().replace("level_b = [0.0, 10.0]\n", ""))
     code, out, err = check(path, capsys)
     assert code == 0, err
-    assert f"warning: {path} measurement_ranges: no range for 'level_b'" in out
+    assert f"warning: {path} [measurement_ranges] level_b: no range" in out
     assert "in force: setpoints {'level_a': 5.0, 'level_b': 5.0} (config; none retained)" in out
     assert not (tmp_path / "state").exists(), "--check must create nothing"
 
