@@ -16,7 +16,8 @@ PACKAGES = ("service", "plant_emulator", "dashboards")
 
 # Entry points (commands): they compose everything and may import anything.
 COMMANDS = ("service.cli", "service.daemon", "service.simulate", "service.reproduce", "service.demo",
-            "service.bench", "service.identification.run", "plant_emulator.process")
+            "service.bench", "service.identification.run", "plant_emulator.process", "service.check", "service.excite",
+            "service.state_cli")
 # Adapters: the only code that touches a transport or a viewer library.
 ADAPTERS = ("service.bus", "service.traces", "dashboards")
 # Which adapter may import which outside library.

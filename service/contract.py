@@ -1,0 +1,137 @@
+"""The message contract, in one place: every message on every key expression, as pydantic models.
+
+The models themselves live with their owners and are gathered here — `service.wire`
+(Measurement, Truth, Command), `service.events` (every event kind, the FTCS's and the
+service's), `service.supervisor` (the operator requests) — and the two replies are defined
+here: `OpReply` (apc/<id>/ops) and `StatusReply` (apc/<id>/status). `KEYS` says which message
+travels on which key and who publishes it. `schema()` is the JSON Schema of all of them;
+docs/messages.schema.json is its output (`python -m service.contract --write` regenerates it,
+tests/test_contract.py keeps it current) and docs/messages.md explains each key, kind and field.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+from service.events import EVENT, Level
+from service.supervisor import OpRequest
+from service.wire import Command, Measurement, Name, Truth
+
+SCHEMA_PATH = Path(__file__).resolve().parents[1] / "docs" / "messages.schema.json"
+
+
+class OpReply(BaseModel):
+    """The answer to an operator request; a rejected request changed nothing."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    accepted: bool
+    reason: str = Field(description="what was done, or why it was refused")
+    durable: bool = Field(description="the change (state and events) was on disk before the reply "
+                          "(false: the disk did not confirm within 2 s; the change is in force)")
+
+
+class StatusReply(BaseModel):
+    """The service's status (a query on apc/<id>/status, empty payload)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    plant_id: Name
+    mode: Literal["auto", "manual", "fallback"]
+    ftcs: bool = Field(description="FTCS switched on")
+    setpoints: dict[str, float] = Field(description="per controlled output, in force")
+    manual_outputs: dict[str, float] = Field(description="per input: what manual mode applies")
+    last_command: dict[str, float] = Field(description="per input: the last command published")
+    compensation: dict[str, float] = Field(description="cumulative compensation per location "
+                                           "(\"sensor:<output>\", \"actuator:<input>\")")
+    scans: int = Field(description="scans since start (the clock's count)")
+    late_samples: int = Field(description="scans without a valid sample")
+    valid_samples: int
+    rejected: dict[str, int] = Field(description="samples refused, by reason (size, json, non_finite, schema, "
+                                     "plant_id, missing_signal, out_of_range, stale, future, replayed, "
+                                     "out_of_order, implausible_step)")
+    fdt_alarms: int
+    fct_rejections: int
+    solver_fallbacks: int
+    last_seq: int
+    plant_time_s: float
+    overruns: int
+    skipped_deadlines: int
+    last_scan_ms: float
+    min_scan_ms: float
+    avg_scan_ms: float
+    max_scan_ms: float
+    last_jitter_ms: float
+    avg_jitter_ms: float
+    max_jitter_ms: float
+    watchdog_stalls: int
+    restored: bool = Field(description="started from retained state")
+    meas_dropped: int = Field(description="samples dropped from the full inbox")
+    trace_dropped: int
+    writer_errors: int
+    scan_errors: int
+    period_s: float
+    time_scale: float
+
+
+class EventRecord(BaseModel):
+    """What the event log holds and apc/<id>/events carries, beyond the event's own fields."""
+
+    id: int = Field(ge=0, description="the record's number in the event log: increasing by one, never reused "
+                    "(a restart neither loses nor repeats one)")
+    level: Level = Field(description="fixed per kind: INFO, WARN, ERROR, DEBUG (diagnostics, not alarms)")
+
+
+OperatorRequest: TypeAdapter[Any] = OpRequest
+
+# key expression (under an optional namespace) → (message, publisher, how)
+KEYS: dict[str, tuple[str, str, str]] = {
+    "plant/<id>/meas": ("Measurement", "plant (emulator)", "put, every sample"),
+    "plant/<id>/truth": ("Truth", "emulator only", "put, every sample, after the measurement"),
+    "plant/<id>/cmd": ("Command", "service", "put, every scan with a command"),
+    "plant/<id>/alive": ("—", "plant", "liveliness token"),
+    "apc/<id>/events": ("Event (+ EventRecord)", "service", "put, once each, after the log's fsync"),
+    "apc/<id>/status": ("StatusReply", "service", "queryable: empty query → reply"),
+    "apc/<id>/ops": ("OperatorRequest → OpReply", "service", "queryable: request → reply"),
+    "apc/<id>/alive": ("—", "service", "liveliness token"),
+}
+
+MESSAGES: dict[str, TypeAdapter[Any]] = {
+    "Measurement": TypeAdapter(Measurement), "Truth": TypeAdapter(Truth), "Command": TypeAdapter(Command),
+    "Event": EVENT, "EventRecord": TypeAdapter(EventRecord), "OperatorRequest": OperatorRequest,
+    "OpReply": TypeAdapter(OpReply), "StatusReply": TypeAdapter(StatusReply),
+}
+
+
+def schema() -> dict[str, Any]:
+    """The JSON Schema of every message, and the key table."""
+    return {
+        "title": "apc message contract",
+        "description": "JSON messages on the Zenoh keys of docs/messages.md; unknown fields are rejected.",
+        "keys": {key: {"message": m, "publisher": p, "how": h} for key, (m, p, h) in KEYS.items()},
+        "messages": {name: adapter.json_schema() for name, adapter in MESSAGES.items()},
+    }
+
+
+def schema_text() -> str:
+    return json.dumps(schema(), indent=1, sort_keys=True, ensure_ascii=False) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m service.contract", description=__doc__)
+    parser.add_argument("--write", action="store_true", help=f"write {SCHEMA_PATH}")
+    args = parser.parse_args(argv)
+    if args.write:
+        SCHEMA_PATH.write_text(schema_text(), encoding="utf-8")
+    else:
+        print(schema_text(), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
