@@ -20,6 +20,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from plant_emulator.opcua_server import add_opcua_arguments, run_opcua
 from plant_emulator.scenario import Sample, ScenarioError, ScenarioPlant, clip_to_ranges, load_scenario
 from service.bus import Bus, BusError, Inbox, Publisher, add_zenoh_arguments, zenoh_settings_from_args
 from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
@@ -36,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     add_zenoh_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no start-up line (the exit summary remains)")
+    add_opcua_arguments(parser)
 
 
 @dataclass
@@ -113,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
     except (ScenarioError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.opcua:  # the same plant behind an OPC UA server instead of the bus (docs/opcua.md)
+        return run_opcua(args, plant, keys.plant_id)
 
     try:
         bus = Bus(zenoh_settings_from_args(args))

@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("service.reproduce", "reproduce the paper's studies and write REPORT.md"),
     "demo": ("service.demo", "the demo: emulator + service over Zenoh, sequential CSTH faults"),
     "bench": ("service.bench", "benchmarks that print figures (apc bench core)"),
+    "bridge": ("service.opcua.cli", "gateway to a plant's OPC UA server (apc bridge opcua --config FILE)"),
 }
 
 

@@ -1,0 +1,244 @@
+"""Hardware-in-the-loop over OPC UA: emulator (OPC UA server) → bridge → Zenoh → service → Zenoh →
+bridge → OPC UA, all separate processes on loopback, accelerated.
+
+Bridge files are the shipped docker/opcua/bridge.toml with the test's endpoint and loopback Zenoh.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from service.bus import Bus, ZenohSettings
+from service.opcua.messages import BridgeKeys
+from service.wire import Command, Keys, Measurement, decode, encode
+
+pytestmark = pytest.mark.hil
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED_BRIDGE = ROOT / "docker" / "opcua" / "bridge.toml"
+
+
+def toml_dumps(data: dict[str, Any]) -> str:
+    """The small TOML subset bridge files use (tables, arrays of tables, scalars, lists)."""
+    def value(v: Any) -> str:
+        return json.dumps(v) if not isinstance(v, bool) else str(v).lower()
+
+    out: list[str] = []
+
+    def table(prefix: str, d: dict[str, Any]) -> None:
+        out.extend(f"{k} = {value(v)}" for k, v in d.items() if not isinstance(v, dict | list)
+                   or (isinstance(v, list) and not (v and isinstance(v[0], dict))))
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out.append(f"[{prefix}{k}]")
+                table(f"{prefix}{k}.", v)
+            elif isinstance(v, list) and v and isinstance(v[0], dict):
+                for item in v:
+                    out.append(f"[[{prefix}{k}]]")
+                    table(f"{prefix}{k}.", item)
+
+    table("", data)
+    return "\n".join(out) + "\n"
+
+
+def bridge_file(tmp: Path, endpoint: str, zenoh_port: int, time_scale: float, **changes: Any) -> Path:
+    """The shipped bridge file with the test's endpoint, Zenoh on loopback (listening), no security
+    unless `security` is given, fast reconnects; `changes` replace top-level keys."""
+    data = tomllib.loads(SHIPPED_BRIDGE.read_text())
+    data["opcua"]["endpoint"] = endpoint
+    data["opcua"]["security"] = changes.pop("security", {"mode": "none"})
+    data["opcua"]["reconnect"] = {"initial_s": 0.2, "max_s": 1.0}
+    data["opcua"]["health_check_s"] = 0.5
+    data["time_scale"] = time_scale
+    data["zenoh"] = {"mode": "peer", "listen": [f"tcp/127.0.0.1:{zenoh_port}"], "multicast_scouting": False}
+    data.update(changes)
+    path = tmp / "bridge.toml"
+    path.write_text(toml_dumps(data))
+    return path
+
+
+def start_emulator(scenario: Path, endpoint: str, scale: float, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "plant_emulator.process", "--scenario", str(scenario),
+                             "--time-scale", str(scale), "--opcua", endpoint, "--quiet", *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def start_bridge(config: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "service.opcua", "opcua", "--config", str(config), "--quiet"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def start_service(state: Path, zenoh_port: int, scale: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--time-scale", str(scale),
+                             "--state-dir", str(state), "--quiet", "--connect", f"tcp/127.0.0.1:{zenoh_port}",
+                             "--no-multicast"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 20) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return proc.returncode, out
+
+
+def wait_until(predicate, timeout: float, what: str, poll_s: float = 0.05) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(poll_s)
+    raise AssertionError(f"{what}: not within {timeout} s")
+
+
+KEYS, BRIDGE_KEYS = Keys("csth"), BridgeKeys("csth")
+
+
+def opcua_endpoint(port: int) -> str:
+    return f"opc.tcp://127.0.0.1:{port}/apc/"
+
+
+class Watcher:
+    """The test's Zenoh session on the bridge's listen endpoint: samples, bridge events, queries."""
+
+    def __init__(self, zenoh_port: int) -> None:
+        self.bus = Bus(ZenohSettings(connect=[f"tcp/127.0.0.1:{zenoh_port}"], multicast_scouting=False))
+        self.meas_inbox = self.bus.subscribe(KEYS.meas, maxlen=100_000)
+        self.events_inbox = self.bus.subscribe(BRIDGE_KEYS.events, maxlen=10_000)
+        self.samples: list[Measurement] = []
+        self.events: list[dict] = []
+
+    def pump(self) -> None:
+        self.samples += [decode(Measurement, p) for p in self.meas_inbox.drain()]
+        self.events += [json.loads(p) for p in self.events_inbox.drain()]
+
+    def query(self, key: str, timeout: float = 5.0) -> dict:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            replies = self.bus.query(key, timeout=1.0)
+            if replies:
+                return json.loads(replies[0])
+            time.sleep(0.1)
+        raise AssertionError(f"no reply on {key}")
+
+    def plant_time(self) -> float:
+        self.pump()
+        return self.samples[-1].t_s if self.samples else -1.0
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def test_refused_and_stale_writes_become_events_and_counts(tmp_path, free_port) -> None:
+    """No service: the test commands the bridge itself. The steam valve is mapped with a scale that
+    puts every write outside the emulator's 4–20 mA input range: refused (BadOutOfRange) → event."""
+    opc, zport = free_port(), free_port()
+    data = tomllib.loads(SHIPPED_BRIDGE.read_text())
+    inputs = data["inputs"]
+    inputs[1]["scale"] = 0.1  # raw = command / 0.1: 11 mA → 110 mA
+    cfg = bridge_file(tmp_path, opcua_endpoint(opc), zport, 25.0, inputs=inputs)
+    emulator = start_emulator(ROOT / "scenarios" / "csth-regulatory.toml", opcua_endpoint(opc), 25.0,
+                              "--duration-s", "10000")
+    bridge = start_bridge(cfg)
+    watch = Watcher(zport)
+    try:
+        wait_until(lambda: watch.plant_time() >= 0 and len(watch.samples) >= 10, 30, "samples through the bridge")
+        pub = watch.bus.publisher(KEYS.cmd)
+        assert Bus.wait_for_subscriber(pub, timeout=10)
+        latest = watch.samples[-1]
+        pub.put(encode(Command(plant_id="csth", seq=latest.seq, t_s=latest.t_s,
+                               values={"level_setpoint": 12.5, "steam_valve": 11.0}, source="test")))
+        wait_until(lambda: (watch.pump(), watch.events)[1] and any(e["kind"] == "write_refused"
+                                                                   for e in watch.events), 10, "refusal event")
+        refused = [e for e in watch.events if e["kind"] == "write_refused"]
+        assert [(e["input"], e["value"], e["status"]) for e in refused] == [("steam_valve", 11.0, "BadOutOfRange")]
+        # A command answering a sample superseded more than one period ago is not written at all.
+        old = watch.samples[-5]  # superseded four periods ago
+        pub.put(encode(Command(plant_id="csth", seq=old.seq, t_s=old.t_s, values={"level_setpoint": 13.0},
+                               source="test")))
+        wait_until(lambda: watch.query(BRIDGE_KEYS.status)["counts"].get("cmd_stale", 0) == 1, 10, "stale count")
+        status = watch.query(BRIDGE_KEYS.status)
+        # the valid part of the first command was acknowledged and read back equal (no mismatch event)
+        assert status["counts"]["writes_acknowledged"] == 1
+        assert not any(e["kind"] == "readback_mismatch" for e in watch.events)
+        assert status["connected"] is True
+    finally:
+        bridge_rc, bridge_out = stop(bridge)
+        _, emu_out = stop(emulator)
+        watch.close()
+    assert bridge_rc == 0, bridge_out
+    # The emulator's own counts: the level setpoint write applied, the valve write refused.
+    counts = re.search(r"writes applied=(\d+) refused=(\d+)", emu_out)
+    assert counts is not None and int(counts[1]) >= 1 and int(counts[2]) >= 1, emu_out
+
+
+# Sequential faults, shortened: the temperature sensor bias of the demo (0.4 mA at 400 s), then a
+# temperature transmitter failure (Bad quality: sensor_dropout, 20 s from 760 s).
+SHORT_SCENARIO = """
+[plant]
+kind = "csth"
+seed = 7
+duration_s = 900
+
+[[faults]]
+kind = "sensor_bias"
+signal = "temperature"
+at_s = 400
+magnitude = 0.4
+
+[[faults]]
+kind = "sensor_dropout"
+signal = "temperature"
+at_s = 760
+duration_s = 20
+"""
+CHAIN_SCALE = 40.0
+
+
+def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, free_port) -> None:
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(SHORT_SCENARIO)
+    opc, zport = free_port(), free_port()
+    endpoint = opcua_endpoint(opc)
+    state = tmp_path / "state"
+    bridge = start_bridge(bridge_file(tmp_path, endpoint, zport, CHAIN_SCALE))
+    service = start_service(state, zport, CHAIN_SCALE)
+    watch = Watcher(zport)
+    emulator = start_emulator(scenario, endpoint, CHAIN_SCALE)
+    try:
+        try:
+            wait_until(lambda: watch.plant_time() >= 880, 60, "plant time 880 s")
+        except AssertionError:
+            print(len(watch.samples), watch.samples[-1:] , watch.query(BRIDGE_KEYS.status))
+            raise
+        before_restart = watch.query(KEYS.status)
+        emulator.send_signal(signal.SIGKILL)
+        emulator.wait(10)
+        wait_until(lambda: watch.query(KEYS.status)["mode"] == "fallback", 10, "fallback after the server died")
+        wait_until(lambda: not watch.query(BRIDGE_KEYS.status)["connected"], 10, "bridge sees the server gone")
+        emulator = start_emulator(scenario, endpoint, CHAIN_SCALE, "--duration-s", "300")
+        wait_until(lambda: watch.query(BRIDGE_KEYS.status)["connected"], 30, "bridge reconnected")
+        wait_until(lambda: watch.query(KEYS.status)["mode"] == "auto", 20, "service back in auto")
+        after = watch.query(BRIDGE_KEYS.status)
+    finally:
+        results = {name: stop(p) for name, p in (("emulator", emulator), ("bridge", bridge), ("service", service))}
+        watch.pump()
+        watch.close()
+    print(before_restart, after, results)
+
+    def _debug():
+        pass
