@@ -18,8 +18,12 @@ from typing import Any
 
 import pytest
 
+from plant_emulator.scenario import load_scenario
+from service import model as model_io
 from service.bus import Bus, ZenohSettings
 from service.opcua.messages import BridgeKeys
+from service.runtime.eventlog import read_all
+from service.simulate import default_model_path, make_setup, simulate
 from service.wire import Command, Keys, Measurement, decode, encode
 
 pytestmark = pytest.mark.hil
@@ -59,6 +63,8 @@ def bridge_file(tmp: Path, endpoint: str, zenoh_port: int, time_scale: float, **
     data["opcua"]["security"] = changes.pop("security", {"mode": "none"})
     data["opcua"]["reconnect"] = {"initial_s": 0.2, "max_s": 1.0}
     data["opcua"]["health_check_s"] = 0.5
+    # Accelerated, the period is 25–40 ms: samples must not wait for a 20 ms publishing cycle.
+    data["opcua"]["publishing_interval_ms"] = 2.0
     data["time_scale"] = time_scale
     data["zenoh"] = {"mode": "peer", "listen": [f"tcp/127.0.0.1:{zenoh_port}"], "multicast_scouting": False}
     data.update(changes)
@@ -186,13 +192,13 @@ def test_refused_and_stale_writes_become_events_and_counts(tmp_path, free_port) 
     assert counts is not None and int(counts[1]) >= 1 and int(counts[2]) >= 1, emu_out
 
 
-# Sequential faults, shortened: the temperature sensor bias of the demo (0.4 mA at 400 s), then a
-# temperature transmitter failure (Bad quality: sensor_dropout, 20 s from 760 s).
+# The demo's first fault (temperature sensor bias 0.4 mA at 400 s, isolated about 130 s later),
+# then a temperature transmitter failure (Bad quality: sensor_dropout, 15 s from 560 s).
 SHORT_SCENARIO = """
 [plant]
 kind = "csth"
 seed = 7
-duration_s = 900
+duration_s = 640
 
 [[faults]]
 kind = "sensor_bias"
@@ -203,10 +209,35 @@ magnitude = 0.4
 [[faults]]
 kind = "sensor_dropout"
 signal = "temperature"
-at_s = 760
-duration_s = 20
+at_s = 560
+duration_s = 15
 """
-CHAIN_SCALE = 40.0
+DROPOUT = (560, 575)
+CHAIN_SCALE = 25.0
+
+
+def lockstep_isolations(scenario: Path, before_s: float) -> list[dict]:
+    """The FTCS isolations of the scenario run in lock-step (the same core and plant seed, no bus)."""
+    sc = load_scenario(scenario)
+    events = simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed).events
+    return [e for e in events if e["kind"] == "fault_isolated" and e["t_s"] < before_s]
+
+
+def in_force(events: list[dict], location: str) -> float:
+    return [e["cumulative"] for e in events if e["kind"] == "compensation_applied"
+            and f"{e['location']['type']}:{e['location']['signal']}" == location][-1]
+
+
+def check_isolations(log: list[dict], reference: list[dict], truth: dict[str, float]) -> None:
+    """The same faults isolated, in the same order, with onsets within one FTCS window of the
+    lock-step run's; the compensation within 15 % of the bias introduced (about two standard
+    deviations of the GLR estimate over plant seeds, 7 %: test_service_hil) and of lock-step's."""
+    ours = [e for e in log if e["kind"] == "fault_isolated"]
+    assert [e["location"] for e in ours] == [e["location"] for e in reference], (ours, reference)
+    for e, ref in zip(ours, reference, strict=True):
+        assert abs(e["occurred_s"] - ref["occurred_s"]) <= 100, (e, ref)
+    for location, bias in truth.items():
+        assert abs(in_force(log, location) - bias) <= 0.15 * bias, (location, in_force(log, location))
 
 
 def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, free_port) -> None:
@@ -220,12 +251,9 @@ def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, fre
     watch = Watcher(zport)
     emulator = start_emulator(scenario, endpoint, CHAIN_SCALE)
     try:
-        try:
-            wait_until(lambda: watch.plant_time() >= 880, 60, "plant time 880 s")
-        except AssertionError:
-            print(len(watch.samples), watch.samples[-1:] , watch.query(BRIDGE_KEYS.status))
-            raise
+        wait_until(lambda: watch.plant_time() >= 610, 60, "plant time 610 s")
         before_restart = watch.query(KEYS.status)
+        before_bridge = watch.query(BRIDGE_KEYS.status)
         emulator.send_signal(signal.SIGKILL)
         emulator.wait(10)
         wait_until(lambda: watch.query(KEYS.status)["mode"] == "fallback", 10, "fallback after the server died")
@@ -238,7 +266,25 @@ def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, fre
         results = {name: stop(p) for name, p in (("emulator", emulator), ("bridge", bridge), ("service", service))}
         watch.pump()
         watch.close()
-    print(before_restart, after, results)
-
-    def _debug():
-        pass
+    assert all(rc == 0 for rc, _ in results.values()), results
+    log = read_all(state)
+    first_run = [e for e in log if e["scan"] <= before_restart["scans"]]
+    check_isolations(first_run, lockstep_isolations(scenario, DROPOUT[0]), {"sensor:temperature": 0.4})
+    # Bad quality on the temperature during the dropout: those samples lack it, the service falls
+    # back after its 3 bad scans and returns 5 healthy scans after the transmitter is back.
+    seen = [m for m in watch.samples if DROPOUT[0] - 40 <= m.t_s < 600]
+    bad = sorted({round(m.t_s) for m in seen if "temperature" not in m.values})
+    assert bad and bad[0] >= DROPOUT[0] and bad[-1] < DROPOUT[1], bad
+    assert all("temperature" in m.values for m in seen if not DROPOUT[0] <= m.t_s < DROPOUT[1])
+    fallbacks = [e for e in first_run if e["kind"] in ("fallback_entered", "fallback_left")
+                 and DROPOUT[0] - 5 <= e["t_s"] < 600]
+    assert [e["kind"] for e in fallbacks] == ["fallback_entered", "fallback_left"], fallbacks
+    assert fallbacks[0]["t_s"] < DROPOUT[0] + 5 and DROPOUT[1] <= fallbacks[1]["t_s"] < DROPOUT[1] + 20, fallbacks
+    # The server killed and restarted: fallback, then auto again; the bridge reported both and
+    # wrote none of the commands computed from samples of the lost session.
+    restart = [e["kind"] for e in log if e["scan"] > before_restart["scans"]]
+    assert restart.index("fallback_entered") < restart.index("fallback_left"), restart
+    kinds = [e["kind"] for e in watch.events]
+    assert kinds.index("server_lost") < len(kinds) - 1 - kinds[::-1].index("server_connected"), kinds
+    assert after["counts"].get("cmd_unknown_sample", 0) + after["counts"].get("cmd_stale", 0) > 0, after
+    assert after["counts"]["writes_acknowledged"] > before_bridge["counts"]["writes_acknowledged"], after
