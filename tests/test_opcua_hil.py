@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -233,11 +234,17 @@ def check_isolations(log: list[dict], reference: list[dict], truth: dict[str, fl
     lock-step run's; the compensation within 15 % of the bias introduced (about two standard
     deviations of the GLR estimate over plant seeds, 7 %: test_service_hil) and of lock-step's."""
     ours = [e for e in log if e["kind"] == "fault_isolated"]
-    assert [e["location"] for e in ours] == [e["location"] for e in reference], (ours, reference)
+
+    def brief(events: list[dict]) -> list[tuple]:
+        return [(e["location"]["signal"], e["occurred_s"], e["confirmed_s"], round(e["magnitude"], 3)) for e in events]
+
+    why = f"over OPC UA {brief(ours)}, lock-step {brief(reference)}, " \
+          f"fallbacks {[(e['kind'], e['t_s']) for e in log if 'fallback' in e['kind']]}"
+    assert [e["location"] for e in ours] == [e["location"] for e in reference], why
     for e, ref in zip(ours, reference, strict=True):
-        assert abs(e["occurred_s"] - ref["occurred_s"]) <= 100, (e, ref)
+        assert abs(e["occurred_s"] - ref["occurred_s"]) <= 100, why
     for location, bias in truth.items():
-        assert abs(in_force(log, location) - bias) <= 0.15 * bias, (location, in_force(log, location))
+        assert abs(in_force(log, location) - bias) <= 0.15 * bias, (location, in_force(log, location), why)
 
 
 def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, free_port) -> None:
@@ -288,3 +295,86 @@ def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, fre
     assert kinds.index("server_lost") < len(kinds) - 1 - kinds[::-1].index("server_connected"), kinds
     assert after["counts"].get("cmd_unknown_sample", 0) + after["counts"].get("cmd_stale", 0) > 0, after
     assert after["counts"]["writes_acknowledged"] > before_bridge["counts"]["writes_acknowledged"], after
+
+
+def test_secured_endpoint_refuses_clients_without_the_right_certificate_or_password(tmp_path, free_port) -> None:
+    """Basic256Sha256 only (Sign and SignAndEncrypt), trusted client certificates, user/password."""
+    import asyncio
+
+    from service.opcua.bridge import Bridge
+    from service.opcua.certs import make_certificate
+
+    server_cert = make_certificate(tmp_path / "server", "emulator", "urn:apc-ftcs:plant-emulator", server=True)
+    trusted = make_certificate(tmp_path / "bridge", "bridge", "urn:apc-ftcs:opcua-bridge", server=False)
+    (tmp_path / "trusted").mkdir()
+    shutil.copy(trusted.certificate, tmp_path / "trusted")  # the server's trust list: certificates only
+    rogue = make_certificate(tmp_path / "rogue", "rogue", "urn:apc-ftcs:opcua-bridge", server=False)
+    users = tmp_path / "users.txt"
+    users.write_text("apc-bridge:right-password\n")
+    endpoint = opcua_endpoint(free_port())
+    emulator = start_emulator(ROOT / "scenarios" / "csth-regulatory.toml", endpoint, 25.0, "--duration-s", "10000",
+                              "--opcua-security", "sign", "--opcua-security", "sign_encrypt",
+                              "--opcua-cert", str(server_cert.certificate), "--opcua-key", str(server_cert.private_key),
+                              "--opcua-trust", str(tmp_path / "trusted"), "--opcua-users", str(users))
+
+    def security(mode: str, cert=trusted, password: str = "right-password") -> dict:
+        if mode == "none":
+            return {"mode": "none", "user": "apc-bridge", "password": password}
+        return {"mode": mode, "certificate": str(cert.certificate), "private_key": str(cert.private_key),
+                "server_certificate": str(server_cert.certificate), "user": "apc-bridge", "password": password}
+
+    async def attempt(sec: dict) -> str:
+        """'ok' with the level read over the session, else the error's class name."""
+        cfg_path = bridge_file(tmp_path, endpoint, free_port(), 25.0, security=sec)
+        from service.opcua.config import load_bridge_config
+
+        client = await Bridge(load_bridge_config(cfg_path))._client_for_session()
+        try:
+            await client.connect()
+        except Exception as err:
+            return type(err).__name__
+        try:
+            level = await client.get_node("ns=2;s=csth.meas.level").read_value()
+            return "ok" if 4 <= level <= 20 else f"level {level}"
+        finally:
+            await client.disconnect()
+
+    async def attempts() -> dict[str, str]:
+        deadline = time.monotonic() + 30
+        while (first := await attempt(security("sign_encrypt"))) != "ok" and time.monotonic() < deadline:
+            await asyncio.sleep(0.3)  # the emulator is starting
+        return {"sign_encrypt": first, "sign": await attempt(security("sign")),
+                "untrusted_certificate": await attempt(security("sign_encrypt", cert=rogue)),
+                "wrong_password": await attempt(security("sign_encrypt", password="wrong")),
+                "no_security": await attempt(security("none"))}
+
+    try:
+        results = asyncio.run(attempts())
+    finally:
+        _, emulator_out = stop(emulator)
+    assert results["sign_encrypt"] == "ok" and results["sign"] == "ok", (results, emulator_out)
+    assert results["untrusted_certificate"] in ("BadCertificateUntrusted", "BadSecurityChecksFailed"), results
+    assert results["wrong_password"] in ("BadUserAccessDenied", "BadIdentityTokenRejected"), results
+    assert results["no_security"] != "ok", results  # no endpoint without security is offered
+
+
+@pytest.mark.slow
+def test_demo_sequential_faults_over_opcua_isolate_as_in_lockstep(tmp_path, free_port) -> None:
+    """The demo's scenario end to end through OPC UA (1500 s at ×25, about 70 s)."""
+    scenario = ROOT / "scenarios" / "csth-sequential.toml"
+    opc, zport = free_port(), free_port()
+    endpoint = opcua_endpoint(opc)
+    state = tmp_path / "state"
+    bridge = start_bridge(bridge_file(tmp_path, endpoint, zport, 25.0))
+    service = start_service(state, zport, 25.0)
+    watch = Watcher(zport)
+    emulator = start_emulator(scenario, endpoint, 25.0)
+    try:
+        wait_until(lambda: emulator.poll() is not None, 120, "the scenario's end")
+        time.sleep(0.2)
+    finally:
+        results = {name: stop(p) for name, p in (("emulator", emulator), ("bridge", bridge), ("service", service))}
+        watch.close()
+    assert all(rc == 0 for rc, _ in results.values()), results
+    check_isolations(read_all(state), lockstep_isolations(scenario, 1500),
+                     {"sensor:temperature": 0.4, "actuator:steam_valve": 3.0})
