@@ -6,7 +6,8 @@ stamped with the wall time of the write; the bridge runs as its own process (`py
 service.opcua opcua`); this process's Zenoh session receives the samples and answers each with
 a command for N inputs.
 
-- DCS value change → Zenoh sample: arrival of the sample here − the source timestamp it carries.
+- DCS value change → Zenoh sample: arrival of the sample here − the source timestamp it carries
+  (stamped before the server writes its N tags; the time those writes take is printed too).
 - Zenoh command → OPC UA write acknowledged: the server's handling of the command's last input
   write − the Zenoh put (the bridge then reads the values back; that is not counted).
 
@@ -45,6 +46,7 @@ class Dcs:
     def __init__(self, endpoint: str, tags: int) -> None:
         self.endpoint, self.tags = endpoint, tags
         self.write_times: list[float] = []  # server-side handling of every input write
+        self.burst_ms: list[float] = []  # how long the stand-in DCS took to write its N outputs
         self.ready = threading.Event()
         self.stop = threading.Event()
         self.thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
@@ -79,6 +81,7 @@ class Dcs:
                 for i, node in enumerate(outs):
                     value = ua.Variant(10.0 + 0.001 * ((k + i) % 100), ua.VariantType.Double)
                     await server.write_attribute_value(node.nodeid, ua.DataValue(value, SourceTimestamp=stamp))
+                self.burst_ms.append((datetime.now(UTC) - stamp).total_seconds() * 1e3)
 
 
 def _bridge_file(folder: Path, endpoint: str, zenoh_port: int, tags: int) -> Path:
@@ -145,13 +148,15 @@ def run_bench(tags: int, samples: int, as_json: bool) -> int:
             down_ms.append((mine.max() - t_put) * 1e3)
     warm = slice(2, None)  # the first samples include the bridge's and the session's start
     result = {"tags": tags, "samples": len(up_ms), "dcs_to_zenoh": _stats(np.array(up_ms[warm])),
-              "zenoh_to_dcs_write": _stats(np.array(down_ms[warm]))}
+              "zenoh_to_dcs_write": _stats(np.array(down_ms[warm])),
+              "dcs_own_writes": _stats(np.array(dcs.burst_ms[warm]))}
     if as_json:
         print(json.dumps(result))
         return 0
     print(f"bridge latency, {tags} outputs and {tags} inputs at 1 s, {len(up_ms)} samples (loopback):")
     for name, label in (("dcs_to_zenoh", "DCS value change → Zenoh sample"),
-                        ("zenoh_to_dcs_write", "Zenoh command → OPC UA write acknowledged")):
+                        ("zenoh_to_dcs_write", "Zenoh command → OPC UA write acknowledged"),
+                        ("dcs_own_writes", "(of the first: the stand-in DCS's own writes)")):
         s = result[name]
         if s["n"]:
             print(f"  {label:44} p50 {s['p50_ms']:7.2f} ms  p99 {s['p99_ms']:7.2f} ms  max {s['max_ms']:7.2f} ms"
