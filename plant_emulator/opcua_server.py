@@ -25,8 +25,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import math
 import signal
+import sys
 import time
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -198,6 +200,18 @@ async def serve(args: argparse.Namespace, plant: ScenarioPlant, plant_id: str) -
 
 
 def run_opcua(args: argparse.Namespace, plant: ScenarioPlant, plant_id: str) -> int:
+    try:
+        import asyncua  # noqa: F401  (the optional extra: say so rather than fail in the middle)
+    except ImportError as err:
+        print(f"error: --opcua needs asyncua ({err}); install it with: pip install '.[opcua]'", file=sys.stderr)
+        return 2
+    secured = set(args.opcua_security or ["none"]) - {"none"}
+    if (secured or args.opcua_cert or args.opcua_key) and not (args.opcua_cert and args.opcua_key):
+        print("error: --opcua-security sign/sign_encrypt needs both --opcua-cert and --opcua-key", file=sys.stderr)
+        return 2
+    # asyncua warns about every endpoint without security and every refused write; the refusals
+    # are counted in the exit summary, the rest is noise for an emulator.
+    logging.getLogger("asyncua").setLevel(logging.ERROR)
     published, space = asyncio.run(serve(args, plant, plant_id))
     print(f"samples={published} writes applied={space.applied_writes} refused={space.refused} "
           f"clipped={plant.clipped}", flush=True)

@@ -119,3 +119,11 @@ def test_the_core_product_does_not_import_asyncua() -> None:
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_bridge_with_a_bad_file_exits_2_naming_the_field(tmp_path) -> None:
+    bad = tmp_path / "bridge.toml"
+    bad.write_text(SHIPPED.read_text().replace('range = [0.0, 25.0]', 'range = [25.0, 0.0]', 1))
+    out = subprocess.run([sys.executable, "-m", "service.opcua", "opcua", "--config", str(bad)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "outputs[0]: range" in out.stderr, out.stderr
