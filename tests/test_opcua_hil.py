@@ -328,7 +328,7 @@ def test_secured_endpoint_refuses_clients_without_the_right_certificate_or_passw
         cfg_path = bridge_file(tmp_path, endpoint, free_port(), 25.0, security=sec)
         from service.opcua.config import load_bridge_config
 
-        client = await Bridge(load_bridge_config(cfg_path))._client_for_session()
+        client = await Bridge(load_bridge_config(cfg_path)).new_client()
         try:
             await client.connect()
         except Exception as err:

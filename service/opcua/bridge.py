@@ -57,7 +57,6 @@ class Bridge:
         self.counts: Counter[str] = Counter()
         self.connected = False
         self.last_error = ""
-        self._client: Client | None = None
         self._input_nodes: dict[str, Node] = {}
         self._opened = False  # whether the current session attempt got as far as subscribing
         self._lock = threading.Lock()  # the counters are read by the status queryable's thread
@@ -89,7 +88,8 @@ class Bridge:
 
     # -- OPC UA side --------------------------------------------------------------------------
 
-    async def _client_for_session(self) -> Client:
+    async def new_client(self) -> Client:
+        """An asyncua client set up from the bridge file (security, identity, timeouts), not connected."""
         o = self.config.opcua
         client = Client(o.endpoint, timeout=o.request_timeout_s, watchdog_intervall=o.health_check_s)
         client.application_uri = o.application_uri
@@ -123,30 +123,30 @@ class Bridge:
 
     async def _session(self, stop: asyncio.Event, commands: asyncio.Queue[bytes]) -> None:
         """One server session, until it is lost (raises) or `stop` is set (returns)."""
-        client = await self._client_for_session()
+        client = await self.new_client()
         lost: asyncio.Queue[Exception] = asyncio.Queue()
 
         async def on_lost(exc: Exception) -> None:
             lost.put_nowait(exc)
 
         client.connection_lost_callback = on_lost
-        await client.connect()
-        self._client = client
-        try:
-            bridge = self
+        nodes = [client.get_node(m.node) for m in self.config.outputs]
+        names = {n.nodeid.to_string(): m.name for n, m in zip(nodes, self.config.outputs, strict=True)}
+        bridge = self
 
-            class Handler:
-                def datachange_notification(self, node: Node, _val: Any, data: Any) -> None:
-                    bridge._on_change(names[node.nodeid.to_string()], data.monitored_item.Value)
+        class Handler:
+            def datachange_notification(self, node: Node, _val: Any, data: Any) -> None:
+                bridge._on_change(names[node.nodeid.to_string()], data.monitored_item.Value)
 
-                def status_change_notification(self, status: ua.StatusChangeNotification) -> None:
-                    # The server ended the subscription (e.g. BadTimeout): as good as a lost session.
+            def status_change_notification(self, status: ua.StatusChangeNotification) -> None:
+                # The server ended the subscription (e.g. BadTimeout): as good as a lost session.
+                if not status.Status.is_good():
                     lost.put_nowait(SessionLostError(f"subscription status {status.Status.name}"))
 
-            o = self.config.opcua
+        o = self.config.opcua
+        try:
+            await client.connect()
             sub = await client.create_subscription(o.publishing_interval_ms, Handler())
-            nodes = [client.get_node(m.node) for m in self.config.outputs]
-            names = {n.nodeid.to_string(): m.name for n, m in zip(nodes, self.config.outputs, strict=True)}
             handles = await sub.subscribe_data_change(nodes, sampling_interval=o.sampling_interval_ms)
             bad = [m.node for m, h in zip(self.config.outputs, handles, strict=True) if isinstance(h, ua.StatusCode)]
             if bad:
@@ -174,7 +174,6 @@ class Bridge:
         finally:
             with self._lock:
                 self.connected = False
-            self._client = None
             self.gate.new_session()
             self.assembler.reset()
             # When the server is gone already there is nothing to close politely.
