@@ -157,8 +157,9 @@ def test_refused_and_stale_writes_become_events_and_counts(tmp_path, free_port) 
     data = tomllib.loads(SHIPPED_BRIDGE.read_text())
     inputs = data["inputs"]
     inputs[1]["scale"] = 0.1  # raw = command / 0.1: 11 mA → 110 mA
-    cfg = bridge_file(tmp_path, opcua_endpoint(opc), zport, 25.0, inputs=inputs)
-    emulator = start_emulator(ROOT / "scenarios" / "csth-regulatory.toml", opcua_endpoint(opc), 25.0,
+    # ×5: a period of 200 ms, so that the test's own command is surely younger than one period.
+    cfg = bridge_file(tmp_path, opcua_endpoint(opc), zport, 5.0, inputs=inputs)
+    emulator = start_emulator(ROOT / "scenarios" / "csth-regulatory.toml", opcua_endpoint(opc), 5.0,
                               "--duration-s", "10000")
     bridge = start_bridge(cfg)
     watch = Watcher(zport)
@@ -166,7 +167,7 @@ def test_refused_and_stale_writes_become_events_and_counts(tmp_path, free_port) 
         wait_until(lambda: watch.plant_time() >= 0 and len(watch.samples) >= 10, 30, "samples through the bridge")
         pub = watch.bus.publisher(KEYS.cmd)
         assert Bus.wait_for_subscriber(pub, timeout=10)
-        latest = watch.samples[-1]
+        latest = decode(Measurement, watch.meas_inbox.get(timeout=5))  # a sample that just arrived
         pub.put(encode(Command(plant_id="csth", seq=latest.seq, t_s=latest.t_s,
                                values={"level_setpoint": 12.5, "steam_valve": 11.0}, source="test")))
         wait_until(lambda: (watch.pump(), watch.events)[1] and any(e["kind"] == "write_refused"
@@ -286,6 +287,7 @@ def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, fre
     fallbacks = [e for e in first_run if e["kind"] in ("fallback_entered", "fallback_left")
                  and DROPOUT[0] - 5 <= e["t_s"] < 600]
     assert [e["kind"] for e in fallbacks] == ["fallback_entered", "fallback_left"], fallbacks
+    assert "for 3 scans" in fallbacks[0]["reason"]  # fallback.after_scans of the built-in configuration
     assert fallbacks[0]["t_s"] < DROPOUT[0] + 5 and DROPOUT[1] <= fallbacks[1]["t_s"] < DROPOUT[1] + 20, fallbacks
     # The server killed and restarted: fallback, then auto again; the bridge reported both and
     # wrote none of the commands computed from samples of the lost session.
