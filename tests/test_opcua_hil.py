@@ -380,3 +380,70 @@ def test_demo_sequential_faults_over_opcua_isolate_as_in_lockstep(tmp_path, free
     assert all(rc == 0 for rc, _ in results.values()), results
     check_isolations(read_all(state), lockstep_isolations(scenario, 1500),
                      {"sensor:temperature": 0.4, "actuator:steam_valve": 3.0})
+
+
+def test_per_item_refusal_and_readback_mismatch_against_a_dcs_like_server(tmp_path, free_port) -> None:
+    """The bridge in this process against an asyncua server that behaves like a DCS: it refuses a
+    write to a read-only tag per item (BadUserAccessDenied) and clamps another tag silently, which
+    only the read-back reveals. Source timestamps are wall time (time_origin_unix = 0)."""
+    import asyncio
+    from datetime import UTC, datetime
+
+    from asyncua import Server, ua
+
+    from service.opcua.bridge import Bridge
+    from service.opcua.config import load_bridge_config
+
+    endpoint = opcua_endpoint(free_port())
+    zport = free_port()
+    cfg = load_bridge_config(bridge_file(tmp_path, endpoint, zport, 20.0))  # wall period 50 ms
+
+    async def scenario() -> list[dict]:
+        server = Server()
+        await server.init()
+        server.set_endpoint(endpoint)
+        server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+        idx = await server.register_namespace("urn:apc-ftcs:plant-emulator")
+        root = await server.nodes.objects.add_object(ua.NodeId("csth", idx), "csth")
+        outs = [await root.add_variable(ua.NodeId(f"csth.meas.{n}", idx), n, 11.0) for n in ("level", "temperature")]
+        level_sp = await root.add_variable(ua.NodeId("csth.in.level_setpoint", idx), "level_setpoint", 12.0)
+        await root.add_variable(ua.NodeId("csth.in.steam_valve", idx), "steam_valve", 11.0)  # read only
+        await level_sp.set_writable()
+
+        def clamp(node_data, attr, dv) -> None:  # a DCS output limit: accepted, clamped to 15
+            clamped = ua.Variant(min(dv.Value.Value, 15.0), ua.VariantType.Double)
+            node_data.attributes[attr].value = ua.DataValue(clamped)
+
+        server.set_attribute_value_setter(level_sp.nodeid, clamp)
+        stop = asyncio.Event()
+        async with server:
+            bridge = Bridge(cfg)
+            task = asyncio.create_task(bridge.run(stop))
+            await asyncio.sleep(0.5)  # the bridge listens on Zenoh: connect once it is up
+            watch = Watcher(zport)
+            pub = watch.bus.publisher(KEYS.cmd)
+            try:
+                for k in range(200):
+                    stamp = datetime.now(UTC)
+                    for node in outs:
+                        await server.write_attribute_value(node.nodeid, ua.DataValue(
+                            ua.Variant(11.0 + 0.01 * (k % 7), ua.VariantType.Double), SourceTimestamp=stamp))
+                    await asyncio.sleep(0.05)
+                    watch.pump()
+                    if len(watch.samples) == 5:
+                        s = watch.samples[-1]
+                        assert abs(s.t_s - stamp.timestamp()) < 1.0  # t_s is the source timestamp
+                        pub.put(encode(Command(plant_id="csth", seq=s.seq, t_s=s.t_s, source="test",
+                                               values={"level_setpoint": 16.0, "steam_valve": 11.5})))
+                    if sum(e["kind"] in ("write_refused", "readback_mismatch") for e in watch.events) >= 2:
+                        break
+                return watch.events
+            finally:
+                stop.set()
+                await asyncio.wait_for(task, 10)
+                watch.close()
+
+    events = asyncio.run(scenario())
+    got = {e["kind"]: e for e in events if e["kind"] in ("write_refused", "readback_mismatch")}
+    assert got["write_refused"]["input"] == "steam_valve" and got["write_refused"]["status"] == "BadUserAccessDenied"
+    assert got["readback_mismatch"]["input"] == "level_setpoint" and "15.0" in got["readback_mismatch"]["detail"]
