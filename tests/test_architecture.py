@@ -16,11 +16,15 @@ PACKAGES = ("service", "plant_emulator", "dashboards")
 
 # Entry points (commands): they compose everything and may import anything.
 COMMANDS = ("service.cli", "service.daemon", "service.simulate", "service.reproduce", "service.demo",
-            "service.bench", "service.identification.run", "plant_emulator.process")
+            "service.bench", "service.identification.run", "plant_emulator.process", "service.opcua.cli",
+            "service.opcua.bench", "service.opcua.__main__")
 # Adapters: the only code that touches a transport or a viewer library.
-ADAPTERS = ("service.bus", "service.traces", "dashboards")
+ADAPTERS = ("service.bus", "service.traces", "dashboards", "service.opcua.bridge", "service.opcua.certs",
+            "plant_emulator.opcua_server")
 # Which adapter may import which outside library.
-LIBRARY_OWNERS = {"zenoh": ("service.bus",), "rerun": ("service.traces", "dashboards")}
+LIBRARY_OWNERS = {"zenoh": ("service.bus",), "rerun": ("service.traces", "dashboards"),
+                  "asyncua": ("service.opcua.bridge", "service.opcua.certs", "service.opcua.bench",
+                              "plant_emulator.opcua_server")}
 # The one import of zenoh outside the bus: ZenohSettings.to_config builds the session's
 # configuration and imports zenoh inside that method, when a session opens (the settings
 # table itself loads no zenoh; test_core_loads_no_adapter checks that at run time).
@@ -61,6 +65,7 @@ def _graph() -> dict[str, set[str]]:
 def _part(module: str) -> str:
     """What the drawing in docs/architecture.md shows as one box."""
     for prefix in ("service.simulate", "service.traces", "service.runtime", "service.identification", "service.ftcs",
+                   "service.opcua",
                    "plant_emulator", "dashboards"):
         if _within(module, (prefix,)):
             return prefix

@@ -12,8 +12,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, model_validator
 
-from service.bus import ZenohSettings
 from service.errors import describe
+from service.settings import ZenohSettings
 
 SignalName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
