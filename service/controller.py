@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from service.estimator import Predictor, augment
-from service.ftcs import FaultTolerance, FtcsConfig, FtcsStep, signature_horizon, signatures, state_correction
+from service.ftcs import FaultTolerance, FtcsConfig, FtcsStep, signatures, state_correction
 from service.model import InnovationsModel
 from service.mpc import Mpc, MpcConfig, MpcProblem, MpcResult, MpcStatus
 
@@ -59,7 +59,7 @@ class ControlCore:
         self.ftcs = FaultTolerance(model, ftcs_config) if ftcs_config is not None else None
         self.ftcs_enabled = ftcs_enabled and self.ftcs is not None
         if self.ftcs is not None:
-            horizon = signature_horizon(self.ftcs.config.window)
+            horizon = self.ftcs.signature_horizon
             a = self.aug
             self._j_sensor = signatures(a.phi, a.gamma, a.c, a.k, horizon, "sensor")[1]
             self._j_actuator = signatures(a.phi, a.gamma, a.c, a.k, horizon, "actuator")[1]

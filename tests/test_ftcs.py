@@ -8,6 +8,7 @@ Run `python tests/test_ftcs.py` for the per-scan cost benchmark.
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from pathlib import Path
@@ -77,7 +78,7 @@ def simulate(ftcs, model, steps, faults=(), rng=None, when_idle=False):
         d = bias["disturbance"]
         y = model.c @ x + e + d + bias["sensor"]
         step = ftcs.update(y, u_prev, float(k))
-        out.append({"step": step, "x": x.copy(), "xhat": ftcs.state_estimate, "onset": list(onset)})
+        out.append({"step": step, "x": x.copy(), "xhat": ftcs.state_estimate, "onset": list(onset), "y": y})
         for f, (kind, i, b, start) in enumerate(faults):
             if onset[f] is None and k >= start and kind == "actuator" and not (when_idle and ftcs.watching):
                 onset[f] = k
@@ -354,9 +355,9 @@ def test_fct_false_confirmation_rate():
 # Reset, retained state, events, config
 
 
-def _faulty_ftcs():
+def _faulty_ftcs(**config):
     model = make_model(*MODELS["2x2"])
-    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, disturbance_hypothesis=True))
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, disturbance_hypothesis=True, **config))
     energy, _ = window_energy(model, "sensor", 1, WINDOW)
     fault = ("sensor", 1, SNR / np.sqrt(energy), 0)
     recs = simulate(ftcs, model, 3 * WINDOW, [fault], np.random.default_rng(4))
@@ -364,13 +365,16 @@ def _faulty_ftcs():
 
 
 def test_reset_and_retained_state_round_trip():
-    model, ftcs, _ = _faulty_ftcs()
+    # A refinement is not retained (detection restarts idle): this one has ended (2 windows from the onset).
+    model, ftcs, _ = _faulty_ftcs(refinement_max_windows=2)
     before = ftcs.compensation["sensor:y2"]
     assert before != 0
     state = json.loads(json.dumps(ftcs.retained_state()))
-    twin = FaultTolerance(model, FtcsConfig(window=WINDOW, disturbance_hypothesis=True))
+    twin = FaultTolerance(model, FtcsConfig(window=WINDOW, disturbance_hypothesis=True, refinement_max_windows=2))
     twin.restore(state)
     assert twin.compensation == ftcs.compensation and twin.innovation_offset == ftcs.innovation_offset
+    assert list(twin.compensation_interval_95) == ["sensor:y2"]
+    assert twin.compensation_interval_95 == ftcs.compensation_interval_95
     rng = np.random.default_rng(0)
     for k in range(5):
         y, u = rng.normal(size=model.r), rng.normal(size=model.m)
@@ -379,8 +383,10 @@ def test_reset_and_retained_state_round_trip():
     np.testing.assert_array_equal(ftcs.state_estimate, twin.state_estimate)
     (ev,) = ftcs.reset("sensor:y2", 2000.0)
     assert ev.kind == "compensation_reset" and ev.previous == before and ev.operator_visible
-    assert ftcs.compensation["sensor:y2"] == 0
+    assert ftcs.compensation["sensor:y2"] == 0 and ftcs.compensation_interval_95 == {}
     np.testing.assert_array_equal(ftcs.compensate_measurement(np.ones(2)), np.ones(2))
+    with pytest.raises(ValueError, match="standard_error"):
+        twin.restore({**state, "standard_error": {"sensor:nope": 1.0}})
     with pytest.raises(ValueError, match="sensor:nope"):
         ftcs.reset("sensor:nope", 0.0)
     with pytest.raises(ValueError, match="x/e"):
@@ -627,7 +633,7 @@ def test_isolation_and_refinement_equal_the_ml_estimate_from_the_onset(kind):
     checked = 0
     for reanchored, offsets in ((False, range(-2 * N, N)), (True, range(1, N))):
         for o in offsets:
-            ftcs = FaultTolerance(model, FtcsConfig(window=N, enabled=[key]))
+            ftcs = FaultTolerance(model, FtcsConfig(window=N, enabled=[key], refinement_precision=1e-9))
             ftcs.fdt_threshold, ftcs.fct_threshold = np.inf, -1.0  # every window confirms
             c = 3 * N + 5
             onset = c + o
@@ -776,3 +782,126 @@ def test_track_follows_the_plant_without_testing():
         x = model.phi @ x + model.gamma @ u + model.k @ e
     np.testing.assert_allclose(tracked.state_estimate, reference.state_estimate, atol=1e-12)
     assert all(v == 0 for v in tracked.compensation.values()) and not tracked.watching
+
+
+# ------------------------------------------------------------------------------------------
+# Refinement over the growing window from the onset, and the reported intervals
+
+
+def plain_innovations(model, records):
+    """Innovations of the fault-free Kalman predictor on the raw data of a `simulate` run (no
+    compensation, no correction): e⁰(k) = y − C x̂, the data an ML fit from the onset is made on."""
+    xhat, out = np.zeros(model.n), []
+    excite = np.random.default_rng(99)  # the commands `simulate` applied
+    for rec in records:
+        e = rec["y"] - model.c @ xhat
+        out.append(e)
+        xhat = model.phi @ xhat + model.gamma @ excite.normal(size=model.m) + model.k @ e
+    return np.array(out)
+
+
+@pytest.mark.parametrize("kind", ["sensor", "actuator"])
+def test_every_refinement_step_equals_the_least_squares_fit_from_the_onset(kind):
+    """Noisy data, a bias from the first scan, refinement to 6 windows with a precision never
+    reached: at the isolation and at every step, the compensation in force equals the weighted
+    least-squares fit (numpy lstsq on whitened data) of the plain predictor's innovations e⁰
+    from the reported onset to that scan on the signature g aligned there, and the interval's
+    half-width is 1.96 times the fit's standard error; the FDI's state error is exactly
+    (b − b̂) J(age), so every step kept the predictor consistent with the compensation."""
+    model, i = make_model(*MODELS["2x2"]), 1
+    key = location_key(model, kind, i)
+    energy, _ = window_energy(model, kind, i, WINDOW)
+    b = SNR / np.sqrt(energy)
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=[key], refinement_precision=1e-9,
+                                            refinement_max_windows=6))
+    recs = simulate(ftcs, model, 7 * WINDOW, [(kind, i, b, 0)], np.random.default_rng(22))
+    (iso,) = events_of(recs, "fault_isolated")  # and no false confirmation in this realisation
+    onset, shift = int(iso.occurred_s), 1 if kind == "actuator" else 0
+    e0 = plain_innovations(model, recs)
+    G, J = signatures(model.phi, model.gamma, model.c, model.k, 7 * WINDOW, kind)
+    white = np.linalg.cholesky(np.linalg.inv(model.ve)).T  # Wᵀ W = Ve⁻¹
+    applied = events_of(recs, "compensation_applied")
+    assert len(applied) == 6  # the isolation (row N) and a step every N rows, the last at row 6N − 1
+    assert applied[-1].scan == onset + 6 * WINDOW - 1
+    for ev in applied:
+        rows = ev.scan - onset + 1
+        a = (white @ G[shift : shift + rows, :, i].T).T.reshape(-1, 1)
+        z = (white @ e0[onset : ev.scan + 1].T).T.reshape(-1)
+        (fit,), *_ = np.linalg.lstsq(a, z, rcond=None)
+        se = 1 / np.sqrt(float(a[:, 0] @ a[:, 0]))
+        assert ev.cumulative == pytest.approx(fit, rel=1e-9)
+        assert ev.interval_95 == pytest.approx((fit - 1.959964 * se, fit + 1.959964 * se), rel=1e-6)
+        rec = recs[ev.scan]
+        np.testing.assert_allclose(rec["xhat"] - rec["x"], (b - ev.cumulative) * J[rows - 1 + shift][:, i],
+                                   atol=1e-9 * b)
+    assert ftcs.compensation_interval_95 == {key: list(applied[-1].interval_95)}
+
+
+def test_refinement_stops_at_its_precision():
+    """With refinement_precision above the isolation's relative standard error (1/25) nothing is
+    refined; with one that a later step reaches first, the refinement stops at that step (its
+    steps until then as without a precision)."""
+    model, i = make_model(*MODELS["2x2"]), 1
+    energy, _ = window_energy(model, "sensor", i, WINDOW)
+    b = SNR / np.sqrt(energy)
+
+    def steps(precision):
+        ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=["sensor:y2"], refinement_precision=precision))
+        recs = simulate(ftcs, model, 11 * WINDOW, [("sensor", i, b, 0)], np.random.default_rng(22))
+        confirmed = [ev.scan for ev in events_of(recs, "fault_confirmed")] + [np.inf]
+        return [(ev.cumulative, (ev.interval_95[1] - ev.interval_95[0]) / (2 * 1.959964))
+                for ev in events_of(recs, "compensation_applied") if ev.scan < confirmed[1]]  # the first fault's
+
+    assert len(steps(0.5)) == 1  # the isolation's estimate is precise enough: nothing to refine
+    full = steps(1e-9)
+    assert len(full) == 10  # isolation at row N, a step every N rows up to row 10N − 1
+    se = [v for _, v in full]
+    assert all(a > b_ for a, b_ in itertools.pairwise(se))  # more data, smaller standard error
+    rel = [e / abs(v) for v, e in full]
+    k = next(k for k in range(2, len(rel)) if rel[k] < min(rel[:k]))  # the first step to reach …
+    np.testing.assert_allclose(steps((rel[k] + min(rel[:k])) / 2), full[: k + 1], rtol=1e-12)  # … this
+
+
+def test_the_interval_covers_the_bias_95_percent_and_the_spread_is_the_cramer_rao_bound():
+    """200 seeds of a sensor bias on the exact model (innovations white, covariance Ve), refined
+    to 5 windows: the interval in force at the end covers the bias in 90–99 % of seeds (binomial,
+    p = 0.95, n = 200: sd 1.5 %; the band is −3.3 … +2.6 sd, so a correct interval fails it with
+    probability < 1e-3 and one of half or twice the right width, 68 % or 99.99 % coverage, passes it
+    with probability < 1e-3) and z = (b̂ − b)/se has a standard deviation within 0.8–1.2 (the sd
+    of a 200-sample sd is 5 %): the estimates spread as the Cramér–Rao bound 1/√C says."""
+    model, i, n = make_model(*MODELS["2x2"]), 1, 200
+    window = 20
+    energy, _ = window_energy(model, "sensor", i, window)
+    b = 10 / np.sqrt(energy)
+    cfg = FtcsConfig(window=window, enabled=["sensor:y2"], refinement_precision=1e-9, refinement_max_windows=5)
+    z, covered = [], 0
+    for seed in range(n):
+        ftcs = FaultTolerance(model, cfg)
+        simulate(ftcs, model, 5 * window + 10, [("sensor", i, b, 0)], np.random.default_rng(1000 + seed))
+        low, high = ftcs.compensation_interval_95["sensor:y2"]
+        covered += low <= b <= high
+        z.append((ftcs.compensation["sensor:y2"] - b) / ((high - low) / (2 * 1.959964)))
+    assert 0.90 <= covered / n <= 0.99, covered
+    assert 0.8 <= np.std(z, ddof=1) <= 1.2 and abs(np.mean(z)) < 4 / np.sqrt(n), (np.mean(z), np.std(z))
+
+
+@pytest.mark.parametrize(("second", "second_onset"), [(1, 150), (1, 230), (0, 150)])
+def test_a_fault_beginning_later_in_the_growing_window_is_not_folded_into_the_first(second, second_onset):
+    """Noise-free: a y1 bias from scan 10 is isolated at 50 and refined after every window; a
+    second bias (on y2, or a further step on y1) begins several windows later. The refinement
+    must stop before folding it in (the window it began in does not fit y1 alone) or, if a step
+    took part of it, go back to the estimate from before its onset once it is confirmed; both
+    sizes end up exact (on y1: the sum)."""
+    model = make_model(*MODELS["2x2"])
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW))
+    b = 4.0 * np.sqrt(np.diag(model.ve))
+    first, later = np.array([b[0], 0.0]), b[second] * np.eye(2)[second]
+    x = np.zeros(model.n)
+    for k in range(900):
+        y = model.c @ x + (first if k >= 10 else 0.0) + (later if k >= second_onset else 0.0)
+        ftcs.update(y, np.zeros(model.m), float(k))
+        x = model.phi @ x
+    expected = first + later
+    comp = ftcs.compensation
+    assert comp[location_key(model, "sensor", 0)] == pytest.approx(expected[0], rel=1e-6)
+    assert comp[location_key(model, "sensor", 1)] == pytest.approx(expected[1], abs=1e-6 * b[1])

@@ -24,8 +24,14 @@ class FtcsConfig(BaseModel):
     alpha_fct: float = Field(0.01, gt=0, lt=1)
     alpha_isolation: float = Field(0.01, gt=0, lt=1, description="isolation significance of max T vs χ²(1)")
     disturbance_hypothesis: bool = False
-    refine: bool = Field(True, description="after an isolation, watch one more window of the same "
-                         "hypothesis and combine both into the ML estimate over the two windows")
+    refine: bool = Field(True, description="after an isolation, keep refining its size: the ML estimate "
+                         "over all innovations since the onset, applied after each further window until its "
+                         "standard error is below refinement_precision of the estimate or the window since the "
+                         "onset reaches refinement_max_windows (service/ftcs/refinement.py)")
+    refinement_precision: float = Field(0.025, gt=0, lt=1, description="a refinement stops once the "
+                                        "estimate's standard error is at most this fraction of |estimate|")
+    refinement_max_windows: int = Field(10, ge=1, description="a refinement stops once the window since "
+                                        "the fault's onset is this many windows N long")
     separation: bool = Field(True, description="also require the best hypothesis to beat the runner-up "
                              "by the isolation threshold (T₁ − T₂); off: the paper's argmax alone")
     confirmation: Literal["chi2", "chi2_or_glr"] = Field(

@@ -47,7 +47,7 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
 from service.ftcs.bounds import CompensationBounds
 from service.ftcs.config import FtcsConfig
@@ -61,11 +61,14 @@ from service.ftcs.events import (
     FctRejected,
     FdtAlarm,
 )
-from service.ftcs.hypotheses import build_hypotheses, history_length, signature_horizon
+from service.ftcs.hypotheses import build_hypotheses, config_signature_horizon, history_length
 from service.ftcs.locations import FAULT_TYPES, Location
-from service.ftcs.refinement import Refinement
+from service.ftcs.refinement import Refinement, RefinementStep
 from service.ftcs.signatures import StateCorrection, signatures, state_correction
 from service.model import InnovationsModel
+
+# Half-width of a 95 % interval in standard errors (the estimates are Gaussian: linear in the innovations).
+Z_95 = float(norm.ppf(0.975))
 
 # ---------------------------------------------------------------------------------------------
 # Scan results and retained state
@@ -93,6 +96,8 @@ class RetainedState(BaseModel):
 
     format: Literal["ftcs-state/1"] = "ftcs-state/1"
     compensation: dict[str, float]
+    standard_error: dict[str, float] = Field(default_factory=dict, description="of each compensation "
+                                             "in force that has an estimate (absent: none, or a file from before)")
     innovation_offset: dict[str, float]
     x: list[float]
     e: list[float]
@@ -128,11 +133,14 @@ class FaultTolerance:
         self.fct_threshold = float(chi2.ppf(1 - config.alpha_fct, r * (N + 1)))
         self.isolation_threshold = float(chi2.ppf(1 - config.alpha_isolation, 1))
         # Ages up to signature_horizon: isolation windows reach back before the confirmed one, the
-        # refinement window follows, and the actuator hypothesis is aligned one sample late.
+        # refinement follows, and the actuator hypothesis is aligned one sample late. A controller
+        # computes its own J to this horizon (state corrections reach that age).
+        self.signature_horizon = config_signature_horizon(config)
         self.signature = {
-            kind: signatures(model.phi, model.gamma, model.c, model.k, signature_horizon(N), kind)  # type: ignore[arg-type]
+            kind: signatures(model.phi, model.gamma, model.c, model.k, self.signature_horizon, kind)  # type: ignore[arg-type]
             for kind in FAULT_TYPES
         }
+        self._max_rows = config.refinement_max_windows * N  # longest refinement, innovations from the onset
         self._names = {"sensor": model.output_names, "actuator": model.input_names,
                        "disturbance": model.output_names}
         self._hyp = build_hypotheses(config, self._names, self.signature, self._ve_inv)
@@ -141,6 +149,7 @@ class FaultTolerance:
         self._y_comp = np.zeros(r)
         self._u_comp = np.zeros(model.m)
         self._offset = np.zeros(r)
+        self._standard_error: dict[str, float] = {}  # of the compensations in force, by location key
         self._x = np.zeros(n) if x0 is None else np.array(x0, dtype=float)
         self._e = np.zeros(r)  # raw innovation of the last scan, for the time update
         self._primed = False
@@ -152,7 +161,7 @@ class FaultTolerance:
         self._clean_since = 0  # first scan whose innovation is consistent with the compensation in force
         self._candidate: Candidate | None = None
         self._reanchored = False  # the candidate was moved to a later onset once already
-        self._refine: Refinement | None = None  # of the last isolation
+        self._refine: Refinement | None = None  # of the last isolation, while it is being refined
         self._fct_sum = 0.0
 
     # -- compensation ---------------------------------------------------------------------
@@ -169,6 +178,16 @@ class FaultTolerance:
     def compensation(self) -> dict[str, float]:
         """Cumulative sensor and actuator bias estimates by location key."""
         return self._keyed("sensor", self._y_comp) | self._keyed("actuator", self._u_comp)
+
+    @property
+    def compensation_interval_95(self) -> dict[str, list[float]]:
+        """[low, high] 95 % interval of each compensation in force that was estimated (sensor and
+        actuator keys as in `compensation`; absent when none is in force or it was reset). The
+        interval is the last estimate's, cumulative ± 1.96 standard errors: an estimate made with an
+        earlier compensation of the same location in force measures the rest of the bias, given
+        the earlier one."""
+        comp = self.compensation
+        return {key: [comp[key] - Z_95 * se, comp[key] + Z_95 * se] for key, se in self._standard_error.items()}
 
     @property
     def innovation_offset(self) -> dict[str, float]:
@@ -203,6 +222,7 @@ class FaultTolerance:
         store, i = self._store(loc)
         previous = float(store[i])
         store[i] = 0.0
+        self._standard_error.pop(loc.key, None)
         self._bounds.rearm(loc)
         self._refine = None  # the instrument was recalibrated: nothing left to refine
         self._changed_compensation(self._scan)
@@ -242,6 +262,9 @@ class FaultTolerance:
         scan, e, eps = self._predict(y, u)
         events: list[Any] = []
         refined = self._refine_step(e, y, t_s, scan, events)
+        if refined:  # this scan's innovation as the refined compensation gives it
+            e = self._ring[self._ring_pos - 1].copy()
+            eps = float(e @ self._ve_inv @ e)
         if self._candidate is None:
             # A window opens only on an innovation computed with the compensation in force.
             if eps > self.fdt_threshold and scan >= self._clean_since:
@@ -279,7 +302,11 @@ class FaultTolerance:
         onset_t = cand_t + onset * self.sample_time_s
         events.append(FaultConfirmed(t_s=t_s, scan=scan, occurred_s=onset_t, fct_sum=fct_sum,
                                      threshold=self.fct_threshold))
-        self._refine = None  # a new fault: the last isolation's refinement window is no longer clean
+        if self._refine is not None:
+            # A new fault: the refinement ends, back at its estimate from before the new onset.
+            refinement, self._refine = self._refine, None
+            refined = refined + self._refine_to(refinement, refinement.estimate_before(self._hyp, cand_scan + onset),
+                                                y, t_s, scan, events)
         glr, corrections = self._isolate(y, t_s, scan, onset_t, N + 1 - onset, events)
         corrections = refined + corrections
         return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, glr, corrections)
@@ -287,25 +314,41 @@ class FaultTolerance:
     def _refine_step(
         self, e: np.ndarray, y: np.ndarray, t_s: float, scan: int, events: list[Any]
     ) -> list[StateCorrection]:
-        """Accumulate the window after an isolation; at its end, apply the ML increment over both
-        windows (service/ftcs/refinement.py)."""
-        if self._refine is None:
+        """Add this scan's innovation to the refinement's window; when a step is due, compensate the
+        ML estimate from the onset (service/ftcs/refinement.py)."""
+        refinement = self._refine
+        if refinement is None:
             return []
-        refinement, N = self._refine.observe(self._hyp, scan, e), self.config.window
-        if scan - refinement.start < N:
-            self._refine = refinement
+        refinement.observe(self._hyp, scan, e)
+        if not refinement.due(self.config.window, self._max_rows):
             return []
-        self._refine = None
-        delta = refinement.increment(self._hyp, N, self.isolation_threshold)
-        if delta is None:
-            return []
-        return self._accommodate(refinement.hypothesis, delta, refinement.age(self._hyp, N), y, t_s, scan, events,
-                                 "refinement")
+        step = refinement.step(self._hyp, self.isolation_threshold, self.config.refinement_precision, self._max_rows)
+        if step is None or step.final:
+            self._refine = None
+        return [] if step is None else self._refine_to(refinement, step, y, t_s, scan, events)
+
+    def _refine_to(self, refinement: Refinement, step: RefinementStep, y: np.ndarray, t_s: float, scan: int,
+                   events: list[Any]) -> list[StateCorrection]:
+        """Make the refined fault's compensation step.estimate, as if in force since its onset: the
+        state correction, and the innovations still held corrected likewise, so that a window being
+        watched stays consistent with the compensation (a refinement step does not end it)."""
+        delta = step.estimate - refinement.applied
+        corrections = self._accommodate(refinement.hypothesis, delta, step.age, y, t_s, scan, events, "refinement",
+                                        step.standard_error, refinement.onset)
+        if corrections:
+            refinement.applied = step.estimate
+        else:  # beyond its bound: nothing changed, nothing more to refine
+            self._refine = None
+        return corrections
 
     def _accommodate(self, h: int, delta: float, age: int, y: np.ndarray, t_s: float, scan: int,
-                     events: list[Any], step: Literal["isolation", "refinement"]) -> list[StateCorrection]:
+                     events: list[Any], step: Literal["isolation", "refinement"], standard_error: float,
+                     onset: int | None = None) -> list[StateCorrection]:
         """Add `delta` to hypothesis h's cumulative compensation and correct the predictor's state
         for a bias that has acted for `age` samples; returns the correction for the controller.
+        `standard_error`: of the estimate that made the compensation. With `onset` (a refinement
+        step) the held innovations from that scan on are corrected as well and detection goes on;
+        without, detection restarts on innovations computed with the new compensation.
 
         Beyond the location's bound nothing changes (no compensation, no state correction: the
         predictor stays the one of the compensation in force, as after an unisolated fault) and
@@ -316,19 +359,36 @@ class FaultTolerance:
         bound = self._bounds.exceeded(loc, float(store[i] + delta))
         if bound is not None:
             if self._bounds.annunciate(loc):
-                events.append(CompensationBeyondBound(t_s=t_s, scan=scan, location=loc, step=step, estimate=delta,
-                                                      cumulative=float(store[i]), bound=bound))
+                events.append(CompensationBeyondBound(
+                    t_s=t_s, scan=scan, location=loc, step=step, estimate=delta, cumulative=float(store[i]),
+                    bound=bound, interval_95=_interval(delta, standard_error)))
             return []
         store[i] += delta
+        self._standard_error[loc.key] = standard_error
         self._bounds.rearm(loc)
-        events.append(CompensationApplied(t_s=t_s, scan=scan, location=loc, delta=delta,
-                                          cumulative=float(store[i])))
+        events.append(CompensationApplied(t_s=t_s, scan=scan, location=loc, delta=delta, cumulative=float(store[i]),
+                                          interval_95=_interval(float(store[i]), standard_error)))
         corrections = [StateCorrection(loc, i, delta, age)]
         self._x += state_correction(corrections, self.signature["sensor"][1], self.signature["actuator"][1])
         # The innovation the corrected, compensated predictor would have had this scan (for its time update).
         self._e = y - self._y_comp - self.model.c @ self._x
-        self._changed_compensation(scan + 1)
+        if onset is None:
+            self._changed_compensation(scan + 1)
+        else:
+            self._correct_history(h, onset, delta, scan)
         return corrections
+
+    def _correct_history(self, h: int, onset: int, delta: float, scan: int) -> None:
+        """The held test innovations as they would have been with hypothesis h's compensation
+        `delta` larger since `onset` (e −= δ g_h(row)), and the watched window's FCT sum over its
+        scans before this one (the caller adds this scan's ε)."""
+        size = self._ring.shape[0]
+        rows = (scan - onset) - (self._ring_pos - 1 - np.arange(size)) % size
+        held = rows >= 0
+        self._ring[held] -= delta * self._hyp.signature[rows[held], :, h]
+        if self._candidate is not None:
+            window = self._history(scan - self._candidate.scan + 1)[:-1]
+            self._fct_sum = float(np.einsum("ja,ab,jb->", window, self._ve_inv, window))
 
     def _changed_compensation(self, clean_since: int) -> None:
         """Innovations before `clean_since` were computed with another compensation: no window may
@@ -381,25 +441,28 @@ class FaultTolerance:
             return glr, []
         h = int(np.argmax(t_stat))
         loc, i = hyp.locations[h], int(hyp.index[h])
-        b = float(d[h] / energy[h])
+        b, standard_error = float(d[h] / energy[h]), float(1 / np.sqrt(energy[h]))
         events.append(FaultIsolated(t_s=t_s, scan=scan, location=loc, magnitude=b, glr=glr,
-                                    occurred_s=onset_t, confirmed_s=t_s))
+                                    occurred_s=onset_t, confirmed_s=t_s, interval_95=_interval(b, standard_error)))
         if loc.type == "disturbance":
             # J_d ≡ 0: the predictor's state is right; only the tests' offset changes.
             store, _ = self._store(loc)
             store[i] += b
             self._changed_compensation(scan + 1)
             return glr, []
-        corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events, "isolation")
+        corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events, "isolation",
+                                        standard_error)
         if self.config.refine and corrections:  # nothing to refine when the estimate was beyond its bound
-            self._refine = Refinement(h, scan + 1, length, 0.0)
+            self._refine = Refinement.start(hyp, h, scan + 1 - length, length, float(d[h]), b, self._max_rows,
+                                            self.config.refinement_precision)
         return glr, corrections
 
     # -- restart survival -------------------------------------------------------------------
 
     def retained_state(self) -> dict[str, Any]:
         return RetainedState(
-            compensation=self.compensation, innovation_offset=self.innovation_offset,
+            compensation=self.compensation, standard_error=dict(self._standard_error),
+            innovation_offset=self.innovation_offset,
             x=self._x.tolist(), e=self._e.tolist(), primed=self._primed, scan=self._scan,
         ).model_dump(mode="json")
 
@@ -414,14 +477,23 @@ class FaultTolerance:
         if set(s.innovation_offset) != set(self.innovation_offset):
             raise ValueError(f"innovation_offset: locations {sorted(s.innovation_offset)} "
                              "do not match the model's")
+        if not set(s.standard_error) <= set(s.compensation):
+            raise ValueError(f"standard_error: locations {sorted(set(s.standard_error) - set(s.compensation))} "
+                             "are not compensation locations")
         if len(s.x) != self.model.n or len(s.e) != self.model.r:
             raise ValueError(f"x/e: lengths {len(s.x)}/{len(s.e)}, expected {self.model.n}/{self.model.r}")
         self._y_comp[:] = [s.compensation[f"sensor:{n}"] for n in self._names["sensor"]]
         self._u_comp[:] = [s.compensation[f"actuator:{n}"] for n in self._names["actuator"]]
         self._offset[:] = [s.innovation_offset[f"disturbance:{n}"] for n in self._names["disturbance"]]
+        self._standard_error = dict(s.standard_error)
         self._x = np.array(s.x)
         self._e = np.array(s.e)
         self._primed, self._scan = s.primed, s.scan
         self._changed_compensation(s.scan)
         self._bounds.rearm()
         self._refine = None
+
+
+def _interval(estimate: float, standard_error: float) -> tuple[float, float]:
+    """The 95 % interval estimate ± 1.96 standard errors."""
+    return (estimate - Z_95 * standard_error, estimate + Z_95 * standard_error)

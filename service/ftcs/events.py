@@ -13,6 +13,9 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from service.ftcs.locations import Location
 
+Interval95 = tuple[float, float]
+_INTERVAL = "95 % interval [low, high] of the estimate: ± 1.96 standard errors, 1/√c of the window it is from"
+
 
 class _Event(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -48,7 +51,8 @@ class FaultConfirmed(_Event):
 
 class FaultIsolated(_Event):
     """occurred_s: the scan whose innovation first showed the fault (for an actuator the
-    biased command is the one applied over the sample before it)."""
+    biased command is the one applied over the sample before it). interval_95 is None only in
+    records from before it was added (every FTCS event carries it)."""
 
     kind: Literal["fault_isolated"] = "fault_isolated"
     operator_visible: Literal[True] = True
@@ -57,6 +61,7 @@ class FaultIsolated(_Event):
     glr: dict[str, float]
     occurred_s: float
     confirmed_s: float
+    interval_95: Interval95 | None = Field(None, description=f"of magnitude; {_INTERVAL}")
 
 
 class FaultUnisolated(_Event):
@@ -74,6 +79,8 @@ class CompensationApplied(_Event):
     location: Location
     delta: float
     cumulative: float
+    interval_95: Interval95 | None = Field(None, description=f"of cumulative, given the location's earlier "
+                                           f"compensations; {_INTERVAL}")
 
 
 class CompensationReset(_Event):
@@ -96,6 +103,7 @@ class CompensationBeyondBound(_Event):
     estimate: float
     cumulative: float
     bound: float
+    interval_95: Interval95 | None = Field(None, description=f"of estimate; {_INTERVAL}")
 
 
 FtcsEvent = Annotated[

@@ -29,10 +29,16 @@ def history_length(window: int) -> int:
     return (LOOKBACK_WINDOWS + 1) * window + 1
 
 
-def signature_horizon(window: int) -> int:
-    """Largest age k − t a signature is needed for: the longest isolation window (history_length),
-    the refinement window after it (N+1), and one sample for the actuator alignment."""
-    return history_length(window) + window + 1
+def signature_horizon(window: int, refinement_max_windows: int = 0) -> int:
+    """Largest age k − t a signature is needed for: the longest isolation window (history_length)
+    and a window (N+1) after it, or the longest refinement (refinement_max_windows · N innovations
+    from the onset) if longer, and one sample for the actuator alignment."""
+    return max(history_length(window) + window, refinement_max_windows * window) + 1
+
+
+def config_signature_horizon(config: FtcsConfig) -> int:
+    """signature_horizon for `config` (its window and, with refinement on, its longest refinement)."""
+    return signature_horizon(config.window, config.refinement_max_windows if config.refine else 0)
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,7 @@ class Hypotheses:
     locations: tuple[Location, ...]
     index: np.ndarray  # component of e_f
     shift: np.ndarray  # 1 for actuators (G_u(0) = 0), else 0: age of row j is j + shift
+    signature: np.ndarray  # (signature_horizon, r, H): g_h(j + shift)
     weighted: np.ndarray  # (signature_horizon, r, H): Ve⁻¹ g_h(j + shift)
     energy_cum: np.ndarray  # (signature_horizon, H): c_h = Σ g_hᵀ Ve⁻¹ g_h over rows 0…j
 
@@ -76,7 +83,7 @@ def build_hypotheses(
     signature: Mapping[FaultType, tuple[np.ndarray, np.ndarray]], ve_inv: np.ndarray,
 ) -> Hypotheses:
     """The hypotheses `config` enables on a model whose locations are `names` (per kind), from the
-    model predictor's `signature` (G, J per kind, horizon ≥ signature_horizon(N) + 1) and Ve⁻¹."""
+    model predictor's `signature` (G, J per kind, horizon ≥ config_signature_horizon + 1) and Ve⁻¹."""
     N = config.window
     all_locs = [Location(type=t, signal=s) for t in ("sensor", "actuator") for s in names[t]]
     if config.disturbance_hypothesis:
@@ -90,7 +97,7 @@ def build_hypotheses(
                 hint = " (set disturbance_hypothesis)" if key.startswith("disturbance:") else ""
                 raise ValueError(f"enabled: {key!r} is not a location of this model{hint}")
         locs = [by_key[key] for key in config.enabled]
-    rows = signature_horizon(N)  # ages shift … shift + signature_horizon − 1
+    rows = config_signature_horizon(config)  # ages shift … shift + rows − 1
     cols, index, shift = [], [], []
     for loc in locs:
         i = names[loc.type].index(loc.signal)
@@ -107,4 +114,4 @@ def build_hypotheses(
             raise ValueError(f"enabled: {loc.key} has no signature over the window (c = {c:.3g}); "
                              "disable it")
     return Hypotheses(tuple(locs), np.array(index, dtype=int), np.array(shift, dtype=int),
-                      weighted, energy_cum)
+                      g, weighted, energy_cum)
