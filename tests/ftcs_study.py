@@ -9,11 +9,12 @@ error the FTCS reports; z = (b̂ − b)/se should have a standard deviation of 1
 
     PYTHONPATH=. python tests/ftcs_study.py sizes [--trials 20] [--precision P] [--max-windows W]
     PYTHONPATH=. python tests/ftcs_study.py detection [--trials 8] [--disturbance-hypothesis on|off]
+        [--enabled sensor:level,...]
 
 `sizes` runs the shipped temperature-sensor and steam-valve scenarios, lengthened to 11 windows
 after the onset, and two variants (a negative temperature-sensor bias, a steam-valve bias at
-another size and time). `detection` runs every shipped CSTH scenario (PST, FAI) with the built-in
-FtcsConfig.csth() (or with the disturbance hypothesis forced on or off).
+another size and time). `detection` runs every shipped CSTH scenario (PST, FAI). Both use the built-in FtcsConfig.csth(),
+with the options' overrides (--disturbance-hypothesis, --enabled, --precision, --max-windows).
 """
 
 from __future__ import annotations
@@ -97,7 +98,8 @@ def report_sizes(label: str, fault: dict[str, Any], setup: sim.Setup, rows: list
     tolerance = 0.10 if fault["kind"] == "actuator_bias" else 0.05
     found = [r for r in rows if r["found"]]
     first = np.array([r["first"] for r in found]) / b - 1
-    final = np.array([r["at_check"] for r in rows]) / b - 1
+    final = np.array([r["at_check"] for r in rows]) / b - 1  # a seed that never isolated it: −100 %
+    final_found = np.array([r["at_check"] for r in found]) / b - 1
     covered = [r["interval_at_check"] is not None and r["interval_at_check"][0] <= b <= r["interval_at_check"][1]
                for r in rows]
     first_cov = [r["first_interval"][0] <= b <= r["first_interval"][1] for r in found]
@@ -106,9 +108,9 @@ def report_sizes(label: str, fault: dict[str, Any], setup: sim.Setup, rows: list
           f"false isolations {sum(r['false_alarms'] for r in rows)}")
     print(f"  first estimate: mean error {100 * first.mean():+.1f} %, sd {100 * first.std(ddof=1):.1f} %, "
           f"interval covers {sum(first_cov)}/{len(found)}")
-    print(f"  in force {CHECK_WINDOWS}N after the onset: mean error {100 * final.mean():+.2f} %, "
-          f"sd {100 * final.std(ddof=1):.2f} %, within {100 * tolerance:.0f} %: "
-          f"{int(np.sum(np.abs(final) <= tolerance))}/{n}, interval covers {sum(covered)}/{n}")
+    print(f"  in force {CHECK_WINDOWS}N after the onset: within {100 * tolerance:.0f} %: "
+          f"{int(np.sum(np.abs(final) <= tolerance))}/{n}, interval covers {sum(covered)}/{n}; over the "
+          f"{len(found)} isolated: mean error {100 * final_found.mean():+.2f} %, sd {100 * final_found.std(ddof=1):.2f} %")
     # The spread at each refinement step (k windows after the isolation) against the reported
     # standard error (the Cramér–Rao bound of the window from the onset).
     by_step: dict[int, list[tuple[float, float]]] = {}
@@ -124,13 +126,11 @@ def report_sizes(label: str, fault: dict[str, Any], setup: sim.Setup, rows: list
               f"ratio {v.std(ddof=1) / se.mean():.2f}, sd of z {z.std(ddof=1):.2f}, mean {v.mean():.4f}")
 
 
-def detection(trials: int, disturbance_hypothesis: bool | None, workers: int) -> None:
+def detection(trials: int, ftcs: FtcsConfig, workers: int) -> None:
+    print(f"FTCS: {ftcs.model_dump(exclude={'compensation_bounds'})}")
     model = model_io.load(sim.default_model_path("csth"))
     for name in DETECTION_CASES:
-        setup = sim.make_setup(load_scenario(SCENARIOS / f"{name}.toml"), model)
-        ftcs = FtcsConfig.csth() if disturbance_hypothesis is None else FtcsConfig.csth(
-            disturbance_hypothesis=disturbance_hypothesis)
-        setup = replace(setup, ftcs=ftcs)
+        setup = replace(sim.make_setup(load_scenario(SCENARIOS / f"{name}.toml"), model), ftcs=ftcs)
         doc, _ = sim.study(setup, trials, True, workers=workers, progress=False)
         s = doc["summary"]
         est = s["bias_estimate"]
@@ -147,6 +147,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--precision", type=float, default=None, help="refinement_precision (default: the preset's)")
     p.add_argument("--max-windows", type=int, default=None, help="refinement_max_windows (default: the preset's)")
     p.add_argument("--disturbance-hypothesis", choices=["on", "off"], default=None)
+    p.add_argument("--alpha-isolation", type=float, default=None)
+    p.add_argument("--enabled", default=None, help="comma-separated hypotheses (default: the preset's)")
     args = p.parse_args(argv)
     dh = None if args.disturbance_hypothesis is None else args.disturbance_hypothesis == "on"
     overrides: dict[str, Any] = {}
@@ -156,10 +158,11 @@ def main(argv: list[str]) -> int:
         overrides["refinement_max_windows"] = args.max_windows
     if dh is not None:
         overrides["disturbance_hypothesis"] = dh
-    if args.what == "sizes":
-        sizes(args.trials, FtcsConfig.csth(**overrides), args.workers)
-    else:
-        detection(args.trials, dh, args.workers)
+    if args.alpha_isolation is not None:
+        overrides["alpha_isolation"] = args.alpha_isolation
+    if args.enabled is not None:
+        overrides["enabled"] = args.enabled.split(",")
+    (sizes if args.what == "sizes" else detection)(args.trials, FtcsConfig.csth(**overrides), args.workers)
     return 0
 
 

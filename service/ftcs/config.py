@@ -66,8 +66,10 @@ class FtcsConfig(BaseModel):
 
     @classmethod
     def csth(cls, **overrides: Any) -> FtcsConfig:
-        """The paper's CSTH settings: N 100, αFDT 0.2, αFCT 0.01."""
-        return cls(**{"window": 100, "alpha_fdt": 0.2, "alpha_fct": 0.01, **overrides})
+        """The paper's CSTH settings (N 100, αFDT 0.2, αFCT 0.01) with the disturbance hypothesis:
+        without it an unmeasured step (the regulatory run's hot water) is isolated and compensated
+        as steam-valve biases, FAI 0.175 against 0 (docs/ftcs.md)."""
+        return cls(**{"window": 100, "alpha_fdt": 0.2, "alpha_fct": 0.01, "disturbance_hypothesis": True, **overrides})
 
     @classmethod
     def scp(cls, **overrides: Any) -> FtcsConfig:
