@@ -13,8 +13,9 @@ error the FTCS reports; z = (b̂ − b)/se should have a standard deviation of 1
 
 `sizes` runs the shipped temperature-sensor and steam-valve scenarios, lengthened to 11 windows
 after the onset, and two variants (a negative temperature-sensor bias, a steam-valve bias at
-another size and time). `detection` runs every shipped CSTH scenario (PST, FAI). Both use the built-in FtcsConfig.csth(),
-with the options' overrides (--disturbance-hypothesis, --enabled, --precision, --max-windows).
+another size and time). `detection` runs every shipped CSTH scenario (PST, FAI). Both use the
+built-in FtcsConfig.csth(), with the options' overrides (--disturbance-hypothesis, --enabled,
+--alpha-isolation, --precision, --max-windows).
 """
 
 from __future__ import annotations
@@ -110,7 +111,8 @@ def report_sizes(label: str, fault: dict[str, Any], setup: sim.Setup, rows: list
           f"interval covers {sum(first_cov)}/{len(found)}")
     print(f"  in force {CHECK_WINDOWS}N after the onset: within {100 * tolerance:.0f} %: "
           f"{int(np.sum(np.abs(final) <= tolerance))}/{n}, interval covers {sum(covered)}/{n}; over the "
-          f"{len(found)} isolated: mean error {100 * final_found.mean():+.2f} %, sd {100 * final_found.std(ddof=1):.2f} %")
+          f"{len(found)} isolated: mean error {100 * final_found.mean():+.2f} %, "
+          f"sd {100 * final_found.std(ddof=1):.2f} %")
     # The spread at each refinement step (k windows after the isolation) against the reported
     # standard error (the Cramér–Rao bound of the window from the onset).
     by_step: dict[int, list[tuple[float, float]]] = {}

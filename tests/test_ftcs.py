@@ -905,3 +905,30 @@ def test_a_fault_beginning_later_in_the_growing_window_is_not_folded_into_the_fi
     comp = ftcs.compensation
     assert comp[location_key(model, "sensor", 0)] == pytest.approx(expected[0], rel=1e-6)
     assert comp[location_key(model, "sensor", 1)] == pytest.approx(expected[1], abs=1e-6 * b[1])
+
+
+def test_a_new_fault_takes_back_the_refinement_steps_made_after_its_onset():
+    """A y1 bias from scan 0 is refined every window; a y2 bias begins at 117, three scans before
+    the step at 120, too little of it for that step's consistency test, so the step folds some of
+    it in. At y2's confirmation the refinement ends and y1's compensation goes back to the least-
+    squares fit (numpy, whitened) of the plain predictor's innovations from y1's onset to the scan
+    before y2's reported onset; nothing of y1 changes after that."""
+    model = make_model(*MODELS["2x2"])
+    e1, _ = window_energy(model, "sensor", 0, WINDOW)
+    e2, _ = window_energy(model, "sensor", 1, WINDOW)
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=["sensor:y1", "sensor:y2"],
+                                            refinement_precision=1e-9))
+    recs = simulate(ftcs, model, 400, [("sensor", 0, SNR / np.sqrt(e1), 0), ("sensor", 1, SNR / np.sqrt(e2), 117)],
+                    np.random.default_rng(0))
+    first, second = events_of(recs, "fault_isolated")
+    assert (first.location.signal, second.location.signal) == ("y1", "y2") and 117 <= second.occurred_s <= 118
+    y1 = [ev for ev in events_of(recs, "compensation_applied") if ev.location.signal == "y1"]
+    assert [ev.scan for ev in y1] == [40, 80, 120, second.scan]  # isolation, two steps, the take-back
+    o1, o2 = int(first.occurred_s), int(second.occurred_s)
+    G, _ = signatures(model.phi, model.gamma, model.c, model.k, o2 - o1, "sensor")
+    white = np.linalg.cholesky(np.linalg.inv(model.ve)).T
+    a = (white @ G[: o2 - o1, :, 0].T).T.reshape(-1, 1)
+    z = (white @ plain_innovations(model, recs)[o1:o2].T).T.reshape(-1)
+    (fit,), *_ = np.linalg.lstsq(a, z, rcond=None)
+    assert y1[-1].cumulative == pytest.approx(fit, rel=1e-9) and y1[-1].cumulative != y1[-2].cumulative
+    assert ftcs.compensation["sensor:y1"] == y1[-1].cumulative

@@ -303,10 +303,12 @@ class FaultTolerance:
         events.append(FaultConfirmed(t_s=t_s, scan=scan, occurred_s=onset_t, fct_sum=fct_sum,
                                      threshold=self.fct_threshold))
         if self._refine is not None:
-            # A new fault: the refinement ends, back at its estimate from before the new onset.
+            # A new fault: the refinement ends, back at its estimate from before the new onset if
+            # a step used innovations from after it.
             refinement, self._refine = self._refine, None
-            refined = refined + self._refine_to(refinement, refinement.estimate_before(self._hyp, cand_scan + onset),
-                                                y, t_s, scan, events)
+            back = refinement.estimate_before(self._hyp, cand_scan + onset)
+            if back is not None:
+                refined = refined + self._refine_to(refinement, back, y, t_s, scan, events)
         glr, corrections = self._isolate(y, t_s, scan, onset_t, N + 1 - onset, events)
         corrections = refined + corrections
         return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, glr, corrections)

@@ -104,11 +104,14 @@ class Refinement:
         final = se <= precision * abs(estimate) or self.row >= max_rows - 1
         return RefinementStep(estimate, se, self.row + int(hyp.shift[h]), final)
 
-    def estimate_before(self, hyp: Hypotheses, scan: int) -> RefinementStep:
+    def estimate_before(self, hyp: Hypotheses, scan: int) -> RefinementStep | None:
         """The estimate from the innovations before `scan` (another fault's onset; no earlier than
-        the isolation's window), with the state correction's age at the last observed row."""
+        the isolation's window), with the state correction's age at the last observed row; None
+        when the compensation in force is from rows before `scan` only (nothing to take back)."""
         h = self.hypothesis
         row = min(max(scan - self.onset - 1, self.first_row), self.row)
+        if row >= self.last_row:
+            return None
         c = float(hyp.energy_cum[row, h])
         return RefinementStep(float(self.d[row - self.first_row]) / c, 1 / math.sqrt(c),
                               self.row + int(hyp.shift[h]), True)
