@@ -78,7 +78,8 @@ def simulate(ftcs, model, steps, faults=(), rng=None, when_idle=False):
         d = bias["disturbance"]
         y = model.c @ x + e + d + bias["sensor"]
         step = ftcs.update(y, u_prev, float(k))
-        out.append({"step": step, "x": x.copy(), "xhat": ftcs.state_estimate, "onset": list(onset), "y": y})
+        out.append({"step": step, "x": x.copy(), "xhat": ftcs.state_estimate, "onset": list(onset), "y": y,
+                    "refining": ftcs.refining})
         for f, (kind, i, b, start) in enumerate(faults):
             if onset[f] is None and k >= start and kind == "actuator" and not (when_idle and ftcs.watching):
                 onset[f] = k
@@ -547,6 +548,22 @@ def bench_ftcs(scans: int = 20000) -> None:
     glr = (time.perf_counter() - t) / 1000
     print(f"update(): {per * 1e6:.1f} µs/scan mean over {scans} scans; GLR evaluation at confirmation "
           f"{glr * 1e6:.1f} µs")
+    # While refining: a sensor bias isolated at about scan 100 and refined to 10N (median, so
+    # that the isolation's onset search and the steps, once per window, do not count).
+    b = SNR / np.sqrt(window_energy(model, "sensor", 1, 100)[0])
+    for refine in (False, True):
+        ftcs = FaultTolerance(model, FtcsConfig.csth(enabled=["sensor:y1", "sensor:y2"], refine=refine,
+                                                     refinement_precision=1e-9))
+        x, spent = np.zeros(model.n), []
+        for k in range(1000):
+            e = rng.multivariate_normal(np.zeros(model.r), model.ve)
+            y = model.c @ x + e + np.array([0.0, b])
+            t = time.perf_counter()
+            ftcs.update(y, np.zeros(model.m), float(k))
+            spent.append(time.perf_counter() - t)
+            x = model.phi @ x + model.k @ e
+        print(f"refine={refine}: {np.median(spent[200:]) * 1e6:.1f} µs/scan median over scans 200–999 "
+              f"(compensation {ftcs.compensation['sensor:y2']:.2f}, bias {b:.2f})")
 
 
 if __name__ == "__main__":
@@ -834,7 +851,8 @@ def test_every_refinement_step_equals_the_least_squares_fit_from_the_onset(kind)
         rec = recs[ev.scan]
         np.testing.assert_allclose(rec["xhat"] - rec["x"], (b - ev.cumulative) * J[rows - 1 + shift][:, i],
                                    atol=1e-9 * b)
-    assert ftcs.compensation_interval_95 == {key: list(applied[-1].interval_95)}
+    assert ftcs.compensation_interval_95 == {key: list(applied[-1].interval_95)} and ftcs.refining is None
+    assert [rec["refining"] for rec in recs[applied[0].scan - 1 : applied[0].scan + 2]] == [None, key, key]
 
 
 def test_refinement_stops_at_its_precision():

@@ -66,10 +66,10 @@ class FtcsConfig(BaseModel):
 
     @classmethod
     def csth(cls, **overrides: Any) -> FtcsConfig:
-        """The paper's CSTH settings (N 100, αFDT 0.2, αFCT 0.01) with the disturbance hypothesis:
-        without it an unmeasured step (the regulatory run's hot water) is isolated and compensated
-        as steam-valve biases, FAI 0.175 against 0 (docs/ftcs.md)."""
-        return cls(**{"window": 100, "alpha_fdt": 0.2, "alpha_fct": 0.01, "disturbance_hypothesis": True, **overrides})
+        """The paper's CSTH settings: N 100, αFDT 0.2, αFCT 0.01, the paper's hypotheses (the
+        disturbance hypothesis removes the regulatory run's false alarms but classifies many
+        steam-valve biases as disturbances: docs/ftcs.md, Limitations)."""
+        return cls(**{"window": 100, "alpha_fdt": 0.2, "alpha_fct": 0.01, **overrides})
 
     @classmethod
     def scp(cls, **overrides: Any) -> FtcsConfig:

@@ -190,6 +190,11 @@ class FaultTolerance:
         return {key: [comp[key] - Z_95 * se, comp[key] + Z_95 * se] for key, se in self._standard_error.items()}
 
     @property
+    def refining(self) -> str | None:
+        """Location key of the compensation being refined (its interval still narrowing), or None."""
+        return None if self._refine is None else self._hyp.locations[self._refine.hypothesis].key
+
+    @property
     def innovation_offset(self) -> dict[str, float]:
         """Cumulative disturbance (innovation mean shift) estimates the FDI removes before its tests."""
         return self._keyed("disturbance", self._offset)
