@@ -10,6 +10,7 @@ error the FTCS reports; z = (b̂ − b)/se should have a standard deviation of 1
     PYTHONPATH=. python tests/ftcs_study.py sizes [--trials 20] [--precision P] [--max-windows W]
     PYTHONPATH=. python tests/ftcs_study.py detection [--trials 8] [--disturbance-hypothesis on|off]
         [--enabled sensor:level,...]
+    PYTHONPATH=. python tests/ftcs_study.py final --scenario scp-sequential [--trials 30]
 
 `sizes` runs the shipped temperature-sensor and steam-valve scenarios, lengthened to 11 windows
 after the onset, and two variants (a negative temperature-sensor bias, a steam-valve bias at
@@ -141,9 +142,33 @@ def detection(trials: int, ftcs: FtcsConfig, workers: int) -> None:
               f"FAI {s['fai']:.3f}, unisolated {s['unisolated']}, first estimate {first}")
 
 
+def _final_trial(job: tuple[sim.Setup, int]) -> tuple[bool, float, float]:
+    setup, seed = job
+    run = sim.simulate(setup, True, seed)
+    first = sim.introduced_faults(setup.scenario, setup.ftcs.disturbance_hypothesis)[0]
+    c = sim.classify(run.events, [first])
+    applied = [e["cumulative"] for e in run.events if e["kind"] == "compensation_applied"
+               and (e["location"]["type"], e["location"]["signal"]) == (first.type, first.signal)]
+    return c.found[0], c.estimates[0], applied[-1] if applied else 0.0
+
+
+def final(name: str, trials: int, workers: int) -> None:
+    """Any shipped scenario with its plant's preset: the first fault's isolated size (the sum of its
+    correct isolations, as `apc simulate` reports it) and the compensation in force at the end."""
+    scenario = load_scenario(SCENARIOS / f"{name}.toml")
+    setup = sim.make_setup(scenario, model_io.load(sim.default_model_path(scenario.plant.kind)))
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        rows = list(pool.map(_final_trial, [(setup, setup.base_seed + i) for i in range(trials)]))
+    found = np.array([(b, f) for hit, b, f in rows if hit])
+    print(f"{name}: first fault found {len(found)}/{trials}; isolated size {found[:, 0].mean():.4f} "
+          f"({found[:, 0].std(ddof=1):.4f}), compensation at the end {found[:, 1].mean():.4f} "
+          f"({found[:, 1].std(ddof=1):.4f})")
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["sizes", "detection"])
+    p.add_argument("what", choices=["sizes", "detection", "final"])
+    p.add_argument("--scenario", default="scp-sequential", help="final: a shipped scenario's name")
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--precision", type=float, default=None, help="refinement_precision (default: the preset's)")
@@ -164,7 +189,10 @@ def main(argv: list[str]) -> int:
         overrides["alpha_isolation"] = args.alpha_isolation
     if args.enabled is not None:
         overrides["enabled"] = args.enabled.split(",")
-    (sizes if args.what == "sizes" else detection)(args.trials, FtcsConfig.csth(**overrides), args.workers)
+    if args.what == "final":
+        final(args.scenario, args.trials, args.workers)
+    else:
+        (sizes if args.what == "sizes" else detection)(args.trials, FtcsConfig.csth(**overrides), args.workers)
     return 0
 
 
