@@ -99,9 +99,9 @@ class Refinement:
             gap = (d_now - d_last) / c_block - d_last / c_last
             if gap * gap / (1 / c_block + 1 / c_last) > threshold:
                 return None
-        estimate, se = d_now / c_now, 1 / math.sqrt(c_now)
+        estimate, se = float(d_now / c_now), 1 / math.sqrt(c_now)
         self.last_row = self.row
-        final = se <= precision * abs(estimate) or self.row >= max_rows - 1
+        final = bool(se <= precision * abs(estimate) or self.row >= max_rows - 1)
         return RefinementStep(estimate, se, self.row + int(hyp.shift[h]), final)
 
     def estimate_before(self, hyp: Hypotheses, scan: int) -> RefinementStep | None:
