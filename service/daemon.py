@@ -2,27 +2,26 @@
 
 The scan thread only computes: it drains the measurement inbox (Zenoh's callback
 thread admits each payload first: size, schema, plant id), runs `Supervisor.scan`,
-puts the command (Zenoh put with congestion control "drop" never blocks) and hands
-events, retained state and traces to bounded queues. A writer thread writes the
-retained state (every scan; fsynced when it changed) and appends events to the log
-and fsyncs before it publishes them; the trace sink has its own thread. Operator
-requests are size-capped and parsed on Zenoh's threads, applied under a lock shared
-with the scan (so between scans, never in the middle of one), and answered once the
-change is on disk.
+puts the command (Zenoh put with congestion control "drop" never blocks), hands
+events and the retained state to the writer thread (a hand-over that never blocks)
+and traces to the trace sink's bounded queues. The writer writes the retained state
+(every scan; fsynced when it changed) and appends events to the log and fsyncs
+before it publishes them; the trace sink has its own thread. Operator requests are
+size-capped and parsed on Zenoh's threads, applied under a lock shared with the
+scan (so between scans, never in the middle of one), and answered once the change
+is on disk.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import queue
 import signal
 import sys
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,16 +44,21 @@ from service.wire import Command, Keys, Measurement, Truth, WireError, decode, e
 class StateWriter:
     """Background writer: retained state (latest wins) and events (log + fsync, then publish).
 
-    Each submission may ask for durability (`durable=True`: the state and the log are fsynced
-    before `done` is set) or not (the per-scan state: an atomic rename without fsync, which a
-    kill -9 cannot undo). Group commit: one write per batch of whatever is waiting.
+    `submit` never blocks (it runs under the scan lock): the newest state replaces any state not
+    yet written, events queue up in order. A submission may ask for durability (`durable=True`:
+    the state and the log are fsynced before `done` is set) or not (the per-scan state: an
+    atomic rename without fsync, which a kill -9 cannot undo). Group commit: one write of the
+    newest state and one fsync of the log for whatever is waiting.
     """
 
-    def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None],
-                 maxsize: int = 10_000) -> None:
+    def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None]) -> None:
         self.store, self.log, self.publish_event = store, log, publish_event
-        self._queue: queue.Queue = queue.Queue(maxsize=maxsize)
-        self.dropped_states = 0
+        self._cond = threading.Condition()
+        self._state: dict[str, Any] | None = None
+        self._durable = False
+        self._events: list[dict[str, Any]] = []
+        self._done: list[threading.Event] = []
+        self._closing = False
         self.errors = 0
         self._thread = threading.Thread(target=self._run, name="apc-writer", daemon=True)
 
@@ -63,58 +67,46 @@ class StateWriter:
 
     def submit(self, state: dict[str, Any] | None, events: list[Any], durable: bool = False,
                done: threading.Event | None = None) -> None:
-        """Never blocks for a state alone: a full queue drops the snapshot (a later one follows);
-        events and durable submissions wait for room, they must not be lost."""
-        item = _Submission(state, [record(ev) for ev in events], durable or bool(events), done)
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            if item.events or item.done is not None:
-                self._queue.put(item)
-            else:
-                self.dropped_states += 1
+        records = [record(ev) for ev in events]
+        with self._cond:
+            if state is not None:
+                self._state = state  # submitted in state order (under the scan lock): newer includes older
+            # State first, then events: a compensation the log reports is back after a restart.
+            self._durable |= durable or bool(records)
+            self._events += records
+            if done is not None:
+                self._done.append(done)
+            self._cond.notify()
 
     def _run(self) -> None:
-        stopping = False
-        while not stopping:
-            batch = [self._queue.get()]
-            while len(batch) < 1000:  # group commit: one fsync for everything that is waiting
-                try:
-                    batch.append(self._queue.get_nowait())
-                except queue.Empty:
-                    break
-            stopping = None in batch
-            items = [item for item in batch if item is not None]
-            states = [item.state for item in items if item.state is not None]
-            events = [ev for item in items for ev in item.events]
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._state is not None or self._events or self._done or self._closing)
+                state, durable, events, done = self._state, self._durable, self._events, self._done
+                self._state, self._durable, self._events, self._done = None, False, [], []
+                closing = self._closing
             try:
-                # State first: a compensation the log reports is then always back after a restart.
-                if states:
-                    self.store.save(states[-1], durable=any(item.durable for item in items))
+                if state is not None:
+                    self.store.save(state, durable=durable)
                 published = self.log.append(events)
             except Exception as err:  # a full disk must not kill the loop; it is reported
                 self.errors += 1
                 print(f"apc: state/event write failed: {err}", file=sys.stderr)
                 published = []
             else:
-                for item in items:
-                    if item.done is not None:
-                        item.done.set()
+                for ev in done:
+                    ev.set()
             for rec in published:
                 self.publish_event(rec)
+            if closing:
+                return
 
     def close(self) -> None:
-        self._queue.put(None)
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
         self._thread.join(timeout=10)
         self.log.close()
-
-
-@dataclass(frozen=True)
-class _Submission:
-    state: dict[str, Any] | None
-    events: list[dict[str, Any]]
-    durable: bool
-    done: threading.Event | None
 
 
 class MeasurementInbox:
@@ -342,8 +334,8 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     if args.plant_id is not None:
         updates["plant_id"] = args.plant_id
     updates["zenoh"] = zenoh_settings_from_args(args, cfg.zenoh)
-    if args.rrd is not None:
-        updates["rerun"] = RerunSettings(file=args.rrd)
+    if args.rrd is not None:  # also write the file: the config's other sinks stay as they are
+        updates["rerun"] = (cfg.rerun or RerunSettings()).model_copy(update={"file": args.rrd})
     Keys(updates.get("plant_id", cfg.plant_id))  # raises ValueError naming plant_id if unusable
     return cfg.model_copy(update=updates)
 

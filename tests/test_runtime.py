@@ -2,6 +2,7 @@
 
 import json
 import threading
+import time
 
 from service.runtime.clock import ScanClock
 from service.runtime.eventlog import EventLog, read_all
@@ -81,9 +82,9 @@ def test_watchdog_reports_a_stuck_scan_once():
     dog = Watchdog(0.05, lambda s: (stalls.append(s), fired.set()), poll_s=0.01)
     dog.start()
     assert fired.wait(2.0)
-    dog.kick()
+    time.sleep(0.1)  # ten more polls of the same stall
     dog.stop()
-    assert dog.stalls >= 1 and all(s > 0.05 for s in stalls)
+    assert dog.stalls == 1 and len(stalls) == 1 and stalls[0] > 0.05
 
 
 def test_a_failing_scan_is_reported_and_the_loop_goes_on(tmp_path, free_port):
@@ -146,3 +147,45 @@ def test_event_log_ids_continue_after_a_record_longer_than_any_read_block(tmp_pa
     log.append([{"kind": "y"}])
     log.close()
     assert [r["id"] for r in read_all(tmp_path)] == [1, 2, 3, 4]
+
+
+def test_state_writer_submit_never_blocks_while_the_disk_stalls(tmp_path):
+    """submit runs under the scan lock: with the writer stuck on a save, it still returns at once;
+    events wait in order (none dropped), states coalesce to the newest."""
+    from service.daemon import StateWriter
+    from service.events import WatchdogStall
+
+    gate = threading.Event()
+
+    class StuckStore(RetainedStore):
+        def save(self, state, durable=True):
+            gate.wait()
+            super().save(state, durable)
+
+    published = []
+    writer = StateWriter(StuckStore(tmp_path), EventLog(tmp_path), published.append)
+    writer.start()
+    submitter = threading.Thread(target=lambda: [
+        writer.submit({"k": i}, [WatchdogStall(t_s=0.0, scan=i, reason="r")] if i % 1000 == 0 else [])
+        for i in range(20_000)])  # more than any queue bound
+    submitter.start()
+    submitter.join(timeout=10)
+    assert not submitter.is_alive()  # it did not wait for the disk
+    gate.set()
+    writer.close()
+    assert [r["scan"] for r in published] == list(range(0, 20_000, 1000))  # every event, in order
+    assert RetainedStore(tmp_path).load() == {"k": 19_999}  # the newest state won
+
+
+def test_serve_rrd_also_writes_a_file_and_keeps_the_configured_sinks(tmp_path):
+    import argparse
+
+    from service.daemon import add_arguments, config_from_args
+
+    path = tmp_path / "service.toml"
+    path.write_text('[rerun]\nconnect_grpc = "rerun+http://viewer:9876/proxy"\nqueue_max = 7\n')
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = config_from_args(parser.parse_args(["--config", str(path), "--rrd", str(tmp_path / "t.rrd")]))
+    assert cfg.rerun.file == tmp_path / "t.rrd"
+    assert cfg.rerun.connect_grpc == "rerun+http://viewer:9876/proxy" and cfg.rerun.queue_max == 7
