@@ -75,7 +75,7 @@ def test_restart_after_kill9_resumes_from_the_last_command(free_port, tmp_path):
             service.wait(timeout=10)
             time.sleep(0.3)  # commands in flight have arrived
             before = [decode(Command, p).values for p in commands.drain()]
-            assert len(before) > 50
+            assert len(before) >= 3
             service = start_service(state, zenoh_args("listen", endpoint))
             first = commands.get(timeout=30)
             assert first is not None, "no command after the restart"

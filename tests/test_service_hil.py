@@ -295,9 +295,12 @@ def test_actuator_bias_peer_to_peer_then_plant_silence_and_recovery(free_port, t
         assert later["scans"] > status["scans"] and later["mode"] == "fallback"
         assert later["last_command"] == status["last_command"]  # hold policy: the last good command
         emulator = start_emulator("csth-steam-valve-bias-3ma.toml", zenoh_args("connect", endpoint), duration_s=300)
-        time.sleep(1.5 + 20 / SCALE)
-        status = watch.status()
-        assert status["mode"] == "auto"  # recovered on its own after 5 healthy scans
+        # Recovers on its own after 5 healthy scans (the emulator's start-up takes a few seconds
+        # on a loaded machine: wait for it, not a fixed time).
+        deadline = time.monotonic() + 60
+        while watch.status()["mode"] != "auto":
+            assert time.monotonic() < deadline, "no recovery after the plant came back"
+            time.sleep(0.1)
         emulator.wait(timeout=60)
     finally:
         stop(emulator)
