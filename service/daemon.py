@@ -205,9 +205,13 @@ class Daemon:
 
     def _on_ops(self, payload: bytes) -> bytes:
         parsed = parse_op(payload)  # size cap and parsing outside the scan lock
-        with self.lock:
-            reply, events, retain = self.sup.apply_op(parsed)
-            state = self.sup.retained_state() if retain else None
+        if parsed.request is None:  # refused before it could change anything: the scan lock is not needed
+            reply, events, _ = self.sup.apply_op(parsed)
+            state = None
+        else:
+            with self.lock:
+                reply, events, retain = self.sup.apply_op(parsed)
+                state = self.sup.retained_state() if retain else None
         # "accepted" means on disk: wait for the fsync of the state and the events (group commit).
         done = threading.Event()
         self.writer.submit(state, events, durable=True, done=done)

@@ -34,6 +34,37 @@ def test_a_junk_flood_never_evicts_the_valid_sample():
     assert inbox.refused() == {"json": 25_000, "schema": 25_000, "plant_id": 25_000, "size": 25_000}
 
 
+def test_oversized_and_malformed_requests_never_wait_for_the_scan_lock(tmp_path, free_port):
+    """Refused while parsing, outside the lock: with the scan holding the lock (here: the test),
+    a 9.5 MB request and a malformed one are still answered, and logged clipped."""
+    import threading
+
+    from service.config import ServiceConfig
+    from service.daemon import Daemon
+    from service.runtime.eventlog import read_all
+
+    cfg = ServiceConfig.builtin_csth().model_copy(update={
+        "state_dir": tmp_path,
+        "zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{free_port()}"], multicast_scouting=False),
+    })
+    daemon = Daemon(cfg, quiet=True)
+    daemon._open()
+    replies: list[dict] = []
+    try:
+        with daemon.lock:
+            for payload in (b'{"op": "reset_compensation", "location": "' + b"x" * 9_500_000 + b'"}',
+                            b'{"op": "set_ftcs", "enabled": "no"}'):
+                answer = threading.Thread(target=lambda p=payload: replies.append(json.loads(daemon._on_ops(p))))
+                answer.start()
+                answer.join(timeout=10)
+                assert not answer.is_alive(), "the request waited for the scan lock"
+    finally:
+        daemon.close()
+    assert [r["accepted"] for r in replies] == [False, False] and all(r["durable"] for r in replies)
+    logged = [e for e in read_all(tmp_path) if e["kind"] == "op_rejected"]
+    assert len(logged) == 2 and all(len(json.dumps(e)) < 1000 for e in logged)
+
+
 @pytest.mark.hil
 def test_an_accepted_setpoint_survives_kill9_right_after_the_reply(free_port, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
