@@ -30,14 +30,16 @@ import numpy as np
 from service import model as model_io
 from service.bus import Bus, BusError, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
-from service.events import Restarted, ScanError, WatchdogStall, clip, event_text, level_of, record
+from service.events import Restarted, ScanError, WatchdogStall, clip, record
 from service.runtime.clock import ScanClock
 from service.runtime.dropqueue import DropOldestQueue
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
 from service.runtime.watchdog import Watchdog
+from service.scan_trace import ScanTrace, scan_trace, trace_event
+from service.settings import RerunSettings
 from service.supervisor import Freshness, ScanOutcome, Supervisor, admit, parse_op
-from service.traces import RerunSettings, ScanTrace, TraceEvent, make_sink
+from service.traces import make_sink
 from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
 
 
@@ -217,7 +219,7 @@ class Daemon:
         self.writer.submit(state, events, durable=True, done=done)
         reply["durable"] = done.wait(self.DURABLE_WAIT_S)
         for ev in events:
-            self.sink.event(TraceEvent(ev.scan, ev.t_s, level_of(ev), event_text(ev)))
+            self.sink.event(trace_event(ev, self.sup.counters.scans, self.sup.last_t_s))
         return json.dumps(reply).encode()
 
     # -- the loop ----------------------------------------------------------------------------
@@ -267,37 +269,24 @@ class Daemon:
             trace = self._trace(out, truths, jitter_ms)
         self.sink.submit(trace)
         for ev in out.events:
-            self.sink.event(TraceEvent(trace.scan, trace.t_s, level_of(ev), event_text(ev)))
+            self.sink.event(trace_event(ev, trace.scan, trace.t_s))
+
     def _trace(self, out: ScanOutcome, truths: list[bytes], jitter_ms: float) -> ScanTrace:
         for payload in truths:
             try:
                 self.truth = decode(Truth, payload)
             except WireError:
                 continue
-        sup, res = self.sup, out.result
         names = self.model.output_names
         truth = None
         if self.truth is not None and all(n in self.truth.outputs for n in names):
             truth = np.array([self.truth.outputs[n] for n in names])
         measured = None if out.measurement is None else np.array([out.measurement.values[n] for n in names])
-        step = res.ftcs if res is not None else None
-        command = sup.last_command
-        alpha = sup.core.problem.alpha  # first point of the filtered reference: y + (1 − α)(r − y)
-        return ScanTrace(
-            scan=sup.counters.scans, t_s=sup.last_t_s, output_names=names, input_names=self.model.input_names,
-            measured=measured, compensated=None if res is None else res.y_compensated, truth=truth,
-            setpoint=sup.setpoints.copy(),
-            reference=None if res is None else res.y_compensated + (1 - alpha) * (sup.setpoints - res.y_compensated),
-            command=command.copy(), input_true=command.copy() if res is None else res.u_true,
-            predicted=sup.core.predicted_outputs() if res is not None and res.mpc is not None else None,
-            innovation=None if res is None else res.innovation,
-            fdt_stat=None if step is None else step.epsilon, fdt_threshold=None if step is None else step.fdt_threshold,
-            fct_sum=None if step is None else step.fct_sum, fct_threshold=None if step is None else step.fct_threshold,
-            glr=None if step is None else step.glr,
-            compensation=sup.core.ftcs.compensation if sup.core.ftcs is not None else {},
-            scan_ms=self.clock.stats.last_scan_ms, jitter_ms=jitter_ms, overruns=self.clock.stats.overruns,
-            mode=sup.mode,
-        )
+        sup = self.sup
+        return scan_trace(sup.core, out.result, scan=sup.counters.scans, t_s=sup.last_t_s, measured=measured,
+                          truth=truth, setpoint=sup.setpoints, command=sup.last_command, mode=sup.mode,
+                          scan_ms=self.clock.stats.last_scan_ms, jitter_ms=jitter_ms,
+                          overruns=self.clock.stats.overruns)
 
     def close(self) -> None:
         with self.lock:
@@ -338,8 +327,8 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     if args.plant_id is not None:
         updates["plant_id"] = args.plant_id
     updates["zenoh"] = zenoh_settings_from_args(args, cfg.zenoh)
-    if args.rrd is not None:  # also write the file: the config's other sinks stay as they are
-        updates["rerun"] = (cfg.rerun or RerunSettings()).model_copy(update={"file": args.rrd})
+    if args.rrd is not None:
+        updates["rerun"] = (cfg.rerun or RerunSettings()).with_file(args.rrd)  # "also": other sinks stay
     Keys(updates.get("plant_id", cfg.plant_id))  # raises ValueError naming plant_id if unusable
     return cfg.model_copy(update=updates)
 

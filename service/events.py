@@ -10,19 +10,11 @@ input (`reason`, `request`) is clipped to `MAX_TEXT` characters before it gets h
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
-from service.ftcs import (
-    CompensationApplied,
-    CompensationReset,
-    FaultConfirmed,
-    FaultIsolated,
-    FaultUnisolated,
-    FctRejected,
-    FdtAlarm,
-)
+from service import ftcs
 
 Level = Literal["INFO", "WARN", "ERROR", "DEBUG"]
 
@@ -33,6 +25,7 @@ MAX_TEXT = 300
 FTCS_LEVELS: dict[str, Level] = {
     "fdt_alarm": "DEBUG", "fct_rejected": "DEBUG", "fault_confirmed": "WARN", "fault_isolated": "WARN",
     "fault_unisolated": "WARN", "compensation_applied": "INFO", "compensation_reset": "INFO",
+    "compensation_beyond_bound": "WARN",
 }
 
 
@@ -116,8 +109,7 @@ class Restarted(_ServiceEvent):
     compensation: dict[str, float]
 
 
-FtcsEvent = FdtAlarm | FctRejected | FaultConfirmed | FaultIsolated | FaultUnisolated | CompensationApplied \
-    | CompensationReset
+FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
     | ModeChanged | WatchdogStall | ScanError | Restarted
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]

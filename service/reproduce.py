@@ -11,6 +11,7 @@ go to `--out`.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import json
 import sys
@@ -23,9 +24,11 @@ from plant_emulator.scenario import Scenario, load_scenario, parse_scenario
 from service import model as model_io
 from service import simulate as sim
 from service.estimator import Formulation
+from service.model import InnovationsModel
+from service.model_error import ERRORS
+from service.mpc import CSTH_Q_DISTURBANCE
+from service.paths import PROJECT_ROOT, SCENARIOS_DIR
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = ROOT / "scenarios"
 QUICK_TRIALS = 4
 FULL_TRIALS = 30
 
@@ -66,8 +69,12 @@ class Studies:
         self.scans_per_s: list[float] = []
 
     def run(self, name: str, scenario: Scenario, controller: Formulation, ftcs: bool, trials: int,
-            hypothesis: bool = False) -> dict[str, Any]:
-        setup = sim.make_setup(scenario, self.models[scenario.plant.kind], controller, hypothesis)
+            hypothesis: bool = False, model: InnovationsModel | None = None,
+            q_disturbance: float | None = None) -> dict[str, Any]:
+        """One study; `model` replaces the plant's shipped model (model error), `q_disturbance` the preset's."""
+        setup = sim.make_setup(scenario, model or self.models[scenario.plant.kind], controller, hypothesis)
+        if q_disturbance is not None:
+            setup = dataclasses.replace(setup, mpc=setup.mpc.model_copy(update={"q_disturbance": q_disturbance}))
         doc, rate = sim.study(setup, trials, ftcs, self.workers, self.progress, label=f"{name}: ")
         self.scans_per_s.append(rate)
         self.docs[name] = doc
@@ -90,7 +97,7 @@ def _ms(d: dict[str, float] | None, digits: int = 3) -> str:
 def scp_controllers(st: Studies) -> list[str]:
     lines = ["### Table 2 — case 1, controller comparison (FTCS off, one realisation, seed 1)", "",
              "| controller | J ours | J paper | max abs y1 ours | paper |", "|---|---|---|---|---|"]
-    scen = load_scenario(SCENARIOS / "scp-case1.toml")
+    scen = load_scenario(SCENARIOS_DIR / "scp-case1.toml")
     for f in Formulation:
         m = st.run(f"scp-case1-{f.value}", scen, f, False, 1)["metrics"]
         pj, py = PAPER_TABLE2[f.value]
@@ -105,7 +112,7 @@ def scp_controllers(st: Studies) -> list[str]:
               "| case | J CMPC ours | paper | J SSMPC-B ours | paper | input clips CMPC / SSMPC-B |",
               "|---|---|---|---|---|---|"]
     for case in (2, 3, 4, 5):
-        scen = load_scenario(SCENARIOS / f"scp-case{case}.toml")
+        scen = load_scenario(SCENARIOS_DIR / f"scp-case{case}.toml")
         docs = [st.run(f"scp-case{case}-{f.value}", scen, f, False, 1) for f in (Formulation.CMPC,
                                                                                 Formulation.SSMPC_B)]
         pc, pb = PAPER_TABLE3[case]
@@ -120,7 +127,7 @@ def scp_ftcs(st: Studies) -> list[str]:
              "| b1 | b̂ (σ) ours | paper | PST ours | paper | FAI ours | paper | PI y1, y2, y3 ours | paper |",
              "|---|---|---|---|---|---|---|---|---|"]
     for b, (pb, ps, ppst, pfai, ppi) in PAPER_SENSOR.items():
-        scen = _variant(SCENARIOS / "scp-sensor1-bias.toml", magnitude=b)
+        scen = _variant(SCENARIOS_DIR / "scp-sensor1-bias.toml", magnitude=b)
         s = st.run(f"scp-sensor1-bias-{b}", scen, Formulation.CMPC, True, nt)["summary"]
         pi = ", ".join(_f(v["mean"]) for v in s["pi"].values())
         lines.append(f"| {b} | {_ms(s['bias_estimate'])} | {pb} ({ps}) | {s['pst']:.0f} | {ppst} | "
@@ -128,10 +135,10 @@ def scp_ftcs(st: Studies) -> list[str]:
     lines += ["", f"### Table 7 — sequential: actuator-1 bias at sample 1, sensor-2 bias 0.042 at 250 (NT = {nt})",
               "", "| b_u | PST actuator ours | paper | PST sensor ours | paper | FAI ours | paper |",
               "|---|---|---|---|---|---|---|"]
-    base = load_scenario(SCENARIOS / "scp-sequential.toml").model_dump(exclude_none=True)["faults"]
+    base = load_scenario(SCENARIOS_DIR / "scp-sequential.toml").model_dump(exclude_none=True)["faults"]
     for bu, (pa, psn, pfai) in PAPER_SEQUENTIAL.items():
         faults = [base[0] | {"magnitude": bu}, base[1]]
-        scen = _variant(SCENARIOS / "scp-sequential.toml", faults=faults)
+        scen = _variant(SCENARIOS_DIR / "scp-sequential.toml", faults=faults)
         s = st.run(f"scp-sequential-{bu}", scen, Formulation.CMPC, True, nt)["summary"]
         by = s["pst_by_fault"]
         lines.append(f"| {bu} | {by['actuator:top_draw']:.0f} | {pa} | {by['sensor:side_end_point']:.0f} | "
@@ -140,7 +147,7 @@ def scp_ftcs(st: Studies) -> list[str]:
               "| a | FAI ours | paper | FAI with disturbance hypothesis | PST (classified as disturbance) | "
               "PI y1, y2, y3 ours (paper ≈ 1) |", "|---|---|---|---|---|---|"]
     for a, pfai in PAPER_DISTURBANCE.items():
-        scen = _variant(SCENARIOS / "scp-case1.toml", at_s=240.0, magnitude=a)
+        scen = _variant(SCENARIOS_DIR / "scp-case1.toml", at_s=240.0, magnitude=a)
         s = st.run(f"scp-disturbance-{a}", scen, Formulation.CMPC, True, nt)["summary"]
         h = st.run(f"scp-disturbance-{a}-hypothesis", scen, Formulation.CMPC, True, nt, hypothesis=True)["summary"]
         pi = ", ".join(_f(v["mean"]) for v in s["pi"].values())
@@ -152,7 +159,7 @@ def csth(st: Studies) -> list[str]:
     lines = ["### Table 10 — regulatory run (hot-water setpoint +1 mA at 500 s, FTCS off)", "",
              "| controller | max abs level | paper (cm) | max abs T | paper (°C) | ISE level | paper | ISE T | paper "
              "| J (mA²) | paper |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    scen = load_scenario(SCENARIOS / "csth-regulatory.toml")
+    scen = load_scenario(SCENARIOS_DIR / "csth-regulatory.toml")
     y0 = dict(zip(st.models["csth"].output_names, st.models["csth"].y0, strict=True))
     # The paper reports level in cm and temperature in °C: our mA figures through the transmitter
     # tables' local slope at the operating point (both tables are close to linear there).
@@ -168,7 +175,7 @@ def csth(st: Studies) -> list[str]:
                      f"{ise['temperature'] * slope['temperature'] ** 2:.1f} °C² | {p[3]} | {m['J']:.2f} | {p[4]} |")
     lines += ["", "### CSTH fault runs (CMPC with FTCS, scenario seed 7)", ""]
     for name, paper in PAPER_CSTH_RUNS.items():
-        doc = st.run(name, load_scenario(SCENARIOS / f"{name}.toml"), Formulation.CMPC, True, 1)
+        doc = st.run(name, load_scenario(SCENARIOS_DIR / f"{name}.toml"), Formulation.CMPC, True, 1)
         found = [f"{e['location']['type']}:{e['location']['signal']} b̂ {e['magnitude']:.3f} (from "
                  f"{e['occurred_s']:.0f} s, confirmed {e['confirmed_s']:.0f} s)"
                  for e in doc["events"] if e["kind"] == "fault_isolated"]
@@ -177,10 +184,68 @@ def csth(st: Studies) -> list[str]:
                      f"{'; unisolated confirmations at ' + ', '.join(unisolated) if unisolated else ''}. "
                      f"Paper: {paper}.")
         try:
-            sim.write_rrd(sim.make_setup(load_scenario(SCENARIOS / f"{name}.toml"), st.models["csth"]),
-                          True, 7, st.out / f"{name}.rrd")
+            from service.simulate.recording import write_rrd  # the Rerun adapter, only here
+
+            write_rrd(sim.make_setup(load_scenario(SCENARIOS_DIR / f"{name}.toml"), st.models["csth"]),
+                      True, 7, st.out / f"{name}.rrd")
         except (ImportError, OSError, ValueError, TypeError) as err:
             lines.append(f"  (recording not written: {err})")
+    return lines
+
+
+def ssmpc_tuning(st: Studies) -> list[str]:
+    """Qβ / Qη of each SSMPC formulation on the CSTH regulatory run, against CMPC over the same seeds."""
+    nt = st.trials
+    scen = load_scenario(SCENARIOS_DIR / "csth-regulatory.toml")
+    lines = [f"### SSMPC tuning on the CSTH — regulatory run, FTCS off, NT = {nt} (seeds 7 …)", "",
+             "Qβ (SSMPC-A, -B) or Qη (SSMPC-C) × I, in decades; the shipped value is marked. \"better on both\" "
+             "counts the seeds whose ISE of level and of temperature are both at most CMPC's.", "",
+             "| controller | Qβ / Qη | ISE level (mA²) | ISE T (mA²) | J | better than CMPC on both |",
+             "|---|---|---|---|---|---|"]
+
+    def ise(doc: dict[str, Any]) -> list[tuple[float, float]]:
+        return [(t["ise"]["level"], t["ise"]["temperature"]) for t in doc["per_trial"]]
+
+    base = st.run("csth-tuning-cmpc", scen, Formulation.CMPC, False, nt)
+    s = base["summary"]
+    lines.append(f"| cmpc | — | {s['ise']['level']['mean']:.2f} | {s['ise']['temperature']['mean']:.2f} | "
+                 f"{s['J']['mean']:.2f} | — |")
+    for f in (Formulation.SSMPC_A, Formulation.SSMPC_B, Formulation.SSMPC_C):
+        for q in (1e-6, 1e-5, 1e-4, 1e-3, 1e-2):
+            doc = st.run(f"csth-tuning-{f.value}-{q:g}", scen, f, False, nt, q_disturbance=q)
+            s = doc["summary"]
+            wins = sum(a[0] <= b[0] and a[1] <= b[1] for a, b in zip(ise(doc), ise(base), strict=True))
+            mark = " (shipped)" if q == CSTH_Q_DISTURBANCE[f] else ""
+            lines.append(f"| {f.value} | {q:g}{mark} | {s['ise']['level']['mean']:.2f} | "
+                         f"{s['ise']['temperature']['mean']:.2f} | {s['J']['mean']:.2f} | {wins} of {nt} |")
+    return lines
+
+
+def model_error(st: Studies) -> list[str]:
+    """Each formulation with a wrong model: J without FTCS, PST and FAI of a sensor bias with it."""
+    nt = max(st.trials // 3, 2)
+    cases = {"scp": ("scp-case1.toml", "scp-sensor1-bias.toml", "sensor-1 bias 0.087 from the first sample"),
+             "csth": ("csth-regulatory.toml", "csth-temperature-bias.toml", "temperature bias 0.4 mA at 500 s")}
+    lines = ["### Model error — each formulation with a wrong model (the plant unchanged)", "",
+             "Each cell: J of the controller comparison run (FTCS off, one realisation: SCP case 1, CSTH "
+             f"regulatory) · PST · FAI of a sensor bias with FTCS (NT = {nt}). Model errors from "
+             "`service.model_error`: the plant's gains 30 % above or below the model's; the plant's inputs acting "
+             "one sample later (+1) or earlier (−1) than the model's."]
+    for plant, (regular, fault, fault_text) in cases.items():
+        fault_scen = load_scenario(SCENARIOS_DIR / fault)
+        if plant == "scp":
+            fault_scen = _variant(SCENARIOS_DIR / fault, magnitude=0.087)
+        lines += ["", f"**{plant.upper()}** ({fault_text}):", "",
+                  "| model | " + " | ".join(f.value for f in Formulation) + " |", "|---" * 5 + "|"]
+        for label, wrong in {"exact (shipped)": None, **ERRORS}.items():
+            model = None if wrong is None else wrong(st.models[plant])
+            cells = []
+            for f in Formulation:
+                key = f"model-error-{plant}-{label.split(' (')[0].replace(' ', '-')}-{f.value}"
+                j = st.run(key, load_scenario(SCENARIOS_DIR / regular), f, False, 1, model=model)["metrics"]["J"]
+                s = st.run(f"{key}-ftcs", fault_scen, f, True, nt, model=model)["summary"]
+                cells.append(f"{j:.3g} · {s['pst']:.0f} · {s['fai']:.3f}")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -198,7 +263,7 @@ NOTES = """## Differences that matter
   are our design (plant_emulator/scp.py), so absolute J and ISE are not comparable, only rankings and ratios.
   They meet the open-loop output standard deviations of SCP.md (0.029, 0.042, 0.028) with a split
   dominated by the slow disturbances (docs/emulator.md); the closed-loop input standard deviations
-  (above) come out larger than the paper's, most for u1 (about 4×), so the paper's split between
+  (above) come out larger than the paper's, most for u1 (about 5×), so the paper's split between
   disturbance and measurement noise, or its model, differs from ours. With disturbances that
   dominate, the identified predictor tracks fast and absorbs a bias within a few samples, which
   lowers the power of the χ² FCT (see the FTCS rules below); recalibrating the split to both SCP.md
@@ -228,6 +293,14 @@ NOTES = """## Differences that matter
   hypothesis on, the first confirmation after the step is classified as a disturbance (PST column), the
   compensation stays untouched, and the false alarm index falls (FAI columns). What remains are later
   isolations while the controller's disturbance estimate is still settling.
+- **Exact moves.** Every move is the QP's exact optimum (DAQP, `controller.solver = "daqp"`, docs/mpc.md).
+  The runs before 2026-12-15 used OSQP at eps 1e-5, which stopped up to 0.1 from the optimum on SCP-size
+  QPs and fell back in 129 of 2000 scans; its early stops damped the moves. Against those runs the SCP
+  CMPC input standard deviations rose (u1 0.0240 → 0.0301, u3 0.0148 → 0.0188), case 2 and 5 J fell
+  (10.106 → 10.052, 9.402 → 9.211), the disturbance-step FAI moved by at most 0.013, and the rankings
+  and every CSTH figure stayed as they were. The figures no longer depend on where a first-order
+  method happens to stop (which differed between machines), and the whole run is about ten times
+  faster (567 s → 40–60 s on this machine).
 - **Soft output limits.** Our MPC's output limits are soft (exact penalty), so it always has a move: case 3,
   infeasible for the paper's CMPC, gives a J here.
 - **Trials.** NT is given in each table; the paper used NT = 100.
@@ -237,8 +310,8 @@ NOTES = """## Differences that matter
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_TRIALS} trials per Monte Carlo study")
     parser.add_argument("--trials", type=int, help=f"trials per Monte Carlo study (default {FULL_TRIALS})")
-    parser.add_argument("--out", type=Path, default=ROOT / "reproduce-out", help="JSON and recordings")
-    parser.add_argument("--report", type=Path, default=ROOT / "REPORT.md")
+    parser.add_argument("--out", type=Path, default=PROJECT_ROOT / "reproduce-out", help="JSON and recordings")
+    parser.add_argument("--report", type=Path, default=PROJECT_ROOT / "REPORT.md")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quiet", action="store_true")
 
@@ -251,7 +324,8 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     st = Studies(trials, args.workers, args.out, not args.quiet)
     start = time.perf_counter()
-    body = ["## Shell control problem", "", *scp_controllers(st), "", *scp_ftcs(st), "", "## CSTH", "", *csth(st)]
+    body = ["## Shell control problem", "", *scp_controllers(st), "", *scp_ftcs(st), "", "## CSTH", "", *csth(st),
+            "", "## Beyond the paper", "", *ssmpc_tuning(st), "", *model_error(st)]
     elapsed = time.perf_counter() - start
     st.save()
     command = "apc reproduce" + (" --quick" if args.quick else "") + (f" --trials {args.trials}" if args.trials

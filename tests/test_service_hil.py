@@ -38,7 +38,7 @@ from plant_emulator.scenario import load_scenario
 from service import model as model_io
 from service.bus import Bus, ZenohSettings
 from service.runtime.eventlog import read_all
-from service.simulate import Run, default_model_path, make_setup, simulate
+from service.simulate import ClosedLoopRun, default_model_path, make_setup, simulate
 from service.wire import Keys, Measurement, Truth, decode
 
 pytestmark = pytest.mark.hil
@@ -102,6 +102,15 @@ class Watcher:
         assert replies, "no ops reply"
         return json.loads(replies[0])
 
+    def wait_mode(self, mode: str, timeout: float) -> dict:
+        """The first status in `mode`, polled (a process start takes longer on a busy machine)."""
+        deadline = time.monotonic() + timeout
+        status = self.status()
+        while status["mode"] != mode and time.monotonic() < deadline:
+            time.sleep(0.1)
+            status = self.status()
+        return status
+
     def wait_plant_time(self, t_s: float, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -116,7 +125,7 @@ class Watcher:
 
 
 @functools.cache
-def lockstep(scenario: str) -> Run:
+def lockstep(scenario: str) -> ClosedLoopRun:
     """The scenario run in lock-step at its own seed (one run per scenario)."""
     sc = load_scenario(ROOT / "scenarios" / scenario)
     return simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed)
@@ -287,20 +296,15 @@ def test_actuator_bias_peer_to_peer_then_plant_silence_and_recovery(free_port, t
         setpoint = status["setpoints"]["temperature"]
         emulator.send_signal(signal.SIGKILL)
         emulator.wait(timeout=10)
-        time.sleep(8 / SCALE + 0.5)  # well over fallback.after_scans = 3 silent scans
-        status = watch.status()
+        status = watch.wait_mode("fallback", 30)  # after fallback.after_scans = 3 silent scans
         assert status["mode"] == "fallback"
         time.sleep(10 / SCALE)
         later = watch.status()
         assert later["scans"] > status["scans"] and later["mode"] == "fallback"
         assert later["last_command"] == status["last_command"]  # hold policy: the last good command
         emulator = start_emulator("csth-steam-valve-bias-3ma.toml", zenoh_args("connect", endpoint), duration_s=300)
-        # Recovers on its own after 5 healthy scans (the emulator's start-up takes a few seconds
-        # on a loaded machine: wait for it, not a fixed time).
-        deadline = time.monotonic() + 60
-        while watch.status()["mode"] != "auto":
-            assert time.monotonic() < deadline, "no recovery after the plant came back"
-            time.sleep(0.1)
+        status = watch.wait_mode("auto", 60)
+        assert status["mode"] == "auto"  # recovered on its own after 5 healthy scans
         emulator.wait(timeout=60)
     finally:
         stop(emulator)

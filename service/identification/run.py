@@ -15,14 +15,14 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from plant_emulator.plants import build_plant
 from service import model as model_io
 from service.identification import data as data_io
 from service.identification import gobf, subspace
 from service.identification.excitation import ExcitationSpec, design, run_experiment
 from service.identification.validation import Validation, dc_gain, summary, validate, validation_curves
 from service.model import InnovationsModel, ModelFileError
-
-REPO = Path(__file__).resolve().parents[2]
+from service.paths import models_dir
 
 
 def _log(msg: str) -> None:
@@ -97,21 +97,8 @@ def identify_dataset(data: data_io.Dataset, spec: MethodSpec, u0: np.ndarray | N
 
 
 # ---------------------------------------------------------------------------------------------
-# Plants and the shipped-model recipes
+# The shipped-model recipes
 # ---------------------------------------------------------------------------------------------
-
-
-def make_plant(kind: str, seed: int):
-    """The emulator of `kind` ("csth": seed configuration; "scp": case 1), noise on."""
-    if kind == "csth":
-        from plant_emulator.csth import CsthConfig, CsthPlant
-
-        return CsthPlant(CsthConfig(), rng=seed)
-    if kind == "scp":
-        from plant_emulator.scp import ScpConfig, ScpPlant
-
-        return ScpPlant(ScpConfig(), seed=seed)
-    raise ValueError(f"plant: unknown kind {kind!r} (csth or scp)")
 
 
 class Recipe(BaseModel):
@@ -149,7 +136,7 @@ SHIPPED: dict[str, Recipe] = {
 
 
 def experiment(recipe: Recipe) -> data_io.Dataset:
-    plant = make_plant(recipe.plant, recipe.plant_seed)
+    plant = build_plant(recipe.plant, recipe.plant_seed)
     exc = design(recipe.excitation, len(plant.spec.inputs))
     step = max(1, recipe.excitation.samples // 10)
 
@@ -164,7 +151,7 @@ def experiment(recipe: Recipe) -> data_io.Dataset:
 def identify_recipe(recipe: Recipe, data: data_io.Dataset | None = None) -> tuple[InnovationsModel, list[Validation]]:
     """Run the recipe's experiment (or use `data`, the same experiment already run) and identify."""
     data = experiment(recipe) if data is None else data
-    spec = make_plant(recipe.plant, recipe.plant_seed).spec
+    spec = build_plant(recipe.plant, recipe.plant_seed).spec
     prov = {"tool": "apc identify", "plant": recipe.plant, "plant_seed": recipe.plant_seed,
             "experiment": recipe.excitation.model_dump()}
     units = [s.unit for s in spec.inputs], [s.unit for s in spec.outputs]
@@ -175,8 +162,10 @@ def identify_recipe(recipe: Recipe, data: data_io.Dataset | None = None) -> tupl
 def regenerate_shipped(models_dir: Path) -> int:
     models_dir.mkdir(parents=True, exist_ok=True)
     readme = ["# Shipped models", "",
-              "Produced by `apc identify --regenerate-shipped` (`make models`), bit for bit from the fixed",
-              "seeds below. Deviation variables about (u0, y0); see docs/identification.md.", ""]
+              "Produced by `apc identify --regenerate-shipped` (`make models`) from the fixed seeds below:",
+              "the same systems on any machine (Markov parameters, DC gains and Ve agree to 1e-3 of their",
+              "scale; the arrays differ by rounding across CPUs and BLAS kernels), bit for bit on one",
+              "machine. Deviation variables about (u0, y0); see docs/identification.md.", ""]
     for name, recipe in SHIPPED.items():
         model, results = identify_recipe(recipe)
         path = models_dir / f"{name}.json"
@@ -232,7 +221,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rrd", type=Path, help="also write a Rerun recording of the validation: held-out "
                         "data against one-step, multi-step and simulated predictions, residual "
                         "autocorrelation with its bound, step responses")
-    parser.add_argument("--models-dir", type=Path, default=REPO / "models")
+    parser.add_argument("--models-dir", type=Path, default=models_dir())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -250,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
             **({"noise_poles": args.noise_poles} if args.noise_poles else {}),
         )
         if args.plant:
-            plant_spec = make_plant(args.plant, args.plant_seed).spec
+            plant_spec = build_plant(args.plant, args.plant_seed).spec
             amp = args.amplitude or [0.05 * (s.high - s.low) for s in plant_spec.inputs]
             exc = ExcitationSpec(kind=args.excitation, samples=args.samples, amplitude=amp,
                                  switch_time=args.switch_time, warmup=args.warmup, seed=args.seed)
@@ -268,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
         print(summary(model, results))
         _log(f"wrote {args.out}")
         if args.rrd:
-            from service.traces import write_identification_recording  # the Rerun adapter, only when asked
+            from dashboards.identification import write_identification_recording  # Rerun, only when asked
 
             held_out = data.split(1.0 - spec.validation_fraction)[1] if spec.validation_fraction else data
             write_identification_recording(args.rrd, validation_curves(model, held_out), summary(model, results))

@@ -1,8 +1,6 @@
-"""Fault detection, isolation and accommodation (FTCS): GLR on the innovations of the model's predictor.
-
-This module owns the numeric FDI layer of METHOD.md §4 — signatures, FDT/FCT, GLR
-isolation, cumulative compensation, state correction — and its typed events. It is
-pure: no clock, no I/O; time stamps are passed in.
+"""The FDI, scan by scan (`FaultTolerance`): FDT/FCT, GLR isolation, cumulative compensation and
+state correction on the innovations of the model's predictor (METHOD.md §4), with what a scan
+returns (`FtcsStep`) and what survives a restart (`RetainedState`). Pure: no clock, no I/O.
 
 Scan semantics (one `update` per scan, before the controller's estimator):
 
@@ -28,20 +26,13 @@ Choices where the sources are silent:
   window length and multiply the false confirmation rate; the paper's FAI figures
   (≈ αFCT per window) imply non-overlapping windows. After a confirmation watching
   restarts at the next scan.
-- Signatures are in plant time (J(t;t) = 0): a sensor bias from scan t shows in e(t);
-  an actuator bias on the command applied over (t−1, t] first shows in e(t) too,
-  because G_u(0) = 0. The onset scan t is the first innovation that shows the
-  fault, so over an isolation window of L innovations the actuator hypothesis uses
-  G_u(1..L) and its state correction has age L (sensor and disturbance: G(0..L−1),
-  age L−1); L = N+1 when the onset is the alarm scan.
-- Disturbance hypothesis: a step b e_i in the innovation, entering the state through
-  K and the output through I. Then x̂ − x obeys δ(k+1) = (Φ − KC) δ(k) with δ(t) = 0:
-  J_d ≡ 0, G_d ≡ I (a permanent mean shift; the sensor's G_y = I − C J_y decays as
-  the predictor absorbs the bias). The predictor's state stays right, so there is no
-  state correction and no compensation; instead the FDI keeps a cumulative innovation
-  offset that it subtracts from e(k) before its tests so that they see white
-  innovations again (the state update keeps using the raw innovation, which is the
-  plant's true driving term).
+- Alignment of the signatures to the onset, and the disturbance hypothesis's J_d ≡ 0:
+  service/ftcs/signatures.py. A disturbance isolation changes no compensation and no
+  state; the FDI keeps a cumulative innovation offset that it subtracts from e(k) before
+  its tests so that they see white innovations again (the state update keeps using the
+  raw innovation, which is the plant's true driving term).
+- An estimate beyond its location's compensation bound changes nothing but raises an
+  alarm (service/ftcs/bounds.py).
 - At a confirmation the onset is estimated as well (`_onset`: GLR over onsets from
   LOOKBACK_WINDOWS windows before the alarm scan to near the window's end): with a high αFDT a
   fault usually begins inside, or just before, a window opened by a false alarm.
@@ -52,244 +43,32 @@ Choices where the sources are silent:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.stats import chi2
 
+from service.ftcs.bounds import CompensationBounds
+from service.ftcs.config import FtcsConfig
+from service.ftcs.events import (
+    CompensationApplied,
+    CompensationBeyondBound,
+    CompensationReset,
+    FaultConfirmed,
+    FaultIsolated,
+    FaultUnisolated,
+    FctRejected,
+    FdtAlarm,
+)
+from service.ftcs.hypotheses import build_hypotheses, history_length, signature_horizon
+from service.ftcs.locations import FAULT_TYPES, Location
+from service.ftcs.refinement import Refinement
+from service.ftcs.signatures import StateCorrection, signatures, state_correction
 from service.model import InnovationsModel
 
-FaultType = Literal["sensor", "actuator", "disturbance"]
-FAULT_TYPES: tuple[str, ...] = ("sensor", "actuator", "disturbance")
-
-# How many windows before the confirmed one the onset of a fault may be placed in: a fault that
-# starts inside a window opened by a false alarm often fails that window's test and the next.
-LOOKBACK_WINDOWS = 2
-
-
-def history_length(window: int) -> int:
-    """Innovations the FDI keeps: the confirmed window (N+1) and LOOKBACK_WINDOWS windows before it."""
-    return (LOOKBACK_WINDOWS + 1) * window + 1
-
-
-def signature_horizon(window: int) -> int:
-    """Largest age k − t a signature is needed for: the longest isolation window (history_length),
-    the refinement window after it (N+1), and one sample for the actuator alignment."""
-    return history_length(window) + window + 1
-
-
-# A hypothesis whose signature has less energy than this over the window cannot be estimated.
-MIN_SIGNATURE_ENERGY = 1e-12
-
-
-def signatures(
-    phi: np.ndarray, gamma: np.ndarray, c: np.ndarray, k: np.ndarray, horizon: int, kind: FaultType,
-    disturbance_gain: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Fault signatures G (horizon+1, r, dim) and J (horizon+1, n, dim) of a predictor with gain k.
-
-    For a bias b e_f starting at t, a predictor x̂(k+1) = Φ x̂ + Γ u + K (y − C x̂) sees
-    E[e(k)] − e_nofault(k) = b G(k−t) e_f and x̂(k) − x̂_nofault-aligned = b J(k−t) e_f:
-
-        sensor:      G = I − C J,  J(s+1) = Φ J + K G          (y biased)
-        actuator:    G = −C J,     J(s+1) = Φ J + K G − Γ      (plant input biased)
-        disturbance: G = I − C J,  J(s+1) = Φ J + K G − Kd     (innovation shifted, entering via Kd and I)
-
-    with J(0) = 0; dim is r, m, r. Works for any (Φa, Γa, Ca, Ka), e.g. a controller's
-    augmented predictor or an open-loop model (k = 0), whose J corrects its own state.
-    Kd (`disturbance_gain`, default k) is the plant's K in that predictor's state
-    coordinates; for the model's own predictor Kd = K and J_d ≡ 0.
-    """
-    phi, gamma, c, k = (np.asarray(a, dtype=float) for a in (phi, gamma, c, k))
-    n, r = phi.shape[0], c.shape[0]
-    if kind == "actuator":
-        dim, direct, forcing = gamma.shape[1], np.zeros((r, gamma.shape[1])), -gamma
-    elif kind == "sensor":
-        dim, direct, forcing = r, np.eye(r), np.zeros((n, r))
-    elif kind == "disturbance":
-        dim, direct = r, np.eye(r)
-        forcing = -(k if disturbance_gain is None else np.asarray(disturbance_gain, dtype=float))
-    else:
-        raise ValueError(f"kind: {kind!r} is not one of {FAULT_TYPES}")
-    if horizon < 0:
-        raise ValueError(f"horizon: must be ≥ 0, got {horizon}")
-    G = np.empty((horizon + 1, r, dim))
-    J = np.empty((horizon + 1, n, dim))
-    j = np.zeros((n, dim))
-    for s in range(horizon + 1):
-        J[s] = j
-        G[s] = direct - c @ j
-        j = phi @ j + k @ G[s] + forcing
-    return G, J
-
-
 # ---------------------------------------------------------------------------------------------
-# Configuration
-
-
-class FtcsConfig(BaseModel):
-    """FDI parameters. `enabled`: hypotheses to test ("sensor:<name>", "actuator:<name>",
-    "disturbance:<name>"); None means every sensor and actuator, plus every innovation
-    channel when `disturbance_hypothesis` is on; [] means detection only."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    window: int = Field(100, ge=1, description="N: the FCT window is N+1 innovations")
-    alpha_fdt: float = Field(0.2, gt=0, lt=1)
-    alpha_fct: float = Field(0.01, gt=0, lt=1)
-    alpha_isolation: float = Field(0.01, gt=0, lt=1, description="isolation significance of max T vs χ²(1)")
-    disturbance_hypothesis: bool = False
-    refine: bool = Field(True, description="after an isolation, watch one more window of the same "
-                         "hypothesis and combine both into the ML estimate over the two windows")
-    separation: bool = Field(True, description="also require the best hypothesis to beat the runner-up "
-                             "by the isolation threshold (T₁ − T₂); off: the paper's argmax alone")
-    confirmation: Literal["chi2", "chi2_or_glr"] = Field(
-        "chi2_or_glr", description="chi2: the FCT as METHOD.md §4 states it (Σ ε over the window against "
-        "δ); chi2_or_glr: also confirm when the largest GLR statistic over the window (its first "
-        "innovation left out) exceeds χ²₁ at αFCT/H, H the number of hypotheses (Bonferroni), so the "
-        "false-confirmation rate stays ≤ 2 αFCT while faults whose signature the predictor absorbs "
-        "within the window are still found (docs/ftcs.md)")
-    enabled: list[str] | None = None
-
-    @field_validator("enabled")
-    @classmethod
-    def _locations(cls, v: list[str] | None) -> list[str] | None:
-        for loc in v or []:
-            kind, sep, name = loc.partition(":")
-            if not sep or kind not in FAULT_TYPES or not name:
-                raise ValueError(f"{loc!r} is not a location '<{'|'.join(FAULT_TYPES)}>:<signal name>'")
-        if v is not None and len(set(v)) != len(v):
-            raise ValueError("locations must be unique")
-        return v
-
-    @classmethod
-    def csth(cls, **overrides: Any) -> FtcsConfig:
-        """The paper's CSTH settings: N 100, αFDT 0.2, αFCT 0.01."""
-        return cls(**{"window": 100, "alpha_fdt": 0.2, "alpha_fct": 0.01, **overrides})
-
-    @classmethod
-    def scp(cls, **overrides: Any) -> FtcsConfig:
-        """The paper's Shell control problem settings: N 50, αFDT 0.75, αFCT 0.01."""
-        return cls(**{"window": 50, "alpha_fdt": 0.75, "alpha_fct": 0.01, **overrides})
-
-
-# ---------------------------------------------------------------------------------------------
-# Events
-
-
-class Location(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    type: FaultType
-    signal: str
-
-    @property
-    def key(self) -> str:
-        return f"{self.type}:{self.signal}"
-
-
-class _Event(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    t_s: float = Field(description="time of the scan that produced the event")
-    scan: int = Field(description="index of that scan (number of updates before it)")
-
-
-class FdtAlarm(_Event):
-    kind: Literal["fdt_alarm"] = "fdt_alarm"
-    operator_visible: Literal[False] = False
-    epsilon: float
-    threshold: float
-
-
-class FctRejected(_Event):
-    """The FCT did not confirm the candidate: a false FDT alarm (frequent by design)."""
-
-    kind: Literal["fct_rejected"] = "fct_rejected"
-    operator_visible: Literal[False] = False
-    candidate_s: float
-    fct_sum: float
-    threshold: float
-
-
-class FaultConfirmed(_Event):
-    kind: Literal["fault_confirmed"] = "fault_confirmed"
-    operator_visible: Literal[True] = True
-    occurred_s: float
-    fct_sum: float
-    threshold: float
-
-
-class FaultIsolated(_Event):
-    """occurred_s: the scan whose innovation first showed the fault (for an actuator the
-    biased command is the one applied over the sample before it)."""
-
-    kind: Literal["fault_isolated"] = "fault_isolated"
-    operator_visible: Literal[True] = True
-    location: Location
-    magnitude: float
-    glr: dict[str, float]
-    occurred_s: float
-    confirmed_s: float
-
-
-class FaultUnisolated(_Event):
-    kind: Literal["fault_unisolated"] = "fault_unisolated"
-    operator_visible: Literal[True] = True
-    glr: dict[str, float]
-    threshold: float
-    occurred_s: float
-    confirmed_s: float
-
-
-class CompensationApplied(_Event):
-    kind: Literal["compensation_applied"] = "compensation_applied"
-    operator_visible: Literal[True] = True
-    location: Location
-    delta: float
-    cumulative: float
-
-
-class CompensationReset(_Event):
-    kind: Literal["compensation_reset"] = "compensation_reset"
-    operator_visible: Literal[True] = True
-    location: Location
-    previous: float
-
-
-FtcsEvent = Annotated[
-    FdtAlarm | FctRejected | FaultConfirmed | FaultIsolated | FaultUnisolated | CompensationApplied
-    | CompensationReset,
-    Field(discriminator="kind"),
-]
-EVENT_ADAPTER: TypeAdapter[Any] = TypeAdapter(FtcsEvent)
-
-
-# ---------------------------------------------------------------------------------------------
-# Scan results
-
-
-@dataclass(frozen=True)
-class StateCorrection:
-    """Correct a predictor for the isolation delay: x̂ += −magnitude · J[age][:, index] of `kind`."""
-
-    location: Location
-    index: int
-    magnitude: float
-    age: int
-
-
-def state_correction(
-    corrections: list[StateCorrection], j_sensor: np.ndarray, j_actuator: np.ndarray
-) -> np.ndarray:
-    """The state increment dx = −Σ b̂ J_f(age) e_f for a predictor whose signatures are
-    j_sensor, j_actuator (from `signatures`, horizon ≥ signature_horizon(N))."""
-    dx = np.zeros(j_sensor.shape[1])
-    for corr in corrections:
-        j = j_sensor if corr.location.type == "sensor" else j_actuator
-        dx -= corr.magnitude * j[corr.age][:, corr.index]
-    return dx
+# Scan results and retained state
 
 
 @dataclass(frozen=True)
@@ -322,24 +101,15 @@ class RetainedState(BaseModel):
 
 
 # ---------------------------------------------------------------------------------------------
-# The FDI
+# The FDI (the refinement's state is a `Refinement`, service/ftcs/refinement.py)
 
 
-@dataclass(frozen=True)
-class _Hypotheses:
-    """Enabled hypotheses, with signatures aligned to the first innovation that shows the fault:
-    row j is the signature of the j-th innovation from the onset (G(j), actuator G(j+1))."""
+class Candidate(NamedTuple):
+    """The window being watched: opened by the FDT alarm at `scan` (time `t_s`), or moved to a
+    fault's onset found inside the window it opened."""
 
-    locations: tuple[Location, ...]
-    index: np.ndarray  # component of e_f
-    shift: np.ndarray  # 1 for actuators (G_u(0) = 0), else 0: age of row j is j + shift
-    weighted: np.ndarray  # (signature_horizon, r, H): Ve⁻¹ g_h(j + shift)
-    energy_cum: np.ndarray  # (signature_horizon, H): c_h = Σ g_hᵀ Ve⁻¹ g_h over rows 0…j
-
-    def statistic(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """d_h = Σ_j g_hᵀ Ve⁻¹ e(j) and c_h for a window whose first innovation is the onset's."""
-        n = window.shape[0]
-        return np.einsum("jah,ja->h", self.weighted[:n], window), self.energy_cum[n - 1]
+    scan: int
+    t_s: float
 
 
 class FaultTolerance:
@@ -365,7 +135,8 @@ class FaultTolerance:
         }
         self._names = {"sensor": model.output_names, "actuator": model.input_names,
                        "disturbance": model.output_names}
-        self._hyp = self._hypotheses()
+        self._hyp = build_hypotheses(config, self._names, self.signature, self._ve_inv)
+        self._bounds = CompensationBounds(config.compensation_bounds, self._names)
         self.glr_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / max(len(self._hyp.locations), 1), 1))
         self._y_comp = np.zeros(r)
         self._u_comp = np.zeros(model.m)
@@ -379,44 +150,10 @@ class FaultTolerance:
         self._ring = np.zeros((history_length(N), r))
         self._ring_pos = 0
         self._clean_since = 0  # first scan whose innovation is consistent with the compensation in force
-        self._candidate: tuple[int, float] | None = None  # (scan, t_s) of the FDT alarm
+        self._candidate: Candidate | None = None
         self._reanchored = False  # the candidate was moved to a later onset once already
-        # Refinement of the last isolation: (hypothesis, first scan of its window, its first
-        # signature row = the isolation window's length, Σ d so far).
-        self._refine: tuple[int, int, int, float] | None = None
+        self._refine: Refinement | None = None  # of the last isolation
         self._fct_sum = 0.0
-
-    def _hypotheses(self) -> _Hypotheses:
-        cfg, N = self.config, self.config.window
-        all_locs = [Location(type=t, signal=s) for t in ("sensor", "actuator") for s in self._names[t]]
-        if cfg.disturbance_hypothesis:
-            all_locs += [Location(type="disturbance", signal=s) for s in self._names["disturbance"]]
-        by_key = {loc.key: loc for loc in all_locs}
-        if cfg.enabled is None:
-            locs = all_locs
-        else:
-            for key in cfg.enabled:
-                if key not in by_key:
-                    hint = " (set disturbance_hypothesis)" if key.startswith("disturbance:") else ""
-                    raise ValueError(f"enabled: {key!r} is not a location of this model{hint}")
-            locs = [by_key[key] for key in cfg.enabled]
-        rows = signature_horizon(N)  # ages shift … shift + signature_horizon − 1
-        cols, index, shift = [], [], []
-        for loc in locs:
-            i = self._names[loc.type].index(loc.signal)
-            s = 1 if loc.type == "actuator" else 0
-            cols.append(self.signature[loc.type][0][s : s + rows, :, i])
-            index.append(i)
-            shift.append(s)
-        g = np.stack(cols, axis=2) if cols else np.zeros((rows, self.model.r, 0))
-        weighted = np.einsum("ab,jbh->jah", self._ve_inv, g)
-        energy_cum = np.cumsum(np.einsum("jah,jah->jh", g, weighted), axis=0)
-        for loc, c in zip(locs, energy_cum[N], strict=True):
-            if c < MIN_SIGNATURE_ENERGY:
-                raise ValueError(f"enabled: {loc.key} has no signature over the window (c = {c:.3g}); "
-                                 "disable it")
-        return _Hypotheses(tuple(locs), np.array(index, dtype=int), np.array(shift, dtype=int),
-                           weighted, energy_cum)
 
     # -- compensation ---------------------------------------------------------------------
 
@@ -466,6 +203,7 @@ class FaultTolerance:
         store, i = self._store(loc)
         previous = float(store[i])
         store[i] = 0.0
+        self._bounds.rearm(loc)
         self._refine = None  # the instrument was recalibrated: nothing left to refine
         self._changed_compensation(self._scan)
         return [CompensationReset(t_s=t_s, scan=self._scan, location=loc, previous=previous)]
@@ -507,7 +245,7 @@ class FaultTolerance:
         if self._candidate is None:
             # A window opens only on an innovation computed with the compensation in force.
             if eps > self.fdt_threshold and scan >= self._clean_since:
-                self._candidate, self._fct_sum = (scan, t_s), eps
+                self._candidate, self._fct_sum = Candidate(scan, t_s), eps
                 events.append(FdtAlarm(t_s=t_s, scan=scan, epsilon=eps, threshold=self.fdt_threshold))
             return FtcsStep(events, e, eps, self.fdt_threshold,
                             self._fct_sum if self._candidate else None, self.fct_threshold, corrections=refined)
@@ -529,7 +267,7 @@ class FaultTolerance:
             # (Once per candidate: the next search, over that window, isolates where it lands —
             # the first may have missed an onset too close to the window's end to be searched.)
             tail = self._history(N + 1 - onset)
-            self._candidate = (cand_scan + onset, cand_t + onset * self.sample_time_s)
+            self._candidate = Candidate(cand_scan + onset, cand_t + onset * self.sample_time_s)
             self._fct_sum = float(np.einsum("ja,ab,jb->", tail, self._ve_inv, tail))
             self._reanchored = True
             return FtcsStep(events, e, eps, self.fdt_threshold, self._fct_sum, self.fct_threshold,
@@ -546,43 +284,43 @@ class FaultTolerance:
         corrections = refined + corrections
         return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, glr, corrections)
 
-    def _refine_step(self, e: np.ndarray, y: np.ndarray, t_s: float, scan: int, events: list[Any]) -> list:
-        """Accumulate the window after an isolation; at its end, combine it with the first.
-
-        After accommodation with b̂₁ the innovations carry the residual b − b̂₁, which has acted since
-        the onset: over the next window its signature is the tail g(L+j), L the isolation window's
-        length. The ML estimate over both windows is b̂₁ + c₂ r̂ / (c₁ + c₂), r̂ = d₂ / c₂ the tail
-        window's estimate of the residual.
-
-        The refinement is skipped when the tail window does not fit the isolated fault alone: under
-        it d₂ ~ N(c₂ r, c₂) with r ~ N(0, 1/c₁), so d₂² / (c₂ (1 + c₂/c₁)) is χ²₁; beyond the
-        isolation threshold another fault has most likely begun in the window, and folding it into
-        this estimate would mis-size both (the FDI finds the new one from its own onset)."""
+    def _refine_step(
+        self, e: np.ndarray, y: np.ndarray, t_s: float, scan: int, events: list[Any]
+    ) -> list[StateCorrection]:
+        """Accumulate the window after an isolation; at its end, apply the ML increment over both
+        windows (service/ftcs/refinement.py)."""
         if self._refine is None:
             return []
-        h, start, first, d = self._refine
-        hyp, N = self._hyp, self.config.window
-        j = scan - start
-        d += float(np.einsum("a,a->", hyp.weighted[first + j, :, h], e))
-        if j < N:
-            self._refine = (h, start, first, d)
+        refinement, N = self._refine.observe(self._hyp, scan, e), self.config.window
+        if scan - refinement.start < N:
+            self._refine = refinement
             return []
         self._refine = None
-        c1 = float(hyp.energy_cum[first - 1, h])
-        c2 = float(hyp.energy_cum[first + N, h]) - c1
-        if c2 < MIN_SIGNATURE_ENERGY or d * d / (c2 * (1 + c2 / c1)) > self.isolation_threshold:
+        delta = refinement.increment(self._hyp, N, self.isolation_threshold)
+        if delta is None:
             return []
-        delta = d / (c1 + c2)  # = c₂ r̂ / (c₁ + c₂)
-        return self._accommodate(h, delta, first + N + int(hyp.shift[h]), y, t_s, scan, events)
+        return self._accommodate(refinement.hypothesis, delta, refinement.age(self._hyp, N), y, t_s, scan, events,
+                                 "refinement")
 
     def _accommodate(self, h: int, delta: float, age: int, y: np.ndarray, t_s: float, scan: int,
-                     events: list[Any]) -> list[StateCorrection]:
+                     events: list[Any], step: Literal["isolation", "refinement"]) -> list[StateCorrection]:
         """Add `delta` to hypothesis h's cumulative compensation and correct the predictor's state
-        for a bias that has acted for `age` samples; returns the correction for the controller."""
+        for a bias that has acted for `age` samples; returns the correction for the controller.
+
+        Beyond the location's bound nothing changes (no compensation, no state correction: the
+        predictor stays the one of the compensation in force, as after an unisolated fault) and
+        the alarm is raised, once until that location's compensation changes; returns []."""
         hyp = self._hyp
         loc, i = hyp.locations[h], int(hyp.index[h])
         store, _ = self._store(loc)
+        bound = self._bounds.exceeded(loc, float(store[i] + delta))
+        if bound is not None:
+            if self._bounds.annunciate(loc):
+                events.append(CompensationBeyondBound(t_s=t_s, scan=scan, location=loc, step=step, estimate=delta,
+                                                      cumulative=float(store[i]), bound=bound))
+            return []
         store[i] += delta
+        self._bounds.rearm(loc)
         events.append(CompensationApplied(t_s=t_s, scan=scan, location=loc, delta=delta,
                                           cumulative=float(store[i])))
         corrections = [StateCorrection(loc, i, delta, age)]
@@ -603,17 +341,13 @@ class FaultTolerance:
         is left out: it exceeded the FDT threshold by selection and would bias T upward."""
         if self.config.confirmation != "chi2_or_glr" or not self._hyp.locations:
             return False
-        hyp, N = self._hyp, self.config.window
-        d = np.einsum("jah,ja->h", hyp.weighted[1 : N + 1], self._history(N))
-        energy = np.maximum(hyp.energy_cum[N] - hyp.energy_cum[0], MIN_SIGNATURE_ENERGY)
-        return bool(np.max(d * d / energy) > self.glr_confirm_threshold)
+        return self._hyp.max_statistic_after_alarm(self._history(self.config.window)) > self.glr_confirm_threshold
 
     def _onset(self, cand_scan: int) -> int:
         """Offset (scans from the FDT alarm) of the fault's onset, when another onset explains the
         innovations up to now significantly better than the alarm scan does; 0 otherwise.
 
-        GLR maximised over the onset as well as the hypothesis (Willsky–Jones). Later onsets leave at
-        least a tenth of the window to carry the signature; earlier ones reach back at most
+        Later onsets leave at least a tenth of the window to carry the signature; earlier ones reach back at most
         LOOKBACK_WINDOWS · N scans, and never before the last change of compensation (older
         innovations were computed with another one; no window opens before it either). Another
         onset wins only if its statistic exceeds the alarm scan's by the isolation threshold.
@@ -621,16 +355,10 @@ class FaultTolerance:
         hyp, N = self._hyp, self.config.window
         if not hyp.locations:
             return 0
-        back = history_length(N) - (N + 1)
+        back = history_length(N) - (N + 1)  # the alarm scan's innovation in the history
         first = -min(back, max(cand_scan - self._clean_since, 0))
         last = N - max(N // 10, 1)
-        history = self._history(history_length(N))
-        best = np.empty(last - first + 1)
-        for o in range(first, last + 1):
-            d, c = hyp.statistic(history[back + o :])
-            best[o - first] = np.max(d * d / c)
-        o = int(np.argmax(best)) + first
-        return o if best[o - first] - best[-first] > self.isolation_threshold else 0
+        return hyp.best_onset(self._history(history_length(N)), back, first, last, self.isolation_threshold)
 
     def _isolate(
         self, y: np.ndarray, t_s: float, scan: int, onset_t: float, length: int, events: list[Any]
@@ -662,9 +390,9 @@ class FaultTolerance:
             store[i] += b
             self._changed_compensation(scan + 1)
             return glr, []
-        corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events)
-        if self.config.refine:
-            self._refine = (h, scan + 1, length, 0.0)
+        corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events, "isolation")
+        if self.config.refine and corrections:  # nothing to refine when the estimate was beyond its bound
+            self._refine = Refinement(h, scan + 1, length, 0.0)
         return glr, corrections
 
     # -- restart survival -------------------------------------------------------------------
@@ -695,4 +423,5 @@ class FaultTolerance:
         self._e = np.array(s.e)
         self._primed, self._scan = s.primed, s.scan
         self._changed_compensation(s.scan)
+        self._bounds.rearm()
         self._refine = None
