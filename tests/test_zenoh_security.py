@@ -7,6 +7,10 @@ delivered) use ordering, not sleeps: an allowed identity's message shows the sub
 place; the forbidden message follows, then a query round trip of the forger through the router
 (so the router has handled it), then a second allowed message, which a forwarded forgery would
 have preceded.
+
+The TLS tests (the profile of docs/security.md "TLS") make a CA and certificates with the
+openssl CLI, run routers listening on `tls/` (plain, mTLS, and the shipped secured router with
+mTLS) and connect clients with and without trusted certificates and credentials.
 """
 
 from __future__ import annotations
