@@ -27,11 +27,10 @@ class StalledStore(RetainedStore):
 
 
 def test_writer_submit_never_waits_on_a_stalled_disk(tmp_path: Path) -> None:
-    """`submit` runs under the scan lock: with the writer stuck on the disk and more than
-    `maxsize` scans' worth waiting, it still returns at once; state snapshots beyond the bound
-    are dropped (counted), no event is lost."""
+    """`submit` runs under the scan lock: with the writer stuck on the disk it still returns at
+    once; the newest state snapshot replaces the ones not yet written, no event is lost."""
     store = StalledStore(tmp_path)
-    writer = daemon.StateWriter(store, EventLog(tmp_path), publish_event=lambda rec: None, maxsize=3)
+    writer = daemon.StateWriter(store, EventLog(tmp_path), publish_event=lambda rec: None)
     writer.start()
     scans = 50
     done = threading.Event()
@@ -50,8 +49,8 @@ def test_writer_submit_never_waits_on_a_stalled_disk(tmp_path: Path) -> None:
         store.release.set()
     writer.close()
     assert [r["scan"] for r in read_all(tmp_path)] == list(range(scans))
-    assert writer.dropped_states == scans - 3 and writer.errors == 0
-    assert store.load() == {"scan": 2}  # the newest snapshot that was queued
+    assert writer.errors == 0
+    assert store.load() == {"scan": scans - 1}  # the newest snapshot won
 
 
 def _serve_args(*argv: str) -> argparse.Namespace:
