@@ -429,13 +429,18 @@ class Supervisor:
 
     def status(self) -> dict[str, Any]:
         c = self.counters
-        comp = self.core.ftcs.compensation if self.core.ftcs is not None else {}
+        ftcs = self.core.ftcs
+        comp = ftcs.compensation if ftcs is not None else {}
         return {
             "plant_id": self.config.plant_id, "mode": self.mode, "ftcs": self.core.ftcs_enabled,
             "setpoints": dict(zip(self.outputs, map(float, self.setpoints), strict=True)),
             "manual_outputs": dict(zip(self.inputs, map(float, self.manual_outputs), strict=True)),
             "last_command": dict(zip(self.inputs, map(float, self.last_command), strict=True)),
-            "compensation": comp, "scans": c.scans, "late_samples": c.late_samples,
+            "compensation": comp,
+            # 95 % interval of each compensation in force, and the one still being refined (or None).
+            "compensation_interval_95": ftcs.compensation_interval_95 if ftcs is not None else {},
+            "refining": ftcs.refining if ftcs is not None else None,
+            "scans": c.scans, "late_samples": c.late_samples,
             "valid_samples": c.valid_samples,
             "rejected": dict(c.rejected), "fdt_alarms": c.fdt_alarms, "fct_rejections": c.fct_rejections,
             "solver_fallbacks": c.solver_fallbacks, "last_seq": self.last_seq, "plant_time_s": self.last_t_s,

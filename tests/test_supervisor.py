@@ -334,3 +334,23 @@ def test_a_late_sample_is_caught_up_so_the_run_equals_the_on_time_run():
     lost_in_its_scan, _ = run([[p] for p in samples[:20]] + [[]] + [[p] for p in samples[21:]])
     lost_no_scan, _ = run([[p] for p in samples[:20]] + [[p] for p in samples[21:]])
     assert lost_in_its_scan == lost_no_scan != on_time
+
+
+def test_status_shows_each_compensation_with_its_95_percent_interval(sup):
+    """After a temperature-sensor bias is isolated, status carries the compensation in force, its interval
+    (compensation ± 1.96 standard errors, bracketing it) and whether it is still being refined."""
+    plant = CsthPlant(CsthConfig(noise="generated"), rng=3)
+    names = plant.spec.measurement_names
+    for k in range(450):
+        measured, _ = plant.measure()
+        values = dict(zip(names[:2], map(float, measured[:2]), strict=True))
+        if k >= 150:
+            values["temperature"] += 0.4
+        out = sup.scan([meas(k, values)])
+        plant.step(np.array([out.command[n] for n in plant.spec.input_names]), np.zeros(1))
+    status = json.loads(json.dumps(sup.status()))
+    comp, interval = status["compensation"], status["compensation_interval_95"]
+    assert set(interval) == {"sensor:temperature"}
+    low, high = interval["sensor:temperature"]
+    assert low < comp["sensor:temperature"] < high and 0.4 - 0.15 < comp["sensor:temperature"] < 0.4 + 0.15
+    assert status["refining"] in (None, "sensor:temperature")
