@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("service.demo", "the demo: emulator + service over Zenoh, sequential CSTH faults"),
     "state": ("service.state_cli", "show or reset the service's retained state (apc state show|reset --state-dir DIR)"),
     "bench": ("service.bench", "benchmarks that print figures (apc bench core)"),
+    "bridge": ("service.opcua.cli", "gateway to a plant's OPC UA server (apc bridge opcua --config FILE)"),
 }
 
 

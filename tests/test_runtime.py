@@ -174,3 +174,4 @@ def test_event_log_ids_continue_after_a_record_longer_than_any_read_block(tmp_pa
     log.append([{"kind": "y"}])
     log.close()
     assert [r["id"] for r in read_all(tmp_path)] == [1, 2, 3, 4]
+
