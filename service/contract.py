@@ -49,6 +49,9 @@ class StatusReply(BaseModel):
     last_command: dict[str, float] = Field(description="per input: the last command published")
     compensation: dict[str, float] = Field(description="cumulative compensation per location "
                                            "(\"sensor:<output>\", \"actuator:<input>\")")
+    compensation_interval_95: dict[str, tuple[float, float]] = Field(
+        description="[low, high] 95 % interval of each estimated compensation in force")
+    refining: str | None = Field(description="location of the compensation still being refined, or null")
     scans: int = Field(description="scans since start (the clock's count)")
     late_samples: int = Field(description="scans without a valid sample")
     valid_samples: int

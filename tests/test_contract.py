@@ -60,10 +60,15 @@ def test_what_the_service_sends_fits_the_contract(tmp_path):
 def test_the_doc_names_every_key_event_kind_and_field():
     for key in contract.KEYS:
         assert f"`{key}`" in DOC, key
-    kinds = [m.model_fields["kind"].default for m in get_args(get_args(EVENT._type)[0])]
-    assert len(kinds) > 15
-    for kind in kinds:
-        assert re.search(rf"^\| `{kind}` \|", DOC, flags=re.M), kind
+    models = get_args(get_args(EVENT._type)[0])
+    assert len(models) > 15
+    common = {"kind", "level", "operator_visible", "t_s", "scan"}
+    for model in models:
+        kind = model.model_fields["kind"].default
+        row = re.search(rf"^\| `{kind}` \|.*$", DOC, flags=re.M)
+        assert row, kind
+        for name in set(model.model_fields) - common:  # each of its fields in its row
+            assert f"`{name}`" in row.group(0), (kind, name)
     for model in (StatusReply, OpReply, contract.EventRecord):
         for name in model.model_fields:
             assert f"`{name}`" in DOC, (model.__name__, name)
