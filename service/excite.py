@@ -10,18 +10,32 @@ them is refused, naming the input: a clipped test signal is not the designed one
                --amplitude 0.05 --hold 10 --samples 3000 --out design.csv
     apc excite --scenario plant.toml --signal gbn --amplitude 0.05 --hold 10 --samples 3000 --out id.csv
 
+    apc excite --live --id wood-berry --inputs reflux,steam --nominal 1.95,1.71 --sample-time 60 \
+               --low 1,1 --high 3,3 --amplitude 0.1 --hold 30 --samples 6000 --connect tcp/host:7447 --out id.csv
+
 Without `--scenario` it writes the design (columns `time` and one per input). With it, the
 names, nominal inputs, limits and sample time are the scenario's plant's (any kind: the shipped
 ones, a model file, a user's class), the experiment runs in lock-step on that plant (its faults
 are not applied: an identification test is run on a healthy plant) and the file holds `time`,
 the inputs and the outputs, ready for `apc identify --data`. Progress goes to stderr.
+
+`--live` runs the design against a plant over Zenoh (`LiveExperiment`): each measurement on
+`plant/<id>/meas` is answered with the design's next input on `plant/<id>/cmd` (source
+`apc-excite`), and the measurement and that input are recorded, so y(k) is measured before u(k)
+is applied, as in lock-step. `--low/--high` are required (every command within them). It stops
+with an error — and the inputs back at nominal — when a sample is lost (the record must be
+uniform), when no sample comes for 5 periods, or on Ctrl-C; the samples recorded so far are
+written. Nothing else may command the plant meanwhile: stop `apc serve` for it (or put it in
+manual mode and keep its outputs at the nominal inputs).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Literal
 
@@ -29,9 +43,14 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from plant_emulator.scenario import ScenarioError, load_scenario
+from service.bus import Bus, add_zenoh_arguments, zenoh_settings_from_args
 from service.errors import describe
 from service.identification import data as data_io
 from service.identification.excitation import gbn, multisine, prbs, rate_limited, run_experiment
+from service.wire import Command, Keys, Measurement, WireError, decode, encode
+
+# A live test stops when no sample arrives for this many periods.
+LIVE_SILENCE_PERIODS = 5.0
 
 Signal = Literal["gbn", "prbs", "multisine"]
 
@@ -113,6 +132,104 @@ def write_design(path: Path, d: ExperimentDesign, u: np.ndarray) -> None:
         w.writerows([repr(k * d.sample_time_s), *map(repr, map(float, row))] for k, row in enumerate(u))
 
 
+class LiveError(RuntimeError):
+    """A live experiment that cannot go on; says why (the record so far is still written)."""
+
+
+class LiveExperiment:
+    """The live test without the bus: `answer(measurement)` records the sample and returns the
+    command to publish (None once the design is played out). Outputs are `outputs`, or every
+    value of the first sample (sorted by name)."""
+
+    def __init__(self, design: ExperimentDesign, u: np.ndarray, plant_id: str,
+                 outputs: list[str] | None = None) -> None:
+        self.design, self.u, self.plant_id = design, u, plant_id
+        self.outputs = outputs
+        self.rows: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self._last_seq: int | None = None
+
+    @property
+    def done(self) -> bool:
+        return len(self.rows) >= self.u.shape[0]
+
+    def nominal_command(self, msg: Measurement | None = None) -> Command:
+        values = dict(zip(self.design.input_names, map(float, self.design.per_input("nominal")), strict=True))
+        seq, t_s = (msg.seq, msg.t_s) if msg is not None else (max(self._last_seq or 0, 0), 0.0)
+        return Command(plant_id=self.plant_id, seq=seq, t_s=t_s, values=values, source="apc-excite")
+
+    def answer(self, msg: Measurement) -> Command | None:
+        if self.done:
+            return None
+        if self._last_seq is not None and msg.seq != self._last_seq + 1:
+            raise LiveError(f"sample {msg.seq} after {self._last_seq}: "
+                            f"{'lost samples' if msg.seq > self._last_seq else 'out of order'}; the record "
+                            "must be uniform (check the network, or the plant was restarted)")
+        if self.outputs is None:
+            self.outputs = sorted(msg.values)
+        missing = [n for n in self.outputs if n not in msg.values]
+        if missing:
+            raise LiveError(f"sample {msg.seq}: no value for {missing}")
+        k = len(self.rows)
+        self._last_seq = msg.seq
+        self.rows.append((msg.t_s, self.u[k], np.array([msg.values[n] for n in self.outputs])))
+        values = dict(zip(self.design.input_names, map(float, self.u[k]), strict=True))
+        return Command(plant_id=self.plant_id, seq=msg.seq, t_s=msg.t_s, values=values, source="apc-excite")
+
+    def dataset(self) -> data_io.Dataset:
+        u = np.array([r[1] for r in self.rows]).reshape(len(self.rows), len(self.design.input_names))
+        y = np.array([r[2] for r in self.rows]).reshape(len(self.rows), len(self.outputs or []))
+        return data_io.Dataset(u, y, self.design.sample_time_s, tuple(self.design.input_names),
+                               tuple(self.outputs or ()), source=f"live experiment on {self.plant_id}")
+
+
+def run_live(args: argparse.Namespace, design: ExperimentDesign, u: np.ndarray) -> int:
+    """The Zenoh edge of `LiveExperiment` (the only part of apc excite that opens a session)."""
+    keys = Keys(args.plant_id, args.prefix)
+    live = LiveExperiment(design, u, args.plant_id, args.outputs)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    silence_s = LIVE_SILENCE_PERIODS * design.sample_time_s / args.time_scale
+    step = max(1, design.samples // 10)
+    error = None
+    with Bus(zenoh_settings_from_args(args)) as bus:
+        inbox = bus.subscribe(keys.meas, maxlen=1024)
+        cmd = bus.publisher(keys.cmd)
+        print(f"apc excite: live on {keys.meas} → {keys.cmd}: {design.samples} samples", file=sys.stderr)
+        last: Measurement | None = None
+        try:
+            while not live.done and not stop.is_set():
+                payload = inbox.get(timeout=silence_s)
+                if payload is None:
+                    raise LiveError(f"no sample on {keys.meas} for {LIVE_SILENCE_PERIODS:g} periods")
+                try:
+                    msg = decode(Measurement, payload)
+                except WireError:
+                    continue
+                if msg.plant_id != args.plant_id:
+                    continue
+                if last is None:
+                    print(f"apc excite: first sample seq {msg.seq} (t {msg.t_s} s)", file=sys.stderr)
+                command = live.answer(msg)
+                last = msg
+                if command is not None:
+                    cmd.put(encode(command))
+                done = len(live.rows)
+                if done % step == 0 or live.done:
+                    print(f"apc excite: {done}/{design.samples} samples ({100 * done // design.samples} %)",
+                          file=sys.stderr)
+        except LiveError as err:
+            error = err
+        cmd.put(encode(live.nominal_command(last)))  # back to the operating point
+    if live.rows:
+        data_io.save(live.dataset(), args.out)
+        print(f"apc excite: wrote {args.out}: {len(live.rows)} samples", file=sys.stderr)
+    if error is not None or stop.is_set():
+        print(f"apc excite: stopped: {error or 'interrupted'}; inputs returned to nominal", file=sys.stderr)
+        return 1
+    return 0
+
+
 # -- command line --------------------------------------------------------------------------------
 
 def _list(cast: type) -> object:
@@ -140,11 +257,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sig.add_argument("--warmup", type=int, default=0, help="samples at the nominal inputs first (--scenario)")
     sig.add_argument("--seed", type=int, default=0, help="GBN seed")
     parser.add_argument("--plant-seed", type=int, help="seed of the plant's noise (default: the scenario's)")
+    live = parser.add_argument_group("live over Zenoh (--live)")
+    live.add_argument("--live", action="store_true", help="play the design into a plant over Zenoh and record "
+                      "its measurements (needs --inputs, --nominal, --sample-time, --low, --high, --id)")
+    live.add_argument("--id", dest="plant_id", help="plant id: keys plant/<id>/meas and plant/<id>/cmd")
+    live.add_argument("--outputs", type=_list(str), help="outputs to record (default: every measured value)")
+    live.add_argument("--prefix", default="", help="key namespace")
+    live.add_argument("--time-scale", type=float, default=1.0, help="the plant's time scale (for the silence "
+                      "timeout)")
+    add_zenoh_arguments(live)
     parser.add_argument("--out", type=Path, required=True, help="CSV to write")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
+        if args.live and (args.scenario is not None or args.plant_id is None or args.low is None
+                          or args.high is None):
+            raise ValueError("--live needs --id, --inputs, --nominal, --sample-time, --low and --high "
+                             "(not --scenario)")
         if (args.scenario is None) == (args.inputs is None):
             raise ValueError("give --scenario (run on a plant) or --inputs with --nominal and --sample-time "
                              "(design only)")
@@ -171,6 +301,8 @@ def run(args: argparse.Namespace) -> int:
     except (ScenarioError, ValueError, OSError) as err:
         print(f"apc excite: {err}", file=sys.stderr)
         return 2
+    if args.live:
+        return run_live(args, design, u)
     if plant is None:
         write_design(args.out, design, u)
         print(f"apc excite: wrote {args.out}: {design.samples} samples of {', '.join(names)}", file=sys.stderr)

@@ -156,3 +156,40 @@ def test_a_model_file_as_the_plant(identified):
     # its own model as the plant: no fault found (nothing to settle either: it starts at y0)
     assert not [e for e in run.events if e["kind"] in ("fault_confirmed", "fault_isolated")]
     assert np.abs(run.y_true[-100:].mean(axis=0) - run.setpoint[-1]).max() < 0.05
+
+
+def test_live_excitation_over_zenoh_records_what_lock_step_records(tmp_path, free_port):
+    """`apc excite --live` against the emulator running the column: every sample answered in time,
+    the record is the lock-step experiment's (same design, same plant seed, the samples it missed
+    before it connected run at the nominal inputs), number for number."""
+    import subprocess
+    import sys
+
+    from service.identification.data import load
+    from service.identification.excitation import run_experiment
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--no-multicast"]
+    emulator = subprocess.Popen([sys.executable, "-m", "service.cli", "emulate", "--scenario", str(WB / "plant.toml"),
+                                 "--id", "wb", "--time-scale", "240", "--listen", endpoint, *common, "--quiet"])
+    try:
+        flags = ["--inputs", "reflux,steam", "--nominal", "1.95,1.71", "--sample-time", "60", "--low", "1,1",
+                 "--high", "3,3", "--amplitude", "0.1", "--hold", "5", "--samples", "40", "--seed", "7"]
+        done = subprocess.run([sys.executable, "-m", "service.cli", "excite", "--live", "--id", "wb", *flags,
+                               "--outputs", "top_composition,bottoms_composition", "--connect", endpoint, *common,
+                               "--time-scale", "240", "--out", str(tmp_path / "live.csv")],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+    finally:
+        emulator.terminate()
+        emulator.wait(timeout=30)
+    names = ["top_composition", "bottoms_composition"]
+    live = load(tmp_path / "live.csv", ["reflux", "steam"], names)
+    first_seq = int(done.stderr.split("first sample seq ")[1].split()[0])
+    design = ExperimentDesign(input_names=["reflux", "steam"], nominal=[1.95, 1.71], sample_time_s=60, samples=40,
+                              amplitude=[0.1], hold=[5], low=[1, 1], high=[3, 3], seed=7)
+    u = build_design(design)
+    plant = load_scenario(WB / "plant.toml").plant.build()
+    reference = run_experiment(plant, u - plant.spec.nominal_inputs, warmup=first_seq)
+    assert np.array_equal(live.u, reference.u)
+    assert np.array_equal(live.y, reference.y)
