@@ -182,3 +182,18 @@ def test_a_clean_start_raises_nothing_an_operator_must_read():
     without = run_clean(settle=0, scans=400)
     assert operator_visible & set(without), "the start-up transient must alarm without settling (else no test)"
     assert not operator_visible & set(run_clean(settle=100, scans=400))
+
+
+def test_every_return_to_auto_settles_the_ftcs_again():
+    cfg = ServiceConfig.model_validate({
+        "plant_id": "tanks", "model": "unused.json", "controller": {"we": [1, 1], "wu": [0.5, 0.5],
+        "u_low": [0, 0], "u_high": [10, 10]}, "ftcs": {"window": 40}})
+    sup = Supervisor(cfg, tanks_model())
+    assert sup.core.settling == 40  # a start: one window by default
+    y = {"level_a": 5.0, "level_b": 5.0}
+    for k in range(45):
+        sup.scan([Measurement(plant_id="tanks", seq=k, t_s=float(k), values=y)])
+    assert sup.core.settling == 0
+    sup.handle_op(b'{"op": "set_mode", "mode": "manual"}')
+    sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')
+    assert sup.core.settling == 40
