@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -24,10 +23,8 @@ from scipy.optimize import lsq_linear
 
 from service.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation
 from service.model import InnovationsModel
-from service.qp import QpInstance, condense, condition
-from service.qpsolvers import DaqpSolver, OsqpSolver, QpSolver
-
-QpSolverName = Literal["daqp", "osqp"]
+from service.qp import QpInstance, QpProblem, condense, condition
+from service.qpsolvers import DaqpSolver, OsqpSolver, QpSolver, QpSolverName
 
 
 class MpcStatus(StrEnum):
@@ -128,26 +125,8 @@ def _vector(values: list[float | None] | None, size: int, missing: float, offset
     return np.array([missing if v is None else v for v in values], dtype=float) - offset
 
 
-@dataclass(frozen=True)
-class MpcProblem:
+class MpcProblem(QpProblem):
     """A configuration resolved against a model: deviation-variable arrays."""
-
-    p: int
-    q: int
-    we: np.ndarray
-    wu: np.ndarray
-    ws: np.ndarray
-    alpha: np.ndarray
-    u_low: np.ndarray
-    u_high: np.ndarray
-    du_max: np.ndarray
-    y_low: np.ndarray
-    y_high: np.ndarray
-    slack_linear: float
-    slack_quadratic: float
-    solver: QpSolverName
-    max_iter: int
-    eps: float
 
     @classmethod
     def from_config(cls, cfg: MpcConfig, model: InnovationsModel) -> MpcProblem:

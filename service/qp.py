@@ -19,15 +19,18 @@ variable scale) and the same active set.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from typing import NamedTuple
 
 import numpy as np
 
 from service.estimator import AugmentedModel
+from service.qpsolvers import QpSolverName
 
 
-class ProblemData(Protocol):
-    """What the QP is built from (`service.mpc.MpcProblem`): deviation-variable weights and limits."""
+@dataclass(frozen=True)
+class QpProblem:
+    """What the QP is built and solved with: deviation-variable weights and limits, solver settings.
+    (`service.mpc.MpcProblem` makes one from a configuration and a model.)"""
 
     p: int
     q: int
@@ -42,6 +45,9 @@ class ProblemData(Protocol):
     y_high: np.ndarray
     slack_linear: float
     slack_quadratic: float
+    solver: QpSolverName
+    max_iter: int
+    eps: float
 
 
 def prediction_matrices(aug: AugmentedModel, p: int, q: int) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +106,7 @@ class CondensedQp:
         return self.psi_low.shape[0]
 
 
-def condense(aug: AugmentedModel, prob: ProblemData) -> CondensedQp:
+def condense(aug: AugmentedModel, prob: QpProblem) -> CondensedQp:
     """Assemble the QP of `prob` on `aug`."""
     p, q = prob.p, prob.q
     r, m = aug.c.shape[0], aug.gamma.shape[1]

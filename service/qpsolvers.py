@@ -16,12 +16,14 @@ a_low ≤ Ax ≤ a_high) and return a `QpOutcome`; the caller maps x back and gu
 from __future__ import annotations
 
 import time
-from typing import NamedTuple, Protocol
+from typing import Literal, NamedTuple, Protocol
 
 import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
+
+QpSolverName = Literal["daqp", "osqp"]
 
 # OSQP treats magnitudes beyond this as infinite.
 _OSQP_INF = 1e20
