@@ -23,7 +23,7 @@ from typing import Annotated, Any, Literal, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from service.config import ServiceConfig
+from service.config import FtcsSection, ServiceConfig
 from service.controller import ControlCore, ScanResult
 from service.errors import describe
 from service.events import (
@@ -36,8 +36,9 @@ from service.events import (
     SolverFallback,
     clip,
 )
+from service.ftcs import default_compensation_bounds
 from service.model import InnovationsModel
-from service.mpc import MpcStatus
+from service.mpc import MpcProblem, MpcStatus
 from service.wire import Measurement, Name, WireError, decode
 
 Mode = Literal["auto", "manual", "fallback"]
@@ -46,6 +47,18 @@ Mode = Literal["auto", "manual", "fallback"]
 MAX_REQUEST_BYTES = 4096
 # How far a sample's plant time may be from sequence step × period (a factor either way).
 T_S_STEP_FACTOR = 2.0
+
+
+def bounded_ftcs(config: ServiceConfig, model: InnovationsModel) -> FtcsSection:
+    """The [ftcs] section with a compensation bound on every location (docs/ftcs.md): a quarter of
+    each transmitter range, half of each input span; bounds set in the section win. Beyond its
+    bound an estimate raises `compensation_beyond_bound` instead of being compensated, so forged
+    or wild samples cannot drive a compensation past what the instrument could need."""
+    qp = MpcProblem.from_config(config.controller, model)
+    ranges = {n: config.measurement_ranges[n] for n in model.output_names if n in config.measurement_ranges}
+    limits = dict(zip(model.input_names, zip(qp.u_low + model.u0, qp.u_high + model.u0, strict=True), strict=True))
+    bounds = default_compensation_bounds(ranges, limits) | config.ftcs.compensation_bounds
+    return config.ftcs.model_validate(config.ftcs.model_dump() | {"compensation_bounds": bounds})
 
 
 # -- operator requests -------------------------------------------------------------------------
@@ -180,7 +193,7 @@ class Supervisor:
     def __init__(self, config: ServiceConfig, model: InnovationsModel) -> None:
         self.config = config
         self.model = model
-        ftcs_cfg = config.ftcs
+        ftcs_cfg = None if config.ftcs is None else bounded_ftcs(config, model)
         self.core = ControlCore(model, config.controller, ftcs_cfg, ftcs_enabled=bool(ftcs_cfg and ftcs_cfg.active))
         self.outputs, self.inputs = model.output_names, model.input_names
         unknown = set(config.setpoints) - set(self.outputs)

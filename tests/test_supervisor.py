@@ -336,18 +336,36 @@ def test_a_late_sample_is_caught_up_so_the_run_equals_the_on_time_run():
     assert lost_in_its_scan == lost_no_scan != on_time
 
 
+def run_with_temperature_bias(sup, bias, scans=450, onset=150, seed=3):
+    plant = CsthPlant(CsthConfig(noise="generated"), rng=seed)
+    names = plant.spec.measurement_names
+    events = []
+    for k in range(scans):
+        measured, _ = plant.measure()
+        values = dict(zip(names[:2], map(float, measured[:2]), strict=True))
+        if k >= onset:
+            values["temperature"] += bias
+        out = sup.scan([meas(k, values)])
+        events += out.events
+        plant.step(np.array([out.command[n] for n in plant.spec.input_names]), np.zeros(1))
+    return events
+
+
+def test_the_service_bounds_every_compensation_by_default(sup):
+    """A (forged) 6 mA temperature offset, inside the NAMUR range, is beyond the default bound (a quarter of
+    the 3.6–21 mA range, 4.35 mA): an alarm, never a compensation."""
+    assert sup.core.ftcs.config.compensation_bounds == {"sensor:level": 4.35, "sensor:temperature": 4.35,
+                                                        "actuator:level_setpoint": 8.0, "actuator:steam_valve": 8.0}
+    events = run_with_temperature_bias(sup, 6.0)
+    alarms = [e for e in events if e.kind == "compensation_beyond_bound"]
+    assert alarms and alarms[0].location.key == "sensor:temperature" and alarms[0].bound == 4.35
+    assert all(abs(v) <= 4.35 for v in sup.status()["compensation"].values())
+
+
 def test_status_shows_each_compensation_with_its_95_percent_interval(sup):
     """After a temperature-sensor bias is isolated, status carries the compensation in force, its interval
     (compensation ± 1.96 standard errors, bracketing it) and whether it is still being refined."""
-    plant = CsthPlant(CsthConfig(noise="generated"), rng=3)
-    names = plant.spec.measurement_names
-    for k in range(450):
-        measured, _ = plant.measure()
-        values = dict(zip(names[:2], map(float, measured[:2]), strict=True))
-        if k >= 150:
-            values["temperature"] += 0.4
-        out = sup.scan([meas(k, values)])
-        plant.step(np.array([out.command[n] for n in plant.spec.input_names]), np.zeros(1))
+    run_with_temperature_bias(sup, 0.4)
     status = json.loads(json.dumps(sup.status()))
     comp, interval = status["compensation"], status["compensation_interval_95"]
     assert set(interval) == {"sensor:temperature"}
