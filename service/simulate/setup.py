@@ -20,6 +20,7 @@ from service.ftcs import FtcsConfig
 from service.model import InnovationsModel
 from service.mpc import MpcConfig
 from service.paths import shipped_model_path
+from service.supervisor import bounded_ftcs
 
 
 class SimulationSettings(BaseModel):
@@ -71,7 +72,8 @@ def setup_from_config(scenario: Scenario, cfg: ServiceConfig, model: Innovations
                       disturbance_hypothesis: bool = False, seed: int | None = None) -> Setup:
     """The service's own controller and FTCS (`[controller]`, `[ftcs]`, `setpoints`) on the scenario's plant."""
     check_against_model(cfg, model)
-    ftcs = cfg.ftcs if cfg.ftcs is not None else FtcsConfig()
+    # The service's FTCS: its section with the default compensation bounds (service.supervisor).
+    ftcs = bounded_ftcs(cfg, model) if cfg.ftcs is not None else FtcsConfig()
     ftcs = ftcs.model_copy(update={"disturbance_hypothesis": ftcs.disturbance_hypothesis or disturbance_hypothesis})
     setpoint = np.array([cfg.setpoints.get(n, y0) for n, y0 in zip(model.output_names, model.y0, strict=True)])
     return Setup(scenario, model, cfg.controller, ftcs, scenario.plant.seed if seed is None else seed,
