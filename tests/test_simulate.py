@@ -196,3 +196,16 @@ def test_models_dir_from_the_environment(tmp_path: Path, monkeypatch: pytest.Mon
     assert ServiceConfig().model == tmp_path / "csth.json"
     monkeypatch.delenv("APC_MODELS_DIR")
     assert sim.default_model_path("scp") == ROOT / "models" / "scp.json"
+
+
+def test_each_trial_reports_the_compensation_in_force_at_the_end_and_isolations_their_interval() -> None:
+    setup = sim.make_setup(_csth_bias(650, seed=8), model_io.load(ROOT / "models" / "csth.json"))
+    doc, _ = sim.study(setup, 2, True, workers=1, progress=False)
+    for t in doc["per_trial"]:
+        final = t["compensation_final"]
+        assert set(final) == {"sensor:level", "sensor:temperature", "actuator:level_setpoint", "actuator:steam_valve"}
+        assert final["sensor:temperature"] > 0.2  # the 0.4 mA bias is compensated by the end
+    iso = [e for e in doc["events"] if e["kind"] == "fault_isolated"]
+    assert iso and all(lo < e["magnitude"] < hi for e in iso for lo, hi in [e["interval_95"]])
+    off, _ = sim.study(setup, 2, False, workers=1, progress=False)
+    assert all(t["compensation_final"] == {} for t in off["per_trial"])

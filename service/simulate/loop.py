@@ -34,6 +34,7 @@ class ClosedLoopRun:
     events: list[dict[str, Any]]
     held_scans: int = 0
     clipped: int = 0
+    compensation_final: dict[str, float] = field(default_factory=dict)  # in force at the end (FTCS on)
     traces: list[ScanTrace] = field(default_factory=list)
     trace_events: list[TraceEvent] = field(default_factory=list)
 
@@ -71,4 +72,5 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
         if k < n - 1:
             s = sp.apply(u)
     run.clipped = sp.clipped
+    run.compensation_final = dict(core.ftcs.compensation) if core.ftcs_enabled else {}
     return run

@@ -43,7 +43,8 @@ def trial(setup: Setup, index: int, ftcs_enabled: bool, compare: bool) -> dict[s
         "isolations": c.isolations, "unisolated": c.unisolated, "false_alarms": c.false_alarms,
         "found": {f.key: hit for f, hit in zip(faults, c.found, strict=True)},
         "bias_estimate": c.estimates[0] if faults and c.found[0] else None,
-        "held_scans": run.held_scans, "clipped": run.clipped, "events": run.events,
+        "held_scans": run.held_scans, "clipped": run.clipped, "compensation_final": run.compensation_final,
+        "events": run.events,
     }
     if compare:
         conv = simulate(setup, False, seed)
