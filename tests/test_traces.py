@@ -220,7 +220,7 @@ def test_restart_continues_numbering(tmp_path: Path) -> None:
         sink = TraceSink(settings, OUT, INP)
         sink.start()
         sink.submit(synthetic(1)[0])
-        sink.close()
+        sink.close(timeout_s=60.0)  # the bound only stops a hung test: a part process starts slowly under load
     assert sorted(p.name for p in tmp_path.iterdir()) == ["trace.000001.rrd", "trace.000002.rrd"]
 
 
@@ -231,7 +231,7 @@ def test_full_queue_drops_the_oldest(tmp_path: Path) -> None:
         sink.submit(tr)
     assert (sink.pending(), sink.dropped) == (5, 3)
     sink.start()
-    sink.close()
+    sink.close(timeout_s=60.0)
     assert _file_scans(tmp_path / "q.rrd") == [3, 4, 5, 6, 7]
 
 
