@@ -1,17 +1,24 @@
-"""The emulator process: a scenario plant on the Zenoh bus, paced by the runtime's ScanClock.
+"""The emulator process: scenario plants on the Zenoh bus, paced by the runtime's ScanClock.
 
-Per sample it publishes the measurement on `plant/<id>/meas` and the ground truth on
+One plant, or many in one process (`--id` several times, or `--count N`: ids <id>-0 … <id>-N-1,
+plant i with seed + i) on one session and one clock: all publish at the same deadlines. Per
+plant and sample it publishes the measurement on `plant/<id>/meas` and the ground truth on
 `plant/<id>/truth`; it holds the latest command from `plant/<id>/cmd` (zero-order hold) and
 applies it at the next sample. Bad commands are counted and ignored, never fatal. A liveliness
 token `plant/<id>/alive` is held while it runs. SIGINT/SIGTERM stop it cleanly (exit 0).
 
-    apc emulate --scenario FILE [--time-scale S] [--zenoh-config FILE] [--id NAME] ...
+    apc emulate --scenario FILE [--time-scale S] [--zenoh-config FILE] [--id NAME] [--count N] ...
     python -m plant_emulator.process --scenario FILE ...
+
+`--command-log FILE` writes, at exit, when each plant received each command (monotonic clock,
+the same on every process of the machine): `{plant_id: [[seq, received_s], ...]}`, for
+`apc bench fleet`'s command latency.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -21,8 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from plant_emulator.scenario import Sample, ScenarioError, ScenarioPlant, clip_to_ranges, load_scenario
-from service.bus import Bus, BusError, Inbox, Publisher, add_zenoh_arguments, zenoh_settings_from_args
+from service.bus import Bus, BusError, Publisher, add_zenoh_arguments, zenoh_settings_from_args
 from service.runtime.clock import ScanClock
+from service.runtime.dropqueue import DropOldestQueue
 from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
 
 
@@ -30,8 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", required=True, type=Path, help="scenario TOML file")
     parser.add_argument("--time-scale", type=float, default=1.0, help="run S times faster than real time")
     parser.add_argument(
-        "--id", dest="plant_id", default=None, help="plant id on the bus (default: plant kind)"
+        "--id", dest="plant_ids", action="append", default=[], metavar="NAME",
+        help="plant id on the bus (default: plant kind); several: one plant each",
     )
+    parser.add_argument("--count", type=int, default=None, help="emulate N plants: ids <id>-0 … <id>-N-1")
+    parser.add_argument("--command-log", type=Path, default=None, help="write command receipt times here at exit")
     parser.add_argument("--prefix", default="", help="key-expression namespace prefix (default none)")
     parser.add_argument("--duration-s", type=float, default=None, help="override the scenario's duration_s")
     parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
@@ -51,25 +62,27 @@ class CommandHold:
     other_plant: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
 
-    def take(self, payload: bytes) -> None:
+    def take(self, payload: bytes) -> Command | None:
+        """Hold the command if it is valid for this plant; returns it (None: counted and ignored)."""
         try:
             cmd = decode(Command, payload)
         except WireError as err:
             self.rejected[err.reason] += 1
-            return
+            return None
         if cmd.plant_id != self.keys.plant_id:
             self.other_plant += 1
-            return
+            return None
         spec = self.plant.spec
         unknown = set(cmd.values) - set(spec.input_names)
         if unknown:
             self.rejected["unknown_input"] += 1
-            return
+            return None
         merged = {**self._current(), **cmd.values}
         vec, mask = clip_to_ranges(spec, [merged[n] for n in spec.input_names])
         self.clipped += int(mask.any())
         self.applied += 1
         self.values = dict(zip(spec.input_names, map(float, vec), strict=True))
+        return cmd
 
     def _current(self) -> dict[str, float]:
         return self.values or self.plant.sample().commands
@@ -97,6 +110,37 @@ def _publish(meas_pub: Publisher, truth_pub: Publisher, keys: Keys, s: Sample) -
     )
 
 
+@dataclass
+class PlantOnBus:
+    """One emulated plant and its publishers, command inbox (receipt time, payload) and hold."""
+
+    keys: Keys
+    plant: ScenarioPlant
+    hold: CommandHold
+    meas_pub: Publisher
+    truth_pub: Publisher
+    inbox: DropOldestQueue[tuple[float, bytes]]
+    receipts: list[tuple[int, float]] = field(default_factory=list)
+
+    def take_commands(self, log: bool) -> None:
+        for received_s, payload in self.inbox.drain():
+            cmd = self.hold.take(payload)
+            if log and cmd is not None:
+                self.receipts.append((cmd.seq, received_s))
+
+
+def plant_ids(args: argparse.Namespace, kind: str) -> list[str]:
+    """The ids the flags ask for; raises ValueError naming the flag."""
+    if args.count is None:
+        return args.plant_ids or [kind]
+    if args.count < 1:
+        raise ValueError("--count: must be ≥ 1")
+    if len(args.plant_ids) > 1:
+        raise ValueError("--count: with at most one --id (the ids' stem)")
+    stem = args.plant_ids[0] if args.plant_ids else kind
+    return [f"{stem}-{i}" for i in range(args.count)]
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the emulator until the scenario ends or a signal arrives; 0 on a clean stop."""
     if args.time_scale <= 0:
@@ -109,8 +153,11 @@ def run(args: argparse.Namespace) -> int:
                 raise ScenarioError("--duration-s: must be > 0")
             plant_section = scenario.plant.model_copy(update={"duration_s": args.duration_s})
             scenario = scenario.model_copy(update={"plant": plant_section})
-        plant = ScenarioPlant(scenario, seed=args.seed)
-        keys = Keys(args.plant_id or scenario.plant.kind, args.prefix)
+        ids = plant_ids(args, scenario.plant.kind)
+        base_seed = scenario.plant.seed if args.seed is None else args.seed
+        plants = [ScenarioPlant(scenario, seed=base_seed + i if len(ids) > 1 else args.seed)
+                  for i in range(len(ids))]
+        keys = [Keys(plant_id, args.prefix) for plant_id in ids]
     except (ScenarioError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -122,44 +169,59 @@ def run(args: argparse.Namespace) -> int:
         return 2
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    hold = CommandHold(keys, plant)
+    on_bus: list[PlantOnBus] = []
     published = 0
+    log = args.command_log is not None
     try:
-        meas_pub, truth_pub = bus.publisher(keys.meas), bus.publisher(keys.truth)
-        inbox: Inbox = bus.subscribe(keys.cmd, maxlen=256)
-        bus.token(keys.plant_alive)
+        for k, plant in zip(keys, plants, strict=True):
+            inbox: DropOldestQueue[tuple[float, bytes]] = DropOldestQueue(256)
+            bus.on_payload(k.cmd, lambda payload, inbox=inbox: inbox.push((time.monotonic(), payload)))
+            on_bus.append(PlantOnBus(k, plant, CommandHold(k, plant), bus.publisher(k.meas),
+                                     bus.publisher(k.truth), inbox))
+            bus.token(k.plant_alive)
+        first = plants[0]
         if not args.quiet:
+            names = repr(ids[0]) if len(ids) == 1 else f"{len(ids)} plants {ids[0]!r} … {ids[-1]!r}"
             print(
-                f"emulating {scenario.plant.kind} as {keys.plant_id!r}: {plant.n_samples} samples, "
-                f"T = {plant.sample_time_s} s, time scale {args.time_scale}",
+                f"emulating {scenario.plant.kind} as {names}: {first.n_samples} samples, "
+                f"T = {first.sample_time_s} s, time scale {args.time_scale}",
                 flush=True,
             )
-        clock = ScanClock(plant.sample_time_s / args.time_scale, sleep=stop.wait)  # a signal ends the wait
+        clock = ScanClock(first.sample_time_s / args.time_scale, sleep=stop.wait)  # a signal ends the wait
         clock.wait_next()  # starts the clock: sample 0 is due now
-        sample = plant.sample()
+        samples = [p.plant.sample() for p in on_bus]
         while True:
-            _publish(meas_pub, truth_pub, keys, sample)
+            for p, sample in zip(on_bus, samples, strict=True):
+                _publish(p.meas_pub, p.truth_pub, p.keys, sample)
             published += 1
-            if sample.seq + 1 >= plant.n_samples:
+            if samples[0].seq + 1 >= first.n_samples:
                 break
             # Sample k is due at the clock's k-th deadline: a late sample does not shift the next
             # ones, and none is skipped (a plant catches up), hence no scan_done, which skips.
-            clock.k = sample.seq + 1
+            clock.k = samples[0].seq + 1
             clock.wait_next()
             if stop.is_set():
                 break
-            for payload in inbox.drain():
-                hold.take(payload)
-            sample = plant.apply(hold.values)
+            for p in on_bus:
+                p.take_commands(log)
+            samples = [p.plant.apply(p.hold.values) for p in on_bus]
     finally:
         bus.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    rejected = sum(hold.rejected.values())
-    detail = ", ".join(f"{k}={v}" for k, v in sorted(hold.rejected.items()))
+    for p in on_bus:  # what arrived after the last sample still counts as received
+        p.take_commands(log)
+    if log:
+        args.command_log.write_text(json.dumps({p.keys.plant_id: p.receipts for p in on_bus}))
+    holds = [p.hold for p in on_bus]
+    rejected_by = sum((h.rejected for h in holds), Counter())
+    detail = ", ".join(f"{k}={v}" for k, v in sorted(rejected_by.items()))
+    plants_part = f"plants={len(on_bus)} " if len(on_bus) > 1 else ""
     print(
-        f"samples={published} commands applied={hold.applied} clipped={hold.clipped} rejected={rejected}"
-        f"{f' ({detail})' if detail else ''} other_plant={hold.other_plant} dropped={inbox.dropped}",
+        f"{plants_part}samples={published} commands applied={sum(h.applied for h in holds)} "
+        f"clipped={sum(h.clipped for h in holds)} rejected={sum(rejected_by.values())}"
+        f"{f' ({detail})' if detail else ''} other_plant={sum(h.other_plant for h in holds)} "
+        f"dropped={sum(p.inbox.dropped for p in on_bus)}",
         flush=True,
     )
     return 0

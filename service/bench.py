@@ -1,4 +1,6 @@
 """`apc bench core`: per-scan compute time of the core (estimator + MPC), and how exact its move is.
+`apc bench fleet --controllers N`: N CSTH controllers in one process against N emulated plants
+through one Zenoh router, at the real period (service.fleet_bench).
 
 Two synthetic problem sizes (service.synthetic): CSTH-like (2×2, n 10, p 150, q 10) and
 SCP-like (3×3, n 12, p 40, q 10, output limits). The CSTH-like limits are tightened here
@@ -22,6 +24,7 @@ import daqp
 import numpy as np
 
 from service.controller import ControlCore
+from service.fleet_bench import run_fleet_bench
 from service.model import InnovationsModel
 from service.mpc import Mpc, MpcConfig, MpcStatus
 from service.qpsolvers import PRIMAL_TOL
@@ -90,15 +93,21 @@ def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["core"], help="what to benchmark: 'core' = estimator + MPC scan")
+    parser.add_argument("what", choices=["core", "fleet"], help="what to benchmark: 'core' = estimator + MPC "
+                        "scan; 'fleet' = N controllers against N plants through one router, in real time")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    parser.add_argument("--scans", type=int, default=3000, help="scans per size (default 3000; at least 2000)")
+    parser.add_argument("--scans", type=int, default=None, help="core: scans per size (default 3000; at least "
+                        "2000); fleet: scans per controller (default 60)")
     parser.add_argument("--solver", choices=["daqp", "osqp"], default="daqp",
                         help="the QP solver to measure (default daqp, the product's default)")
+    parser.add_argument("--controllers", type=int, default=10, help="fleet: controllers and plants (default 10)")
+    parser.add_argument("--workers", type=int, default=2, help="fleet: the scheduler's scan workers (default 2)")
 
 
 def run(args: argparse.Namespace) -> int:
-    sizes = [bench_size(name, max(args.scans, 2000), solver=args.solver) for name in SIZES]
+    if args.what == "fleet":
+        return run_fleet_bench(args)
+    sizes = [bench_size(name, max(args.scans or 3000, 2000), solver=args.solver) for name in SIZES]
     if args.json:
         print(json.dumps({"sizes": sizes}))
         return 0

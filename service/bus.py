@@ -3,7 +3,8 @@
 `Bus` wraps one session: publishers, subscribers that push raw payload bytes into a bounded
 `Inbox` (drop-oldest, counted; Zenoh's callback thread never blocks), queryables, queries,
 liveliness tokens and a liveliness wait for tests and start-up. Payloads are bytes; encoding
-and validation belong to `service.wire`.
+and validation belong to `service.wire`. What is declared goes through a `Scope`: the `Bus`
+is one, `Bus.scope()` gives others on the same session, each undeclared on its own.
 """
 
 from __future__ import annotations
@@ -60,17 +61,15 @@ class Inbox(DropOldestQueue[bytes]):
     """Payloads received on a subscription: drop-oldest, counted (Zenoh's callback thread never blocks)."""
 
 
-class Bus:
-    """One Zenoh session and what was declared on it; `close()` undeclares everything."""
+class Scope:
+    """What was declared through it on one session; `close()` undeclares exactly that and leaves
+    the session open (a fleet's controllers share one session, and one stops without the others)."""
 
-    def __init__(self, settings: ZenohSettings) -> None:
-        try:
-            self._session = zenoh.open(settings.to_config())
-        except zenoh.ZError as err:
-            raise BusError(f"cannot open the zenoh session: {err}") from None
+    def __init__(self, session: zenoh.Session) -> None:
+        self._session = session
         self._declared: list[Any] = []
 
-    def __enter__(self) -> Bus:
+    def __enter__(self) -> Scope:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -113,6 +112,29 @@ class Bus:
         """Declare a liveliness token on `key`, alive until `close()`."""
         self._keep(self._session.liveliness().declare_token(key))
 
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            entity.undeclare()
+        self._declared.clear()
+
+
+class Bus(Scope):
+    """One Zenoh session and what was declared on it; `close()` undeclares everything and closes it."""
+
+    def __init__(self, settings: ZenohSettings) -> None:
+        try:
+            session = zenoh.open(settings.to_config())
+        except zenoh.ZError as err:
+            raise BusError(f"cannot open the zenoh session: {err}") from None
+        super().__init__(session)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def scope(self) -> Scope:
+        """A new scope of declarations on this session."""
+        return Scope(self._session)
+
     def wait_for_token(self, key: str, timeout: float) -> bool:
         """Whether a liveliness token matching `key` is (or becomes) alive within `timeout` s."""
         seen = threading.Event()
@@ -138,8 +160,6 @@ class Bus:
         return True
 
     def close(self) -> None:
-        for entity in reversed(self._declared):
-            entity.undeclare()
-        self._declared.clear()
+        super().close()
         if not self._session.is_closed():
             self._session.close()

@@ -12,13 +12,14 @@ import sys
 
 # name → (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "serve": ("service.daemon", "run the control service: the 1 s MPC + FTCS scan loop over Zenoh"),
+    "serve": ("service.fleet", "run the control service: the 1 s MPC + FTCS scan loop over Zenoh (one "
+              "controller, or a fleet in one process)"),
     "emulate": ("plant_emulator.process", "run a plant emulator (CSTH or Shell problem) over Zenoh"),
     "identify": ("service.identification.run", "identify an innovations-form model from plant data"),
     "simulate": ("service.simulate", "lock-step closed-loop simulation and Monte Carlo studies"),
     "reproduce": ("service.reproduce", "reproduce the paper's studies and write REPORT.md"),
     "demo": ("service.demo", "the demo: emulator + service over Zenoh, sequential CSTH faults"),
-    "bench": ("service.bench", "benchmarks that print figures (apc bench core)"),
+    "bench": ("service.bench", "benchmarks that print figures (apc bench core | fleet)"),
 }
 
 

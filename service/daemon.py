@@ -1,6 +1,12 @@
-"""The control service: the 1 s scan loop over Zenoh (`apc serve`).
+"""The control service around one controller (`apc serve` with one `--config`): `Controller` and
+`Daemon`.
 
-The scan thread only computes: it drains the measurement inbox (Zenoh's callback
+A `Controller` is one plant's controller on a Zenoh session it may share (service.fleet hosts
+many): its supervisor, keys, state directory, event log, writer thread and trace sink; the
+scheduler (service.runtime.scheduler) owns the clock and calls its `scan` at its deadlines.
+`Daemon` is `apc serve` for one controller: its own session and a scheduler with that one task.
+
+A scan only computes: it drains the measurement inbox (Zenoh's callback
 thread admits each payload first: size, schema, plant id), runs `Supervisor.scan`,
 puts the command (Zenoh put with congestion control "drop" never blocks) and hands
 events, retained state and traces to bounded queues. A writer thread writes the
@@ -29,14 +35,14 @@ from typing import Any
 import numpy as np
 
 from service import model as model_io
-from service.bus import Bus, BusError, add_zenoh_arguments, zenoh_settings_from_args
+from service.bus import Bus, BusError, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
 from service.events import Restarted, ScanError, WatchdogStall, clip, record
 from service.runtime.clock import ScanClock
 from service.runtime.dropqueue import DropOldestQueue
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
-from service.runtime.watchdog import Watchdog
+from service.runtime.scheduler import Scheduler
 from service.scan_trace import ScanTrace, scan_trace, trace_event
 from service.settings import RerunSettings
 from service.supervisor import Freshness, ScanOutcome, Supervisor, admit, parse_op
@@ -154,12 +160,16 @@ class MeasurementInbox:
             return dict(self._refused)
 
 
-class Daemon:
+class Controller:
+    """One controller (a `ScanTask` of the scheduler): `attach` declares its keys on a session,
+    `scan` runs one scan, `close` retains its state and undeclares what it declared."""
+
     # How long an operator request waits for its change to be on disk before the reply says it is not.
     DURABLE_WAIT_S = 2.0
 
     def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
         self.config = config
+        self.name = config.plant_id
         self.time_scale = time_scale
         self.quiet = quiet
         self.model = model_io.load(config.model)
@@ -167,6 +177,7 @@ class Daemon:
         self.keys = Keys(config.plant_id, config.namespace)
         self.period_wall = config.period_s / time_scale
         self.age_allowance_s = config.max_sample_age_periods * self.period_wall
+        self.watchdog_s = config.watchdog_periods * self.period_wall
         self.store = RetainedStore(config.state_dir)
         retained = self.store.load()
         self.restored = retained is not None
@@ -175,15 +186,17 @@ class Daemon:
         self.log = EventLog(config.state_dir, config.eventlog.max_bytes, config.eventlog.keep)
         self.lock = threading.Lock()
         self.clock = ScanClock(self.period_wall)
-        self.stop_event = threading.Event()
         self.truth: Truth | None = None
         self.scan_errors = 0
+        self.watchdog_stalls = 0
+        self.max_scans: int | None = None
         self.previous_scan_wall: float | None = None
 
     # -- edges ------------------------------------------------------------------------------
 
-    def _open(self) -> None:
-        self.bus = Bus(self.config.zenoh)
+    def attach(self, bus: Scope) -> None:
+        """Declare this controller's keys on `bus` and start its writer and trace sink."""
+        self.bus = bus
         self.meas_inbox = MeasurementInbox(self.config.plant_id, maxlen=16)
         self.bus.on_payload(self.keys.meas, self.meas_inbox.push)
         self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64)
@@ -197,10 +210,14 @@ class Daemon:
         hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
         self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
         self.sink.start()
-        self.watchdog = Watchdog(self.config.watchdog_periods * self.period_wall, self._on_stall)
-        self.watchdog.start()
+        if self.restored:
+            ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
+                           compensation=self.sup.status()["compensation"])
+            self.writer.submit(None, [ev])
 
-    def _on_stall(self, stuck_s: float) -> None:
+    def on_stall(self, stuck_s: float) -> None:
+        """The scheduler's watchdog: this controller's scan has been stuck for `stuck_s`."""
+        self.watchdog_stalls += 1
         ev = WatchdogStall(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
                            reason=f"scan stuck for {stuck_s:.3f} s")
         self.writer.submit(None, [ev])
@@ -209,7 +226,7 @@ class Daemon:
         with self.lock:
             status = self.sup.status()
             status |= self.clock.stats.as_dict()
-            status |= {"watchdog_stalls": self.watchdog.stalls, "restored": self.restored,
+            status |= {"watchdog_stalls": self.watchdog_stalls, "restored": self.restored,
                        "meas_dropped": self.meas_inbox.dropped, "trace_dropped": self.sink.dropped,
                        "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
                        "period_s": self.config.period_s, "time_scale": self.time_scale}
@@ -232,28 +249,18 @@ class Daemon:
 
     # -- the loop ----------------------------------------------------------------------------
 
-    def run(self, max_scans: int | None = None) -> int:
-        self._open()
+    def finished(self) -> bool:
+        return self.max_scans is not None and self.sup.counters.scans >= self.max_scans
+
+    def scan(self, jitter_ms: float) -> None:
+        """One scan. A defect inside it must not stop the runtime: it is reported, the command held."""
         try:
-            if self.restored:
-                ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
-                               compensation=self.sup.status()["compensation"])
-                self.writer.submit(None, [ev])
-            while not self.stop_event.is_set() and (max_scans is None or self.sup.counters.scans < max_scans):
-                jitter_ms = self.clock.wait_next()
-                started = time.monotonic()
-                try:
-                    self._scan(jitter_ms)
-                except Exception as err:  # a defect must not stop the runtime: report, hold, go on
-                    self.scan_errors += 1
-                    ev = ScanError(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
-                                   reason=clip(f"{type(err).__name__}: {err}"), command="held (not republished)")
-                    self.writer.submit(None, [ev])
-                self.watchdog.kick()
-                self.clock.scan_done(started, jitter_ms)
-        finally:
-            self.close()
-        return 0
+            self._scan(jitter_ms)
+        except Exception as err:
+            self.scan_errors += 1
+            ev = ScanError(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
+                           reason=clip(f"{type(err).__name__}: {err}"), command="held (not republished)")
+            self.writer.submit(None, [ev])
 
     def _freshness(self, now_wall: float) -> Freshness:
         previous = self.previous_scan_wall if self.previous_scan_wall is not None else now_wall - self.period_wall
@@ -301,7 +308,6 @@ class Daemon:
             state = self.sup.retained_state()
         if hasattr(self, "writer"):
             self.writer.submit(state, [])
-            self.watchdog.stop()
             self.sink.close()
             self.writer.close()
             self.bus.close()
@@ -311,11 +317,34 @@ class Daemon:
             print("apc serve: " + " ".join(f"{k}={v}" for k, v in s.items()), flush=True)
 
 
+class Daemon(Controller):
+    """`apc serve` with one controller: its own Zenoh session, the scheduler with this one task."""
+
+    def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
+        super().__init__(config, time_scale, quiet)
+        self.stop_event = threading.Event()
+
+    def _open(self) -> None:
+        self.attach(Bus(self.config.zenoh))
+
+    def run(self, max_scans: int | None = None) -> int:
+        self.max_scans = max_scans
+        self._open()
+        try:
+            scheduler = Scheduler(workers=1, replace_after_s=self.period_wall)
+            scheduler.add(self)
+            scheduler.run(self.stop_event)
+        finally:
+            self.close()
+        return 0
+
+
 # -- CLI ---------------------------------------------------------------------------------------
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, help="service TOML config (default: built-in CSTH with the "
-                        "shipped model)")
+    parser.add_argument("--config", type=Path, action=_ConfigFiles, help="service TOML config (default: built-in "
+                        "CSTH with the shipped model); several: one controller each, in one process")
+    parser.set_defaults(configs=[])
     parser.add_argument("--time-scale", type=float, default=1.0, help="run S times faster than real time (tests)")
     parser.add_argument("--state-dir", type=Path, help="retained state and event log directory "
                         "(also APC_STATE_DIR)")
@@ -325,6 +354,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-scans", type=int, help="stop after this many scans (tests, demos)")
     parser.add_argument("--quiet", action="store_true", help="no summary line on exit")
     parser.add_argument("--check", action="store_true", help="validate config and model, print them, exit")
+
+
+class _ConfigFiles(argparse.Action):
+    """`--config` may be given several times: `args.configs` lists them all, `args.config` is the first."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        namespace.configs = [*namespace.configs, values]
+        if namespace.config is None:
+            namespace.config = values
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:

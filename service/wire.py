@@ -136,3 +136,29 @@ class Keys:
     def apc_alive(self) -> str:
         """The service's liveliness token."""
         return self._key("apc", self.plant_id, "alive")
+
+
+@dataclass(frozen=True)
+class FleetKeys:
+    """Key expressions of one `apc serve` process hosting a fleet of controllers (its name)."""
+
+    name: str
+    prefix: str = ""
+
+    def __post_init__(self) -> None:
+        Keys(self.name)  # the same rule as a plant id
+
+    def _key(self, *parts: str) -> str:
+        return "/".join(p for p in (self.prefix.strip("/"), "apc-fleet", self.name, *parts) if p)
+
+    @property
+    def status(self) -> str:
+        return self._key("status")
+
+    @property
+    def ops(self) -> str:
+        return self._key("ops")
+
+    @property
+    def alive(self) -> str:
+        return self._key("alive")

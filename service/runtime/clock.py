@@ -7,6 +7,7 @@ missed instead of running scans back to back to catch up.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -60,11 +61,21 @@ class ScanClock:
     start: float | None = None
     k: int = 0
 
+    def deadline(self) -> float:
+        """The next deadline start + k·period (the clock must have started)."""
+        assert self.start is not None, "the clock has not started"
+        return self.start + self.k * self.period_s
+
+    def start_at(self, origin: float, phase_s: float) -> None:
+        """Deadlines origin + phase + k·period, from the first one not yet past."""
+        self.start = origin + phase_s
+        self.k = max(0, math.ceil((self.now() - self.start) / self.period_s))
+
     def wait_next(self) -> float:
         """Sleep until the next deadline; returns the start jitter in ms (actual − deadline)."""
         if self.start is None:
             self.start = self.now()
-        deadline = self.start + self.k * self.period_s
+        deadline = self.deadline()
         remaining = deadline - self.now()
         if remaining > 0:
             self.sleep(remaining)
@@ -75,7 +86,7 @@ class ScanClock:
         end = self.now()
         self.stats.record((end - scan_started) * 1e3, jitter_ms)
         self.k += 1
-        next_deadline = self.start + self.k * self.period_s
+        next_deadline = self.deadline()
         if end > next_deadline:
             self.stats.overruns += 1
             missed = int((end - next_deadline) // self.period_s) + 1

@@ -1,0 +1,379 @@
+"""`apc serve`: one controller (service.daemon), or a fleet of them in one process.
+
+With several `--config` files, or a `--fleet` file, one process hosts one controller per
+configuration: each with its own plant id (keys plant/<id>/..., apc/<id>/...), model, state
+directory and event log, all on one Zenoh session and one scan scheduler
+(service.runtime.scheduler) that spreads their scans over the period (controller i of N at
+phase i·period/N) and watches each one. A controller that fails to start (a bad model, a bad
+configuration), raises in every scan or stalls is reported and never stops or delays the others.
+
+The process has keys of its own, under its fleet name: `apc-fleet/<name>/status` (every
+controller's state and figures, the process's CPU and memory), `apc-fleet/<name>/ops`
+(`{"op": "start" | "stop" | "reload", "controller": "<plant id>"}`: one controller, the others
+untouched; reload re-reads its configuration and model and resumes from its retained state) and
+the liveliness token `apc-fleet/<name>/alive`.
+
+A fleet file (TOML):
+
+    [fleet]
+    name = "site-a"            # default "fleet"
+    workers = 2                # scan worker threads (default 2)
+    [zenoh]                    # the one session (default: the first controller's [zenoh])
+    connect = ["tcp/10.0.0.1:7447"]
+    mode = "client"
+    [[controllers]]
+    config = "csth-1.toml"     # a service configuration (relative to this file; default: built-in CSTH)
+    plant_id = "csth-1"        # overrides the configuration's
+    state_dir = "state/csth-1" # overrides it too (relative to this file)
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import sys
+import threading
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from service import daemon
+from service import model as model_io
+from service.bus import Bus, BusError, zenoh_settings_from_args
+from service.config import ConfigError, ServiceConfig, load_config
+from service.daemon import Controller
+from service.errors import describe
+from service.events import clip
+from service.runtime.scheduler import Scheduler
+from service.settings import ZenohSettings
+from service.supervisor import MAX_REQUEST_BYTES
+from service.wire import FleetKeys, Keys, Name
+
+# How long stopping a controller waits for its scan in flight.
+STOP_WAIT_S = 2.0
+
+
+class FleetSection(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: Name = "fleet"
+    workers: int = Field(2, ge=1, le=64)
+
+
+class MemberEntry(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    config: Path | None = None
+    plant_id: Name | None = None
+    state_dir: Path | None = None
+
+
+class FleetFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    fleet: FleetSection = Field(default_factory=FleetSection)
+    zenoh: ZenohSettings | None = None
+    controllers: list[MemberEntry] = Field(min_length=1)
+
+
+class FleetOp(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    op: Literal["start", "stop", "reload"]
+    controller: Name
+
+
+FLEET_OP = TypeAdapter(FleetOp)
+
+
+@dataclass
+class Member:
+    """One hosted controller: how to (re)load its configuration, and what it is now."""
+
+    name: str
+    index: int
+    load: Callable[[], ServiceConfig]
+    controller: Controller | None = None
+    state: Literal["running", "stopped", "failed", "stuck"] = "stopped"
+    error: str | None = None
+    phase_s: float = 0.0
+    starts: int = 0
+
+
+@dataclass
+class FleetPlan:
+    """The members and the process's settings, before anything starts."""
+
+    name: str
+    workers: int
+    zenoh: ZenohSettings
+    members: list[Member] = field(default_factory=list)
+
+
+class Fleet:
+    """The controllers of one process on one session and one scheduler."""
+
+    def __init__(self, plan: FleetPlan, time_scale: float = 1.0, quiet: bool = False,
+                 make_controller: Callable[[ServiceConfig, float, bool], Controller] = Controller) -> None:
+        self.plan, self.time_scale, self.quiet = plan, time_scale, quiet
+        self.make_controller = make_controller
+        self.keys = FleetKeys(plan.name)
+        self.members = {m.name: m for m in plan.members}
+        self.stop_event = threading.Event()
+        self.max_scans: int | None = None
+        self._ops_lock = threading.Lock()  # one start/stop/reload at a time
+        self.started_at = time.monotonic()
+
+    def run(self, max_scans: int | None = None) -> int:
+        """Start every controller, run until a signal (or, with `max_scans`, until each has scanned
+        that often); 0, or 2 when no controller could start."""
+        self.max_scans = max_scans
+        self.bus = Bus(self.plan.zenoh)
+        shortest = min((m.load().period_s for m in self.members.values() if self._loads(m)), default=1.0)
+        self.scheduler = Scheduler(self.plan.workers, replace_after_s=0.1 * shortest / self.time_scale)
+        try:
+            self.scope = self.bus.scope()
+            self.scope.queryable(self.keys.status, lambda _payload: json.dumps(self.status()).encode())
+            self.scope.queryable(self.keys.ops, self._on_ops)
+            self.scope.token(self.keys.alive)
+            for member in self.members.values():
+                self._start(member)
+            if not any(m.state == "running" for m in self.members.values()):
+                print("apc serve: no controller could start", file=sys.stderr)
+                return 2
+            self.scheduler.run(self.stop_event, until_idle=max_scans is not None)
+        finally:
+            for member in self.members.values():
+                self._stop(member)
+            self.scope.close()
+            self.bus.close()
+        return 0
+
+    @staticmethod
+    def _loads(member: Member) -> bool:
+        try:
+            member.load()
+        except (ConfigError, ValueError):
+            return False
+        return True
+
+    # -- one controller ----------------------------------------------------------------------------
+
+    def _start(self, member: Member) -> tuple[bool, str]:
+        if member.state in ("running", "stuck"):
+            return False, f"{member.name}: already {member.state}"
+        try:
+            cfg = member.load()
+            if cfg.plant_id != member.name:
+                raise ValueError(f"plant_id: the configuration now says {cfg.plant_id!r}; stop the fleet to rename")
+            controller = self.make_controller(cfg, self.time_scale, self.quiet)
+            controller.max_scans = self.max_scans
+            controller.attach(self.bus.scope())
+        except Exception as err:  # a bad model or configuration fails this controller, not the fleet
+            member.state, member.error = "failed", clip(f"{type(err).__name__}: {err}")
+            print(f"apc serve: {member.name}: {member.error}", file=sys.stderr)
+            return False, member.error
+        member.phase_s = member.index * controller.period_wall / len(self.members)
+        member.controller, member.state, member.error = controller, "running", None
+        member.starts += 1
+        self.scheduler.add(controller, member.phase_s)
+        return True, f"{member.name} started"
+
+    def _stop(self, member: Member) -> tuple[bool, str]:
+        controller = member.controller
+        if controller is None:
+            return False, f"{member.name}: not running ({member.state})"
+        if member.name in self.scheduler.names() and not self.scheduler.remove(member.name, STOP_WAIT_S):
+            # Its scan is stuck: the scheduler has dropped it; closing it would race the scan.
+            member.state, member.error = "stuck", "stopped while its scan was stuck; restart the process"
+            member.controller = None
+            return False, f"{member.name}: {member.error}"
+        controller.close()
+        member.controller, member.state = None, "stopped"
+        return True, f"{member.name} stopped"
+
+    def _on_ops(self, payload: bytes) -> bytes:
+        if len(payload) > MAX_REQUEST_BYTES:
+            return _reply(False, f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}")
+        try:
+            req = FLEET_OP.validate_json(payload)
+        except ValidationError as err:
+            return _reply(False, clip(f"malformed request: {describe(err)}"))
+        member = self.members.get(req.controller)
+        if member is None:
+            return _reply(False, f"controller: {req.controller!r} is not one of {sorted(self.members)}")
+        with self._ops_lock:
+            if req.op == "start":
+                return _reply(*self._start(member))
+            if req.op == "stop":
+                return _reply(*self._stop(member))
+            try:  # reload: a configuration that does not load leaves the running controller alone
+                member.load()
+            except (ConfigError, ValueError) as err:
+                return _reply(False, clip(f"reload: {err}"))
+            if member.controller is not None:
+                stopped, reason = self._stop(member)
+                if not stopped:
+                    return _reply(False, reason)
+            return _reply(*self._start(member))
+
+    # -- status --------------------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        controllers = {}
+        for name, member in self.members.items():
+            entry: dict[str, Any] = {"state": member.state, "error": member.error, "starts": member.starts,
+                                     "phase_s": round(member.phase_s, 6)}
+            c = member.controller
+            if c is not None:
+                stats = c.clock.stats
+                entry |= {"mode": c.sup.mode, "scans": stats.scans, "overruns": stats.overruns,
+                          "scan_errors": c.scan_errors, "late_samples": c.sup.counters.late_samples,
+                          "avg_scan_ms": round(stats.sum_scan_ms / max(stats.scans, 1), 4),
+                          "max_scan_ms": round(stats.max_scan_ms, 4)}
+                with contextlib.suppress(KeyError):  # stopped meanwhile
+                    entry |= self.scheduler.figures(name)
+            controllers[name] = entry
+        states = [m.state for m in self.members.values()]
+        return {"name": self.plan.name, "controllers": controllers,
+                **{s: states.count(s) for s in ("running", "stopped", "failed", "stuck")},
+                "workers": self.plan.workers, "replaced_workers": self.scheduler.replaced_workers,
+                "cpu_s": round(time.process_time(), 3), "rss_mb": round(rss_mb(), 2),
+                "uptime_s": round(time.monotonic() - self.started_at, 3), "time_scale": self.time_scale}
+
+
+def _reply(accepted: bool, reason: str) -> bytes:
+    return json.dumps({"accepted": accepted, "reason": reason}).encode()
+
+
+def rss_mb() -> float:
+    """This process's resident memory (Linux /proc)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+# -- the plan from the command line -----------------------------------------------------------------
+
+def _member_loader(path: Path | None, plant_id: str | None, state_dir: Path | None,
+                   state_root: Path | None) -> Callable[[], ServiceConfig]:
+    def load() -> ServiceConfig:
+        cfg = load_config(path)
+        updates: dict[str, Any] = {}
+        if plant_id is not None:
+            updates["plant_id"] = plant_id
+        name = plant_id or cfg.plant_id
+        if state_dir is not None:
+            updates["state_dir"] = state_dir
+        elif state_root is not None:
+            updates["state_dir"] = state_root / name
+        return cfg.model_copy(update=updates)
+
+    return load
+
+
+def plan_from_args(args: argparse.Namespace, env: dict[str, str] | None = None) -> FleetPlan:
+    """The fleet `--fleet FILE` or several `--config` describe; raises ConfigError naming the field."""
+    env = os.environ if env is None else env
+    if args.plant_id is not None or args.rrd is not None:
+        raise ConfigError("--id and --rrd: one controller only (set plant_id and [rerun] in each configuration)")
+    # A state root (flag, else environment) gives each controller its own directory under it.
+    state_root = args.state_dir or (Path(env["APC_STATE_DIR"]) if "APC_STATE_DIR" in env else None)
+    if args.fleet is not None:
+        if args.configs:
+            raise ConfigError("--fleet and --config: give one or the other")
+        try:
+            spec = FleetFile.model_validate(tomllib.loads(args.fleet.read_text()))
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(f"{args.fleet}: cannot read fleet file: {err}") from None
+        except ValidationError as err:
+            raise ConfigError(f"{args.fleet}: invalid fleet file: {describe(err)}") from None
+        base = args.fleet.resolve().parent
+        entries = [(None if e.config is None else base / e.config, e.plant_id,
+                    None if e.state_dir is None else base / e.state_dir) for e in spec.controllers]
+        name, workers, zenoh = spec.fleet.name, spec.fleet.workers, spec.zenoh
+    else:
+        entries = [(path, None, None) for path in args.configs]
+        name, workers, zenoh = "fleet", 2, None
+    if args.workers is not None:
+        workers = args.workers
+    if args.fleet_name is not None:
+        name = args.fleet_name
+    members = []
+    for i, (path, plant_id, state_dir) in enumerate(entries):
+        load = _member_loader(path, plant_id, state_dir, state_root)
+        try:
+            member_name = load().plant_id
+        except ConfigError:  # reported as this controller's failure; the file names it meanwhile
+            member_name = plant_id or (path.stem if path is not None else f"controller-{i}")
+        members.append(Member(member_name, i, load))
+    names = [m.name for m in members]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"plant_id: each controller needs its own, got {names}")
+    dirs = [str(Path(m.load().state_dir).resolve()) for m in members if Fleet._loads(m)]
+    if len(set(dirs)) != len(dirs):
+        raise ConfigError("state_dir: each controller needs its own (or give --state-dir ROOT)")
+    first = next((m.load().zenoh for m in members if Fleet._loads(m)), ZenohSettings())
+    FleetKeys(name)
+    return FleetPlan(name, workers, zenoh_settings_from_args(args, zenoh or first), members)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    daemon.add_arguments(parser)
+    parser.add_argument("--fleet", type=Path, help="fleet TOML file: several controllers in this process")
+    parser.add_argument("--workers", type=int, help="fleet: scan worker threads (default 2)")
+    parser.add_argument("--fleet-name", help="fleet: the process's name, keys apc-fleet/<name>/... (default fleet)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.fleet is None and len(args.configs) <= 1:
+        return daemon.run(args)
+    try:
+        plan = plan_from_args(args)
+        if args.workers is not None and args.workers < 1:
+            raise ConfigError("--workers: need at least 1")
+        if args.check:
+            return _check(plan)
+    except (ConfigError, ValueError) as err:
+        print(f"apc serve: {err}", file=sys.stderr)
+        return 2
+    fleet = Fleet(plan, args.time_scale, args.quiet)
+
+    def stop(_sig: int, _frame: Any) -> None:
+        fleet.stop_event.set()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        return fleet.run(args.max_scans)
+    except BusError as err:
+        print(f"apc serve: {err}", file=sys.stderr)
+        return 2
+
+
+def _check(plan: FleetPlan) -> int:
+    """Validate every controller's configuration and model; print them; 2 if any fails."""
+    shown: dict[str, Any] = {"name": plan.name, "workers": plan.workers, "zenoh": plan.zenoh.effective(),
+                             "controllers": {}}
+    failed = False
+    for m in plan.members:
+        try:
+            cfg = m.load()
+            model_io.load(cfg.model)
+            shown["controllers"][m.name] = {"model": str(cfg.model), "state_dir": str(cfg.state_dir),
+                                            "period_s": cfg.period_s, "keys": Keys(cfg.plant_id, cfg.namespace).cmd}
+        except (ConfigError, ValueError, model_io.ModelFileError) as err:
+            failed = True
+            shown["controllers"][m.name] = {"error": str(err)}
+    print(json.dumps(shown, indent=1))
+    return 2 if failed else 0
+
+
+__all__ = ["Fleet", "FleetFile", "FleetPlan", "Member", "add_arguments", "plan_from_args", "run"]
