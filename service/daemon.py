@@ -199,7 +199,9 @@ class Controller:
         self.bus = bus
         self.meas_inbox = MeasurementInbox(self.config.plant_id, maxlen=16)
         self.bus.on_payload(self.keys.meas, self.meas_inbox.push)
-        self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64)
+        # The ground truth and the trace are for the operator view: none without a trace sink.
+        self.traced = self.config.rerun is not None
+        self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else None
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
         self.events_pub = self.bus.publisher(self.keys.events)
         self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()))
@@ -269,7 +271,6 @@ class Controller:
 
     def _scan(self, jitter_ms: float) -> None:
         samples = self.meas_inbox.drain()
-        truths = self.truth_inbox.drain()
         with self.lock:
             out = self.sup.scan(samples, self._freshness(time.time()))
             if out.command is not None:  # answers the sample it was computed from, or the last one
@@ -281,7 +282,9 @@ class Controller:
             # bump); fsynced when it changed or every `retain_every_scans`.
             durable = out.retain or self.sup.counters.scans % self.config.retain_every_scans == 0
             self.writer.submit(self.sup.retained_state(), out.events, durable=durable)
-            trace = self._trace(out, truths, jitter_ms)
+            if not self.traced:
+                return
+            trace = self._trace(out, self.truth_inbox.drain(), jitter_ms)  # type: ignore[union-attr]
         self.sink.submit(trace)
         for ev in out.events:
             self.sink.event(trace_event(ev, trace.scan, trace.t_s))

@@ -51,8 +51,9 @@ class TimedController(Controller):
     """A controller that keeps, per scan: its start (monotonic), start jitter, whole scan time, the
     time inside the numeric core, and the sequence number of the new sample it answered (or None)."""
 
-    def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
-        super().__init__(config, time_scale, quiet)
+    def __init__(self, config: ServiceConfig, window: Window, scans: int) -> None:
+        super().__init__(config, quiet=True)
+        self.window, self.scans = window, scans
         self.records: list[tuple[float, float, float, float, int | None]] = []
         self.core_s = 0.0
         core_scan = self.sup.core.scan
@@ -72,12 +73,66 @@ class TimedController(Controller):
         super()._scan(jitter_ms)
         new_seq = self.sup.last_seq if self.sup.counters.valid_samples > valid else None
         self.records.append((started, jitter_ms, (time.perf_counter() - t0) * 1e3, self.core_s * 1e3, new_seq))
+        if len(self.records) in (1, self.scans):
+            self.window.scanned(len(self.records) == self.scans)
 
 
-def _process_cpu_s(pid: int) -> float:
-    """utime + stime of a process (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+class Window:
+    """The measurement window: from the first scan of any controller to the last scan of the last
+    one; CPU (per thread, and of the router and emulator processes), wall clock and memory at both
+    ends. The controllers mark it, so nothing polls."""
+
+    def __init__(self, controllers: int, pids: dict[str, int]) -> None:
+        self.controllers, self.pids = controllers, pids
+        self.done = 0
+        self.start: dict[str, Any] | None = None
+        self.end: dict[str, Any] | None = None
+        self._lock = threading.Lock()
+
+    def scanned(self, last: bool) -> None:
+        with self._lock:
+            if self.start is None:
+                self.start = self._snapshot()
+            if last:
+                self.done += 1
+                if self.done == self.controllers:
+                    self.end = self._snapshot()
+
+    def _snapshot(self) -> dict[str, Any]:
+        return {"t": time.monotonic(), "cpu": time.process_time(), "threads": _thread_cpu_s(), "rss": rss_mb(),
+                **{name: _process_cpu_s(pid) for name, pid in self.pids.items()}}
+
+
+def _process_cpu_s(pid: int, task: int | None = None) -> float:
+    """utime + stime of a process, or of one of its threads (Linux /proc)."""
+    path = f"/proc/{pid}/stat" if task is None else f"/proc/{pid}/task/{task}/stat"
+    fields = Path(path).read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _thread_group(name: str) -> str:
+    """Which part of the process a thread is: the scheduler's clock and workers, the controllers'
+    writers and trace sinks, Zenoh's runtime (its threads are native), or other."""
+    if name == "MainThread":
+        return "clock"
+    for prefix, group in (("apc-scan", "scan_workers"), ("apc-writer", "writers"), ("apc-", "other_apc")):
+        if name.startswith(prefix):
+            return group
+    return "other"
+
+
+def _thread_cpu_s() -> dict[str, float]:
+    """CPU seconds per thread group of this process."""
+    python = {t.native_id: t.name for t in threading.enumerate()}
+    groups: dict[str, float] = {}
+    for task in os.listdir("/proc/self/task"):
+        try:
+            cpu = _process_cpu_s(os.getpid(), int(task))
+        except (FileNotFoundError, ProcessLookupError):
+            continue  # ended meanwhile
+        group = _thread_group(python[int(task)]) if int(task) in python else "zenoh_and_native"
+        groups[group] = groups.get(group, 0.0) + cpu
+    return groups
 
 
 def _free_port() -> int:
@@ -116,20 +171,16 @@ def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any
         configs = [base.model_copy(update={"plant_id": f"csth-{i}", "state_dir": tmp / f"csth-{i}", "zenoh": client})
                    for i in range(controllers)]
         members = [Member(cfg.plant_id, i, lambda cfg=cfg: cfg) for i, cfg in enumerate(configs)]
+        window = Window(controllers, {"router": router.pid, "emulator": emulator.pid})
         made: list[TimedController] = []
 
-        def make(cfg: ServiceConfig, time_scale: float, quiet: bool) -> TimedController:
-            made.append(TimedController(cfg, time_scale, quiet))
+        def make(cfg: ServiceConfig, _time_scale: float, _quiet: bool) -> TimedController:
+            made.append(TimedController(cfg, window, scans))
             return made[-1]
 
         fleet = Fleet(FleetPlan("bench", workers, client, members), quiet=True, make_controller=make)
         rss_before = rss_mb()
-        marks: dict[str, float] = {}
-        watcher = threading.Thread(target=_mark_window, args=(made, controllers, scans, marks, router.pid,
-                                                              emulator.pid), daemon=True)
-        watcher.start()
         fleet.run(max_scans=scans)
-        watcher.join(timeout=5)
         timed = [c.records for c in made]
         errors = sum(c.scan_errors for c in made)
     finally:
@@ -154,23 +205,27 @@ def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any
             core_ms.append(inside_ms)
             if seq in firsts:
                 latency.append((firsts[seq] - started) * 1e3)
-    wall = marks["t1"] - marks["t0"]
+    start, end = window.start, window.end
+    assert start is not None and end is not None, "the fleet did not complete its scans"
+    wall = end["t"] - start["t"]
     j50, j99, jmax = _percentiles(jitter)
     l50, l99, lmax = _percentiles(latency)
     s50, s99, _ = _percentiles(scan_ms)
     c50, _, _ = _percentiles(core_ms)
     return {
         "controllers": controllers, "scans": scans, "workers": workers, "period_s": 1.0, "wall_s": round(wall, 2),
-        "cpu_core_share": round((marks["cpu1"] - marks["cpu0"]) / wall, 4),
-        "cpu_ms_per_scan": round((marks["cpu1"] - marks["cpu0"]) * 1e3 / (controllers * wall), 4),
-        "router_cpu_core_share": round((marks["router1"] - marks["router0"]) / wall, 4),
-        "emulator_cpu_core_share": round((marks["emulator1"] - marks["emulator0"]) / wall, 4),
+        "cpu_core_share": round((end["cpu"] - start["cpu"]) / wall, 4),
+        "cpu_ms_per_scan": round((end["cpu"] - start["cpu"]) * 1e3 / (controllers * wall), 4),
+        "cpu_core_share_by_thread": {g: round((cpu - start["threads"].get(g, 0.0)) / wall, 4)
+                                     for g, cpu in sorted(end["threads"].items())},
+        "router_cpu_core_share": round((end["router"] - start["router"]) / wall, 4),
+        "emulator_cpu_core_share": round((end["emulator"] - start["emulator"]) / wall, 4),
         "jitter_p50_ms": j50, "jitter_p99_ms": j99, "jitter_max_ms": jmax,
         "cmd_latency_p50_ms": l50, "cmd_latency_p99_ms": l99, "cmd_latency_max_ms": lmax,
         "commands_matched": len(latency), "scan_p50_ms": s50, "scan_p99_ms": s99, "core_p50_ms": c50,
         "shell_ratio": round(s50 / c50, 2) if c50 else None,
-        "rss_mb_process": round(marks["rss"], 1), "rss_mb_before": round(rss_before, 1),
-        "rss_mb_per_controller": round((marks["rss"] - rss_before) / controllers, 3),
+        "rss_mb_process": round(end["rss"], 1), "rss_mb_before": round(rss_before, 1),
+        "rss_mb_per_controller": round((end["rss"] - rss_before) / controllers, 3),
         "late_samples": late, "scan_errors": errors,
     }
 
@@ -180,19 +235,6 @@ def _first_receipts(pairs: list[list[float]]) -> dict[int, float]:
     for seq, received in pairs:
         first.setdefault(int(seq), received)
     return first
-
-
-def _mark_window(made: list[TimedController], controllers: int, scans: int, marks: dict[str, float],
-                 router_pid: int, emulator_pid: int) -> None:
-    """CPU and wall clock when the first scan starts and when every controller has done its scans."""
-    while len(made) < controllers or not any(c.records for c in made):
-        time.sleep(0.005)
-    marks.update(t0=time.monotonic(), cpu0=time.process_time(), router0=_process_cpu_s(router_pid),
-                 emulator0=_process_cpu_s(emulator_pid))
-    while not all(len(c.records) >= scans for c in made):
-        time.sleep(0.005)
-    marks.update(t1=time.monotonic(), cpu1=time.process_time(), router1=_process_cpu_s(router_pid),
-                 emulator1=_process_cpu_s(emulator_pid), rss=rss_mb())
 
 
 def run_fleet_bench(args: argparse.Namespace) -> int:
@@ -206,6 +248,8 @@ def run_fleet_bench(args: argparse.Namespace) -> int:
     print(f"CPU: controllers {100 * f['cpu_core_share']:.1f} % of one core ({f['cpu_ms_per_scan']:.3f} ms per "
           f"scan), router {100 * f['router_cpu_core_share']:.1f} %, "
           f"emulator {100 * f['emulator_cpu_core_share']:.1f} %")
+    print("controllers' CPU by thread (% of one core): " + ", ".join(
+        f"{g} {100 * v:.2f}" for g, v in f["cpu_core_share_by_thread"].items()))
     print(f"scan-start jitter p50 {f['jitter_p50_ms']:.3f} ms, p99 {f['jitter_p99_ms']:.3f} ms, "
           f"max {f['jitter_max_ms']:.3f} ms")
     print(f"command latency (scan start → plant) p50 {f['cmd_latency_p50_ms']:.3f} ms, "

@@ -15,7 +15,8 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("service", "plant_emulator", "dashboards")
 
 # Entry points (commands): they compose everything and may import anything.
-COMMANDS = ("service.cli", "service.daemon", "service.fleet", "service.fleet_bench", "service.simulate", "service.reproduce", "service.demo",
+COMMANDS = ("service.cli", "service.daemon", "service.fleet", "service.fleet_bench", "service.simulate",
+            "service.reproduce", "service.demo",
             "service.bench", "service.identification.run", "plant_emulator.process")
 # Adapters: the only code that touches a transport or a viewer library.
 ADAPTERS = ("service.bus", "service.traces", "dashboards")

@@ -1,12 +1,11 @@
-"""Runtime units alone: scan clock, retained store, event log, watchdog."""
+"""Runtime units alone: scan clock, retained store, event log (the scheduler and its watchdog:
+test_fleet_scheduler.py)."""
 
 import json
-import threading
 
 from service.runtime.clock import ScanClock
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
-from service.runtime.watchdog import Watchdog
 
 
 class FakeTime:
@@ -73,45 +72,6 @@ def test_event_log_numbers_continue_after_restart_and_survive_rotation(tmp_path)
     assert [r["id"] for r in records] == list(range(1, 302))
     assert len(list(tmp_path.glob("events.*.jsonl"))) > 1  # it did rotate
     assert json.loads((tmp_path / "events.jsonl").read_text().splitlines()[-1])["kind"] == "y"
-
-
-def test_watchdog_reports_a_stuck_scan_once():
-    """A scan that stays stuck is reported once, however many times the watchdog looks again;
-    a kick (the scan finished) re-arms it. Polls are counted, not timed."""
-
-    class CountedPolls(threading.Event):
-        """The watchdog's stop event: each wait on it is one poll."""
-
-        def __init__(self):
-            super().__init__()
-            self.polls = 0
-            self.polled = threading.Condition()
-
-        def wait(self, timeout=None):
-            with self.polled:
-                self.polls += 1
-                self.polled.notify_all()
-            return super().wait(timeout)
-
-        def until(self, polls):
-            with self.polled:
-                assert self.polled.wait_for(lambda: self.polls >= polls, timeout=60)
-
-    stalls = []
-    dog = Watchdog(0.05, stalls.append, poll_s=0.01)
-    dog._stop = polls = CountedPolls()
-    dog.start()
-    polls.until(1)
-    while not stalls:  # stuck past the limit: the first report
-        polls.until(polls.polls + 1)
-    polls.until(polls.polls + 20)  # twenty more looks at the same stuck scan
-    assert len(stalls) == dog.stalls == 1 and stalls[0] > 0.05
-    dog.kick()
-    while len(stalls) < 2:  # stuck again after the kick: one more report
-        polls.until(polls.polls + 1)
-    polls.until(polls.polls + 20)
-    dog.stop()
-    assert len(stalls) == dog.stalls == 2
 
 
 def test_a_failing_scan_is_reported_and_the_loop_goes_on(tmp_path, free_port):

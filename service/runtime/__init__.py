@@ -1,4 +1,5 @@
-"""The soft-PLC runtime around the numeric core: scan clock, watchdog, retained state, event log.
+"""The soft-PLC runtime around the numeric core: scan clock, scan scheduler (with its watchdog), retained state,
+event log.
 
 Each unit is small and testable alone; `service.daemon` composes them.
 """

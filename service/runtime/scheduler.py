@@ -31,8 +31,6 @@ from service.runtime.clock import ScanClock
 
 # Scan-start jitters kept per task for the percentiles in its figures.
 RECENT_SCANS = 1000
-# How often the clock thread looks at the scans in flight (watchdog, worker replacement).
-WATCH_EVERY_S = 0.02
 
 
 class ScanTask(Protocol):
@@ -52,7 +50,7 @@ class ScanTask(Protocol):
         """Whether the task wants no more scans (checked after each one)."""
 
 
-@dataclass
+@dataclass(eq=False)
 class _Slot:
     task: ScanTask
     recent_jitter_ms: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_SCANS))
@@ -79,6 +77,8 @@ class Scheduler:
         self._slots: dict[str, _Slot] = {}
         self._jobs: queue.SimpleQueue[_Slot | None] = queue.SimpleQueue()
         self._threads: list[threading.Thread] = []
+        self._running: set[_Slot] = set()
+        self._wake_at = -math.inf  # when the clock thread plans to wake next
         self._stopping = False
 
     # -- tasks ---------------------------------------------------------------------------------
@@ -123,7 +123,6 @@ class Scheduler:
     def run(self, stop: threading.Event, until_idle: bool = True) -> None:
         """The clock loop on the calling thread, until `stop` is set (or, with `until_idle`, until no
         task wants another scan); then waits (bounded) for the scans in flight."""
-        next_watch = -math.inf
         with self._cond:
             for _ in range(self.workers):
                 self._spawn()
@@ -132,12 +131,11 @@ class Scheduler:
                 if until_idle and due is None and self._idle():
                     break
                 now = self.now()
-                if now >= next_watch:
-                    self._watch(now)
-                    next_watch = now + WATCH_EVERY_S
+                next_watch = self._watch(now)
                 if due is None or due[0] > now:
-                    wake = min(due[0] if due is not None else math.inf, next_watch, now + self.poll_s)
-                    self._cond.wait(max(0.0, wake - now))
+                    # Wake for the next deadline, the next watchdog point, or to look at `stop`.
+                    self._wake_at = min(due[0] if due is not None else math.inf, next_watch, now + self.poll_s)
+                    self._cond.wait(max(0.0, self._wake_at - now))
                     continue
                 heapq.heappop(self._heap)
                 due[1].queued = True
@@ -161,20 +159,27 @@ class Scheduler:
     def _push(self, slot: _Slot) -> None:
         heapq.heappush(self._heap, (slot.task.clock.deadline(), next(self._order), slot))
 
-    def _watch(self, now: float) -> None:
-        """Per-task watchdog and worker replacement (under the lock; `on_stall` must not block)."""
-        for slot in self._slots.values():
-            if slot.running_since is None:
-                continue
-            stuck = now - slot.running_since
-            if stuck > self.replace_after_s and not slot.worker_replaced:
-                slot.worker_replaced = True
-                self.replaced_workers += 1
-                self._spawn()
-            if stuck > slot.task.watchdog_s and not slot.stall_reported:
-                slot.stall_reported = True
-                slot.stalls += 1
-                slot.task.on_stall(stuck)
+    def _watch(self, now: float) -> float:
+        """Per-task watchdog and worker replacement, for the scans in flight (under the lock;
+        `on_stall` must not block); returns when to look again."""
+        next_watch = math.inf
+        for slot in self._running:
+            stuck = now - slot.running_since  # type: ignore[operator]
+            if not slot.worker_replaced:
+                if stuck > self.replace_after_s:
+                    slot.worker_replaced = True
+                    self.replaced_workers += 1
+                    self._spawn()
+                else:
+                    next_watch = min(next_watch, now + self.replace_after_s - stuck)
+            if not slot.stall_reported:
+                if stuck > slot.task.watchdog_s:
+                    slot.stall_reported = True
+                    slot.stalls += 1
+                    slot.task.on_stall(stuck)
+                else:
+                    next_watch = min(next_watch, now + slot.task.watchdog_s - stuck)
+        return next_watch
 
     # -- the workers -------------------------------------------------------------------------------
 
@@ -189,10 +194,13 @@ class Scheduler:
             with self._cond:
                 slot.queued = False
                 if slot.removed or self._stopping:
-                    self._cond.notify_all()
+                    self._cond.notify_all()  # someone may wait for this task to be idle
                     continue
                 started = clock.now()
                 slot.running_since = started
+                self._running.add(slot)
+                if started + min(self.replace_after_s, task.watchdog_s) < self._wake_at:
+                    self._cond.notify()  # the clock thread must watch this scan before it planned to wake
             jitter_ms = (started - clock.deadline()) * 1e3
             try:
                 task.scan(jitter_ms)
@@ -202,10 +210,14 @@ class Scheduler:
             with self._cond:
                 slot.recent_jitter_ms.append(jitter_ms)
                 slot.running_since = None
+                self._running.discard(slot)
                 slot.stall_reported = False
                 retire, slot.worker_replaced = slot.worker_replaced, False
                 if not slot.removed and not self._stopping and not task.finished():
                     self._push(slot)
-                self._cond.notify_all()
+                    if task.clock.deadline() < self._wake_at:
+                        self._cond.notify_all()  # due before the clock thread planned to wake
+                else:
+                    self._cond.notify_all()  # someone may wait for this task to be idle
             if retire:
                 return

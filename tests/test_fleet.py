@@ -1,0 +1,113 @@
+"""The fleet's edges that need no bus: which controllers the command line and a fleet file
+describe, the process-level requests refused before they touch a controller, the emulator's ids."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pytest
+
+from plant_emulator import process
+from service import fleet
+from service.config import ConfigError
+
+
+def serve_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    fleet.add_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def write_config(path: Path, plant_id: str, extra: str = "") -> Path:
+    path.write_text(f'plant_id = "{plant_id}"\n{extra}')
+    return path
+
+
+def test_config_given_once_is_one_controller_and_several_are_a_fleet(tmp_path: Path) -> None:
+    a, b = write_config(tmp_path / "a.toml", "csth-a"), write_config(tmp_path / "b.toml", "csth-b")
+    one = serve_args("--config", str(a))
+    assert one.config == a and one.configs == [a]  # the single-controller path reads args.config as before
+    args = serve_args("--config", str(a), "--config", str(b), "--state-dir", str(tmp_path / "state"))
+    plan = fleet.plan_from_args(args, env={})
+    assert [m.name for m in plan.members] == ["csth-a", "csth-b"] and plan.name == "fleet"
+    # --state-dir is the root: each controller gets its own directory under it.
+    assert [m.load().state_dir for m in plan.members] == [tmp_path / "state" / "csth-a", tmp_path / "state" / "csth-b"]
+    env_plan = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(b)),
+                                    env={"APC_STATE_DIR": str(tmp_path / "env")})
+    assert env_plan.members[1].load().state_dir == tmp_path / "env" / "csth-b"
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (("--id", "x"), "--id and --rrd"),
+    (("--rrd", "x.rrd"), "--id and --rrd"),
+])
+def test_per_controller_flags_are_refused_for_a_fleet(tmp_path: Path, extra: tuple[str, ...], message: str) -> None:
+    a, b = write_config(tmp_path / "a.toml", "csth-a"), write_config(tmp_path / "b.toml", "csth-b")
+    with pytest.raises(ConfigError, match=message):
+        fleet.plan_from_args(serve_args("--config", str(a), "--config", str(b), *extra), env={})
+
+
+def test_two_controllers_never_share_a_plant_id_or_a_state_dir(tmp_path: Path) -> None:
+    a, b = write_config(tmp_path / "a.toml", "same"), write_config(tmp_path / "b.toml", "same")
+    with pytest.raises(ConfigError, match="plant_id"):
+        fleet.plan_from_args(serve_args("--config", str(a), "--config", str(b)), env={})
+    c = write_config(tmp_path / "c.toml", "other", 'state_dir = "shared"\n')
+    d = write_config(tmp_path / "d.toml", "another", 'state_dir = "shared"\n')
+    with pytest.raises(ConfigError, match="state_dir"):
+        fleet.plan_from_args(serve_args("--config", str(c), "--config", str(d)), env={})
+
+
+def test_fleet_file_names_members_resolves_paths_and_names_bad_fields(tmp_path: Path) -> None:
+    write_config(tmp_path / "one.toml", "from-file")
+    spec = tmp_path / "fleet.toml"
+    spec.write_text('[fleet]\nname = "site-a"\nworkers = 3\n'
+                    '[[controllers]]\nconfig = "one.toml"\nstate_dir = "state/one"\n'
+                    '[[controllers]]\nplant_id = "builtin-2"\n'
+                    '[[controllers]]\nconfig = "missing.toml"\nplant_id = "broken"\n')
+    plan = fleet.plan_from_args(serve_args("--fleet", str(spec)), env={})
+    assert (plan.name, plan.workers) == ("site-a", 3)
+    assert [m.name for m in plan.members] == ["from-file", "builtin-2", "broken"]
+    assert plan.members[0].load().state_dir == tmp_path / "state" / "one"
+    with pytest.raises(ConfigError, match="cannot read"):  # reported as that controller's failure at start
+        plan.members[2].load()
+    assert fleet.plan_from_args(serve_args("--fleet", str(spec), "--workers", "1", "--fleet-name", "b"),
+                                env={}).workers == 1
+    spec.write_text('[fleet]\nworkerz = 3\n[[controllers]]\n')
+    with pytest.raises(ConfigError, match="workerz"):
+        fleet.plan_from_args(serve_args("--fleet", str(spec)), env={})
+    with pytest.raises(ConfigError, match="one or the other"):
+        fleet.plan_from_args(serve_args("--fleet", str(spec), "--config", str(tmp_path / "one.toml")), env={})
+
+
+def test_process_requests_are_refused_with_a_reason_before_touching_a_controller(tmp_path: Path) -> None:
+    a = write_config(tmp_path / "a.toml", "csth-a")
+    plan = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(a.with_name("b.toml"))), env={})
+    host = fleet.Fleet(plan)
+    for payload, reason in [
+        (b"{nonsense", "malformed request"),
+        (json.dumps({"op": "restart", "controller": "csth-a"}).encode(), "malformed request"),
+        (json.dumps({"op": "stop", "controller": "csth-a", "extra": 1}).encode(), "malformed request"),
+        (json.dumps({"op": "stop", "controller": "nobody"}).encode(), "is not one of"),
+        (b"x" * 5000, "too large"),
+    ]:
+        reply = json.loads(host._on_ops(payload))
+        assert reply["accepted"] is False and reason in reply["reason"], (payload[:40], reply)
+    assert all(m.controller is None for m in plan.members)
+
+
+def test_emulator_ids_from_count_or_repeated_id() -> None:
+    def ids(*argv: str) -> list[str]:
+        parser = argparse.ArgumentParser()
+        process.add_arguments(parser)
+        return process.plant_ids(parser.parse_args(["--scenario", "s.toml", *argv]), "csth")
+
+    assert ids() == ["csth"]
+    assert ids("--id", "a", "--id", "b") == ["a", "b"]
+    assert ids("--count", "3") == ["csth-0", "csth-1", "csth-2"]
+    assert ids("--count", "2", "--id", "p") == ["p-0", "p-1"]
+    with pytest.raises(ValueError, match="--count"):
+        ids("--count", "0")
+    with pytest.raises(ValueError, match="--count"):
+        ids("--count", "2", "--id", "a", "--id", "b")

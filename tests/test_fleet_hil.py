@@ -1,0 +1,140 @@
+"""Hardware-in-the-loop fleet: one `apc serve` fleet (in this process, on a thread) of four CSTH
+controllers against one `apc emulate --count 3` process, through one router on loopback, ×20.
+
+csth-0 raises in every scan, csth-3's model file does not exist; csth-1 and csth-2 must keep their
+period and compute exactly what a controller alone computes from the same measurements: their
+commands are checked against a lock-step replay of the measurements their plants published,
+through a fresh supervisor of the same configuration. Then the process-level ops: stop and start
+one controller, reload the failed one once its configuration is fixed, the others untouched.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service import model as model_io
+from service.bus import Bus, ZenohSettings
+from service.config import ServiceConfig, load_config
+from service.daemon import Controller
+from service.fleet import Fleet, FleetPlan, Member
+from service.supervisor import Supervisor
+from service.wire import Command, FleetKeys, Keys, Measurement, decode
+
+pytestmark = pytest.mark.hil
+
+ROOT = Path(__file__).resolve().parents[1]
+SCALE = 20.0
+KEYS = FleetKeys("hil")
+
+
+class RaisingController(Controller):
+    """A defect in every scan."""
+
+    def _scan(self, jitter_ms: float) -> None:
+        raise RuntimeError("injected defect")
+
+
+def make_controller(cfg: ServiceConfig, time_scale: float, quiet: bool) -> Controller:
+    return (RaisingController if cfg.plant_id == "csth-0" else Controller)(cfg, time_scale, quiet)
+
+
+def replayed_commands(cfg: ServiceConfig, measurements: list[Measurement]) -> dict[int, np.ndarray]:
+    """The command a lone supervisor computes after each sample, the samples fed one per scan in order."""
+    sup = Supervisor(cfg, model_io.load(cfg.model))
+    out = {}
+    for m in sorted(measurements, key=lambda m: m.seq):
+        res = sup.scan([m])
+        out[m.seq] = np.array([res.command[n] for n in sup.inputs])
+    return out
+
+
+def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_controller(tmp_path, free_port):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Bus(ZenohSettings(mode="router", listen=[endpoint], multicast_scouting=False))
+    client = ZenohSettings(mode="client", connect=[endpoint], multicast_scouting=False)
+    watch = Bus(client)
+    meas = {i: watch.subscribe(Keys(f"csth-{i}").meas, maxlen=100_000) for i in (1, 2)}
+    cmds = {i: watch.subscribe(Keys(f"csth-{i}").cmd, maxlen=100_000) for i in (1, 2)}
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "plant_emulator.process", "--scenario", str(ROOT / "scenarios" / "csth-regulatory.toml"),
+         "--count", "3", "--id", "csth", "--time-scale", str(SCALE), "--mode", "client", "--connect", endpoint,
+         "--no-multicast", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    bad_config = tmp_path / "csth-3.toml"
+    bad_config.write_text(f'plant_id = "csth-3"\nmodel = "{tmp_path / "missing.json"}"\n')
+    base = ServiceConfig.builtin_csth()
+    configs = {i: base.model_copy(update={"plant_id": f"csth-{i}", "state_dir": tmp_path / f"csth-{i}",
+                                          "zenoh": client}) for i in range(3)}
+    members = [Member(f"csth-{i}", i, lambda cfg=configs[i]: cfg) for i in range(3)]
+    members.append(Member("csth-3", 3, lambda: load_config(bad_config).model_copy(
+        update={"state_dir": tmp_path / "csth-3"})))
+    fleet = Fleet(FleetPlan("hil", 2, client, members), time_scale=SCALE, quiet=True, make_controller=make_controller)
+    runner = threading.Thread(target=fleet.run, daemon=True)
+    try:
+        assert watch.wait_for_token(Keys("csth-2").plant_alive, timeout=30)
+        runner.start()
+        assert watch.wait_for_token(KEYS.alive, timeout=30)
+        time.sleep(120 / SCALE)  # 120 scans
+        status = json.loads(watch.query(KEYS.status)[0])
+        per = status["controllers"]
+        assert (status["running"], status["failed"]) == (3, 1), status
+        assert "missing.json" in per["csth-3"]["error"]
+        assert per["csth-0"]["scan_errors"] >= 0.9 * per["csth-0"]["scans"] > 0
+        for name in ("csth-1", "csth-2"):
+            c = per[name]
+            assert c["scan_errors"] == 0 and c["mode"] == "auto", c
+            # ×20 on a shared machine: a rare late wake-up is allowed, a controller held up is not.
+            assert c["scans"] >= 0.9 * per["csth-0"]["scans"] and c["overruns"] <= 0.02 * c["scans"], c
+        own = json.loads(watch.query(Keys("csth-1").status)[0])  # each controller's own status is unchanged
+        assert own["plant_id"] == "csth-1" and own["scans"] > 0 and own["scan_errors"] == 0
+
+        # Stop csth-2: the others go on; start it again: it resumes from its retained state.
+        def op(request: dict) -> dict:
+            return json.loads(watch.query(KEYS.ops, json.dumps(request).encode(), timeout=10)[0])
+
+        scans_1 = json.loads(watch.query(KEYS.status)[0])["controllers"]["csth-1"]["scans"]
+        assert op({"op": "stop", "controller": "csth-2"})["accepted"] is True
+        assert watch.query(Keys("csth-2").status) == []
+        assert op({"op": "stop", "controller": "csth-2"})["accepted"] is False
+        assert op({"op": "start", "controller": "nope"})["accepted"] is False
+        assert op({"op": "start", "controller": "csth-2"})["accepted"] is True
+        assert json.loads(watch.query(Keys("csth-2").status)[0])["restored"] is True
+        # Reload of the failed one: refused while its model is missing, runs once it is fixed.
+        assert op({"op": "reload", "controller": "csth-3"})["accepted"] is False
+        bad_config.write_text('plant_id = "csth-3"\n')
+        assert op({"op": "reload", "controller": "csth-3"})["accepted"] is True
+        time.sleep(20 / SCALE)
+        status = json.loads(watch.query(KEYS.status)[0])
+        assert status["running"] == 4 and status["controllers"]["csth-2"]["starts"] == 2
+        assert status["controllers"]["csth-1"]["scans"] > scans_1 and status["controllers"]["csth-1"]["starts"] == 1
+        # The first sample csth-1 took: its stream is contiguous from there (none lost).
+        own = json.loads(watch.query(Keys("csth-1").status)[0])
+        first_seq = own["last_seq"] - own["valid_samples"] + 1
+    finally:
+        fleet.stop_event.set()
+        runner.join(timeout=30)
+        emulator.terminate()
+        emulator.communicate(timeout=30)
+        samples = {i: [decode(Measurement, p) for p in meas[i].drain()] for i in meas}
+        commands = {i: [decode(Command, p) for p in cmds[i].drain()] for i in cmds}
+        watch.close()
+        router.close()
+    assert not runner.is_alive()
+
+    # csth-1 computed what a lone controller computes from the same samples, from the first one it
+    # took (its first command for each sample; a scan without a new sample repeats the last one).
+    replay = replayed_commands(configs[1], [m for m in samples[1] if m.seq >= first_seq])
+    first: dict[int, Command] = {}
+    for cmd in commands[1]:
+        first.setdefault(cmd.seq, cmd)
+    names = Supervisor(configs[1], model_io.load(configs[1].model)).inputs
+    assert len(first) > 100
+    for seq, cmd in first.items():
+        np.testing.assert_allclose([cmd.values[n] for n in names], replay[seq], rtol=1e-9, atol=1e-12)
