@@ -9,7 +9,7 @@ scheduler (service.runtime.scheduler) owns the clock and calls its `scan` at its
 A scan only computes: it drains the measurement inbox (Zenoh's callback
 thread admits each payload first: size, schema, plant id), runs `Supervisor.scan`,
 puts the command (Zenoh put with congestion control "drop" never blocks) and hands
-events, retained state and traces to bounded queues. A writer thread writes the
+events, retained state and (with a [rerun] table) traces to bounded queues. A writer thread writes the
 retained state (every scan; fsynced when it changed) and appends events to the log
 and fsyncs before it publishes them; the trace sink has its own thread. Operator
 requests are size-capped and parsed on Zenoh's threads, applied under a lock shared
