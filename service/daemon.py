@@ -8,27 +8,26 @@ scheduler (service.runtime.scheduler) owns the clock and calls its `scan` at its
 
 A scan only computes: it drains the measurement inbox (Zenoh's callback
 thread admits each payload first: size, schema, plant id), runs `Supervisor.scan`,
-puts the command (Zenoh put with congestion control "drop" never blocks) and hands
-events, retained state and (with a [rerun] table) traces to bounded queues. A writer thread writes the
-retained state (every scan; fsynced when it changed) and appends events to the log
-and fsyncs before it publishes them; the trace sink has its own thread. Operator
-requests are size-capped and parsed on Zenoh's threads, applied under a lock shared
-with the scan (so between scans, never in the middle of one), and answered once the
-change is on disk.
+puts the command (Zenoh put with congestion control "drop" never blocks), hands
+events and the retained state to the writer thread (a hand-over that never blocks)
+and, with a [rerun] table, traces to the trace sink's bounded queues. The writer writes the
+retained state (every scan; fsynced when it changed) and appends events to the log and
+fsyncs before it publishes them; the trace sink has its own thread. Operator requests are
+size-capped and parsed on Zenoh's threads, applied under a lock shared with the
+scan (so between scans, never in the middle of one), and answered once the change
+is on disk.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import queue
 import signal
 import sys
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -53,20 +52,21 @@ from service.wire import Command, Keys, Measurement, Truth, WireError, decode, e
 class StateWriter:
     """Background writer: retained state (latest wins) and events (log + fsync, then publish).
 
-    Each submission may ask for durability (`durable=True`: the state and the log are fsynced
-    before `done` is set) or not (the per-scan state: an atomic rename without fsync, which a
-    kill -9 cannot undo). Group commit: one write per batch of whatever is waiting.
+    `submit` never blocks (it runs under the scan lock): the newest state replaces any state not
+    yet written, events queue up in order. A submission may ask for durability (`durable=True`:
+    the state and the log are fsynced before `done` is set) or not (the per-scan state: an
+    atomic rename without fsync, which a kill -9 cannot undo). Group commit: one write of the
+    newest state and one fsync of the log for whatever is waiting.
     """
 
-    def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None],
-                 maxsize: int = 10_000) -> None:
+    def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None]) -> None:
         self.store, self.log, self.publish_event = store, log, publish_event
-        # Unbounded, so that no put ever waits (it runs under the scan lock); `maxsize` bounds
-        # what state snapshots may queue. Events always go in: while the disk stalls they grow
-        # by the few records of each scan, and `errors` reports the failing writes.
-        self._queue: queue.Queue = queue.Queue()
-        self._maxsize = maxsize
-        self.dropped_states = 0
+        self._cond = threading.Condition()
+        self._state: dict[str, Any] | None = None
+        self._durable = False
+        self._events: list[dict[str, Any]] = []
+        self._done: list[threading.Event] = []
+        self._closing = False
         self.errors = 0
         self._thread = threading.Thread(target=self._run, name="apc-writer", daemon=True)
 
@@ -75,58 +75,46 @@ class StateWriter:
 
     def submit(self, state: dict[str, Any] | None, events: list[Any], durable: bool = False,
                done: threading.Event | None = None) -> None:
-        """Never blocks (it runs under the scan lock). With `maxsize` items waiting (a stalled disk)
-        the state snapshot is dropped and counted (a later one carries the same and more); events and
-        a request waiting for durability (`done`) always go in, the latter with its state."""
-        item = _Submission(state, [record(ev) for ev in events], durable or bool(events), done)
-        if self._queue.qsize() >= self._maxsize and done is None:
-            self.dropped_states += state is not None
-            if not item.events:
-                return
-            item = replace(item, state=None)
-        self._queue.put_nowait(item)
+        records = [record(ev) for ev in events]
+        with self._cond:
+            if state is not None:
+                self._state = state  # submitted in state order (under the scan lock): newer includes older
+            # State first, then events: a compensation the log reports is back after a restart.
+            self._durable |= durable or bool(records)
+            self._events += records
+            if done is not None:
+                self._done.append(done)
+            self._cond.notify()
 
     def _run(self) -> None:
-        stopping = False
-        while not stopping:
-            batch = [self._queue.get()]
-            while len(batch) < 1000:  # group commit: one fsync for everything that is waiting
-                try:
-                    batch.append(self._queue.get_nowait())
-                except queue.Empty:
-                    break
-            stopping = None in batch
-            items = [item for item in batch if item is not None]
-            states = [item.state for item in items if item.state is not None]
-            events = [ev for item in items for ev in item.events]
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._state is not None or self._events or self._done or self._closing)
+                state, durable, events, done = self._state, self._durable, self._events, self._done
+                self._state, self._durable, self._events, self._done = None, False, [], []
+                closing = self._closing
             try:
-                # State first: a compensation the log reports is then always back after a restart.
-                if states:
-                    self.store.save(states[-1], durable=any(item.durable for item in items))
+                if state is not None:
+                    self.store.save(state, durable=durable)
                 published = self.log.append(events)
             except Exception as err:  # a full disk must not kill the loop; it is reported
                 self.errors += 1
                 print(f"apc: state/event write failed: {err}", file=sys.stderr)
                 published = []
             else:
-                for item in items:
-                    if item.done is not None:
-                        item.done.set()
+                for ev in done:
+                    ev.set()
             for rec in published:
                 self.publish_event(rec)
+            if closing:
+                return
 
     def close(self) -> None:
-        self._queue.put(None)
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
         self._thread.join(timeout=10)
         self.log.close()
-
-
-@dataclass(frozen=True)
-class _Submission:
-    state: dict[str, Any] | None
-    events: list[dict[str, Any]]
-    durable: bool
-    done: threading.Event | None
 
 
 class MeasurementInbox:
@@ -238,9 +226,13 @@ class Controller:
 
     def _on_ops(self, payload: bytes) -> bytes:
         parsed = parse_op(payload)  # size cap and parsing outside the scan lock
-        with self.lock:
-            reply, events, retain = self.sup.apply_op(parsed)
-            state = self.sup.retained_state() if retain else None
+        if parsed.request is None:  # refused before it could change anything: the scan lock is not needed
+            reply, events, _ = self.sup.apply_op(parsed)
+            state = None
+        else:
+            with self.lock:
+                reply, events, retain = self.sup.apply_op(parsed)
+                state = self.sup.retained_state() if retain else None
         # "accepted" means on disk: wait for the fsync of the state and the events (group commit).
         done = threading.Event()
         self.writer.submit(state, events, durable=True, done=done)
