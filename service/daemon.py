@@ -154,6 +154,9 @@ class Controller:
 
     # How long an operator request waits for its change to be on disk before the reply says it is not.
     DURABLE_WAIT_S = 2.0
+    # How long a query waits for the scan lock: a stuck scan must not hold Zenoh's callback threads,
+    # which every controller of a fleet shares (the reply then says the scan is stuck).
+    LOCK_WAIT_S = 1.0
 
     def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
         self.config = config
@@ -213,13 +216,18 @@ class Controller:
         self.writer.submit(None, [ev])
 
     def _on_status(self, _payload: bytes) -> bytes:
-        with self.lock:
+        if not self.lock.acquire(timeout=self.LOCK_WAIT_S):
+            return json.dumps({"plant_id": self.config.plant_id, "scan_stuck": True,
+                               "watchdog_stalls": self.watchdog_stalls}).encode()
+        try:
             status = self.sup.status()
             status |= self.clock.stats.as_dict()
             status |= {"watchdog_stalls": self.watchdog_stalls, "restored": self.restored,
                        "meas_dropped": self.meas_inbox.dropped, "trace_dropped": self.sink.dropped,
                        "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
                        "period_s": self.config.period_s, "time_scale": self.time_scale}
+        finally:
+            self.lock.release()
         # Refused on arrival and refused at the scan: one count per reason.
         status["rejected"] = dict(Counter(status["rejected"]) + Counter(self.meas_inbox.refused()))
         return json.dumps(status).encode()
@@ -229,10 +237,15 @@ class Controller:
         if parsed.request is None:  # refused before it could change anything: the scan lock is not needed
             reply, events, _ = self.sup.apply_op(parsed)
             state = None
+        elif not self.lock.acquire(timeout=self.LOCK_WAIT_S):
+            return json.dumps({"accepted": False, "reason": "the scan is stuck; nothing changed",
+                               "durable": False}).encode()
         else:
-            with self.lock:
+            try:
                 reply, events, retain = self.sup.apply_op(parsed)
                 state = self.sup.retained_state() if retain else None
+            finally:
+                self.lock.release()
         # "accepted" means on disk: wait for the fsync of the state and the events (group commit).
         done = threading.Event()
         self.writer.submit(state, events, durable=True, done=done)

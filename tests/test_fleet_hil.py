@@ -1,7 +1,8 @@
-"""Hardware-in-the-loop fleet: one `apc serve` fleet (in this process, on a thread) of four CSTH
+"""Hardware-in-the-loop fleet: one `apc serve` fleet (in this process, on a thread) of five CSTH
 controllers against one `apc emulate --count 3` process, through one router on loopback, ×20.
 
-csth-0 raises in every scan, csth-3's model file does not exist; csth-1 and csth-2 must keep their
+csth-0 raises in every scan, csth-3's model file does not exist, csth-4's third scan never returns
+(a stalled solver, under the scan lock); csth-1 and csth-2 must keep their
 period and compute exactly what a controller alone computes from the same measurements: their
 commands are checked against a lock-step replay of the measurements their plants published,
 through a fresh supervisor of the same configuration. Then the process-level ops: stop and start
@@ -42,8 +43,27 @@ class RaisingController(Controller):
         raise RuntimeError("injected defect")
 
 
+class StallingController(Controller):
+    """Its third scan stalls inside the supervisor (under the scan lock) until `release` is set."""
+
+    release = threading.Event()
+
+    def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
+        super().__init__(config, time_scale, quiet)
+        real_scan, calls = self.sup.scan, []
+
+        def stalling(*args):
+            calls.append(1)
+            if len(calls) == 3:
+                self.release.wait(60)
+            return real_scan(*args)
+
+        self.sup.scan = stalling
+
+
 def make_controller(cfg: ServiceConfig, time_scale: float, quiet: bool) -> Controller:
-    return (RaisingController if cfg.plant_id == "csth-0" else Controller)(cfg, time_scale, quiet)
+    kind = {"csth-0": RaisingController, "csth-4": StallingController}.get(cfg.plant_id, Controller)
+    return kind(cfg, time_scale, quiet)
 
 
 def replayed_commands(cfg: ServiceConfig, measurements: list[Measurement]) -> dict[int, np.ndarray]:
@@ -71,10 +91,11 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
     bad_config.write_text(f'plant_id = "csth-3"\nmodel = "{tmp_path / "missing.json"}"\n')
     base = ServiceConfig.builtin_csth()
     configs = {i: base.model_copy(update={"plant_id": f"csth-{i}", "state_dir": tmp_path / f"csth-{i}",
-                                          "zenoh": client}) for i in range(3)}
+                                          "zenoh": client}) for i in (0, 1, 2, 4)}
     members = [Member(f"csth-{i}", i, lambda cfg=configs[i]: cfg) for i in range(3)]
     members.append(Member("csth-3", 3, lambda: load_config(bad_config).model_copy(
         update={"state_dir": tmp_path / "csth-3"})))
+    members.append(Member("csth-4", 4, lambda: configs[4]))
     fleet = Fleet(FleetPlan("hil", 2, client, members), time_scale=SCALE, quiet=True, make_controller=make_controller)
     runner = threading.Thread(target=fleet.run, daemon=True)
     try:
@@ -84,8 +105,12 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
         time.sleep(120 / SCALE)  # 120 scans
         status = json.loads(watch.query(KEYS.status)[0])
         per = status["controllers"]
-        assert (status["running"], status["failed"]) == (3, 1), status
+        assert (status["running"], status["failed"]) == (4, 1), status
         assert "missing.json" in per["csth-3"]["error"]
+        # The stalled one: reported once, its worker replaced, its own status says so (not held up).
+        assert per["csth-4"]["scans"] == 2 and per["csth-4"]["watchdog_stalls"] == 1, per["csth-4"]
+        assert status["replaced_workers"] >= 1
+        assert json.loads(watch.query(Keys("csth-4").status, timeout=10)[0])["scan_stuck"] is True
         assert per["csth-0"]["scan_errors"] >= 0.9 * per["csth-0"]["scans"] > 0
         for name in ("csth-1", "csth-2"):
             c = per[name]
@@ -112,12 +137,13 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
         assert op({"op": "reload", "controller": "csth-3"})["accepted"] is True
         time.sleep(20 / SCALE)
         status = json.loads(watch.query(KEYS.status)[0])
-        assert status["running"] == 4 and status["controllers"]["csth-2"]["starts"] == 2
+        assert status["running"] == 5 and status["controllers"]["csth-2"]["starts"] == 2
         assert status["controllers"]["csth-1"]["scans"] > scans_1 and status["controllers"]["csth-1"]["starts"] == 1
         # The first sample csth-1 took: its stream is contiguous from there (none lost).
         own = json.loads(watch.query(Keys("csth-1").status)[0])
         first_seq = own["last_seq"] - own["valid_samples"] + 1
     finally:
+        StallingController.release.set()
         fleet.stop_event.set()
         runner.join(timeout=30)
         emulator.terminate()
