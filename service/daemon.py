@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from service import model as model_io
-from service.bus import Bus, BusError, Scope, add_zenoh_arguments, zenoh_settings_from_args
+from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
 from service.events import Restarted, ScanError, WatchdogStall, clip, record
 from service.runtime.clock import ScanClock
@@ -192,7 +192,7 @@ class Controller:
         self.bus.on_payload(self.keys.meas, self.meas_inbox.push)
         # The ground truth and the trace are for the operator view: none without a trace sink.
         self.traced = self.config.rerun is not None
-        self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else None
+        self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else Inbox(1)
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
         self.events_pub = self.bus.publisher(self.keys.events)
         self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()))
@@ -289,7 +289,7 @@ class Controller:
             self.writer.submit(self.sup.retained_state(), out.events, durable=durable)
             if not self.traced:
                 return
-            trace = self._trace(out, self.truth_inbox.drain(), jitter_ms)  # type: ignore[union-attr]
+            trace = self._trace(out, self.truth_inbox.drain(), jitter_ms)
         self.sink.submit(trace)
         for ev in out.events:
             self.sink.event(trace_event(ev, trace.scan, trace.t_s))
