@@ -155,7 +155,7 @@ class Controller:
     # How long an operator request waits for its change to be on disk before the reply says it is not.
     DURABLE_WAIT_S = 2.0
     # How long a query waits for the scan lock: a stuck scan must not hold Zenoh's callback threads,
-    # which every controller of a fleet shares (the reply then says the scan is stuck).
+    # which every controller of a fleet shares.
     LOCK_WAIT_S = 1.0
 
     def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
@@ -173,7 +173,7 @@ class Controller:
         retained = self.store.load()
         self.restored = retained is not None
         if retained is not None:
-            self.sup.restore(retained)
+            self.sup.restore(retained, str(self.store.path), str(config.state_dir))
         self.log = EventLog(config.state_dir, config.eventlog.max_bytes, config.eventlog.keep)
         self.lock = threading.Lock()
         self.clock = ScanClock(self.period_wall)
@@ -216,9 +216,9 @@ class Controller:
         self.writer.submit(None, [ev])
 
     def _on_status(self, _payload: bytes) -> bytes:
-        if not self.lock.acquire(timeout=self.LOCK_WAIT_S):
-            return json.dumps({"plant_id": self.config.plant_id, "scan_stuck": True,
-                               "watchdog_stalls": self.watchdog_stalls}).encode()
+        # A scan stuck past LOCK_WAIT_S changes nothing meanwhile: the status is read without the lock
+        # (the same fields; `watchdog_stalls` tells).
+        locked = self.lock.acquire(timeout=self.LOCK_WAIT_S)
         try:
             status = self.sup.status()
             status |= self.clock.stats.as_dict()
@@ -227,7 +227,8 @@ class Controller:
                        "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
                        "period_s": self.config.period_s, "time_scale": self.time_scale}
         finally:
-            self.lock.release()
+            if locked:
+                self.lock.release()
         # Refused on arrival and refused at the scan: one count per reason.
         status["rejected"] = dict(Counter(status["rejected"]) + Counter(self.meas_inbox.refused()))
         return json.dumps(status).encode()
@@ -361,7 +362,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rrd", type=Path, help="also write the operator traces to this Rerun file")
     parser.add_argument("--max-scans", type=int, help="stop after this many scans (tests, demos)")
     parser.add_argument("--quiet", action="store_true", help="no summary line on exit")
-    parser.add_argument("--check", action="store_true", help="validate config and model, print them, exit")
+    parser.add_argument("--check", action="store_true", help="build everything serve builds (model, controller "
+                        "and its QP, FTCS, retained-state compatibility) without Zenoh; print the config, warnings "
+                        "and what is in force (config or retained); exit 2 on any error")
 
 
 class _ConfigFiles(argparse.Action):
@@ -392,10 +395,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
         if args.check:
-            model_io.load(cfg.model)
-            shown = json.loads(cfg.model_dump_json(exclude={"zenoh"})) | {"zenoh": cfg.zenoh.effective()}
-            print(json.dumps(shown, indent=1))
-            return 0
+            from service.check import check_service  # the --check path: no Zenoh, no state written
+
+            return check_service(cfg)
         daemon = Daemon(cfg, args.time_scale, args.quiet)
     except (ConfigError, model_io.ModelFileError, ValueError) as err:
         print(f"apc serve: {err}", file=sys.stderr)

@@ -46,8 +46,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from service import daemon
-from service import model as model_io
 from service.bus import Bus, BusError, zenoh_settings_from_args
+from service.check import check_service
 from service.config import ConfigError, ServiceConfig, load_config
 from service.daemon import Controller
 from service.errors import describe
@@ -55,7 +55,7 @@ from service.events import clip
 from service.runtime.scheduler import Scheduler
 from service.settings import ZenohSettings
 from service.supervisor import MAX_REQUEST_BYTES
-from service.wire import FleetKeys, Keys, Name
+from service.wire import FleetKeys, Name
 
 # How long stopping a controller waits for its scan in flight.
 STOP_WAIT_S = 2.0
@@ -359,20 +359,18 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check(plan: FleetPlan) -> int:
-    """Validate every controller's configuration and model; print them; 2 if any fails."""
-    shown: dict[str, Any] = {"name": plan.name, "workers": plan.workers, "zenoh": plan.zenoh.effective(),
-                             "controllers": {}}
+    """`apc serve --check` for each controller (service.check), after the process's own settings;
+    2 if any controller fails."""
+    print(json.dumps({"name": plan.name, "workers": plan.workers, "zenoh": plan.zenoh.effective(),
+                      "controllers": [m.name for m in plan.members]}, indent=1))
     failed = False
     for m in plan.members:
+        print(f"== controller {m.name}", flush=True)
         try:
-            cfg = m.load()
-            model_io.load(cfg.model)
-            shown["controllers"][m.name] = {"model": str(cfg.model), "state_dir": str(cfg.state_dir),
-                                            "period_s": cfg.period_s, "keys": Keys(cfg.plant_id, cfg.namespace).cmd}
-        except (ConfigError, ValueError, model_io.ModelFileError) as err:
+            failed |= check_service(m.load()) != 0
+        except (ConfigError, ValueError) as err:
+            print(f"apc serve --check: {m.name}: {err}", file=sys.stderr)
             failed = True
-            shown["controllers"][m.name] = {"error": str(err)}
-    print(json.dumps(shown, indent=1))
     return 2 if failed else 0
 
 

@@ -17,7 +17,8 @@ PACKAGES = ("service", "plant_emulator", "dashboards")
 # Entry points (commands): they compose everything and may import anything.
 COMMANDS = ("service.cli", "service.daemon", "service.fleet", "service.fleet_bench", "service.simulate",
             "service.reproduce", "service.demo", "service.bench", "service.identification.run",
-            "plant_emulator.process", "service.opcua.cli", "service.opcua.bench", "service.opcua.__main__")
+            "plant_emulator.process", "service.opcua.cli", "service.opcua.bench", "service.opcua.__main__",
+            "service.check", "service.excite", "service.state_cli")
 # Adapters: the only code that touches a transport or a viewer library.
 ADAPTERS = ("service.bus", "service.traces", "dashboards", "service.opcua.bridge", "service.opcua.certs",
             "plant_emulator.opcua_server")

@@ -20,8 +20,12 @@ def serve_args(*argv: str) -> argparse.Namespace:
     return parser.parse_args(list(argv))
 
 
+EXAMPLE = (Path(__file__).resolve().parents[1] / "examples" / "csth-service.toml").read_text()
+
+
 def write_config(path: Path, plant_id: str, extra: str = "") -> Path:
-    path.write_text(f'plant_id = "{plant_id}"\n{extra}')
+    """The shipped example configuration with its own plant id (and `extra` top-level keys)."""
+    path.write_text(EXAMPLE.replace('plant_id = "csth"', f'plant_id = "{plant_id}"\n{extra}', 1))
     return path
 
 

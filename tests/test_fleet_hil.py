@@ -24,6 +24,7 @@ import pytest
 from service import model as model_io
 from service.bus import Bus, ZenohSettings
 from service.config import ServiceConfig, load_config
+from service.contract import StatusReply
 from service.daemon import Controller
 from service.fleet import Fleet, FleetPlan, Member
 from service.supervisor import Supervisor
@@ -88,7 +89,9 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
          "--count", "3", "--id", "csth", "--time-scale", str(SCALE), "--mode", "client", "--connect", endpoint,
          "--no-multicast", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     bad_config = tmp_path / "csth-3.toml"
-    bad_config.write_text(f'plant_id = "csth-3"\nmodel = "{tmp_path / "missing.json"}"\n')
+    example = (ROOT / "examples" / "csth-service.toml").read_text()
+    good = example.replace('plant_id = "csth"', 'plant_id = "csth-3"', 1)
+    bad_config.write_text(good.replace('model = "shipped:csth"', f'model = "{tmp_path / "missing.json"}"', 1))
     base = ServiceConfig.builtin_csth()
     configs = {i: base.model_copy(update={"plant_id": f"csth-{i}", "state_dir": tmp_path / f"csth-{i}",
                                           "zenoh": client}) for i in (0, 1, 2, 4)}
@@ -110,7 +113,8 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
         # The stalled one: reported once, its worker replaced, its own status says so (not held up).
         assert per["csth-4"]["scans"] == 2 and per["csth-4"]["watchdog_stalls"] == 1, per["csth-4"]
         assert status["replaced_workers"] >= 1
-        assert json.loads(watch.query(Keys("csth-4").status, timeout=10)[0])["scan_stuck"] is True
+        stuck = StatusReply.model_validate_json(watch.query(Keys("csth-4").status, timeout=10)[0])
+        assert (stuck.scans, stuck.watchdog_stalls) == (2, 1)  # answered while its scan is stuck
         assert per["csth-0"]["scan_errors"] >= 0.9 * per["csth-0"]["scans"] > 0
         for name in ("csth-1", "csth-2"):
             c = per[name]
@@ -133,7 +137,7 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
         assert json.loads(watch.query(Keys("csth-2").status)[0])["restored"] is True
         # Reload of the failed one: refused while its model is missing, runs once it is fixed.
         assert op({"op": "reload", "controller": "csth-3"})["accepted"] is False
-        bad_config.write_text('plant_id = "csth-3"\n')
+        bad_config.write_text(good)
         assert op({"op": "reload", "controller": "csth-3"})["accepted"] is True
         time.sleep(20 / SCALE)
         status = json.loads(watch.query(KEYS.status)[0])
