@@ -12,7 +12,8 @@ import sys
 
 # name → (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "serve": ("service.daemon", "run the control service: the 1 s MPC + FTCS scan loop over Zenoh"),
+    "serve": ("service.fleet", "run the control service: the 1 s MPC + FTCS scan loop over Zenoh (one "
+              "controller, or a fleet in one process)"),
     "emulate": ("plant_emulator.process", "run a plant emulator (CSTH or Shell problem) over Zenoh"),
     "identify": ("service.identification.run", "identify an innovations-form model from plant data"),
     "excite": ("service.excite", "design an identification experiment for any plant, and run it (CSV)"),
@@ -20,7 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("service.reproduce", "reproduce the paper's studies and write REPORT.md"),
     "demo": ("service.demo", "the demo: emulator + service over Zenoh, sequential CSTH faults"),
     "state": ("service.state_cli", "show or reset the service's retained state (apc state show|reset --state-dir DIR)"),
-    "bench": ("service.bench", "benchmarks that print figures (apc bench core)"),
+    "bench": ("service.bench", "benchmarks that print figures (apc bench core | fleet)"),
     "bridge": ("service.opcua.cli", "gateway to a plant's OPC UA server (apc bridge opcua --config FILE)"),
 }
 

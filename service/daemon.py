@@ -1,12 +1,18 @@
-"""The control service: the 1 s scan loop over Zenoh (`apc serve`).
+"""The control service around one controller (`apc serve` with one `--config`): `Controller` and
+`Daemon`.
 
-The scan thread only computes: it drains the measurement inbox (Zenoh's callback
+A `Controller` is one plant's controller on a Zenoh session it may share (service.fleet hosts
+many): its supervisor, keys, state directory, event log, writer thread and trace sink; the
+scheduler (service.runtime.scheduler) owns the clock and calls its `scan` at its deadlines.
+`Daemon` is `apc serve` for one controller: its own session and a scheduler with that one task.
+
+A scan only computes: it drains the measurement inbox (Zenoh's callback
 thread admits each payload first: size, schema, plant id), runs `Supervisor.scan`,
 puts the command (Zenoh put with congestion control "drop" never blocks), hands
 events and the retained state to the writer thread (a hand-over that never blocks)
-and traces to the trace sink's bounded queues. The writer writes the retained state
-(every scan; fsynced when it changed) and appends events to the log and fsyncs
-before it publishes them; the trace sink has its own thread. Operator requests are
+and, with a [rerun] table, traces to the trace sink's bounded queues. The writer writes the
+retained state (every scan; fsynced when it changed) and appends events to the log and
+fsyncs before it publishes them; the trace sink has its own thread. Operator requests are
 size-capped and parsed on Zenoh's threads, applied under a lock shared with the
 scan (so between scans, never in the middle of one), and answered once the change
 is on disk.
@@ -28,14 +34,14 @@ from typing import Any
 import numpy as np
 
 from service import model as model_io
-from service.bus import Bus, BusError, add_zenoh_arguments, zenoh_settings_from_args
+from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
 from service.events import Restarted, ScanError, WatchdogStall, clip, record
 from service.runtime.clock import ScanClock
 from service.runtime.dropqueue import DropOldestQueue
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
-from service.runtime.watchdog import Watchdog
+from service.runtime.scheduler import Scheduler
 from service.scan_trace import ScanTrace, scan_trace, trace_event
 from service.settings import RerunSettings
 from service.supervisor import Freshness, ScanOutcome, Supervisor, admit, parse_op
@@ -142,12 +148,19 @@ class MeasurementInbox:
             return dict(self._refused)
 
 
-class Daemon:
+class Controller:
+    """One controller (a `ScanTask` of the scheduler): `attach` declares its keys on a session,
+    `scan` runs one scan, `close` retains its state and undeclares what it declared."""
+
     # How long an operator request waits for its change to be on disk before the reply says it is not.
     DURABLE_WAIT_S = 2.0
+    # How long a query waits for the scan lock: a stuck scan must not hold Zenoh's callback threads,
+    # which every controller of a fleet shares.
+    LOCK_WAIT_S = 1.0
 
     def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
         self.config = config
+        self.name = config.plant_id
         self.time_scale = time_scale
         self.quiet = quiet
         self.model = model_io.load(config.model)
@@ -155,6 +168,7 @@ class Daemon:
         self.keys = Keys(config.plant_id, config.namespace)
         self.period_wall = config.period_s / time_scale
         self.age_allowance_s = config.max_sample_age_periods * self.period_wall
+        self.watchdog_s = config.watchdog_periods * self.period_wall
         self.store = RetainedStore(config.state_dir)
         retained = self.store.load()
         self.restored = retained is not None
@@ -163,18 +177,22 @@ class Daemon:
         self.log = EventLog(config.state_dir, config.eventlog.max_bytes, config.eventlog.keep)
         self.lock = threading.Lock()
         self.clock = ScanClock(self.period_wall)
-        self.stop_event = threading.Event()
         self.truth: Truth | None = None
         self.scan_errors = 0
+        self.watchdog_stalls = 0
+        self.max_scans: int | None = None
         self.previous_scan_wall: float | None = None
 
     # -- edges ------------------------------------------------------------------------------
 
-    def _open(self) -> None:
-        self.bus = Bus(self.config.zenoh)
+    def attach(self, bus: Scope) -> None:
+        """Declare this controller's keys on `bus` and start its writer and trace sink."""
+        self.bus = bus
         self.meas_inbox = MeasurementInbox(self.config.plant_id, maxlen=16)
         self.bus.on_payload(self.keys.meas, self.meas_inbox.push)
-        self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64)
+        # The ground truth and the trace are for the operator view: none without a trace sink.
+        self.traced = self.config.rerun is not None
+        self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else Inbox(1)
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
         self.events_pub = self.bus.publisher(self.keys.events)
         self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()))
@@ -185,22 +203,32 @@ class Daemon:
         hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
         self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
         self.sink.start()
-        self.watchdog = Watchdog(self.config.watchdog_periods * self.period_wall, self._on_stall)
-        self.watchdog.start()
+        if self.restored:
+            ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
+                           compensation=self.sup.status()["compensation"])
+            self.writer.submit(None, [ev])
 
-    def _on_stall(self, stuck_s: float) -> None:
+    def on_stall(self, stuck_s: float) -> None:
+        """The scheduler's watchdog: this controller's scan has been stuck for `stuck_s`."""
+        self.watchdog_stalls += 1
         ev = WatchdogStall(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
                            reason=f"scan stuck for {stuck_s:.3f} s")
         self.writer.submit(None, [ev])
 
     def _on_status(self, _payload: bytes) -> bytes:
-        with self.lock:
+        # A scan stuck past LOCK_WAIT_S changes nothing meanwhile: the status is read without the lock
+        # (the same fields; `watchdog_stalls` tells).
+        locked = self.lock.acquire(timeout=self.LOCK_WAIT_S)
+        try:
             status = self.sup.status()
             status |= self.clock.stats.as_dict()
-            status |= {"watchdog_stalls": self.watchdog.stalls, "restored": self.restored,
+            status |= {"watchdog_stalls": self.watchdog_stalls, "restored": self.restored,
                        "meas_dropped": self.meas_inbox.dropped, "trace_dropped": self.sink.dropped,
                        "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
                        "period_s": self.config.period_s, "time_scale": self.time_scale}
+        finally:
+            if locked:
+                self.lock.release()
         # Refused on arrival and refused at the scan: one count per reason.
         status["rejected"] = dict(Counter(status["rejected"]) + Counter(self.meas_inbox.refused()))
         return json.dumps(status).encode()
@@ -210,10 +238,15 @@ class Daemon:
         if parsed.request is None:  # refused before it could change anything: the scan lock is not needed
             reply, events, _ = self.sup.apply_op(parsed)
             state = None
+        elif not self.lock.acquire(timeout=self.LOCK_WAIT_S):
+            return json.dumps({"accepted": False, "reason": "the scan is stuck; nothing changed",
+                               "durable": False}).encode()
         else:
-            with self.lock:
+            try:
                 reply, events, retain = self.sup.apply_op(parsed)
                 state = self.sup.retained_state() if retain else None
+            finally:
+                self.lock.release()
         # "accepted" means on disk: wait for the fsync of the state and the events (group commit).
         done = threading.Event()
         self.writer.submit(state, events, durable=True, done=done)
@@ -224,28 +257,18 @@ class Daemon:
 
     # -- the loop ----------------------------------------------------------------------------
 
-    def run(self, max_scans: int | None = None) -> int:
-        self._open()
+    def finished(self) -> bool:
+        return self.max_scans is not None and self.sup.counters.scans >= self.max_scans
+
+    def scan(self, jitter_ms: float) -> None:
+        """One scan. A defect inside it must not stop the runtime: it is reported, the command held."""
         try:
-            if self.restored:
-                ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
-                               compensation=self.sup.status()["compensation"])
-                self.writer.submit(None, [ev])
-            while not self.stop_event.is_set() and (max_scans is None or self.sup.counters.scans < max_scans):
-                jitter_ms = self.clock.wait_next()
-                started = time.monotonic()
-                try:
-                    self._scan(jitter_ms)
-                except Exception as err:  # a defect must not stop the runtime: report, hold, go on
-                    self.scan_errors += 1
-                    ev = ScanError(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
-                                   reason=clip(f"{type(err).__name__}: {err}"), command="held (not republished)")
-                    self.writer.submit(None, [ev])
-                self.watchdog.kick()
-                self.clock.scan_done(started, jitter_ms)
-        finally:
-            self.close()
-        return 0
+            self._scan(jitter_ms)
+        except Exception as err:
+            self.scan_errors += 1
+            ev = ScanError(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
+                           reason=clip(f"{type(err).__name__}: {err}"), command="held (not republished)")
+            self.writer.submit(None, [ev])
 
     def _freshness(self, now_wall: float) -> Freshness:
         previous = self.previous_scan_wall if self.previous_scan_wall is not None else now_wall - self.period_wall
@@ -254,7 +277,6 @@ class Daemon:
 
     def _scan(self, jitter_ms: float) -> None:
         samples = self.meas_inbox.drain()
-        truths = self.truth_inbox.drain()
         with self.lock:
             out = self.sup.scan(samples, self._freshness(time.time()))
             if out.command is not None:  # answers the sample it was computed from, or the last one
@@ -266,7 +288,9 @@ class Daemon:
             # bump); fsynced when it changed or every `retain_every_scans`.
             durable = out.retain or self.sup.counters.scans % self.config.retain_every_scans == 0
             self.writer.submit(self.sup.retained_state(), out.events, durable=durable)
-            trace = self._trace(out, truths, jitter_ms)
+            if not self.traced:
+                return
+            trace = self._trace(out, self.truth_inbox.drain(), jitter_ms)
         self.sink.submit(trace)
         for ev in out.events:
             self.sink.event(trace_event(ev, trace.scan, trace.t_s))
@@ -293,7 +317,6 @@ class Daemon:
             state = self.sup.retained_state()
         if hasattr(self, "writer"):
             self.writer.submit(state, [])
-            self.watchdog.stop()
             self.sink.close()
             self.writer.close()
             self.bus.close()
@@ -303,11 +326,34 @@ class Daemon:
             print("apc serve: " + " ".join(f"{k}={v}" for k, v in s.items()), flush=True)
 
 
+class Daemon(Controller):
+    """`apc serve` with one controller: its own Zenoh session, the scheduler with this one task."""
+
+    def __init__(self, config: ServiceConfig, time_scale: float = 1.0, quiet: bool = False) -> None:
+        super().__init__(config, time_scale, quiet)
+        self.stop_event = threading.Event()
+
+    def _open(self) -> None:
+        self.attach(Bus(self.config.zenoh))
+
+    def run(self, max_scans: int | None = None) -> int:
+        self.max_scans = max_scans
+        self._open()
+        try:
+            scheduler = Scheduler(workers=1, replace_after_s=self.period_wall)
+            scheduler.add(self)
+            scheduler.run(self.stop_event)
+        finally:
+            self.close()
+        return 0
+
+
 # -- CLI ---------------------------------------------------------------------------------------
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, help="service TOML config (default: built-in CSTH with the "
-                        "shipped model)")
+    parser.add_argument("--config", type=Path, action=_ConfigFiles, help="service TOML config (default: built-in "
+                        "CSTH with the shipped model); several: one controller each, in one process")
+    parser.set_defaults(configs=[])
     parser.add_argument("--time-scale", type=float, default=1.0, help="run S times faster than real time (tests)")
     parser.add_argument("--state-dir", type=Path, help="retained state and event log directory "
                         "(also APC_STATE_DIR)")
@@ -319,6 +365,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--check", action="store_true", help="build everything serve builds (model, controller "
                         "and its QP, FTCS, retained-state compatibility) without Zenoh; print the config, warnings "
                         "and what is in force (config or retained); exit 2 on any error")
+
+
+class _ConfigFiles(argparse.Action):
+    """`--config` may be given several times: `args.configs` lists them all, `args.config` is the first."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        namespace.configs = [*namespace.configs, values]
+        if namespace.config is None:
+            namespace.config = values
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:

@@ -14,7 +14,6 @@ from service.config import ServiceConfig
 from service.contract import OpReply, StatusReply
 from service.daemon import Daemon, MeasurementInbox, StateWriter
 from service.events import EVENT, parse_record
-from service.runtime.watchdog import Watchdog
 from service.traces import make_sink
 from service.wire import Measurement, encode
 
@@ -35,7 +34,6 @@ def daemon_without_bus(tmp_path: Path) -> Daemon:
     published: list[dict] = []
     d.writer = StateWriter(d.store, d.log, published.append)
     d.writer.start()
-    d.watchdog = Watchdog(10.0, lambda _s: None)
     d.published = published  # type: ignore[attr-defined]
     return d
 
