@@ -93,8 +93,9 @@ def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["core", "fleet"], help="what to benchmark: 'core' = estimator + MPC "
-                        "scan; 'fleet' = N controllers against N plants through one router, in real time")
+    parser.add_argument("what", choices=["core", "fleet", "bridge"], help="what to benchmark: 'core' = estimator "
+                        "+ MPC scan; 'fleet' = N controllers against N plants through one router, in real time; "
+                        "'bridge' = the OPC UA gateway's added latency each way (= apc bridge bench; needs [opcua])")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     parser.add_argument("--scans", type=int, default=None, help="core: scans per size (default 3000; at least "
                         "2000); fleet: scans per controller (default 60)")
@@ -102,11 +103,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the QP solver to measure (default daqp, the product's default)")
     parser.add_argument("--controllers", type=int, default=10, help="fleet: controllers and plants (default 10)")
     parser.add_argument("--workers", type=int, default=2, help="fleet: the scheduler's scan workers (default 2)")
+    parser.add_argument("--tags", type=int, default=100, help="bridge: outputs and inputs each (default 100)")
+    parser.add_argument("--samples", type=int, default=60, help="bridge: 1 s samples to measure (default 60)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.what == "fleet":
         return run_fleet_bench(args)
+    if args.what == "bridge":
+        from service.opcua.bench import run_bench  # the optional [opcua] extra, only here
+
+        return run_bench(args.tags, args.samples, args.json)
     sizes = [bench_size(name, max(args.scans or 3000, 2000), solver=args.solver) for name in SIZES]
     if args.json:
         print(json.dumps({"sizes": sizes}))
