@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -119,17 +119,20 @@ class StateWriter:
 
 class MeasurementInbox:
     """The newest admitted samples of this plant. Zenoh's callback thread admits each payload
-    (size, schema, plant id: `supervisor.admit`) before it may take a place, so junk, however
-    much of it, never evicts a valid sample; refusals are counted by reason."""
+    (size, schema, plant id, every controlled output present and in range: `supervisor.admit`)
+    before it may take a place, so junk, however much of it, never evicts a usable sample;
+    refusals are counted by reason. (Forged samples that look usable are kept out by the secured
+    profile's access control, docs/security.md.)"""
 
-    def __init__(self, plant_id: str, maxlen: int) -> None:
-        self.plant_id = plant_id
+    def __init__(self, plant_id: str, maxlen: int, outputs: Sequence[str] = (),
+                 ranges: Mapping[str, tuple[float, float]] | None = None) -> None:
+        self.plant_id, self.outputs, self.ranges = plant_id, tuple(outputs), dict(ranges or {})
         self._queue: DropOldestQueue[Measurement] = DropOldestQueue(maxlen)
         self._lock = threading.Lock()
         self._refused: Counter[str] = Counter()
 
     def push(self, payload: bytes) -> None:
-        admitted = admit(payload, self.plant_id)
+        admitted = admit(payload, self.plant_id, self.outputs, self.ranges)
         if isinstance(admitted, str):
             with self._lock:
                 self._refused[admitted] += 1
@@ -188,7 +191,7 @@ class Controller:
     def attach(self, bus: Scope) -> None:
         """Declare this controller's keys on `bus` and start its writer and trace sink."""
         self.bus = bus
-        self.meas_inbox = MeasurementInbox(self.config.plant_id, maxlen=16)
+        self.meas_inbox = MeasurementInbox(self.config.plant_id, 16, self.sup.outputs, self.sup.ranges)
         self.bus.on_payload(self.keys.meas, self.meas_inbox.push)
         # The ground truth and the trace are for the operator view: none without a trace sink.
         self.traced = self.config.rerun is not None

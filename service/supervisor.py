@@ -19,13 +19,14 @@ import hashlib
 import json
 import math
 from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from service.config import FtcsSection, ServiceConfig, check_against_model
+from service.config import NAMUR_NE43_MA, FtcsSection, ServiceConfig, check_against_model
 from service.controller import ControlCore, ScanResult
 from service.errors import describe
 from service.events import (
@@ -51,13 +52,22 @@ MAX_REQUEST_BYTES = 4096
 T_S_STEP_FACTOR = 2.0
 
 
+def measurement_ranges(config: ServiceConfig, model: InnovationsModel) -> dict[str, tuple[float, float]]:
+    """Each output's valid range: the configured one; else, for an output in mA (a 4–20 mA loop), the
+    NAMUR NE 43 range (below 3.6 or above 21 mA is a failure signal: a broken wire, a short); else none."""
+    units = model.output_units or ("",) * model.r
+    default = {n: NAMUR_NE43_MA if unit == "mA" else (-math.inf, math.inf)
+               for n, unit in zip(model.output_names, units, strict=True)}
+    return {n: config.measurement_ranges.get(n, default[n]) for n in model.output_names}
+
+
 def bounded_ftcs(config: ServiceConfig, model: InnovationsModel) -> FtcsSection:
     """The [ftcs] section with a compensation bound on every location (docs/ftcs.md): a quarter of
     each transmitter range, half of each input span; bounds set in the section win. Beyond its
     bound an estimate raises `compensation_beyond_bound` instead of being compensated, so forged
     or wild samples cannot drive a compensation past what the instrument could need."""
     qp = MpcProblem.from_config(config.controller, model)
-    ranges = {n: config.measurement_ranges[n] for n in model.output_names if n in config.measurement_ranges}
+    ranges = {n: r for n, r in measurement_ranges(config, model).items() if all(map(math.isfinite, r))}
     limits = dict(zip(model.input_names, zip(qp.u_low + model.u0, qp.u_high + model.u0, strict=True), strict=True))
     bounds = default_compensation_bounds(ranges, limits) | config.ftcs.compensation_bounds
     return config.ftcs.model_validate(config.ftcs.model_dump() | {"compensation_bounds": bounds})
@@ -154,15 +164,33 @@ def fingerprint(config: ServiceConfig, model: InnovationsModel) -> dict[str, str
 
 # -- measurements --------------------------------------------------------------------------------
 
-def admit(payload: bytes, plant_id: str) -> Measurement | str:
+def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]]) -> str | None:
+    """Why a sample cannot be used ("missing_signal", "out_of_range"), or None: every controlled
+    output present and within its transmitter range."""
+    values = msg.values
+    if any(n not in values for n in outputs):
+        return "missing_signal"
+    for n in outputs:
+        lo, hi = ranges.get(n, (-math.inf, math.inf))
+        if not lo <= values[n] <= hi:
+            return "out_of_range"
+    return None
+
+
+def admit(payload: bytes, plant_id: str, outputs: Sequence[str] = (),
+          ranges: Mapping[str, tuple[float, float]] | None = None) -> Measurement | str:
     """What may enter the measurement inbox (checked on Zenoh's callback thread, before any
-    queue): a payload of bounded size that is a well-formed `Measurement` of this plant. Returns
-    the sample or the reason it was refused (a `WireError` reason or "plant_id")."""
+    queue): a payload of bounded size that is a well-formed `Measurement` of this plant, with
+    every one of `outputs` present and within `ranges`. A sample that could never be used must
+    not take a place a usable one needs. Returns the sample or the reason it was refused (a
+    `WireError` reason, "plant_id", "missing_signal" or "out_of_range")."""
     try:
         msg = decode(Measurement, payload)
     except WireError as err:
         return err.reason
-    return msg if msg.plant_id == plant_id else "plant_id"
+    if msg.plant_id != plant_id:
+        return "plant_id"
+    return signal_problem(msg, outputs, ranges or {}) or msg
 
 
 @dataclass(frozen=True)
@@ -230,7 +258,7 @@ class Supervisor:
         self._candidate: Measurement | None = None  # a sample off the stream, kept to see whether one follows it
         self.bad_scans = 0
         self.good_scans = 0
-        self.ranges = {n: config.measurement_ranges.get(n, (-math.inf, math.inf)) for n in self.outputs}
+        self.ranges = measurement_ranges(config, model)
         self.y_limits = (self.core.problem.y_low + model.y0, self.core.problem.y_high + model.y0)
 
     # -- 1. validate input ------------------------------------------------------------------
@@ -257,15 +285,10 @@ class Supervisor:
                 self._reject(admitted)
                 return None
             msg = admitted
-        missing = [n for n in self.outputs if n not in msg.values]
-        if missing:
-            self._reject("missing_signal")
+        problem = signal_problem(msg, self.outputs, self.ranges)
+        if problem is not None:
+            self._reject(problem)
             return None
-        for n in self.outputs:
-            lo, hi = self.ranges[n]
-            if not lo <= msg.values[n] <= hi:
-                self._reject("out_of_range")
-                return None
         if window is not None and msg.wall_time is not None:
             if msg.wall_time < window.not_before:
                 self._reject("stale")
@@ -286,7 +309,9 @@ class Supervisor:
         if self._follows(msg, self.last_seq, self.last_t_s):
             return True
         cand, self._candidate = self._candidate, msg
-        if cand is not None and self._follows(msg, cand.seq, cand.t_s):
+        # Only a stream that has stalled (no sample taken in the last scan) gives way: while the plant's
+        # own samples keep coming, two forged or replayed samples that follow each other change nothing.
+        if cand is not None and self.bad_scans > 0 and self._follows(msg, cand.seq, cand.t_s):
             return True
         self._reject("out_of_order" if msg.seq < self.last_seq else "implausible_step")
         return False
@@ -300,7 +325,9 @@ class Supervisor:
         for sample in samples:
             msg = self._validate(sample, window, new_stream)
             if msg is not None:
-                lost = 0 if new_stream or msg.seq < self.last_seq else msg.seq - self.last_seq - 1
+                # Samples lost just before this one: only within a stream, so at most max_seq_step − 1.
+                continues = not new_stream and self._follows(msg, self.last_seq, self.last_t_s)
+                lost = msg.seq - self.last_seq - 1 if continues else 0
                 accepted.append(Accepted(msg, lost))
                 new_stream = False
                 self.last_seq, self.last_t_s = msg.seq, msg.t_s

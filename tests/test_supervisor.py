@@ -378,3 +378,54 @@ def test_status_shows_each_compensation_with_its_95_percent_interval(sup):
     low, high = interval["sensor:temperature"]
     assert low < comp["sensor:temperature"] < high and 0.4 - 0.15 < comp["sensor:temperature"] < 0.4 + 0.15
     assert status["refining"] in (None, "sensor:temperature")
+
+
+def test_forged_samples_that_follow_each_other_change_nothing_while_the_plant_streams(sup):
+    """Review finding: two valid, fresh, in-range samples with seq 10¹² and 10¹² + 1 started a 'new stream'
+    and the scan then held the command for every 'lost' sample in between (a frozen service). Two replayed
+    old samples in a row likewise took over the stream. While the plant's own samples keep coming, neither
+    changes anything; after the plant really goes silent and comes back with a new count, it is taken."""
+    import time
+
+    for k in range(20):
+        sup.scan([meas(k, GOOD)])
+    before = dict(sup.counters.rejected)
+    t0 = time.perf_counter()
+    sup.scan([meas(10**12, GOOD, t_s=20.0), meas(20, GOOD)])
+    sup.scan([meas(10**12 + 1, GOOD, t_s=21.0), meas(21, GOOD)])
+    sup.scan([meas(5, GOOD), meas(22, GOOD)])
+    sup.scan([meas(6, GOOD), meas(23, GOOD)])  # replayed old samples 5, 6
+    assert time.perf_counter() - t0 < 5.0  # not one hold per 'lost' sample
+    assert sup.last_seq == 23 and sup.mode == "auto" and sup.counters.valid_samples == 24
+    assert sum(sup.counters.rejected.values()) - sum(before.values()) == 4
+    # A real restart: silence for the fallback length, then a new count from 0.
+    for _ in range(sup.config.fallback.after_scans):
+        sup.scan([])
+    sup.scan([meas(0, GOOD, t_s=100.0)])
+    assert sup.last_seq == 0
+
+
+def test_the_inbox_admits_only_samples_that_could_be_used():
+    """Review finding: well-formed samples without the controlled outputs filled the 16-deep inbox and
+    evicted the plant's own; admission now also needs every controlled output, within its range."""
+    from service.daemon import MeasurementInbox
+
+    inbox = MeasurementInbox("csth", 16, ("level", "temperature"), {"level": (3.6, 21.0), "temperature": (3.6, 21.0)})
+    inbox.push(meas(7, GOOD))
+    for k in range(1000):
+        inbox.push(meas(k, {}))
+        inbox.push(meas(k, {"level": 12.0, "temperature": 0.0}))  # a broken-wire value: a failure signal
+    drained = inbox.drain()
+    assert [m.seq for m in drained] == [7] and inbox.dropped == 0
+    assert inbox.refused() == {"missing_signal": 1000, "out_of_range": 1000}
+
+
+def test_an_output_in_ma_without_a_configured_range_gets_the_namur_range():
+    """Review finding: a config without [measurement_ranges] dropped the failure-signal check, and a 0 mA
+    (broken-wire) temperature drove the steam valve fully open."""
+    cfg = ServiceConfig.builtin_csth().model_copy(update={"measurement_ranges": {}})
+    plain = Supervisor(cfg, model_io.load(cfg.model))
+    assert plain.ranges == {"level": (3.6, 21.0), "temperature": (3.6, 21.0)}
+    plain.scan([meas(1, GOOD)])
+    plain.scan([meas(2, {"level": 12.0, "temperature": 0.0})])
+    assert plain.counters.rejected["out_of_range"] == 1
