@@ -53,7 +53,7 @@ class FtcsSection(FtcsConfig):
 class FallbackPolicy(BaseModel):
     """What to do when measurements are missing or invalid."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     after_scans: int = Field(3, ge=1, description="bad scans in a row before fallback")
     action: Literal["hold", "ramp"] = "hold"
@@ -64,14 +64,14 @@ class FallbackPolicy(BaseModel):
 
 
 class EventLogSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     max_bytes: int = Field(10_000_000, ge=1000)
     keep: int = Field(10, ge=1)
 
 
 class ServiceConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     plant_id: str = Field("csth", pattern=r"^[A-Za-z0-9_.-]+$")
     namespace: str = ""

@@ -45,7 +45,7 @@ class MpcConfig(BaseModel):
     u_low, u_high, du_max); `None` in a limit vector means "no limit" for that signal.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     formulation: Formulation = Formulation.CMPC
     prediction_horizon: int = Field(150, ge=1, le=1000)

@@ -30,7 +30,7 @@ class ZenohSettings(BaseModel):
     """How to open a session. A `config_file` is loaded first; the fields set explicitly here
     then override it (unset fields leave the file's values alone)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     mode: Literal["peer", "client", "router"] = "peer"
     connect: list[str] = Field(default_factory=list)
@@ -69,7 +69,7 @@ class RerunSettings(BaseModel):
     a new part begun once the current one reaches that size, and only the newest `keep_files`
     parts kept; without it `file` itself is written."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     application_id: str = Field("apc", min_length=1)
     recording_id: str | None = None

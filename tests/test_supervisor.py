@@ -119,6 +119,12 @@ def test_config_errors_name_the_field(tmp_path):
         HEAD + CONTROLLER + "[fallback]\naction = \"panic\"\n": "fallback.action",
         HEAD + CONTROLLER + "[measurement_ranges]\nlevel = [5, 1]\n": "measurement_ranges.level",
         HEAD + "period_s = -1\n" + CONTROLLER: "period_s",
+        # Non-finite numbers anywhere (review finding: NaN limits passed and froze the command).
+        HEAD + "period_s = inf\n" + CONTROLLER: "period_s",
+        HEAD + "[controller]\nwe = [1, 1]\nwu = [1, 1]\nu_low = [nan, 4]\nu_high = [20, 20]\n": "controller.u_low",
+        HEAD + CONTROLLER + "du_max = [nan, 0.5]\n": "controller.du_max",
+        HEAD + CONTROLLER + "[setpoints]\ntemperature = nan\n": "setpoints.temperature",
+        HEAD + CONTROLLER + "[fallback]\nramp_per_scan = inf\n": "fallback.ramp_per_scan",
     }
     path = tmp_path / "bad.toml"
     for text, field in cases.items():

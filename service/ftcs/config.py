@@ -17,7 +17,7 @@ class FtcsConfig(BaseModel):
     "disturbance:<name>"); None means every sensor and actuator, plus every innovation
     channel when `disturbance_hypothesis` is on; [] means detection only."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     window: int = Field(100, ge=1, description="N: the FCT window is N+1 innovations")
     alpha_fdt: float = Field(0.2, gt=0, lt=1)
