@@ -131,7 +131,7 @@ def parse_op(payload: bytes) -> ParsedOp:
 class RetainedSupervisor(BaseModel):
     """The supervisor's retained state (the core's own part is checked by the core)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     format: Literal["apc-retained/1"]
     plant_id: str

@@ -435,3 +435,20 @@ def test_an_output_in_ma_without_a_configured_range_gets_the_namur_range():
     plain.scan([meas(1, GOOD)])
     plain.scan([meas(2, {"level": 12.0, "temperature": 0.0})])
     assert plain.counters.rejected["out_of_range"] == 1
+
+
+def test_a_tampered_retained_state_is_refused(sup):
+    """Review finding: a retained state whose numbers were replaced by 1e300 was restored (compensation
+    1e300 at every location, a frozen command). Non-finite numbers and compensations beyond the service's
+    bounds are refused with a message; a state the service wrote itself is taken."""
+    state = json.loads(json.dumps(sup.retained_state()))
+    fresh = Supervisor(ServiceConfig.builtin_csth(), model_io.load(ServiceConfig.builtin_csth().model))
+    fresh.restore(json.loads(json.dumps(state)))
+    beyond = json.loads(json.dumps(state))
+    beyond["core"]["ftcs"]["compensation"]["sensor:temperature"] = 1e300
+    with pytest.raises(ValueError, match="beyond the configured bounds"):
+        fresh.restore(beyond)
+    nan = json.loads(json.dumps(state))
+    nan["core"]["ftcs"]["x"][0] = float("nan")
+    with pytest.raises(ValueError):
+        fresh.restore(nan)

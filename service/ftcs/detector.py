@@ -62,7 +62,7 @@ from service.ftcs.events import (
     FdtAlarm,
 )
 from service.ftcs.hypotheses import build_hypotheses, config_signature_horizon, history_length
-from service.ftcs.locations import FAULT_TYPES, Location
+from service.ftcs.locations import FAULT_TYPES, Location, parse_location
 from service.ftcs.refinement import Refinement, RefinementStep
 from service.ftcs.signatures import StateCorrection, signatures, state_correction
 from service.model import InnovationsModel
@@ -92,7 +92,7 @@ class FtcsStep:
 class RetainedState(BaseModel):
     """What survives a restart (JSON-able)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     format: Literal["ftcs-state/1"] = "ftcs-state/1"
     compensation: dict[str, float]
@@ -489,6 +489,10 @@ class FaultTolerance:
                              "are not compensation locations")
         if len(s.x) != self.model.n or len(s.e) != self.model.r:
             raise ValueError(f"x/e: lengths {len(s.x)}/{len(s.e)}, expected {self.model.n}/{self.model.r}")
+        beyond = {k: v for k, v in s.compensation.items()
+                  if self._bounds.exceeded(parse_location(k), v) is not None}
+        if beyond:  # a compensation the service would never have applied: the file is not this service's
+            raise ValueError(f"compensation: {beyond} beyond the configured bounds")
         self._y_comp[:] = [s.compensation[f"sensor:{n}"] for n in self._names["sensor"]]
         self._u_comp[:] = [s.compensation[f"actuator:{n}"] for n in self._names["actuator"]]
         self._offset[:] = [s.innovation_offset[f"disturbance:{n}"] for n in self._names["disturbance"]]
