@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 import threading
@@ -357,7 +358,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, action=_ConfigFiles, help="service TOML config (default: built-in "
                         "CSTH with the shipped model); several: one controller each, in one process")
     parser.set_defaults(configs=[])
-    parser.add_argument("--time-scale", type=float, default=1.0, help="run S times faster than real time (tests)")
+    parser.add_argument("--time-scale", type=positive_float, default=1.0,
+                        help="run S times faster than real time (tests)")
     parser.add_argument("--state-dir", type=Path, help="retained state and event log directory "
                         "(also APC_STATE_DIR)")
     parser.add_argument("--id", dest="plant_id", help="plant id: keys plant/<id>/..., apc/<id>/...")
@@ -368,6 +370,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--check", action="store_true", help="build everything serve builds (model, controller "
                         "and its QP, FTCS, retained-state compatibility) without Zenoh; print the config, warnings "
                         "and what is in force (config or retained); exit 2 on any error")
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number above 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text}: must be a finite number above 0")
+    return value
 
 
 class _ConfigFiles(argparse.Action):
@@ -402,7 +415,7 @@ def run(args: argparse.Namespace) -> int:
 
             return check_service(cfg)
         daemon = Daemon(cfg, args.time_scale, args.quiet)
-    except (ConfigError, model_io.ModelFileError, ValueError) as err:
+    except (ConfigError, model_io.ModelFileError, ValueError, OSError) as err:  # OSError: the state directory
         print(f"apc serve: {err}", file=sys.stderr)
         return 2
 

@@ -69,3 +69,18 @@ def test_rrd_flag_adds_the_file_sink_and_keeps_the_configured_ones(tmp_path: Pat
     # Without a [rerun] table the flag alone configures the file sink.
     alone = daemon.config_from_args(_serve_args("--rrd", str(tmp_path / "only.rrd"))).rerun
     assert alone.file == tmp_path / "only.rrd" and not alone.serve_web and alone.connect_grpc is None
+
+
+def test_bad_start_up_arguments_are_clear_messages_with_exit_code_2(tmp_path: Path) -> None:
+    """Review finding: a zero or NaN time scale and a state directory that is a file ended in tracebacks."""
+    import subprocess
+    import sys
+
+    not_a_dir = tmp_path / "state"
+    not_a_dir.write_text("")
+    for args, says in ((["--time-scale", "0"], "must be a finite number above 0"),
+                       (["--time-scale", "nan"], "must be a finite number above 0"),
+                       (["--state-dir", str(not_a_dir)], str(not_a_dir))):
+        done = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--max-scans", "1", *args],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
