@@ -60,6 +60,11 @@ class StateWriter:
     newest state and one fsync of the log for whatever is waiting.
     """
 
+    # A write that failed is retried after this long, with what came meanwhile (events beyond the cap are
+    # the oldest and are dropped: months of a dead disk must not fill the memory).
+    RETRY_S = 1.0
+    MAX_PENDING_EVENTS = 100_000
+
     def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None]) -> None:
         self.store, self.log, self.publish_event = store, log, publish_event
         self._cond = threading.Condition()
@@ -98,13 +103,21 @@ class StateWriter:
                 if state is not None:
                     self.store.save(state, durable=durable)
                 published = self.log.append(events)
-            except Exception as err:  # a full disk must not kill the loop; it is reported
+            except Exception as err:  # a full or failing disk must not kill the loop; it is reported
                 self.errors += 1
-                print(f"apc: state/event write failed: {err}", file=sys.stderr)
-                published = []
-            else:
-                for ev in done:
-                    ev.set()
+                print(f"apc: state/event write failed (retrying): {err}", file=sys.stderr)
+                if closing:
+                    return
+                with self._cond:  # kept, in order, for the next attempt: an alarm is never thrown away
+                    self._events[:0] = events[-self.MAX_PENDING_EVENTS:]
+                    self._done[:0] = done
+                    self._durable |= durable
+                    if self._state is None:
+                        self._state = state
+                    self._cond.wait(self.RETRY_S)  # no hot loop on a disk that keeps failing
+                continue
+            for ev in done:
+                ev.set()
             for rec in published:
                 self.publish_event(rec)
             if closing:

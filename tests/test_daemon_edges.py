@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import threading
+import time
 from pathlib import Path
 
 from service import daemon
@@ -84,3 +85,42 @@ def test_bad_start_up_arguments_are_clear_messages_with_exit_code_2(tmp_path: Pa
         done = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--max-scans", "1", *args],
                               capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+class FailingLog(EventLog):
+    """An event log whose disk fails until `heal` is set."""
+
+    def __init__(self, directory: Path) -> None:
+        super().__init__(directory)
+        self.heal = threading.Event()
+        self.attempts = 0
+
+    def append(self, records: list) -> list:
+        self.attempts += 1
+        if not self.heal.is_set():
+            raise OSError(28, "No space left on device")
+        return super().append(records)
+
+
+def test_events_are_kept_and_retried_while_the_disk_fails(tmp_path: Path) -> None:
+    """Review finding: a batch whose write failed was thrown away, so a fallback alarm raised while the disk
+    failed was never logged nor published. Now it is retried, in order, and goes out once the disk is back."""
+    log = FailingLog(tmp_path)
+    published: list[dict] = []
+    writer = daemon.StateWriter(RetainedStore(tmp_path), log, publish_event=published.append)
+    writer.RETRY_S = 0.05
+    writer.start()
+    try:
+        for k in range(3):
+            writer.submit({"scan": k}, [SolverFallback(t_s=float(k), scan=k, solver_status="test")])
+        deadline = time.monotonic() + 30
+        while log.attempts < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert published == [] and writer.errors >= 1
+        log.heal.set()
+        while len(published) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        writer.close()
+    assert [r["scan"] for r in published] == [0, 1, 2] and [r["id"] for r in published] == [1, 2, 3]
+    assert [r["scan"] for r in read_all(tmp_path)] == [0, 1, 2]
