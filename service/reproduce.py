@@ -317,7 +317,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    trials = args.trials or (QUICK_TRIALS if args.quick else FULL_TRIALS)
+    trials = args.trials if args.trials is not None else (QUICK_TRIALS if args.quick else FULL_TRIALS)
     if trials < 2:
         print("apc reproduce: --trials must be at least 2", file=sys.stderr)
         return 2

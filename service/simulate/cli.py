@@ -8,8 +8,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from plant_emulator.scenario import ScenarioError
 from service.config import load_config
+from service.errors import describe
 from service.estimator import Formulation
 from service.simulate.setup import Setup, SimulationSettings, model_path, setup_from_settings
 from service.simulate.study import study
@@ -39,11 +42,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> SimulationSettings:
-    return SimulationSettings(
-        scenario=args.scenario, controller=args.controller, ftcs=args.ftcs,
-        disturbance_hypothesis=args.disturbance_hypothesis, model=args.model, trials=args.trials,
-        seed=args.seed, workers=args.workers, config=args.config,
-    )
+    """The command line as settings; a bad value is a ValueError naming its flag."""
+    try:
+        return SimulationSettings(
+            scenario=args.scenario, controller=args.controller, ftcs=args.ftcs,
+            disturbance_hypothesis=args.disturbance_hypothesis, model=args.model, trials=args.trials,
+            seed=args.seed, workers=args.workers, config=args.config,
+        )
+    except ValidationError as err:
+        field, _, problem = describe(err).partition(": ")
+        raise ValueError(f"--{field.replace('_', '-')}: {problem}") from None
 
 
 def document(settings: SimulationSettings, setup: Setup) -> dict[str, Any]:
@@ -68,6 +76,9 @@ def run(args: argparse.Namespace) -> int:
         setup = setup_from_settings(settings)
     except (ScenarioError, ValueError, OSError) as err:
         print(f"apc simulate: {err}", file=sys.stderr)
+        return 2
+    if args.json is not None and not args.json.parent.is_dir():  # found out now, not after the whole run
+        print(f"apc simulate: --json: {args.json.parent} is not a directory", file=sys.stderr)
         return 2
     doc, rate = study(setup, settings.trials, settings.ftcs, settings.workers, progress=not args.quiet)
     out = document(settings, setup) | doc
