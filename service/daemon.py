@@ -432,13 +432,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"apc serve: {err}", file=sys.stderr)
         return 2
 
+    return serve_until_stopped(daemon, args.max_scans)
+
+
+def serve_until_stopped(runner: Any, max_scans: int | None) -> int:
+    """Run `runner` (a Daemon, or a fleet: `stop_event`, `run(max_scans)`) until SIGINT or SIGTERM
+    (a clean stop: state retained, log closed) or `max_scans`; a bus that cannot open exits 2."""
+
     def stop(_sig: int, _frame: Any) -> None:
-        daemon.stop_event.set()
+        runner.stop_event.set()
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
     try:
-        return daemon.run(args.max_scans)
+        return runner.run(max_scans)
     except BusError as err:
         print(f"apc serve: {err}", file=sys.stderr)
         return 2

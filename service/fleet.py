@@ -33,7 +33,6 @@ import argparse
 import contextlib
 import json
 import os
-import signal
 import sys
 import threading
 import time
@@ -46,10 +45,10 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from service import daemon
-from service.bus import Bus, BusError, zenoh_settings_from_args
+from service.bus import Bus, zenoh_settings_from_args
 from service.check import check_service
 from service.config import ConfigError, ServiceConfig, load_config
-from service.daemon import Controller
+from service.daemon import Controller, serve_until_stopped
 from service.errors import describe
 from service.events import clip
 from service.runtime.scheduler import Scheduler
@@ -344,18 +343,7 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as err:
         print(f"apc serve: {err}", file=sys.stderr)
         return 2
-    fleet = Fleet(plan, args.time_scale, args.quiet)
-
-    def stop(_sig: int, _frame: Any) -> None:
-        fleet.stop_event.set()
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
-    try:
-        return fleet.run(args.max_scans)
-    except BusError as err:
-        print(f"apc serve: {err}", file=sys.stderr)
-        return 2
+    return serve_until_stopped(Fleet(plan, args.time_scale, args.quiet), args.max_scans)
 
 
 def _check(plan: FleetPlan) -> int:
