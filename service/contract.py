@@ -19,7 +19,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from service.events import EVENT, Level
-from service.supervisor import OpRequest
+from service.ops import OpRequest
 from service.wire import Command, Measurement, Name, Truth
 
 SCHEMA_PATH = Path(__file__).resolve().parents[1] / "docs" / "messages.schema.json"

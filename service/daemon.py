@@ -38,6 +38,8 @@ from service import model as model_io
 from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
 from service.events import Restarted, ScanError, WatchdogStall, clip, record
+from service.intake import Freshness, admit
+from service.ops import parse_op
 from service.runtime.clock import ScanClock
 from service.runtime.dropqueue import DropOldestQueue
 from service.runtime.eventlog import EventLog
@@ -45,7 +47,7 @@ from service.runtime.retain import RetainedStore
 from service.runtime.scheduler import Scheduler
 from service.scan_trace import ScanTrace, scan_trace, trace_event
 from service.settings import RerunSettings
-from service.supervisor import Freshness, ScanOutcome, Supervisor, admit, parse_op
+from service.supervisor import ScanOutcome, Supervisor
 from service.traces import make_sink
 from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
 
@@ -133,7 +135,7 @@ class StateWriter:
 
 class MeasurementInbox:
     """The newest admitted samples of this plant. Zenoh's callback thread admits each payload
-    (size, schema, plant id, every controlled output present and in range: `supervisor.admit`)
+    (size, schema, plant id, every controlled output present and in range: `intake.admit`)
     before it may take a place, so junk, however much of it, never evicts a usable sample;
     refusals are counted by reason. (Forged samples that look usable are kept out by the secured
     profile's access control, docs/security.md.)"""

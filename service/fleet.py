@@ -51,9 +51,9 @@ from service.config import ConfigError, ServiceConfig, load_config
 from service.daemon import Controller, serve_until_stopped
 from service.errors import describe
 from service.events import clip
+from service.ops import MAX_REQUEST_BYTES
 from service.runtime.scheduler import Scheduler
 from service.settings import ZenohSettings
-from service.supervisor import MAX_REQUEST_BYTES
 from service.wire import FleetKeys, Name
 
 # How long stopping a controller waits for its scan in flight.

@@ -19,14 +19,13 @@ import hashlib
 import json
 import math
 from collections import Counter
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from service.config import NAMUR_NE43_MA, FtcsSection, ServiceConfig, check_against_model
+from service.config import FtcsSection, ServiceConfig, check_against_model
 from service.controller import ControlCore, ScanResult
 from service.errors import describe
 from service.events import (
@@ -40,25 +39,16 @@ from service.events import (
     clip,
 )
 from service.ftcs import default_compensation_bounds
+from service.intake import Freshness, admit, measurement_ranges, signal_problem
 from service.model import InnovationsModel
 from service.mpc import MpcProblem, MpcStatus
-from service.wire import Measurement, Name, WireError, decode
+from service.ops import ParsedOp, SetFtcs, SetMode, SetSetpoint, parse_op
+from service.wire import Measurement
 
 Mode = Literal["auto", "manual", "fallback"]
 
-# An operator request is a few hundred bytes; a larger one is refused before it is parsed.
-MAX_REQUEST_BYTES = 4096
 # How far a sample's plant time may be from sequence step × period (a factor either way).
 T_S_STEP_FACTOR = 2.0
-
-
-def measurement_ranges(config: ServiceConfig, model: InnovationsModel) -> dict[str, tuple[float, float]]:
-    """Each output's valid range: the configured one; else, for an output in mA (a 4–20 mA loop), the
-    NAMUR NE 43 range (below 3.6 or above 21 mA is a failure signal: a broken wire, a short); else none."""
-    units = model.output_units or ("",) * model.r
-    default = {n: NAMUR_NE43_MA if unit == "mA" else (-math.inf, math.inf)
-               for n, unit in zip(model.output_names, units, strict=True)}
-    return {n: config.measurement_ranges.get(n, default[n]) for n in model.output_names}
 
 
 def bounded_ftcs(config: ServiceConfig, model: InnovationsModel) -> FtcsSection:
@@ -71,61 +61,6 @@ def bounded_ftcs(config: ServiceConfig, model: InnovationsModel) -> FtcsSection:
     limits = dict(zip(model.input_names, zip(qp.u_low + model.u0, qp.u_high + model.u0, strict=True), strict=True))
     bounds = default_compensation_bounds(ranges, limits) | config.ftcs.compensation_bounds
     return config.ftcs.model_validate(config.ftcs.model_dump() | {"compensation_bounds": bounds})
-
-
-# -- operator requests -------------------------------------------------------------------------
-
-class _Op(BaseModel):
-    # Strict: a number is a JSON number (not a bool or a string), a switch is true or false.
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-
-StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-
-
-class SetSetpoint(_Op):
-    op: Literal["set_setpoint"]
-    signal: Name
-    value: StrictFinite
-
-
-class SetMode(_Op):
-    op: Literal["set_mode"]
-    mode: Literal["auto", "manual"]
-    outputs: Annotated[dict[Name, StrictFinite], Field(max_length=64)] | None = None
-
-
-class SetFtcs(_Op):
-    op: Literal["set_ftcs"]
-    enabled: bool
-
-
-class ResetCompensation(_Op):
-    op: Literal["reset_compensation"]
-    location: Annotated[str, Field(max_length=200)]
-
-
-OpRequest = TypeAdapter(Annotated[SetSetpoint | SetMode | SetFtcs | ResetCompensation, Field(discriminator="op")])
-
-
-@dataclass(frozen=True)
-class ParsedOp:
-    """An operator request after parsing (outside the scan lock): the request, or why it is refused."""
-
-    request: SetSetpoint | SetMode | SetFtcs | ResetCompensation | None
-    error: str | None
-    echo: str  # the start of the payload, for the event of a refused request
-
-
-def parse_op(payload: bytes) -> ParsedOp:
-    """Size cap, then strict parsing. Pure: safe on any thread, needs no lock."""
-    echo = payload[:200].decode(errors="replace")
-    if len(payload) > MAX_REQUEST_BYTES:
-        return ParsedOp(None, f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}", echo)
-    try:
-        return ParsedOp(OpRequest.validate_json(payload), None, echo)
-    except ValidationError as err:
-        return ParsedOp(None, clip(f"malformed request: {describe(err)}"), echo)
 
 
 class RetainedSupervisor(BaseModel):
@@ -161,54 +96,6 @@ def fingerprint(config: ServiceConfig, model: InnovationsModel) -> dict[str, str
                                    "q_disturbance": config.controller.q_disturbance}),
             "ftcs": _digest(ftcs)}
 
-
-# -- measurements --------------------------------------------------------------------------------
-
-def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]]) -> str | None:
-    """Why a sample cannot be used ("missing_signal", "out_of_range"), or None: every controlled
-    output present and within its transmitter range."""
-    values = msg.values
-    if any(n not in values for n in outputs):
-        return "missing_signal"
-    for n in outputs:
-        lo, hi = ranges.get(n, (-math.inf, math.inf))
-        if not lo <= values[n] <= hi:
-            return "out_of_range"
-    return None
-
-
-def admit(payload: bytes, plant_id: str, outputs: Sequence[str] = (),
-          ranges: Mapping[str, tuple[float, float]] | None = None) -> Measurement | str:
-    """What may enter the measurement inbox (checked on Zenoh's callback thread, before any
-    queue): a payload of bounded size that is a well-formed `Measurement` of this plant, with
-    every one of `outputs` present and within `ranges`. A sample that could never be used must
-    not take a place a usable one needs. Returns the sample or the reason it was refused (a
-    `WireError` reason, "plant_id", "missing_signal" or "out_of_range")."""
-    try:
-        msg = decode(Measurement, payload)
-    except WireError as err:
-        return err.reason
-    if msg.plant_id != plant_id:
-        return "plant_id"
-    return signal_problem(msg, outputs, ranges or {}) or msg
-
-
-@dataclass(frozen=True)
-class Freshness:
-    """The wall-time window a sample's `wall_time` must fall in.
-
-    A sample published since the previous scan is fresh: a periodic plant and a scan of the
-    same period, at any phase, deliver every sample between two scans. `allowance_s` (the
-    config's `max_sample_age_periods` periods) is added on both sides: a sample up to that
-    much older than the previous scan, or that much ahead of now (clock offset), still counts.
-    """
-
-    not_before: float
-    not_after: float
-
-    @classmethod
-    def since_previous_scan(cls, previous_scan_wall: float, now_wall: float, allowance_s: float) -> Freshness:
-        return cls(previous_scan_wall - allowance_s, now_wall + allowance_s)
 
 @dataclass
 class ScanOutcome:

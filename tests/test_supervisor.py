@@ -9,7 +9,8 @@ import pytest
 from plant_emulator.csth import CsthConfig, CsthPlant
 from service import model as model_io
 from service.config import ServiceConfig
-from service.supervisor import Freshness, Supervisor
+from service.intake import Freshness
+from service.supervisor import Supervisor
 from service.wire import Measurement, encode
 
 
@@ -201,7 +202,7 @@ def test_a_json_integer_is_still_a_number(sup):
 
 def test_huge_requests_are_refused_unparsed_and_echoed_text_is_clipped(sup):
     from service.events import MAX_TEXT
-    from service.supervisor import MAX_REQUEST_BYTES
+    from service.ops import MAX_REQUEST_BYTES
 
     huge = json.dumps({"op": "reset_compensation", "location": "x" * 10_000_000}).encode()
     reply, events, _ = sup.handle_op(huge)
@@ -284,7 +285,7 @@ def test_a_sample_published_since_the_previous_scan_is_fresh_at_any_phase():
 
 
 def test_admission_refuses_junk_and_other_plants_before_the_inbox():
-    from service.supervisor import admit
+    from service.intake import admit
 
     good = meas(1, GOOD)
     assert isinstance(admit(good, "csth"), Measurement)

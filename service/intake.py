@@ -1,0 +1,71 @@
+"""What a measurement must be to be used: the transmitter ranges, admission on arrival, freshness.
+
+Pure functions of a sample and the configuration; `Supervisor` checks sequence and plant time on
+top (it holds the stream's state), the daemon admits on Zenoh's callback thread with `admit`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+from service.config import NAMUR_NE43_MA, ServiceConfig
+from service.model import InnovationsModel
+from service.wire import Measurement, WireError, decode
+
+
+def measurement_ranges(config: ServiceConfig, model: InnovationsModel) -> dict[str, tuple[float, float]]:
+    """Each output's valid range: the configured one; else, for an output in mA (a 4–20 mA loop), the
+    NAMUR NE 43 range (below 3.6 or above 21 mA is a failure signal: a broken wire, a short); else none."""
+    units = model.output_units or ("",) * model.r
+    default = {n: NAMUR_NE43_MA if unit == "mA" else (-math.inf, math.inf)
+               for n, unit in zip(model.output_names, units, strict=True)}
+    return {n: config.measurement_ranges.get(n, default[n]) for n in model.output_names}
+
+
+def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]]) -> str | None:
+    """Why a sample cannot be used ("missing_signal", "out_of_range"), or None: every controlled
+    output present and within its transmitter range."""
+    values = msg.values
+    if any(n not in values for n in outputs):
+        return "missing_signal"
+    for n in outputs:
+        lo, hi = ranges.get(n, (-math.inf, math.inf))
+        if not lo <= values[n] <= hi:
+            return "out_of_range"
+    return None
+
+
+def admit(payload: bytes, plant_id: str, outputs: Sequence[str] = (),
+          ranges: Mapping[str, tuple[float, float]] | None = None) -> Measurement | str:
+    """What may enter the measurement inbox (checked on Zenoh's callback thread, before any
+    queue): a payload of bounded size that is a well-formed `Measurement` of this plant, with
+    every one of `outputs` present and within `ranges`. A sample that could never be used must
+    not take a place a usable one needs. Returns the sample or the reason it was refused (a
+    `WireError` reason, "plant_id", "missing_signal" or "out_of_range")."""
+    try:
+        msg = decode(Measurement, payload)
+    except WireError as err:
+        return err.reason
+    if msg.plant_id != plant_id:
+        return "plant_id"
+    return signal_problem(msg, outputs, ranges or {}) or msg
+
+
+@dataclass(frozen=True)
+class Freshness:
+    """The wall-time window a sample's `wall_time` must fall in.
+
+    A sample published since the previous scan is fresh: a periodic plant and a scan of the
+    same period, at any phase, deliver every sample between two scans. `allowance_s` (the
+    config's `max_sample_age_periods` periods) is added on both sides: a sample up to that
+    much older than the previous scan, or that much ahead of now (clock offset), still counts.
+    """
+
+    not_before: float
+    not_after: float
+
+    @classmethod
+    def since_previous_scan(cls, previous_scan_wall: float, now_wall: float, allowance_s: float) -> Freshness:
+        return cls(previous_scan_wall - allowance_s, now_wall + allowance_s)
