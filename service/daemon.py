@@ -28,7 +28,6 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,134 +36,19 @@ import numpy as np
 from service import model as model_io
 from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
-from service.events import Restarted, ScanError, WatchdogStall, clip, record
-from service.intake import Freshness, admit
+from service.events import Restarted, ScanError, WatchdogStall, clip
+from service.intake import Freshness, MeasurementInbox
 from service.ops import parse_op
 from service.runtime.clock import ScanClock
-from service.runtime.dropqueue import DropOldestQueue
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
 from service.runtime.scheduler import Scheduler
+from service.runtime.statewriter import StateWriter
 from service.scan_trace import ScanTrace, scan_trace, trace_event
 from service.settings import RerunSettings
 from service.supervisor import ScanOutcome, Supervisor
 from service.traces import make_sink
-from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
-
-
-class StateWriter:
-    """Background writer: retained state (latest wins) and events (log + fsync, then publish).
-
-    `submit` never blocks (it runs under the scan lock): the newest state replaces any state not
-    yet written, events queue up in order. A submission may ask for durability (`durable=True`:
-    the state and the log are fsynced before `done` is set) or not (the per-scan state: an
-    atomic rename without fsync, which a kill -9 cannot undo). Group commit: one write of the
-    newest state and one fsync of the log for whatever is waiting.
-    """
-
-    # A write that failed is retried after this long, with what came meanwhile (events beyond the cap are
-    # the oldest and are dropped: months of a dead disk must not fill the memory).
-    RETRY_S = 1.0
-    MAX_PENDING_EVENTS = 100_000
-
-    def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None]) -> None:
-        self.store, self.log, self.publish_event = store, log, publish_event
-        self._cond = threading.Condition()
-        self._state: dict[str, Any] | None = None
-        self._durable = False
-        self._events: list[dict[str, Any]] = []
-        self._done: list[threading.Event] = []
-        self._closing = False
-        self.errors = 0
-        self._thread = threading.Thread(target=self._run, name="apc-writer", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def submit(self, state: dict[str, Any] | None, events: list[Any], durable: bool = False,
-               done: threading.Event | None = None) -> None:
-        records = [record(ev) for ev in events]
-        with self._cond:
-            if state is not None:
-                self._state = state  # submitted in state order (under the scan lock): newer includes older
-            # State first, then events: a compensation the log reports is back after a restart.
-            self._durable |= durable or bool(records)
-            self._events += records
-            if done is not None:
-                self._done.append(done)
-            self._cond.notify()
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                self._cond.wait_for(lambda: self._state is not None or self._events or self._done or self._closing)
-                state, durable, events, done = self._state, self._durable, self._events, self._done
-                self._state, self._durable, self._events, self._done = None, False, [], []
-                closing = self._closing
-            try:
-                if state is not None:
-                    self.store.save(state, durable=durable)
-                published = self.log.append(events)
-            except Exception as err:  # a full or failing disk must not kill the loop; it is reported
-                self.errors += 1
-                print(f"apc: state/event write failed (retrying): {err}", file=sys.stderr)
-                if closing:
-                    return
-                with self._cond:  # kept, in order, for the next attempt: an alarm is never thrown away
-                    self._events[:0] = events[-self.MAX_PENDING_EVENTS:]
-                    self._done[:0] = done
-                    self._durable |= durable
-                    if self._state is None:
-                        self._state = state
-                    self._cond.wait(self.RETRY_S)  # no hot loop on a disk that keeps failing
-                continue
-            for ev in done:
-                ev.set()
-            for rec in published:
-                self.publish_event(rec)
-            if closing:
-                return
-
-    def close(self) -> None:
-        with self._cond:
-            self._closing = True
-            self._cond.notify()
-        self._thread.join(timeout=10)
-        self.log.close()
-
-
-class MeasurementInbox:
-    """The newest admitted samples of this plant. Zenoh's callback thread admits each payload
-    (size, schema, plant id, every controlled output present and in range: `intake.admit`)
-    before it may take a place, so junk, however much of it, never evicts a usable sample;
-    refusals are counted by reason. (Forged samples that look usable are kept out by the secured
-    profile's access control, docs/security.md.)"""
-
-    def __init__(self, plant_id: str, maxlen: int, outputs: Sequence[str] = (),
-                 ranges: Mapping[str, tuple[float, float]] | None = None) -> None:
-        self.plant_id, self.outputs, self.ranges = plant_id, tuple(outputs), dict(ranges or {})
-        self._queue: DropOldestQueue[Measurement] = DropOldestQueue(maxlen)
-        self._lock = threading.Lock()
-        self._refused: Counter[str] = Counter()
-
-    def push(self, payload: bytes) -> None:
-        admitted = admit(payload, self.plant_id, self.outputs, self.ranges)
-        if isinstance(admitted, str):
-            with self._lock:
-                self._refused[admitted] += 1
-        else:
-            self._queue.push(admitted)
-
-    def drain(self) -> list[Measurement]:
-        return self._queue.drain()
-
-    @property
-    def dropped(self) -> int:
-        return self._queue.dropped
-
-    def refused(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._refused)
+from service.wire import Command, Keys, Truth, WireError, decode, encode
 
 
 class Controller:

@@ -1,4 +1,5 @@
-"""What a measurement must be to be used: the transmitter ranges, admission on arrival, freshness.
+"""What a measurement must be to be used: the transmitter ranges, admission on arrival (and the
+inbox that holds only admitted samples), freshness.
 
 Pure functions of a sample and the configuration; `Supervisor` checks sequence and plant time on
 top (it holds the stream's state), the daemon admits on Zenoh's callback thread with `admit`.
@@ -7,11 +8,14 @@ top (it holds the stream's state), the daemon admits on Zenoh's callback thread 
 from __future__ import annotations
 
 import math
+import threading
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from service.config import NAMUR_NE43_MA, ServiceConfig
 from service.model import InnovationsModel
+from service.runtime.dropqueue import DropOldestQueue
 from service.wire import Measurement, WireError, decode
 
 
@@ -69,3 +73,37 @@ class Freshness:
     @classmethod
     def since_previous_scan(cls, previous_scan_wall: float, now_wall: float, allowance_s: float) -> Freshness:
         return cls(previous_scan_wall - allowance_s, now_wall + allowance_s)
+
+
+class MeasurementInbox:
+    """The newest admitted samples of this plant. Zenoh's callback thread admits each payload
+    (size, schema, plant id, every controlled output present and in range: `intake.admit`)
+    before it may take a place, so junk, however much of it, never evicts a usable sample;
+    refusals are counted by reason. (Forged samples that look usable are kept out by the secured
+    profile's access control, docs/security.md.)"""
+
+    def __init__(self, plant_id: str, maxlen: int, outputs: Sequence[str] = (),
+                 ranges: Mapping[str, tuple[float, float]] | None = None) -> None:
+        self.plant_id, self.outputs, self.ranges = plant_id, tuple(outputs), dict(ranges or {})
+        self._queue: DropOldestQueue[Measurement] = DropOldestQueue(maxlen)
+        self._lock = threading.Lock()
+        self._refused: Counter[str] = Counter()
+
+    def push(self, payload: bytes) -> None:
+        admitted = admit(payload, self.plant_id, self.outputs, self.ranges)
+        if isinstance(admitted, str):
+            with self._lock:
+                self._refused[admitted] += 1
+        else:
+            self._queue.push(admitted)
+
+    def drain(self) -> list[Measurement]:
+        return self._queue.drain()
+
+    @property
+    def dropped(self) -> int:
+        return self._queue.dropped
+
+    def refused(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._refused)

@@ -12,8 +12,10 @@ from typing import get_args
 from service import contract
 from service.config import ServiceConfig
 from service.contract import OpReply, StatusReply
-from service.daemon import Daemon, MeasurementInbox, StateWriter
+from service.daemon import Daemon
 from service.events import EVENT, parse_record
+from service.intake import MeasurementInbox
+from service.runtime.statewriter import StateWriter
 from service.traces import make_sink
 from service.wire import Measurement, encode
 

@@ -12,6 +12,7 @@ from service import daemon
 from service.events import SolverFallback
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
+from service.runtime.statewriter import StateWriter
 
 
 class StalledStore(RetainedStore):
@@ -31,7 +32,7 @@ def test_writer_submit_never_waits_on_a_stalled_disk(tmp_path: Path) -> None:
     """`submit` runs under the scan lock: with the writer stuck on the disk it still returns at
     once; the newest state snapshot replaces the ones not yet written, no event is lost."""
     store = StalledStore(tmp_path)
-    writer = daemon.StateWriter(store, EventLog(tmp_path), publish_event=lambda rec: None)
+    writer = StateWriter(store, EventLog(tmp_path), publish_event=lambda rec: None)
     writer.start()
     scans = 50
     done = threading.Event()
@@ -107,7 +108,7 @@ def test_events_are_kept_and_retried_while_the_disk_fails(tmp_path: Path) -> Non
     failed was never logged nor published. Now it is retried, in order, and goes out once the disk is back."""
     log = FailingLog(tmp_path)
     published: list[dict] = []
-    writer = daemon.StateWriter(RetainedStore(tmp_path), log, publish_event=published.append)
+    writer = StateWriter(RetainedStore(tmp_path), log, publish_event=published.append)
     writer.RETRY_S = 0.05
     writer.start()
     try:

@@ -16,7 +16,7 @@ import pytest
 from test_service_hil import KEYS, Watcher, start_emulator, start_service, stop, zenoh_args
 
 from service.bus import ZenohSettings
-from service.daemon import MeasurementInbox
+from service.intake import MeasurementInbox
 from service.wire import Command, Measurement, decode, encode
 
 

@@ -415,7 +415,7 @@ def test_forged_samples_that_follow_each_other_change_nothing_while_the_plant_st
 def test_the_inbox_admits_only_samples_that_could_be_used():
     """Review finding: well-formed samples without the controlled outputs filled the 16-deep inbox and
     evicted the plant's own; admission now also needs every controlled output, within its range."""
-    from service.daemon import MeasurementInbox
+    from service.intake import MeasurementInbox
 
     inbox = MeasurementInbox("csth", 16, ("level", "temperature"), {"level": (3.6, 21.0), "temperature": (3.6, 21.0)})
     inbox.push(meas(7, GOOD))
