@@ -187,6 +187,15 @@ def _names(kind: str, names: tuple[str, ...] | list[str]) -> str:
     return f"{len(names)} {kind}{'s' if len(names) != 1 else ''} ({', '.join(names)})"
 
 
+def measurement_ranges(config: ServiceConfig, model: InnovationsModel) -> dict[str, tuple[float, float]]:
+    """Each output's valid range: the configured one; else, for an output in mA (a 4–20 mA loop), the
+    NAMUR NE 43 range (below 3.6 or above 21 mA is a failure signal: a broken wire, a short); else none."""
+    units = model.output_units or ("",) * model.r
+    default = {n: NAMUR_NE43_MA if unit == "mA" else (-math.inf, math.inf)
+               for n, unit in zip(model.output_names, units, strict=True)}
+    return {n: config.measurement_ranges.get(n, default[n]) for n in model.output_names}
+
+
 def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str]:
     """Cross-field checks of a configuration against its model. Raises ConfigError listing every
     error (each naming file, section and field); returns the warnings (things that work but that
@@ -236,9 +245,10 @@ def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str
     def limit(values: list[float | None] | None, i: int, missing: float) -> float:
         return missing if values is None or values[i] is None else float(values[i])
 
+    ranges = measurement_ranges(cfg, model)
     for i, name in enumerate(outputs):
-        lo = max(limit(ctl.y_low, i, -math.inf), cfg.measurement_ranges.get(name, (-math.inf, math.inf))[0])
-        hi = min(limit(ctl.y_high, i, math.inf), cfg.measurement_ranges.get(name, (-math.inf, math.inf))[1])
+        lo = max(limit(ctl.y_low, i, -math.inf), ranges[name][0])
+        hi = min(limit(ctl.y_high, i, math.inf), ranges[name][1])
         if name in cfg.setpoints and not lo <= cfg.setpoints[name] <= hi:
             err("setpoints", name, f"{cfg.setpoints[name]} outside [{lo}, {hi}] (controller y_low/y_high "
                 "and measurement_ranges)")
@@ -246,8 +256,10 @@ def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str
             err("setpoints", name, f"not set, and the default (the model's y0 {model.y0[i]:.6g}) is "
                 f"outside [{lo}, {hi}]")
         if name not in cfg.measurement_ranges:
-            warnings.append(f"{field_path(src, 'measurement_ranges', name)}: no range: a sample is not checked "
-                            "against a transmitter range")
+            applies = (f"none configured: the NAMUR NE 43 range {list(ranges[name])} mA applies"
+                       if math.isfinite(ranges[name][0])
+                       else "no range: a sample is not checked against a transmitter range")
+            warnings.append(f"{field_path(src, 'measurement_ranges', name)}: {applies}")
     for i, name in enumerate(inputs):
         lo, hi = limit(ctl.u_low, i, -math.inf), limit(ctl.u_high, i, math.inf)
         if not lo <= model.u0[i] <= hi:

@@ -1,5 +1,5 @@
-"""What a measurement must be to be used: the transmitter ranges, admission on arrival (and the
-inbox that holds only admitted samples), freshness.
+"""What a measurement must be to be used: admission on arrival (and the inbox that holds only
+admitted samples), freshness. (Each output's range is `config.measurement_ranges`.)
 
 Pure functions of a sample and the configuration; `Supervisor` checks sequence and plant time on
 top (it holds the stream's state), the daemon admits on Zenoh's callback thread with `admit`.
@@ -13,19 +13,8 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from service.config import NAMUR_NE43_MA, ServiceConfig
-from service.model import InnovationsModel
 from service.runtime.dropqueue import DropOldestQueue
 from service.wire import Measurement, WireError, decode
-
-
-def measurement_ranges(config: ServiceConfig, model: InnovationsModel) -> dict[str, tuple[float, float]]:
-    """Each output's valid range: the configured one; else, for an output in mA (a 4–20 mA loop), the
-    NAMUR NE 43 range (below 3.6 or above 21 mA is a failure signal: a broken wire, a short); else none."""
-    units = model.output_units or ("",) * model.r
-    default = {n: NAMUR_NE43_MA if unit == "mA" else (-math.inf, math.inf)
-               for n, unit in zip(model.output_names, units, strict=True)}
-    return {n: config.measurement_ranges.get(n, default[n]) for n in model.output_names}
 
 
 def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]]) -> str | None:

@@ -18,8 +18,7 @@ from service.events import Level, event_text, level_of
 if TYPE_CHECKING:
     from service.controller import ControlCore, ScanResult
 
-TraceLevel = Level
-TRACE_LEVELS: tuple[str, ...] = get_args(TraceLevel)
+TRACE_LEVELS: tuple[str, ...] = get_args(Level)
 
 
 @dataclass(frozen=True)
@@ -59,7 +58,7 @@ class TraceEvent:
 
     scan: int
     t_s: float
-    level: TraceLevel
+    level: Level
     text: str
 
     def __post_init__(self) -> None:

@@ -25,7 +25,7 @@ from typing import Annotated, Any, Literal, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from service.config import FtcsSection, ServiceConfig, check_against_model
+from service.config import FtcsSection, ServiceConfig, check_against_model, measurement_ranges
 from service.controller import ControlCore, ScanResult
 from service.errors import describe
 from service.events import (
@@ -39,7 +39,7 @@ from service.events import (
     clip,
 )
 from service.ftcs import default_compensation_bounds
-from service.intake import Freshness, admit, measurement_ranges, signal_problem
+from service.intake import Freshness, admit, signal_problem
 from service.model import InnovationsModel
 from service.mpc import MpcProblem, MpcStatus
 from service.ops import ParsedOp, SetFtcs, SetMode, SetSetpoint, parse_op
