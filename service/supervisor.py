@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal, NamedTuple
@@ -57,9 +56,9 @@ def bounded_ftcs(config: ServiceConfig, model: InnovationsModel) -> FtcsSection:
     bound an estimate raises `compensation_beyond_bound` instead of being compensated, so forged
     or wild samples cannot drive a compensation past what the instrument could need."""
     qp = MpcProblem.from_config(config.controller, model)
-    ranges = {n: r for n, r in measurement_ranges(config, model).items() if all(map(math.isfinite, r))}
     limits = dict(zip(model.input_names, zip(qp.u_low + model.u0, qp.u_high + model.u0, strict=True), strict=True))
-    bounds = default_compensation_bounds(ranges, limits) | config.ftcs.compensation_bounds
+    # An output without a finite range gets no default bound (default_compensation_bounds skips it).
+    bounds = default_compensation_bounds(measurement_ranges(config, model), limits) | config.ftcs.compensation_bounds
     return config.ftcs.model_validate(config.ftcs.model_dump() | {"compensation_bounds": bounds})
 
 
