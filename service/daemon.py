@@ -38,7 +38,7 @@ from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_
 from service.config import ConfigError, ServiceConfig, load_config
 from service.events import Restarted, ScanError, WatchdogStall, clip
 from service.intake import Freshness, MeasurementInbox
-from service.ops import parse_op
+from service.ops import ROLE_RANK, Role, parse_op
 from service.runtime.clock import ScanClock
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
@@ -102,6 +102,8 @@ class Controller:
         self.writer.start()
         self.bus.queryable(self.keys.status, self._on_status)
         self.bus.queryable(self.keys.ops, self._on_ops)
+        for role in ROLE_RANK:
+            self.bus.queryable(self.keys.ops_for(role), lambda payload, role=role: self._on_ops(payload, role))
         self.bus.token(self.keys.apc_alive)
         hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
         self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
@@ -136,8 +138,8 @@ class Controller:
         status["rejected"] = dict(Counter(status["rejected"]) + Counter(self.meas_inbox.refused()))
         return json.dumps(status).encode()
 
-    def _on_ops(self, payload: bytes) -> bytes:
-        parsed = parse_op(payload)  # size cap and parsing outside the scan lock
+    def _on_ops(self, payload: bytes, role: Role = "operator") -> bytes:
+        parsed = parse_op(payload, role)  # size cap, parsing and the role check outside the scan lock
         if parsed.request is None:  # refused before it could change anything: the scan lock is not needed
             reply, events, _ = self.sup.apply_op(parsed)
             state = None

@@ -1,8 +1,13 @@
-"""Operator requests on `apc/<id>/ops`: the strict request models and their parsing.
+"""Operator and engineer requests: the strict request models, who may send each, and their parsing.
 
 Pure and stateless: the daemon parses on Zenoh's thread, outside the scan lock, and hands the
 `ParsedOp` to `Supervisor.apply_op`. A number is a JSON number, a switch is true or false, every
 name is a wire name; a payload over `MAX_REQUEST_BYTES` is refused before it is parsed.
+
+Roles: each role's requests arrive on its own key (`Keys.ops_for(role)`: `apc/<id>/ops/operator`,
+`apc/<id>/ops/engineer`; `apc/<id>/ops` stays the operator's key), so the router's access control
+decides who may send on which key and the service decides what each key may do (`REQUIRED_ROLE`).
+An engineer may do everything an operator may. A viewer sends no requests (status and events only).
 """
 
 from __future__ import annotations
@@ -50,24 +55,40 @@ class ResetCompensation(_Op):
     location: Annotated[str, Field(max_length=200)]
 
 
+Role = Literal["operator", "engineer"]
+ROLE_RANK: dict[str, int] = {"operator": 1, "engineer": 2}
+
+# The least role that may send each request.
+REQUIRED_ROLE: dict[str, Role] = {
+    "set_setpoint": "operator", "set_mode": "operator", "set_ftcs": "engineer", "reset_compensation": "engineer",
+}
+
 OpRequest = TypeAdapter(Annotated[SetSetpoint | SetMode | SetFtcs | ResetCompensation, Field(discriminator="op")])
 
 
 @dataclass(frozen=True)
 class ParsedOp:
-    """An operator request after parsing (outside the scan lock): the request, or why it is refused."""
+    """A request after parsing (outside the scan lock): the request, or why it is refused, and the
+    role of the key it came on."""
 
     request: SetSetpoint | SetMode | SetFtcs | ResetCompensation | None
     error: str | None
     echo: str  # the start of the payload, for the event of a refused request
+    role: Role = "operator"
 
 
-def parse_op(payload: bytes) -> ParsedOp:
-    """Size cap, then strict parsing. Pure: safe on any thread, needs no lock."""
+def parse_op(payload: bytes, role: Role = "operator") -> ParsedOp:
+    """Size cap, strict parsing, then the role check (`REQUIRED_ROLE`). Pure: safe on any thread,
+    needs no lock."""
     echo = payload[:200].decode(errors="replace")
     if len(payload) > MAX_REQUEST_BYTES:
-        return ParsedOp(None, f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}", echo)
+        return ParsedOp(None, f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}", echo, role)
     try:
-        return ParsedOp(OpRequest.validate_json(payload), None, echo)
+        request = OpRequest.validate_json(payload)
     except ValidationError as err:
-        return ParsedOp(None, clip(f"malformed request: {describe(err)}"), echo)
+        return ParsedOp(None, clip(f"malformed request: {describe(err)}"), echo, role)
+    needed = REQUIRED_ROLE[request.op]
+    if ROLE_RANK[role] < ROLE_RANK[needed]:
+        return ParsedOp(None, f"not permitted: {request.op} needs the {needed} role; this request came on the "
+                        f"{role} key", echo, role)
+    return ParsedOp(request, None, echo, role)

@@ -41,7 +41,7 @@ from service.ftcs import default_compensation_bounds
 from service.intake import Freshness, admit, signal_problem
 from service.model import InnovationsModel
 from service.mpc import MpcProblem, MpcStatus
-from service.ops import ParsedOp, SetFtcs, SetMode, SetSetpoint, parse_op
+from service.ops import ParsedOp, Role, SetFtcs, SetMode, SetSetpoint, parse_op
 from service.wire import Measurement
 
 Mode = Literal["auto", "manual", "fallback"]
@@ -312,9 +312,9 @@ class Supervisor:
 
     # -- operator requests ----------------------------------------------------------------------
 
-    def handle_op(self, payload: bytes) -> tuple[dict[str, Any], list[Any], bool]:
+    def handle_op(self, payload: bytes, role: Role = "operator") -> tuple[dict[str, Any], list[Any], bool]:
         """Parse and apply one request (the daemon parses outside its lock: `parse_op`, then `apply_op`)."""
-        return self.apply_op(parse_op(payload))
+        return self.apply_op(parse_op(payload, role))
 
     def apply_op(self, parsed: ParsedOp) -> tuple[dict[str, Any], list[Any], bool]:
         """Apply a parsed request; returns (reply, events, retain). A rejected request changes nothing."""

@@ -130,7 +130,12 @@ class Keys:
 
     @property
     def ops(self) -> str:
+        """The operator's request key (kept from before roles: `ops_for("operator")` is the same role)."""
         return self._key("apc", self.plant_id, "ops")
+
+    def ops_for(self, role: str) -> str:
+        """The request key of one role (service.ops.Role): apc/<id>/ops/<role>."""
+        return self._key("apc", self.plant_id, "ops", role)
 
     @property
     def apc_alive(self) -> str:

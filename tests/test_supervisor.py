@@ -71,7 +71,7 @@ def test_operator_requests_are_validated_and_bad_ones_change_nothing(sup):
                      (b'{"op": "set_setpoint", "signal": "level", "value": 99}', "outside"),
                      (b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 30}}', "outside"),
                      (b'{"op": "reset_compensation", "location": "sensor:pressure"}', "not a location")]:
-        reply, events, _ = sup.handle_op(bad)
+        reply, events, _ = sup.handle_op(bad, role="engineer")
         assert reply["accepted"] is False and why in reply["reason"], reply
         assert events[0].kind == "op_rejected"
     assert sup.retained_state() == before
@@ -79,8 +79,19 @@ def test_operator_requests_are_validated_and_bad_ones_change_nothing(sup):
     assert reply["accepted"] and sup.setpoints[1] == 11.5
     reply, _, _ = sup.handle_op(b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 12.0}}')
     assert reply["accepted"] and sup.mode == "manual"
-    reply, _, _ = sup.handle_op(b'{"op": "set_ftcs", "enabled": false}')
+    reply, _, _ = sup.handle_op(b'{"op": "set_ftcs", "enabled": false}', role="engineer")
     assert reply["accepted"] and sup.status()["ftcs"] is False
+
+
+@pytest.mark.parametrize("payload", [b'{"op": "set_ftcs", "enabled": false}',
+                                     b'{"op": "reset_compensation", "location": "sensor:temperature"}'])
+def test_engineer_requests_on_the_operator_key_are_refused_and_change_nothing(sup, payload):
+    before = sup.retained_state()
+    reply, events, retain = sup.handle_op(payload)  # the operator's key (apc/<id>/ops, or ops/operator)
+    assert reply["accepted"] is False and "needs the engineer role" in reply["reason"], reply
+    assert events[0].kind == "op_rejected" and not retain and sup.retained_state() == before
+    reply, _, _ = sup.handle_op(payload, role="engineer")
+    assert reply["accepted"], reply
 
 
 def test_manual_to_auto_is_bumpless(sup):
@@ -190,7 +201,7 @@ NOT_STRICT = [
 @pytest.mark.parametrize("payload", NOT_STRICT, ids=range(len(NOT_STRICT)))
 def test_requests_are_strict_a_number_is_a_number_and_a_switch_a_bool(sup, payload):
     before = sup.retained_state()
-    reply, _, retain = sup.handle_op(payload)
+    reply, _, retain = sup.handle_op(payload, role="engineer")
     assert reply["accepted"] is False and "malformed" in reply["reason"], reply
     assert not retain and sup.retained_state() == before
 
