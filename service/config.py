@@ -22,6 +22,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
+from service.alarms import AlarmsConfig
 from service.errors import describe
 from service.ftcs import FtcsConfig
 from service.ftcs.locations import parse_location
@@ -96,6 +97,8 @@ class ServiceConfig(BaseModel):
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     rerun: RerunSettings | None = None
     eventlog: EventLogSettings = Field(default_factory=EventLogSettings)
+    alarms: AlarmsConfig = Field(default_factory=AlarmsConfig, description="alarm priorities, shelving, "
+                                 "suppression (docs/alarms.md)")
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 

@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
+from service.alarms import AlarmStatus
 from service.events import EVENT, Level
 from service.ops import OpRequest
 from service.wire import Command, Measurement, Name, Truth
@@ -63,6 +64,10 @@ class StatusReply(BaseModel):
     solver_fallbacks: int
     last_seq: int
     plant_time_s: float
+    alarms: list[AlarmStatus] = Field(description="every alarm the service can raise, with its ISA-18.2 state "
+                                      "(docs/alarms.md)")
+    alarm_clock_s: float = Field(description="the alarm book's clock: the sum of the scan periods, retained; "
+                                 "`shelved_until_s` and `since_s` are on it")
     overruns: int
     skipped_deadlines: int
     last_scan_ms: float
@@ -87,7 +92,8 @@ class EventRecord(BaseModel):
 
     id: int = Field(ge=0, description="the record's number in the event log: increasing by one, never reused "
                     "(a restart neither loses nor repeats one)")
-    level: Level = Field(description="fixed per kind: INFO, WARN, ERROR, DEBUG (diagnostics, not alarms)")
+    level: Level = Field(description="fixed per kind (alarm_changed: by its priority): INFO, WARN, ERROR, "
+                         "DEBUG (diagnostics, never alarms)")
 
 
 OperatorRequest: TypeAdapter[Any] = OpRequest

@@ -118,6 +118,7 @@ class Controller:
         self.watchdog_stalls += 1
         ev = WatchdogStall(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
                            reason=f"scan stuck for {stuck_s:.3f} s")
+        self.sup.report_watchdog(ev)  # the alarm book takes it at the end of a scan (this must not block)
         self.writer.submit(None, [ev])
 
     def _on_status(self, _payload: bytes) -> bytes:

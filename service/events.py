@@ -3,8 +3,9 @@
 The event log, the bus (`apc/<id>/events`) and the operator view share these types:
 `record(ev)` is the JSON-able dict that is logged and published (the log adds `id`),
 `parse_record(rec)` reads one back, `event_text(ev)` is the one line of text an operator
-sees. Every kind has one fixed level (INFO | WARN | ERROR | DEBUG); DEBUG events are
-diagnostics (traces and counters), not operator alarms. Free text that can echo outside
+sees. Every kind has one fixed level (INFO | WARN | ERROR | DEBUG) but `alarm_changed`, whose level
+follows the alarm's priority (1 ERROR, 2 WARN, 3 INFO); DEBUG events are diagnostics (traces and
+counters), never operator alarms (service/alarms.py). Free text that can echo outside
 input (`reason`, `request`) is clipped to `MAX_TEXT` characters before it gets here.
 """
 
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
 from service import ftcs
 
@@ -109,9 +110,42 @@ class Restarted(_ServiceEvent):
     compensation: dict[str, float]
 
 
+AlarmState = Literal["active_unacknowledged", "active_acknowledged", "returned_unacknowledged", "normal"]
+AlarmPriority = Literal[1, 2, 3]
+# An alarm_changed event's level: its alarm's priority (1 is the highest).
+PRIORITY_LEVEL: dict[int, Level] = {1: "ERROR", 2: "WARN", 3: "INFO"}
+
+
+class AlarmChanged(_ServiceEvent):
+    """One alarm's transition (service/alarms.py, docs/alarms.md): its ISA-18.2 state, its shelving,
+    or its condition while it is not annunciated (shelved, or suppressed in manual)."""
+
+    kind: Literal["alarm_changed"] = "alarm_changed"
+    level: Literal["ERROR", "WARN", "INFO"] = Field(description="from the priority: 1 ERROR, 2 WARN, 3 INFO")
+    alarm: str = Field(description="the alarm's id: '<source>' or '<source>:<location or variable>'")
+    priority: AlarmPriority
+    previous: AlarmState
+    state: AlarmState
+    reason: str = Field(description="what changed it")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _level_from_priority(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "level" not in data and data.get("priority") in PRIORITY_LEVEL:
+            return data | {"level": PRIORITY_LEVEL[data["priority"]]}
+        return data
+
+    @model_validator(mode="after")
+    def _level_is_the_priority_s(self) -> AlarmChanged:
+        if self.level != PRIORITY_LEVEL[self.priority]:
+            raise ValueError(f"level: {self.level} does not go with priority {self.priority} "
+                             f"({PRIORITY_LEVEL[self.priority]})")
+        return self
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
-    | ModeChanged | WatchdogStall | ScanError | Restarted
+    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

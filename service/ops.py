@@ -55,15 +55,41 @@ class ResetCompensation(_Op):
     location: Annotated[str, Field(max_length=200)]
 
 
+AlarmId = Annotated[str, Field(min_length=1, max_length=200)]
+
+
+class AckAlarm(_Op):
+    op: Literal["ack_alarm"]
+    alarm: AlarmId
+
+
+class ShelveAlarm(_Op):
+    """Shelve one alarm for `duration_s` (at most `[alarms] max_shelve_s`, checked by the alarm book)."""
+
+    op: Literal["shelve_alarm"]
+    alarm: AlarmId
+    duration_s: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
+    reason: Annotated[str, Field(min_length=1, max_length=200, pattern=r"\S")]
+
+
+class UnshelveAlarm(_Op):
+    op: Literal["unshelve_alarm"]
+    alarm: AlarmId
+
+
+AlarmOp = AckAlarm | ShelveAlarm | UnshelveAlarm
+
 Role = Literal["operator", "engineer"]
 ROLE_RANK: dict[str, int] = {"operator": 1, "engineer": 2}
 
 # The least role that may send each request.
 REQUIRED_ROLE: dict[str, Role] = {
     "set_setpoint": "operator", "set_mode": "operator", "set_ftcs": "engineer", "reset_compensation": "engineer",
+    "ack_alarm": "operator", "shelve_alarm": "operator", "unshelve_alarm": "operator",
 }
 
-OpRequest = TypeAdapter(Annotated[SetSetpoint | SetMode | SetFtcs | ResetCompensation, Field(discriminator="op")])
+Request = SetSetpoint | SetMode | SetFtcs | ResetCompensation | AlarmOp
+OpRequest = TypeAdapter(Annotated[Request, Field(discriminator="op")])
 
 
 @dataclass(frozen=True)
@@ -71,7 +97,7 @@ class ParsedOp:
     """A request after parsing (outside the scan lock): the request, or why it is refused, and the
     role of the key it came on."""
 
-    request: SetSetpoint | SetMode | SetFtcs | ResetCompensation | None
+    request: Request | None
     error: str | None
     echo: str  # the start of the payload, for the event of a refused request
     role: Role = "operator"

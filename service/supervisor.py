@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from service.alarms import AlarmBook, alarm_ids
 from service.config import FtcsSection, ServiceConfig, check_against_model, measurement_ranges
 from service.controller import ControlCore, ScanResult
 from service.errors import describe
@@ -35,13 +36,14 @@ from service.events import (
     OpApplied,
     OpRejected,
     SolverFallback,
+    WatchdogStall,
     clip,
 )
 from service.ftcs import default_compensation_bounds
 from service.intake import Freshness, admit, signal_problem
 from service.model import InnovationsModel
 from service.mpc import MpcProblem, MpcStatus
-from service.ops import ParsedOp, Role, SetFtcs, SetMode, SetSetpoint, parse_op
+from service.ops import AckAlarm, ParsedOp, Role, SetFtcs, SetMode, SetSetpoint, ShelveAlarm, UnshelveAlarm, parse_op
 from service.wire import Measurement
 
 Mode = Literal["auto", "manual", "fallback"]
@@ -77,6 +79,7 @@ class RetainedSupervisor(BaseModel):
     ftcs_enabled: bool | None = None
     fingerprint: dict[str, str] | None = None  # what the state was computed for (`fingerprint`); None: older file
     core: dict[str, Any]
+    alarms: dict[str, Any] | None = None  # the alarm book's (service/alarms.py); None: a file from before alarms
 
 
 def _digest(data: Any) -> str:
@@ -146,6 +149,13 @@ class Supervisor:
         self.good_scans = 0
         self.ranges = measurement_ranges(config, model)
         self.y_limits = (self.core.problem.y_low + model.y0, self.core.problem.y_high + model.y0)
+        ftcs = self.core.ftcs
+        self.alarms = AlarmBook(config.alarms, alarm_ids(
+            [*ftcs.compensation, *ftcs.innovation_offset] if ftcs is not None else [],
+            ftcs.config.compensation_bounds if ftcs is not None else [], [*self.outputs, *self.inputs]))
+        # Watchdog events the daemon reports from its clock thread while a scan holds the lock
+        # (deque: append and popleft are atomic); the alarm book takes them at the end of a scan.
+        self._watchdog_reports: deque[WatchdogStall] = deque()
 
     # -- 1. validate input ------------------------------------------------------------------
 
@@ -300,7 +310,21 @@ class Supervisor:
             self.last_command = command
             self.has_command = True
         cmd = dict(zip(self.inputs, map(float, command), strict=True)) if publish else None
-        return ScanOutcome(cmd, events, result, msg, retain)
+        alarm_events = self._alarm_scan(events, result, t_s, scan_no)
+        events += alarm_events
+        return ScanOutcome(cmd, events, result, msg, retain or bool(alarm_events))
+
+    def _alarm_scan(self, events: list[Any], result: ScanResult | None, t_s: float, scan: int) -> list[Any]:
+        """The scan's events (and the watchdog reports since the last scan) through the alarm book."""
+        reported = [self._watchdog_reports.popleft() for _ in range(len(self._watchdog_reports))]
+        solved = result is not None and result.mpc is not None and result.mpc.status is not MpcStatus.FALLBACK
+        changed = self.alarms.update([*reported, *events], self.mode, t_s, scan)
+        return changed + self.alarms.end_scan(self.config.period_s, solved, t_s, scan)
+
+    def report_watchdog(self, event: WatchdogStall) -> None:
+        """The daemon's watchdog saw this controller's scan stuck: for the alarm book (safe from any
+        thread, never blocks; the daemon logs the event itself)."""
+        self._watchdog_reports.append(event)
 
     def _fallback_command(self) -> np.ndarray:
         fb = self.config.fallback
@@ -327,6 +351,7 @@ class Supervisor:
         except ValueError as err:
             return self._op_rejected(clip(str(err)), parsed.echo, t_s, scan)
         events.insert(0, OpApplied(t_s=t_s, scan=scan, request=req.model_dump(mode="json")))
+        events += self.alarms.update(events, self.mode, t_s, scan)
         return {"accepted": True, "reason": reason}, events, True
 
     @staticmethod
@@ -371,6 +396,8 @@ class Supervisor:
                 raise ValueError("enabled: FTCS is not configured for this service")
             self.core.set_ftcs(req.enabled)
             return f"ftcs {'on' if req.enabled else 'off'}", []
+        if isinstance(req, AckAlarm | ShelveAlarm | UnshelveAlarm):
+            return self.alarms.apply(req, t_s, scan)
         events = [ev.model_copy(update={"scan": scan}) for ev in self.core.reset_compensation(req.location, t_s)]
         return f"compensation {req.location} reset", events
 
@@ -393,6 +420,7 @@ class Supervisor:
             "valid_samples": c.valid_samples,
             "rejected": dict(c.rejected), "fdt_alarms": c.fdt_alarms, "fct_rejections": c.fct_rejections,
             "solver_fallbacks": c.solver_fallbacks, "last_seq": self.last_seq, "plant_time_s": self.last_t_s,
+            "alarms": self.alarms.status(), "alarm_clock_s": self.alarms.clock_s,
         }
 
     def retained_state(self) -> dict[str, Any]:
@@ -401,6 +429,7 @@ class Supervisor:
             setpoints=self.setpoints.tolist(), manual_outputs=self.manual_outputs.tolist(),
             last_command=self.last_command.tolist(), has_command=self.has_command,
             ftcs_enabled=self.core.ftcs_enabled, fingerprint=self.fingerprint, core=self.core.retained_state(),
+            alarms=self.alarms.retained_state(),
         ).model_dump()
 
     def restore(self, state: dict[str, Any], source: str = "retained state", state_dir: str = "DIR") -> None:
@@ -424,7 +453,10 @@ class Supervisor:
         sp, mo, lc = (np.asarray(v, dtype=float) for v in (kept.setpoints, kept.manual_outputs, kept.last_command))
         if sp.shape != (r,) or mo.shape != (m,) or lc.shape != (m,):
             raise ValueError(f"{source}: setpoints/outputs do not fit the model{fix}")
+        mode: Mode = "manual" if kept.mode == "manual" else "fallback"  # no fresh data yet: auto via fallback
         try:
+            if kept.alarms is not None:
+                self.alarms.restore(kept.alarms, mode)
             self.core.restore(kept.core)
         except (ValueError, KeyError) as err:
             raise ValueError(f"{source}: {err}{fix}") from None
@@ -433,5 +465,5 @@ class Supervisor:
         self.has_command = kept.has_command
         self.core.set_ftcs(self.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
         # A restarted service has no fresh data yet: auto resumes through the fallback path.
-        self.mode = "manual" if kept.mode == "manual" else "fallback"
+        self.mode = mode
         self.core.start_settling()

@@ -182,7 +182,10 @@ def test_operator_recovery_policy_waits_for_the_operator():
     assert sup.mode == "fallback"  # healthy data alone does not bring it back
     reply, events, _ = sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')
     assert reply["accepted"] and sup.mode == "auto"
-    assert events[-1].kind == "mode_changed" and events[-1].previous == "fallback"
+    assert [e.kind for e in events] == ["op_applied", "mode_changed", "alarm_changed"]
+    assert events[1].previous == "fallback"
+    assert (events[2].alarm, events[2].previous, events[2].state) == ("fallback", "active_unacknowledged",
+                                                                       "returned_unacknowledged")
 
 
 # -- strict, bounded operator requests ---------------------------------------------------------
