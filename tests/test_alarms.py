@@ -390,3 +390,24 @@ def test_every_bad_alarm_request_is_refused_and_changes_nothing():
         assert (sup.retained_state(), sup.status()) == before, request
     reply, events = op(sup, {"op": "unshelve_alarm", "alarm": "solver_fallback"})
     assert reply["accepted"] and [e.reason for e in events if e.kind == "alarm_changed"] == ["unshelved by an operator"]
+
+
+def test_the_alarms_section_sets_priorities_and_its_errors_name_the_field(tmp_path):
+    from service.config import ConfigError, load_config
+
+    head = ('plant_id = "csth"\nmodel = "shipped:csth"\n'
+            "[controller]\nwe = [1, 1]\nwu = [1, 1]\nu_low = [4, 4]\nu_high = [20, 20]\n[alarms]\n")
+    path = tmp_path / "service.toml"
+    path.write_text(head + "priority = { solver_fallback = 1 }\nmax_shelve_s = 60\n")
+    cfg = load_config(path, env={})
+    sup = Supervisor(cfg, model_io.load(cfg.model))
+    assert alarm(sup, "solver_fallback")["priority"] == 1 and alarm(sup, "fallback")["priority"] == 1
+    assert alarm(sup, FAULT)["priority"] == 2
+    reply, _ = op(sup, {"op": "shelve_alarm", "alarm": "watchdog", "duration_s": 61, "reason": "r"})
+    assert "max_shelve_s = 60 s" in reply["reason"]
+    for text, field in [("priority = { fallback = 4 }", "alarms.priority.fallback"),
+                        ("priority = { fire = 1 }", "alarms.priority"), ("max_shelve_s = 0", "alarms.max_shelve_s"),
+                        ('suppress_in_manual = ["fire"]', "alarms.suppress_in_manual")]:
+        path.write_text(head + text + "\n")
+        with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+            load_config(path, env={})
