@@ -327,8 +327,8 @@ class AlarmBook:
         Raises ValueError, changing nothing, for an unknown alarm or a transition not allowed."""
         a = self._alarms.get(req.alarm)
         if a is None:
-            known = ", ".join(self._alarms)
-            raise ValueError(clip(f"alarm: {req.alarm!r} is not an alarm of this service (known: {known})"))
+            raise ValueError(clip(f"alarm: {req.alarm!r} is not an alarm of this service (the status field "
+                                  "`alarms` lists them)"))
         if isinstance(req, AckAlarm):
             previous, state = a.state, after_ack(a.state)
             a.state = state

@@ -1,9 +1,10 @@
 """`apc state show|reset --state-dir DIR`: look at, or set aside, the service's retained state.
 
 `show` prints what a restart would resume from (plant id, the fingerprint it was written for,
-mode, setpoints, manual outputs, last command, FTCS switch and compensation in force) and the
-event log files; `reset` renames `retained.json` to `retained.json.reset-<UTC time>` (kept for
-inspection; the event log is untouched), so the next `apc serve` starts fresh from its config.
+mode, setpoints, manual outputs, last command, FTCS switch, compensation in force, the alarms not
+normal or shelved) and the event log files; `reset` renames `retained.json` to
+`retained.json.reset-<UTC time>` (kept for inspection; the event log is untouched), so the next
+`apc serve` starts fresh from its config.
 Stop the service first: a running service writes the file every scan.
 """
 
@@ -58,6 +59,10 @@ def run(args: argparse.Namespace) -> int:
     for key in ("plant_id", "fingerprint", "mode", "setpoints", "manual_outputs", "last_command", "ftcs_enabled"):
         print(f"  {key}: {state.get(key)}")
     print(f"  compensation in force: {comp or 'none'}")
+    alarms = [f"{a['alarm']} {a['state']}{' (shelved)' if a['shelved_until_s'] is not None else ''}"
+              for a in (state.get("alarms") or {}).get("alarms", [])
+              if a["state"] != "normal" or a["shelved_until_s"] is not None]
+    print(f"  alarms not normal or shelved: {', '.join(alarms) or 'none'}")
     logs = sorted(p.name for p in Path(args.state_dir).glob("events*.jsonl*"))
     print(f"  event log: {', '.join(logs) or 'none'}")
     return 0

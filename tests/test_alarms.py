@@ -332,7 +332,10 @@ def test_the_watchdog_reaches_the_alarm_book_through_the_daemon(tmp_path):
         d.writer.close()
 
 
-def test_alarm_state_is_retained_across_a_restart_and_older_state_files_still_load():
+def test_alarm_state_is_retained_across_a_restart_and_older_state_files_still_load(tmp_path, capsys):
+    from service.cli import main
+    from service.runtime.retain import RetainedStore
+
     sup = make_sup()
     plant = CsthPlant(CsthConfig(noise="generated"), rng=3)
     run(sup, plant, range(300), bias=0.4)
@@ -344,6 +347,10 @@ def test_alarm_state_is_retained_across_a_restart_and_older_state_files_still_lo
     assert again.status()["alarms"] == sup.status()["alarms"]
     assert again.status()["alarm_clock_s"] == sup.status()["alarm_clock_s"] == 300.0
     assert alarm(again, "solver_fallback")["shelved_until_s"] == 900.0
+    RetainedStore(tmp_path).save(state)
+    assert main(["state", "show", "--state-dir", str(tmp_path)]) == 0
+    assert (f"alarms not normal or shelved: {FAULT} active_acknowledged, solver_fallback normal (shelved)"
+            in capsys.readouterr().out)
     older = {k: v for k, v in state.items() if k != "alarms"}
     fresh = make_sup()
     fresh.restore(older)

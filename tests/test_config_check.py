@@ -178,7 +178,7 @@ def run_clean(settle: int, scans: int, seed: int = 3) -> list[str]:
 
 def test_a_clean_start_raises_nothing_an_operator_must_read():
     operator_visible = {"fault_confirmed", "fault_unisolated", "fault_isolated", "compensation_applied",
-                        "solver_fallback"}
+                        "solver_fallback", "alarm_changed"}
     without = run_clean(settle=0, scans=400)
     assert operator_visible & set(without), "the start-up transient must alarm without settling (else no test)"
     assert not operator_visible & set(run_clean(settle=100, scans=400))
