@@ -197,9 +197,12 @@ def _describe(alarm: str) -> str:
 
 # The ISA-18.2 transitions (docs/alarms.md): the state after a condition change, and after an ack.
 def after_condition(state: AlarmState, active: bool, annunciated: bool) -> AlarmState:
+    """`annunciated`: neither shelved nor suppressed (a held-back activation leaves the state)."""
     if active:
         return "active_unacknowledged" if annunciated and state in ("normal", "returned_unacknowledged") else state
-    return {"active_unacknowledged": "returned_unacknowledged", "active_acknowledged": "normal"}.get(state, state)  # type: ignore[return-value]
+    if state == "active_unacknowledged":
+        return "returned_unacknowledged"
+    return "normal" if state == "active_acknowledged" else state
 
 
 def after_ack(state: AlarmState) -> AlarmState:
@@ -229,9 +232,9 @@ class AlarmBook:
     `alarm_changed` events of their transitions; `apply` raises ValueError, changing nothing,
     for an unknown alarm or a transition the state does not allow."""
 
-    def __init__(self, config: AlarmsConfig, alarms: Iterable[str] = (), mode: str = "auto") -> None:
+    def __init__(self, config: AlarmsConfig, alarms: Iterable[str] = ()) -> None:
         self.config = config
-        self.mode = mode
+        self.mode = "auto"  # the controller's, as of the last update
         self.clock_s = 0.0
         self._alarms: dict[str, _Alarm] = {}
         self._triggered: set[str] = set()  # alarms (re)activated since the last end_scan
@@ -245,11 +248,11 @@ class AlarmBook:
 
     # -- annunciation -----------------------------------------------------------------------------
 
-    def suppressed(self, a: _Alarm) -> bool:
+    def _suppressed(self, a: _Alarm) -> bool:
         return self.mode == "manual" and a.source in self.config.suppress_in_manual
 
     def _annunciated(self, a: _Alarm) -> bool:
-        return a.shelved_until_s is None and not self.suppressed(a)
+        return a.shelved_until_s is None and not self._suppressed(a)
 
     def _event(self, a: _Alarm, previous: AlarmState, reason: str, t_s: float, scan: int) -> AlarmChanged:
         if a.state != previous:
@@ -355,7 +358,7 @@ class AlarmBook:
     # -- what the service shows and retains ---------------------------------------------------------
 
     def _text(self, a: _Alarm) -> str:
-        if a.condition and self.suppressed(a) and a.state not in ACTIVE:
+        if a.condition and self._suppressed(a) and a.state not in ACTIVE:
             return f"{a.text} [suppressed in manual]"
         return a.text
 
