@@ -150,9 +150,9 @@ class Supervisor:
         self.ranges = measurement_ranges(config, model)
         self.y_limits = (self.core.problem.y_low + model.y0, self.core.problem.y_high + model.y0)
         ftcs = self.core.ftcs
-        self.alarms = AlarmBook(config.alarms, alarm_ids(
-            [*ftcs.compensation, *ftcs.innovation_offset] if ftcs is not None else [],
-            ftcs.config.compensation_bounds if ftcs is not None else [], [*self.outputs, *self.inputs]))
+        locations = [*ftcs.compensation, *ftcs.innovation_offset] if ftcs is not None else []
+        bounded = list(ftcs.config.compensation_bounds) if ftcs is not None else []
+        self.alarms = AlarmBook(config.alarms, alarm_ids(locations, bounded, [*self.outputs, *self.inputs]))
         # Watchdog events the daemon reports from its clock thread while a scan holds the lock
         # (deque: append and popleft are atomic); the alarm book takes them at the end of a scan.
         self._watchdog_reports: deque[WatchdogStall] = deque()
