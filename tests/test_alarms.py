@@ -332,6 +332,30 @@ def test_the_watchdog_reaches_the_alarm_book_through_the_daemon(tmp_path):
         d.writer.close()
 
 
+def test_a_solver_fallback_is_an_alarm_until_the_mpc_solves_again():
+    from service.mpc import Mpc, MpcProblem
+
+    sup = make_sup()
+    y0 = dict(zip(sup.outputs, map(float, sup.model.y0), strict=True))
+
+    def scan(k: int) -> list:
+        out = sup.scan([encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=y0))])
+        return [(e.kind, getattr(e, "state", None)) for e in out.events]
+
+    for k in range(3):
+        scan(k)
+    solver = sup.core.mpc
+    # A QP solver allowed one iteration cannot reach a setpoint step's optimum: it falls back.
+    starved = sup.config.controller.model_copy(update={"max_iter": 1})
+    sup.core.mpc = Mpc(sup.core.aug, MpcProblem.from_config(starved, sup.model))
+    assert op(sup, {"op": "set_setpoint", "signal": "level", "value": 13.0})[0]["accepted"]
+    assert scan(3) == [("solver_fallback", None), ("alarm_changed", "active_unacknowledged")]
+    assert scan(4) == [("solver_fallback", None)]
+    sup.core.mpc = solver
+    assert scan(5) == [("alarm_changed", "returned_unacknowledged")]
+    assert alarm(sup, "solver_fallback")["priority"] == 3
+
+
 def test_alarm_state_is_retained_across_a_restart_and_older_state_files_still_load(tmp_path, capsys):
     from service.cli import main
     from service.runtime.retain import RetainedStore
