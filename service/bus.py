@@ -94,19 +94,34 @@ class Scope:
         (it must be quick and never block: admission checks, a drop-oldest push)."""
         self._keep(self._session.declare_subscriber(key, lambda s: callback(s.payload.to_bytes())))
 
-    def queryable(self, key: str, handler: Callable[[bytes], bytes]) -> None:
-        """Answer queries on `key` with handler(query payload) (empty bytes when the query has none)."""
+    def queryable(self, key: str, handler: Callable[..., bytes], *, with_requester: bool = False) -> None:
+        """Answer queries on `key` with handler(query payload) (empty bytes when the query has none).
+        With `with_requester`: handler(payload, requester), the querier's Zenoh id as the query's
+        source info states it (`query(..., identify=True)` sends it), or None when it states none.
+        The router does not check it: it is what the querier says it is."""
 
         def answer(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            query.reply(query.key_expr, handler(payload))
+            if with_requester:
+                source = query.source_info
+                requester = str(source.source_id.zid) if source is not None else None
+                query.reply(query.key_expr, handler(payload, requester))
+            else:
+                query.reply(query.key_expr, handler(payload))
 
         self._keep(self._session.declare_queryable(key, answer))
 
-    def query(self, key: str, payload: bytes = b"", timeout: float = 2.0) -> list[bytes]:
-        """Payloads of the successful replies to a query on `key`."""
-        replies = self._session.get(key, payload=payload, timeout=timeout)
+    def query(self, key: str, payload: bytes = b"", timeout: float = 2.0, *, identify: bool = False) -> list[bytes]:
+        """Payloads of the successful replies to a query on `key`; with `identify` the query states
+        this session's id in its source info (what a queryable `with_requester` receives)."""
+        source = zenoh.SourceInfo(self._session.id, 0) if identify else None
+        replies = self._session.get(key, payload=payload, timeout=timeout, source_info=source)
         return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+    @property
+    def zid(self) -> str:
+        """This session's Zenoh id."""
+        return str(self._session.zid())
 
     def token(self, key: str) -> None:
         """Declare a liveliness token on `key`, alive until `close()`."""

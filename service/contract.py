@@ -101,6 +101,8 @@ KEYS: dict[str, tuple[str, str, str]] = {
     "apc/<id>/events": ("Event (+ EventRecord)", "service", "put, once each, after the log's fsync"),
     "apc/<id>/status": ("StatusReply", "service", "queryable: empty query → reply"),
     "apc/<id>/ops": ("OperatorRequest → OpReply", "service", "queryable: request → reply"),
+    "apc/<id>/ops/<role>": ("OperatorRequest → OpReply", "service", "queryable: request → reply; one key per "
+                            "role (operator, engineer), the router's access control decides who may send"),
     "apc/<id>/alive": ("—", "service", "liveliness token"),
 }
 

@@ -101,9 +101,10 @@ class Controller:
         self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()))
         self.writer.start()
         self.bus.queryable(self.keys.status, self._on_status)
-        self.bus.queryable(self.keys.ops, self._on_ops)
-        for role in ROLE_RANK:
-            self.bus.queryable(self.keys.ops_for(role), lambda payload, role=role: self._on_ops(payload, role))
+        # apc/<id>/ops is the operator's key; each role has its own (the router decides who may send on which).
+        for key, role in ((self.keys.ops, "operator"), *((self.keys.ops_for(r), r) for r in ROLE_RANK)):
+            self.bus.queryable(key, lambda payload, requester, role=role: self._on_ops(payload, role, requester),
+                               with_requester=True)
         self.bus.token(self.keys.apc_alive)
         hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
         self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
@@ -138,8 +139,9 @@ class Controller:
         status["rejected"] = dict(Counter(status["rejected"]) + Counter(self.meas_inbox.refused()))
         return json.dumps(status).encode()
 
-    def _on_ops(self, payload: bytes, role: Role = "operator") -> bytes:
-        parsed = parse_op(payload, role)  # size cap, parsing and the role check outside the scan lock
+    def _on_ops(self, payload: bytes, role: Role = "operator", requester: str | None = None) -> bytes:
+        # Size cap, parsing and the role check outside the scan lock.
+        parsed = parse_op(payload, role, requester)
         if parsed.request is None:  # refused before it could change anything: the scan lock is not needed
             reply, events, _ = self.sup.apply_op(parsed)
             state = None

@@ -69,13 +69,28 @@ class CommandRejected(_ServiceEvent):
     reason: str
 
 
-class OpApplied(_ServiceEvent):
+class _OpAudit(BaseModel):
+    """Who sent an operator request and what it changed (the audit fields of op_applied and
+    op_rejected; null in records written before they existed)."""
+
+    role: Literal["operator", "engineer"] | None = Field(None, description="the role of the key the request "
+                                                          "came on (apc/<id>/ops: operator)")
+    requester: str | None = Field(None, description="the querier's Zenoh id as its query states it (the query's "
+                                  "source info; `apc ctl` sends it), or null: the querier stated none")
+    before: dict[str, Any] | None = Field(None, description="status entries (dotted paths, e.g. setpoints.level) "
+                                          "as they were: op_applied: those it changed; op_rejected: those the "
+                                          "request names, or null when it was refused before it was read")
+    after: dict[str, Any] | None = Field(None, description="op_applied: the same entries after it; "
+                                         "op_rejected: null (nothing changed)")
+
+
+class OpApplied(_OpAudit, _ServiceEvent):
     kind: Literal["op_applied"] = "op_applied"
     level: Literal["INFO"] = "INFO"
     request: dict[str, Any]
 
 
-class OpRejected(_ServiceEvent):
+class OpRejected(_OpAudit, _ServiceEvent):
     kind: Literal["op_rejected"] = "op_rejected"
     level: Literal["WARN"] = "WARN"
     reason: str

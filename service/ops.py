@@ -75,20 +75,23 @@ class ParsedOp:
     error: str | None
     echo: str  # the start of the payload, for the event of a refused request
     role: Role = "operator"
+    # The querier's Zenoh id as its query states it (service.bus: the query's source info), or None.
+    requester: str | None = None
 
 
-def parse_op(payload: bytes, role: Role = "operator") -> ParsedOp:
+def parse_op(payload: bytes, role: Role = "operator", requester: str | None = None) -> ParsedOp:
     """Size cap, strict parsing, then the role check (`REQUIRED_ROLE`). Pure: safe on any thread,
     needs no lock."""
     echo = payload[:200].decode(errors="replace")
     if len(payload) > MAX_REQUEST_BYTES:
-        return ParsedOp(None, f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}", echo, role)
+        return ParsedOp(None, f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}", echo, role,
+                        requester)
     try:
         request = OpRequest.validate_json(payload)
     except ValidationError as err:
-        return ParsedOp(None, clip(f"malformed request: {describe(err)}"), echo, role)
+        return ParsedOp(None, clip(f"malformed request: {describe(err)}"), echo, role, requester)
     needed = REQUIRED_ROLE[request.op]
     if ROLE_RANK[role] < ROLE_RANK[needed]:
         return ParsedOp(None, f"not permitted: {request.op} needs the {needed} role; this request came on the "
-                        f"{role} key", echo, role)
-    return ParsedOp(request, None, echo, role)
+                        f"{role} key", echo, role, requester)
+    return ParsedOp(request, None, echo, role, requester)

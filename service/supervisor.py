@@ -24,6 +24,7 @@ from typing import Annotated, Any, Literal, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from service import audit
 from service.config import FtcsSection, ServiceConfig, check_against_model, measurement_ranges
 from service.controller import ControlCore, ScanResult
 from service.errors import describe
@@ -312,27 +313,36 @@ class Supervisor:
 
     # -- operator requests ----------------------------------------------------------------------
 
-    def handle_op(self, payload: bytes, role: Role = "operator") -> tuple[dict[str, Any], list[Any], bool]:
+    def handle_op(self, payload: bytes, role: Role = "operator",
+                  requester: str | None = None) -> tuple[dict[str, Any], list[Any], bool]:
         """Parse and apply one request (the daemon parses outside its lock: `parse_op`, then `apply_op`)."""
-        return self.apply_op(parse_op(payload, role))
+        return self.apply_op(parse_op(payload, role, requester))
 
     def apply_op(self, parsed: ParsedOp) -> tuple[dict[str, Any], list[Any], bool]:
-        """Apply a parsed request; returns (reply, events, retain). A rejected request changes nothing."""
+        """Apply a parsed request; returns (reply, events, retain). A rejected request changes nothing.
+        Its event is the audit record: the role, the requester and the status entries it changed
+        (service.audit)."""
         t_s, scan = self.last_t_s, self.counters.scans
         req = parsed.request
-        if req is None:
-            return self._op_rejected(parsed.error or "malformed request", parsed.echo, t_s, scan)
+        who = {"role": parsed.role, "requester": parsed.requester}
+        if req is None:  # refused before it was read (the daemon holds no lock for it): no values to show
+            return self._op_rejected(parsed.error or "malformed request", parsed.echo, t_s, scan, who)
+        before = audit.flatten(self.status())
         try:
             reason, events = self._apply(req, t_s, scan)
         except ValueError as err:
-            return self._op_rejected(clip(str(err)), parsed.echo, t_s, scan)
-        events.insert(0, OpApplied(t_s=t_s, scan=scan, request=req.model_dump(mode="json")))
+            named = audit.named(before, req.model_dump(mode="json"))
+            return self._op_rejected(clip(str(err)), parsed.echo, t_s, scan, who | {"before": named})
+        changed_from, changed_to = audit.changes(before, audit.flatten(self.status()))
+        events.insert(0, OpApplied(t_s=t_s, scan=scan, request=req.model_dump(mode="json"), **who,
+                                   before=changed_from, after=changed_to))
         return {"accepted": True, "reason": reason}, events, True
 
     @staticmethod
-    def _op_rejected(reason: str, echo: str, t_s: float, scan: int) -> tuple[dict[str, Any], list[Any], bool]:
+    def _op_rejected(reason: str, echo: str, t_s: float, scan: int,
+                     audit_fields: dict[str, Any]) -> tuple[dict[str, Any], list[Any], bool]:
         return {"accepted": False, "reason": reason}, [OpRejected(t_s=t_s, scan=scan, reason=reason,
-                                                                  request=echo)], False
+                                                                  request=echo, **audit_fields)], False
 
     def _apply(self, req: Any, t_s: float, scan: int) -> tuple[str, list[Any]]:
         if isinstance(req, SetSetpoint):

@@ -1,0 +1,82 @@
+"""The audit record of an operator request (op_applied / op_rejected): the role of its key, the
+requester, and the status entries it changed (before → after) or, refused, the ones it names."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from service import audit
+from service import model as model_io
+from service.config import ServiceConfig
+from service.events import OpApplied, OpRejected, parse_record, record
+from service.supervisor import Supervisor
+
+
+@pytest.fixture(scope="module")
+def csth() -> tuple[ServiceConfig, model_io.InnovationsModel]:
+    cfg = ServiceConfig.builtin_csth()
+    return cfg, model_io.load(cfg.model)
+
+
+def _op(sup: Supervisor, request: dict, role: str = "operator", requester: str | None = "7a3f") -> tuple[dict, object]:
+    reply, events, _ = sup.handle_op(json.dumps(request).encode(), role, requester)  # type: ignore[arg-type]
+    ev = events[0]
+    assert parse_record(record(ev)) == ev  # the record round-trips through the log's form
+    return reply, ev
+
+
+def test_an_applied_setpoint_records_role_requester_and_the_value_before_and_after(csth) -> None:
+    sup = Supervisor(*csth)
+    _op(sup, {"op": "set_setpoint", "signal": "level", "value": 12.0})
+    reply, ev = _op(sup, {"op": "set_setpoint", "signal": "level", "value": 12.5})
+    assert reply["accepted"] and isinstance(ev, OpApplied)
+    assert (ev.role, ev.requester) == ("operator", "7a3f")
+    assert ev.before == {"setpoints.level": 12.0} and ev.after == {"setpoints.level": 12.5}
+
+
+def test_only_what_changed_is_recorded_for_each_op(csth) -> None:
+    sup = Supervisor(*csth)
+    u_before = sup.status()["manual_outputs"]["steam_valve"]
+    _, ev = _op(sup, {"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 11.0}})
+    assert ev.before == {"mode": "auto", "manual_outputs.steam_valve": u_before}
+    assert ev.after == {"mode": "manual", "manual_outputs.steam_valve": 11.0}
+    _, ev = _op(sup, {"op": "set_ftcs", "enabled": False}, role="engineer", requester=None)
+    assert (ev.role, ev.requester, ev.before, ev.after) == ("engineer", None, {"ftcs": True}, {"ftcs": False})
+    _, ev = _op(sup, {"op": "set_setpoint", "signal": "level", "value": sup.status()["setpoints"]["level"]})
+    assert ev.before == {} and ev.after == {}  # applied, but it changed nothing
+
+
+def test_a_rejected_request_records_the_values_it_names_and_no_after(csth) -> None:
+    sup = Supervisor(*csth)
+    _op(sup, {"op": "set_setpoint", "signal": "level", "value": 12.0})
+    status = sup.status()
+    reply, ev = _op(sup, {"op": "set_setpoint", "signal": "level", "value": 1000.0})
+    assert not reply["accepted"] and isinstance(ev, OpRejected)
+    assert ev.before == {f"setpoints.{n}": v for n, v in status["setpoints"].items()} and ev.after is None
+    assert sup.status() == status
+    _, ev = _op(sup, {"op": "reset_compensation", "location": "sensor:bogus"}, role="engineer")
+    assert ev.before == {f"compensation.{loc}": v for loc, v in status["compensation"].items()}
+
+
+def test_a_request_refused_before_it_was_read_has_no_values(csth) -> None:
+    sup = Supervisor(*csth)
+    reply, ev = _op(sup, {"op": "set_ftcs", "enabled": False}, role="operator")  # needs the engineer role
+    assert not reply["accepted"] and "engineer" in reply["reason"]
+    assert (ev.role, ev.requester, ev.before, ev.after) == ("operator", "7a3f", None, None)
+
+
+def test_changes_and_named_on_views_of_other_ops() -> None:
+    """The generic rule on status fields other branches add (limits, cv_enabled, alarms)."""
+    before = audit.flatten({"limits": {"level": {"low": 3.0, "high": 20.0}}, "cv_enabled": {"level": True},
+                            "alarms": [{"alarm": "a1", "state": "active_unacknowledged"}], "mode": "auto"})
+    after = audit.flatten({"limits": {"level": {"low": 4.0, "high": 20.0}}, "cv_enabled": {"level": True},
+                           "alarms": [{"alarm": "a1", "state": "active_acknowledged"}], "mode": "auto"})
+    assert audit.changes(before, after) == (
+        {"limits.level.low": 3.0, "alarms": [{"alarm": "a1", "state": "active_unacknowledged"}]},
+        {"limits.level.low": 4.0, "alarms": [{"alarm": "a1", "state": "active_acknowledged"}]})
+    assert audit.named(before, {"op": "set_cv", "signal": "level", "enabled": False}) == {
+        "limits.level.low": 3.0, "limits.level.high": 20.0, "cv_enabled.level": True}
+    assert set(audit.named(before, {"op": "ack_alarm", "alarm": "a1"})) == {"alarms"}
+    assert audit.changes({"a": 1}, {"b": 2}) == ({"a": 1, "b": None}, {"a": None, "b": 2})
