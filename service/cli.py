@@ -22,6 +22,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("service.demo", "the demo: emulator + service over Zenoh, sequential CSTH faults"),
     "state": ("service.state_cli", "show or reset the service's retained state (apc state show|reset --state-dir DIR)"),
     "bench": ("service.bench", "benchmarks that print figures (apc bench core | fleet)"),
+    "ctl": ("service.ctl", "the operators' and engineers' console of a running service: status, events, "
+            "setpoints, modes, limits, CV/MV, alarms, FTCS (apc ctl ACTION --help)"),
     "bridge": ("service.opcua.cli", "gateway to a plant's OPC UA server (apc bridge opcua --config FILE)"),
 }
 
