@@ -33,7 +33,7 @@ ZENOH_DIR = DOCKER / "zenoh"
 APC = Path(sys.executable).with_name("apc")
 RERUN = Path(sys.executable).with_name("rerun")
 CLIENTS = {"zenoh-service.json5": "apc-service", "zenoh-plant.json5": "plant-emulator",
-           "zenoh-operator.json5": "operator"}
+           "zenoh-operator.json5": "operator", "zenoh-engineer.json5": "engineer", "zenoh-viewer.json5": "viewer"}
 
 
 # ---- a parser for the YAML subset of compose.yaml ----

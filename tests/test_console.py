@@ -1,0 +1,185 @@
+"""`apc ctl` against a fake service: the request JSON of every action exactly as the shared contract
+names it, the key of each role, and the exit code of each outcome (applied, rejected, not durable,
+no reply with and without the service's liveliness token, usage errors). One test goes over Zenoh
+on loopback to a fake queryable that records what arrived; the real service behind the secured
+router is tests/test_console_hil.py."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from service import cli, ctl
+from service.bus import Bus
+from service.ops import OpRequest
+from service.wire import Keys
+
+KEYS = Keys("csth")
+
+
+def _args(*argv: str):
+    return cli.build_parser().parse_args(["ctl", *argv])
+
+
+# The wire names of docs/messages.md and the brief's shared contract (limits, alarms branches).
+EXPECTED = [
+    (["set-setpoint", "level", "12.5"], {"op": "set_setpoint", "signal": "level", "value": 12.5}),
+    (["mode", "auto"], {"op": "set_mode", "mode": "auto"}),
+    (["mode", "manual", "--output", "steam_valve=11.5", "--output", "level_setpoint=12"],
+     {"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 11.5, "level_setpoint": 12.0}}),
+    (["ftcs", "on"], {"op": "set_ftcs", "enabled": True}),
+    (["ftcs", "off"], {"op": "set_ftcs", "enabled": False}),
+    (["reset-compensation", "sensor:temperature"], {"op": "reset_compensation", "location": "sensor:temperature"}),
+    (["limits", "level", "--low", "3", "--high", "20.5"],
+     {"op": "set_limits", "variable": "level", "low": 3.0, "high": 20.5}),
+    (["cv", "temperature", "disable"], {"op": "set_cv", "signal": "temperature", "enabled": False}),
+    (["cv", "temperature", "enable"], {"op": "set_cv", "signal": "temperature", "enabled": True}),
+    (["mv", "steam_valve", "out"], {"op": "set_mv", "signal": "steam_valve", "in_service": False}),
+    (["mv", "steam_valve", "in"], {"op": "set_mv", "signal": "steam_valve", "in_service": True}),
+    (["alarms", "ack", "fault_isolated"], {"op": "ack_alarm", "alarm": "fault_isolated"}),
+    (["alarms", "shelve", "fault_isolated", "--for", "600", "--reason", "valve in maintenance"],
+     {"op": "shelve_alarm", "alarm": "fault_isolated", "duration_s": 600.0, "reason": "valve in maintenance"}),
+    (["alarms", "unshelve", "fault_isolated"], {"op": "unshelve_alarm", "alarm": "fault_isolated"}),
+]
+
+
+@pytest.mark.parametrize(("argv", "request_json"), EXPECTED, ids=[" ".join(a) for a, _ in EXPECTED])
+def test_each_action_builds_the_contract_request(argv: list[str], request_json: dict) -> None:
+    request = ctl.request_of(_args(*argv))
+    assert json.dumps(request) == json.dumps(request_json)  # field names, types and order
+    if request_json["op"] in ("set_setpoint", "set_mode", "set_ftcs", "reset_compensation"):
+        OpRequest.validate_json(json.dumps(request))  # the service's strict parser takes it
+
+
+@pytest.mark.parametrize("argv", [
+    ["mode", "auto", "--output", "steam_valve=11"], ["alarms", "shelve", "x", "--for", "60"],
+    ["alarms", "ack"], ["alarms", "list", "x"], ["alarms", "ack", "x", "--reason", "r"],
+])
+def test_arguments_that_make_no_request_are_usage_errors(argv: list[str], capsys) -> None:
+    assert cli.main(["ctl", *argv, "--connect", "tcp/127.0.0.1:1", "--no-multicast"]) == ctl.EXIT_USAGE
+    assert "apc ctl:" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["set-setpoint", "level", "nan"], ["mode", "manual", "--output", "steam_valve"],
+                                  ["ftcs", "maybe"], ["status", "--role", "viewer"]])
+def test_arguments_that_do_not_parse_exit_2(argv: list[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["ctl", *argv])
+    assert exit_.value.code == ctl.EXIT_USAGE
+
+
+def test_an_unreadable_config_exits_2(tmp_path: Path, capsys) -> None:
+    assert cli.main(["ctl", "status", "--config", str(tmp_path / "missing.toml")]) == ctl.EXIT_USAGE
+    assert "missing.toml" in capsys.readouterr().err
+
+
+class FakeLink:
+    """A service that answers with `replies` (none: silent) and whose token is or is not alive."""
+
+    def __init__(self, replies: list[dict], alive: bool) -> None:
+        self.replies, self.alive = replies, alive
+        self.sent: list[tuple[str, bytes, bool]] = []
+
+    def query(self, key: str, payload: bytes = b"", timeout: float = 2.0, *, identify: bool = False) -> list[bytes]:
+        self.sent.append((key, payload, identify))
+        return [json.dumps(r).encode() for r in self.replies]
+
+    def wait_for_token(self, key: str, timeout: float) -> bool:
+        assert key == KEYS.apc_alive
+        return self.alive
+
+    def on_payload(self, key: str, callback: Callable[[bytes], None]) -> None:
+        raise AssertionError("not subscribed in these tests")
+
+
+OUTCOMES = [
+    ([{"accepted": True, "reason": "setpoint level = 12.5", "durable": True}], True, ctl.EXIT_APPLIED, "applied"),
+    ([{"accepted": True, "reason": "setpoint level = 12.5", "durable": False}], True, ctl.EXIT_NOT_DURABLE,
+     "not confirmed on disk"),
+    ([{"accepted": False, "reason": "value: 99 outside [3.6, 21.0]", "durable": True}], True, ctl.EXIT_REJECTED,
+     "rejected: value: 99"),
+    ([], False, ctl.EXIT_ABSENT, "the service is not running"),
+    ([], True, ctl.EXIT_NO_ANSWER, "may not send on apc/csth/ops/engineer"),
+    # A standby answering beside the primary: applied by one is applied.
+    ([{"accepted": False, "reason": "standby", "durable": True},
+      {"accepted": True, "reason": "setpoint level = 12.5", "durable": True}], True, ctl.EXIT_APPLIED, "applied"),
+]
+
+
+@pytest.mark.parametrize(("replies", "alive", "code", "says"), OUTCOMES,
+                         ids=["applied", "not-durable", "rejected", "absent", "no-answer", "two-replies"])
+def test_exit_code_and_message_of_each_outcome(replies, alive, code, says, capsys) -> None:
+    link = FakeLink(replies, alive)
+    assert ctl.execute(_args("set-setpoint", "level", "12.5", "--role", "engineer"), link, KEYS) == code
+    out = capsys.readouterr()
+    assert says in out.out + out.err
+    assert link.sent == [("apc/csth/ops/engineer", b'{"op": "set_setpoint", "signal": "level", "value": 12.5}',
+                          True)]
+
+
+def test_the_role_picks_the_key_and_an_underprivileged_request_is_still_sent(capsys) -> None:
+    link = FakeLink([{"accepted": False, "reason": "not permitted: set_ftcs needs the engineer role",
+                      "durable": True}], alive=True)
+    assert ctl.execute(_args("ftcs", "off"), link, KEYS) == ctl.EXIT_REJECTED
+    assert link.sent[0][0] == "apc/csth/ops/operator"
+    assert "needs the engineer role (--role engineer)" in capsys.readouterr().err  # said before sending
+
+
+def test_status_table_json_and_alarms(capsys) -> None:
+    status = {"plant_id": "csth", "mode": "auto", "ftcs": True, "plant_time_s": 42.0, "scans": 43,
+              "setpoints": {"level": 12.5}, "last_command": {"steam_valve": 11.8},
+              "manual_outputs": {"steam_valve": 11.0}, "compensation": {"sensor:level": 0.4},
+              "compensation_interval_95": {"sensor:level": [0.3, 0.5]},
+              "limits": {"level": {"low": 3.0, "high": 20.0, "target_low": 3.0, "target_high": 20.0}},
+              "cv_enabled": {"level": False}, "mv_in_service": {"steam_valve": True},
+              "alarms": [{"alarm": "fault_isolated", "priority": 1, "state": "active_unacknowledged",
+                          "shelved_until_s": None, "shelve_reason": None, "text": "sensor bias", "since_s": 40.0}]}
+    assert ctl.execute(_args("status", "--json"), FakeLink([status], True), KEYS) == ctl.EXIT_APPLIED
+    assert json.loads(capsys.readouterr().out) == status
+    assert ctl.execute(_args("status"), FakeLink([status], True), KEYS) == ctl.EXIT_APPLIED
+    table = capsys.readouterr().out
+    assert "mode auto" in table and "1 not normal of 1" in table
+    assert [line.split() for line in table.splitlines() if line.startswith("level ")] == [
+        ["level", "12.5", "3", "20", "no"]]
+    assert ctl.execute(_args("alarms", "list"), FakeLink([status], True), KEYS) == ctl.EXIT_APPLIED
+    assert "active_unacknowledged" in capsys.readouterr().out
+    del status["alarms"]
+    assert ctl.execute(_args("alarms", "list"), FakeLink([status], True), KEYS) == ctl.EXIT_REJECTED
+    assert ctl.execute(_args("status"), FakeLink([], False), KEYS) == ctl.EXIT_ABSENT
+
+
+def test_an_event_line_and_an_unknown_kind() -> None:
+    line = ctl.format_event({"id": 7, "kind": "mode_changed", "level": "INFO", "t_s": 12.0, "scan": 3,
+                             "operator_visible": True, "previous": "auto", "mode": "manual"})
+    assert line == "#7  t=12  INFO  mode_changed: previous=auto, mode=manual"
+    line = ctl.format_event({"id": 8, "kind": "alarm_changed", "level": "WARN", "t_s": 13.0, "scan": 4,
+                             "alarm": "a1", "state": "active_acknowledged"})
+    assert line == "#8  t=13  WARN  alarm_changed: alarm=a1, state=active_acknowledged"
+
+
+@pytest.mark.hil
+def test_over_zenoh_a_fake_queryable_gets_the_request_and_the_requester(free_port, zenoh_loopback, capsys) -> None:
+    port = free_port()
+    received: list[tuple[str, bytes, str | None]] = []
+    with Bus(zenoh_loopback(listen=port)) as service:
+        for role in ("operator", "engineer"):
+            service.queryable(KEYS.ops_for(role), lambda payload, requester, role=role: (
+                received.append((role, payload, requester)) or
+                b'{"accepted": true, "reason": "recorded", "durable": true}'), with_requester=True)
+        service.token(KEYS.apc_alive)
+        flags = ["--connect", f"tcp/127.0.0.1:{port}", "--no-multicast"]
+        assert cli.main(["ctl", "limits", "level", "--low", "3", "--high", "20", *flags]) == ctl.EXIT_APPLIED
+        assert cli.main(["ctl", "alarms", "ack", "a1", "--role", "engineer", *flags]) == ctl.EXIT_APPLIED
+        with Bus(zenoh_loopback(connect=[port])) as console:
+            assert ctl.execute(_args("mv", "steam_valve", "out"), console, KEYS) == ctl.EXIT_APPLIED
+            console_zid = console.zid
+        assert cli.main(["ctl", "status", "--timeout", "0.5", *flags]) == ctl.EXIT_NO_ANSWER  # no status queryable
+    assert [(r, json.loads(p)) for r, p, _ in received] == [
+        ("operator", {"op": "set_limits", "variable": "level", "low": 3.0, "high": 20.0}),
+        ("engineer", {"op": "ack_alarm", "alarm": "a1"}),
+        ("operator", {"op": "set_mv", "signal": "steam_valve", "in_service": False})]
+    assert received[2][2] == console_zid and received[0][2] not in (None, console_zid)
+    assert "applied: recorded" in capsys.readouterr().out
