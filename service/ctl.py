@@ -359,15 +359,21 @@ def watch_events(link: Link, keys: Keys, follow: bool, listen_s: float, as_json:
               file=sys.stderr)
     end = time.monotonic() + listen_s
     while follow or time.monotonic() < end:
-        payload = inbox.get(0.2)
-        if payload is None:
-            continue
-        try:
-            rec = json.loads(payload)
-        except ValueError:
-            continue
-        print(json.dumps(rec) if as_json else format_event(rec), flush=True)
+        show(inbox.get(0.2), as_json)
+    for payload in inbox.drain():  # what arrived by the end
+        show(payload, as_json)
     return EXIT_APPLIED
+
+
+def show(payload: bytes | None, as_json: bool) -> None:
+    """Print one published event record (nothing for a payload that is not JSON)."""
+    if payload is None:
+        return
+    try:
+        rec = json.loads(payload)
+    except ValueError:
+        return
+    print(json.dumps(rec) if as_json else format_event(rec), flush=True)
 
 
 def execute(args: argparse.Namespace, link: Link, keys: Keys) -> int:

@@ -92,7 +92,9 @@ class FakeLink:
         return self.alive
 
     def on_payload(self, key: str, callback: Callable[[bytes], None]) -> None:
-        raise AssertionError("not subscribed in these tests")
+        assert key == KEYS.events
+        for rec in self.replies:  # published as soon as the subscription is declared
+            callback(json.dumps(rec).encode())
 
 
 OUTCOMES = [
@@ -183,3 +185,31 @@ def test_over_zenoh_a_fake_queryable_gets_the_request_and_the_requester(free_por
         ("operator", {"op": "set_mv", "signal": "steam_valve", "in_service": False})]
     assert received[2][2] == console_zid and received[0][2] not in (None, console_zid)
     assert "applied: recorded" in capsys.readouterr().out
+
+
+def test_events_prints_what_was_published_while_it_listened(capsys) -> None:
+    records = [{"id": 7, "kind": "mode_changed", "level": "INFO", "t_s": 12.0, "scan": 3, "operator_visible": True,
+                "previous": "auto", "mode": "manual"},
+               {"id": 8, "kind": "fallback_left", "level": "INFO", "t_s": 13.0, "scan": 4, "operator_visible": True,
+                "healthy_scans": 5}]
+    assert ctl.execute(_args("events", "--for", "0"), FakeLink(records, alive=False), KEYS) == ctl.EXIT_APPLIED
+    out = capsys.readouterr()
+    assert out.out.splitlines() == ["#7  t=12  INFO  mode_changed: previous=auto, mode=manual",
+                                    "#8  t=13  INFO  fallback_left: healthy_scans=5"]
+    assert "not running" in out.err
+    assert ctl.execute(_args("events", "--for", "0", "--json"), FakeLink(records, alive=True), KEYS) == 0
+    assert [json.loads(line) for line in capsys.readouterr().out.splitlines()] == records
+
+
+def test_the_console_uses_the_service_endpoints_but_not_its_identity(tmp_path: Path) -> None:
+    from service.settings import ZenohSettings
+
+    service = ZenohSettings(mode="peer", listen=["tcp/0.0.0.0:7447", "tcp/[::]:7448"], connect=["tcp/10.0.0.5:7447"],
+                            multicast_scouting=False, config_file=tmp_path / "zenoh-service.json5",
+                            user="apc-service", password="secret")
+    mine = ctl.client_zenoh_settings(service, _args("status"))
+    assert mine.model_dump(exclude_unset=True) == {
+        "connect": ["tcp/10.0.0.5:7447", "tcp/127.0.0.1:7447", "tcp/[::1]:7448"], "multicast_scouting": False}
+    profile = tmp_path / "zenoh-operator.json5"
+    mine = ctl.client_zenoh_settings(service, _args("status", "--zenoh-config", str(profile), "--connect", "tcp/r:1"))
+    assert (mine.config_file, mine.connect, mine.user, mine.listen) == (profile, ["tcp/r:1"], None, [])
