@@ -82,6 +82,14 @@ def finite_float(text: str) -> float:
     return value
 
 
+def positive_seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds above 0."""
+    value = finite_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: must be above 0")
+    return value
+
+
 def name_value(text: str) -> tuple[str, float]:
     """An argparse type: NAME=VALUE with a finite number."""
     name, sep, value = text.partition("=")
@@ -97,7 +105,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--role", choices=tuple(ROLE_RANK), default="operator",
                    help="send requests on this role's key apc/<id>/ops/<role> (default operator); the router "
                         "decides whether this identity may send there, the service what the role may do")
-    p.add_argument("--timeout", type=finite_float, default=3.0, help="seconds to wait for a reply (default 3)")
+    p.add_argument("--timeout", type=positive_seconds, default=3.0, help="seconds to wait for a reply (default 3)")
     p.add_argument("--json", action="store_true", help="print the reply, the status or the events as JSON")
     add_zenoh_arguments(p)
 

@@ -64,7 +64,8 @@ def test_arguments_that_make_no_request_are_usage_errors(argv: list[str], capsys
 
 
 @pytest.mark.parametrize("argv", [["set-setpoint", "level", "nan"], ["mode", "manual", "--output", "steam_valve"],
-                                  ["ftcs", "maybe"], ["status", "--role", "viewer"]])
+                                  ["ftcs", "maybe"], ["status", "--role", "viewer"],
+                                  ["status", "--timeout", "0"]])
 def test_arguments_that_do_not_parse_exit_2(argv: list[str]) -> None:
     with pytest.raises(SystemExit) as exit_:
         cli.main(["ctl", *argv])
