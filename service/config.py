@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 from service.errors import describe
 from service.ftcs import FtcsConfig
 from service.ftcs.locations import parse_location
+from service.limits import LimitsSection, check_limits
 from service.model import InnovationsModel
 from service.mpc import MpcConfig
 from service.paths import shipped_model_path
@@ -96,6 +97,7 @@ class ServiceConfig(BaseModel):
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     rerun: RerunSettings | None = None
     eventlog: EventLogSettings = Field(default_factory=EventLogSettings)
+    limits: LimitsSection = Field(default_factory=LimitsSection)
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 
@@ -241,6 +243,8 @@ def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str
             "(the predictor steps once per scan; identify the model at the scan period)")
     if errors:
         raise ConfigError("\n".join(errors))
+    for name, text in check_limits(cfg.limits, ctl, outputs, inputs):  # the sizes fit the model now
+        err("limits", name, text)
 
     def limit(values: list[float | None] | None, i: int, missing: float) -> float:
         return missing if values is None or values[i] is None else float(values[i])

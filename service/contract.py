@@ -80,6 +80,11 @@ class StatusReply(BaseModel):
     scan_errors: int
     period_s: float
     time_scale: float
+    limits: dict[str, dict[str, float | None]] = Field(
+        description="per CV and MV: low/high in force and target_low/target_high (the last set_limits, ramped "
+        "toward); null: no limit on that side")
+    cv_enabled: dict[str, bool] = Field(description="per controlled output: in the controller's cost and limits")
+    mv_in_service: dict[str, bool] = Field(description="per manipulated input: in service (false: held)")
 
 
 class EventRecord(BaseModel):

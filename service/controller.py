@@ -48,12 +48,12 @@ class ControlCore:
 
     def __init__(
         self, model: InnovationsModel, mpc_config: MpcConfig, ftcs_config: FtcsConfig | None = None,
-        ftcs_enabled: bool = True, ftcs_settle_scans: int = 0,
+        ftcs_enabled: bool = True, ftcs_settle_scans: int = 0, limitable_outputs: np.ndarray | None = None,
     ) -> None:
         self.model = model
         self.mpc_config = mpc_config
         self.aug = augment(model, mpc_config.formulation, mpc_config.q_disturbance)
-        self.problem = MpcProblem.from_config(mpc_config, model)
+        self.problem = MpcProblem.from_config(mpc_config, model, limitable_outputs)
         self.predictor = Predictor(self.aug)
         self.mpc = Mpc(self.aug, self.problem)
         self.ftcs = FaultTolerance(model, ftcs_config) if ftcs_config is not None else None
@@ -64,6 +64,8 @@ class ControlCore:
             self._j_sensor = signatures(a.phi, a.gamma, a.c, a.k, horizon, "sensor")[1]
             self._j_actuator = signatures(a.phi, a.gamma, a.c, a.k, horizon, "actuator")[1]
         self.u_prev = np.zeros(model.m)  # last applied command, deviation
+        # The input bounds in force (deviation): the configured limits until `set_limits`.
+        self._u_low, self._u_high = self.problem.u_low.copy(), self.problem.u_high.copy()
         self._bu = np.zeros(model.m)  # actuator compensation in force in the MPC
         self.ftcs_settle_scans = ftcs_settle_scans
         self.settling = ftcs_settle_scans  # scans left in which the FDI predictor only tracks
@@ -78,15 +80,27 @@ class ControlCore:
 
     @property
     def u_low(self) -> np.ndarray:
-        return self.problem.u_low + self.model.u0
+        """The input bounds in force (absolute): the configured limits, or those of `set_limits`."""
+        return self._u_low + self.model.u0
 
     @property
     def u_high(self) -> np.ndarray:
-        return self.problem.u_high + self.model.u0
+        return self._u_high + self.model.u0
 
     def clip_command(self, u: np.ndarray) -> np.ndarray:
-        """Absolute command clipped to the hard input limits."""
+        """Absolute command clipped to the hard input limits in force."""
         return np.clip(u, self.u_low, self.u_high)
+
+    def set_limits(self, u_low: np.ndarray, u_high: np.ndarray, y_low: np.ndarray, y_high: np.ndarray) -> None:
+        """The limits in force from this scan on (absolute; ±inf: none); an input with low = high is held."""
+        model = self.model
+        self.mpc.set_limits(np.asarray(u_low) - model.u0, np.asarray(u_high) - model.u0,
+                            np.asarray(y_low) - model.y0, np.asarray(y_high) - model.y0)
+        self._u_low, self._u_high = np.asarray(u_low) - model.u0, np.asarray(u_high) - model.u0
+
+    def set_outputs_enabled(self, enabled: np.ndarray) -> None:
+        """Outputs in the controller's cost and limits (True) or left out (False; still predicted)."""
+        self.mpc.set_outputs_enabled(enabled)
 
     def _actuator_compensation(self) -> np.ndarray:
         if not self.ftcs_enabled:

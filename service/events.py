@@ -109,9 +109,19 @@ class Restarted(_ServiceEvent):
     compensation: dict[str, float]
 
 
+class VariableTakenOut(_ServiceEvent):
+    """The service took a CV out of the controller or an MV out of service by itself
+    (`[limits] auto_take_out`); an operator puts it back with set_cv / set_mv."""
+
+    kind: Literal["variable_taken_out"] = "variable_taken_out"
+    level: Literal["WARN"] = "WARN"
+    variable: str
+    reason: str
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
-    | ModeChanged | WatchdogStall | ScanError | Restarted
+    | ModeChanged | WatchdogStall | ScanError | Restarted | VariableTakenOut
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

@@ -14,7 +14,7 @@ operator sets them) is converted with the model's operating point.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -23,7 +23,7 @@ from scipy.optimize import lsq_linear
 
 from service.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation
 from service.model import InnovationsModel
-from service.qp import QpInstance, QpProblem, condense, condition
+from service.qp import CondensedQp, QpInstance, QpProblem, Scaling, condense, condition
 from service.qpsolvers import DaqpSolver, OsqpSolver, QpSolver, QpSolverName
 
 
@@ -129,7 +129,9 @@ class MpcProblem(QpProblem):
     """A configuration resolved against a model: deviation-variable arrays."""
 
     @classmethod
-    def from_config(cls, cfg: MpcConfig, model: InnovationsModel) -> MpcProblem:
+    def from_config(cls, cfg: MpcConfig, model: InnovationsModel,
+                    limitable: np.ndarray | None = None) -> MpcProblem:
+        """`limitable`: the outputs whose limits may be set at run time (`QpProblem.limitable`)."""
         m, r = model.m, model.r
         cfg.check_sizes(m, r)
         zeros_m = np.zeros(m)
@@ -142,7 +144,7 @@ class MpcProblem(QpProblem):
             du_max=_vector(cfg.du_max, m, np.inf, zeros_m),
             y_low=_vector(cfg.y_low, r, -np.inf, model.y0), y_high=_vector(cfg.y_high, r, np.inf, model.y0),
             slack_linear=cfg.slack_linear, slack_quadratic=cfg.slack_quadratic,
-            solver=cfg.solver, max_iter=cfg.max_iter, eps=cfg.eps,
+            solver=cfg.solver, max_iter=cfg.max_iter, eps=cfg.eps, limitable=limitable,
         )
 
 
@@ -155,6 +157,13 @@ class MpcResult:
     slack: np.ndarray  # output-limit violation per constrained output (0 when limits are met)
 
 
+@dataclass(frozen=True)
+class _Variant:
+    qp: CondensedQp
+    scale: Scaling
+    solver: QpSolver
+
+
 class Mpc:
     """Set up once from (augmented model, problem); then `solve` each scan."""
 
@@ -162,11 +171,13 @@ class Mpc:
         self.aug, self.prob = aug, prob
         r, m, na = aug.c.shape[0], aug.gamma.shape[1], aug.na
         self.m, self.r, self.q = m, r, prob.q
-        qp = condense(aug, prob)
-        self._qp = qp
-        self._scale, h, a = condition(qp)
-        self._solver: QpSolver = (DaqpSolver(h, a, prob.max_iter) if prob.solver == "daqp"
-                                  else OsqpSolver(h, a, prob.max_iter, prob.eps))
+        # One QP per set of outputs in the cost (`set_outputs_enabled`): WE is in H, so each set has its
+        # own H, scaling and solver, built the first time it is used and kept (A and the bounds are shared).
+        self._variants: dict[tuple[bool, ...], _Variant] = {}
+        self._enabled = np.ones(r, dtype=bool)
+        self._we = prob.we
+        self._use_variant()
+        qp = self._qp
         self._v = np.zeros(na + 2 * r + 2 * m)
         self._iz, self._iy, self._ir = slice(0, na), slice(na, na + r), slice(na + r, na + 2 * r)
         self._iu, self._ius = slice(na + 2 * r, na + 2 * r + m), slice(na + 2 * r + m, na + 2 * r + 2 * m)
@@ -181,7 +192,11 @@ class Mpc:
         self._rate_limited = qp.n_rate > 0
         self._no_slack = np.zeros(0)
         self._offset = np.zeros(m)
+        # Limits in force (`set_limits`; the configured ones until then), deviation variables.
+        self._limit_u_low, self._limit_u_high = prob.u_low.copy(), prob.u_high.copy()
+        self._limit_y_low, self._limit_y_high = prob.y_low.copy(), prob.y_high.copy()
         self._u_low, self._u_high = prob.u_low.copy(), prob.u_high.copy()
+        self._y_high_rows, self._y_low_rows = qp.y_high_rows.copy(), qp.y_low_rows.copy()
         self._plan: np.ndarray | None = None  # previous solution's moves, deviation variables (q × m)
         self._warm = np.zeros(nm + qp.soft.size)  # the previous solution shifted one scan (OSQP's start)
         # Steady-state target data (only used when WS ≠ 0).
@@ -195,9 +210,66 @@ class Mpc:
         self.last_solution: np.ndarray | None = None
         self.last_solve_s = 0.0  # wall time of the last bare solve (statistics, benchmarks)
 
+    def _use_variant(self) -> None:
+        """Make the QP of the outputs enabled now the one solved (built on first use, then cached)."""
+        key = tuple(bool(e) for e in self._enabled)
+        if key not in self._variants:
+            prob = self.prob if all(key) else replace(self.prob, we=self.prob.we * self._enabled)
+            qp = condense(self.aug, prob)
+            scale, h, a = condition(qp)
+            solver: QpSolver = (DaqpSolver(h, a, prob.max_iter) if prob.solver == "daqp"
+                                else OsqpSolver(h, a, prob.max_iter, prob.eps))
+            self._variants[key] = _Variant(qp, scale, solver)
+        variant = self._variants[key]
+        self._qp, self._scale, self._solver = variant.qp, variant.scale, variant.solver
+
+    @property
+    def outputs_enabled(self) -> np.ndarray:
+        return self._enabled.copy()
+
+    def set_outputs_enabled(self, enabled: np.ndarray) -> None:
+        """Outputs in the controller (True) or left out (False): an output left out has no weight in
+        the cost and its limit rows are relaxed; it is still predicted (`predicted_outputs`)."""
+        enabled = np.asarray(enabled, dtype=bool)
+        if enabled.shape != (self.r,):
+            raise ValueError(f"enabled: {enabled.size} entries, the model has {self.r} outputs")
+        if np.array_equal(enabled, self._enabled):
+            return
+        self._enabled = enabled.copy()
+        self._we = self.prob.we * self._enabled
+        self._use_variant()
+        self._apply_output_limits()
+
+    def set_limits(self, u_low: np.ndarray, u_high: np.ndarray, y_low: np.ndarray, y_high: np.ndarray) -> None:
+        """The limits in force this scan (deviation variables; ±inf: none). Only bound vectors change:
+        an output limit needs a row (a limit configured on that side, or `QpProblem.limitable`)."""
+        y_low, y_high = np.asarray(y_low, dtype=float), np.asarray(y_high, dtype=float)
+        qp = self._qp
+        for name, limit, outputs in (("y_high", y_high, qp.high_outputs), ("y_low", y_low, qp.low_outputs)):
+            rowless = np.isfinite(limit) & ~np.isin(np.arange(self.r), outputs)
+            if rowless.any():
+                raise ValueError(f"{name}: output {int(np.flatnonzero(rowless)[0])} has no limit rows in this QP")
+        self._limit_u_low, self._limit_u_high = np.array(u_low, dtype=float), np.array(u_high, dtype=float)
+        self._limit_y_low, self._limit_y_high = y_low.copy(), y_high.copy()
+        self._apply_input_bounds()
+        self._apply_output_limits()
+
+    def _apply_input_bounds(self) -> None:
+        self._u_low = self._limit_u_low + self._offset
+        self._u_high = self._limit_u_high + self._offset
+        nm = self._qp.n_moves
+        self._x_low[:nm] = np.tile(self._u_low, self.q)
+        self._x_high[:nm] = np.tile(self._u_high, self.q)
+
+    def _apply_output_limits(self) -> None:
+        qp = self._qp
+        high = np.where(self._enabled, self._limit_y_high, np.inf)
+        low = np.where(self._enabled, self._limit_y_low, -np.inf)
+        self._y_high_rows, self._y_low_rows = high[qp.high_outputs], low[qp.low_outputs]
+
     def steady_target(self, r: np.ndarray, d_hat: np.ndarray) -> np.ndarray:
         """us,k: inputs within limits whose steady state best meets the setpoint (weights WE)."""
-        w = np.sqrt(np.maximum(self.prob.we, 1e-12))
+        w = np.sqrt(np.maximum(self._we, 1e-12))
         res = lsq_linear(w[:, None] * self._g_ss, w * (r - self._g_d @ d_hat), bounds=(self._u_low, self._u_high),
                          method="bvls")
         return res.x
@@ -209,11 +281,7 @@ class Mpc:
         caller passes and receives true inputs. Only bound vectors change.
         """
         self._offset = np.asarray(offset, dtype=float).copy()
-        self._u_low = self.prob.u_low + self._offset
-        self._u_high = self.prob.u_high + self._offset
-        nm = self._qp.n_moves
-        self._x_low[:nm] = np.tile(self._u_low, self.q)
-        self._x_high[:nm] = np.tile(self._u_high, self.q)
+        self._apply_input_bounds()
 
     def move_box(self, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval allowed for this scan's (true-input) move given the last applied input."""
@@ -252,9 +320,9 @@ class Mpc:
             self._a_low[:m] = u_prev - self.prob.du_max
             self._a_high[:m] = u_prev + self.prob.du_max
         if qp.n_high:
-            self._a_high[self._high_rows] = qp.y_high_rows - qp.psi_high @ z
+            self._a_high[self._high_rows] = self._y_high_rows - qp.psi_high @ z
         if qp.n_low:
-            self._a_low[self._low_rows] = qp.y_low_rows - qp.psi_low @ z
+            self._a_low[self._low_rows] = self._y_low_rows - qp.psi_low @ z
         var, row = self._scale.var, self._scale.row
         warm = None
         if self._plan is not None and isinstance(self._solver, OsqpSolver):

@@ -55,15 +55,43 @@ class ResetCompensation(_Op):
     location: Annotated[str, Field(max_length=200)]
 
 
+class SetLimits(_Op):
+    """Low and high limit of a CV (output) or an MV (input), ramped in (`service.limits`)."""
+
+    op: Literal["set_limits"]
+    variable: Name
+    low: StrictFinite
+    high: StrictFinite
+
+
+class SetCv(_Op):
+    """A controlled output in the controller (enabled) or left out of its cost and limits."""
+
+    op: Literal["set_cv"]
+    signal: Name
+    enabled: bool
+
+
+class SetMv(_Op):
+    """A manipulated input in service, or out of service (held at its last value)."""
+
+    op: Literal["set_mv"]
+    signal: Name
+    in_service: bool
+
+
 Role = Literal["operator", "engineer"]
 ROLE_RANK: dict[str, int] = {"operator": 1, "engineer": 2}
 
 # The least role that may send each request.
 REQUIRED_ROLE: dict[str, Role] = {
     "set_setpoint": "operator", "set_mode": "operator", "set_ftcs": "engineer", "reset_compensation": "engineer",
+    # An operator sets limits within the operator bounds, an engineer within the engineering bounds.
+    "set_limits": "operator", "set_cv": "operator", "set_mv": "operator",
 }
 
-OpRequest = TypeAdapter(Annotated[SetSetpoint | SetMode | SetFtcs | ResetCompensation, Field(discriminator="op")])
+Request = SetSetpoint | SetMode | SetFtcs | ResetCompensation | SetLimits | SetCv | SetMv
+OpRequest = TypeAdapter(Annotated[Request, Field(discriminator="op")])
 
 
 @dataclass(frozen=True)
@@ -71,7 +99,7 @@ class ParsedOp:
     """A request after parsing (outside the scan lock): the request, or why it is refused, and the
     role of the key it came on."""
 
-    request: SetSetpoint | SetMode | SetFtcs | ResetCompensation | None
+    request: Request | None
     error: str | None
     echo: str  # the start of the payload, for the event of a refused request
     role: Role = "operator"

@@ -8,7 +8,8 @@ one slack per output that has a limit. The problem each scan is
 
 H and A never change. f[:qm] = G v with v = [z; y; r; u_prev; us] (z = Φa x̂a + Ka e, the
 prediction without this scan's input); f[qm:] is the exact (L1) penalty on the slacks. Of the
-bounds only the first rate row (it holds u_prev) and the output rows (they hold Ψ z) change.
+bounds only the first rate row (it holds u_prev) and the output rows (they hold Ψ z) change; run-time
+limits (`QpProblem.limitable`, `service.limits`) change the input bounds and the output rows' limits.
 
 `condition` rescales the problem for the solver: each variable by 1/√H_ii (unit Hessian
 diagonal) and each constraint row to unit norm, so that one absolute feasibility tolerance
@@ -48,6 +49,9 @@ class QpProblem:
     solver: QpSolverName
     max_iter: int
     eps: float
+    # Outputs whose limits may be set at run time (`service.limits`): they get a slack and rows on both
+    # sides from the start, whatever their limits now, so a new limit changes only bound vectors.
+    limitable: np.ndarray | None = None
 
 
 def prediction_matrices(aug: AugmentedModel, p: int, q: int) -> tuple[np.ndarray, np.ndarray]:
@@ -96,6 +100,8 @@ class CondensedQp:
     psi_low: np.ndarray
     y_high_rows: np.ndarray  # yH of each output-high row
     y_low_rows: np.ndarray
+    high_outputs: np.ndarray  # the output of each output-high row
+    low_outputs: np.ndarray
 
     @property
     def n_high(self) -> int:
@@ -134,11 +140,13 @@ def condense(aug: AugmentedModel, prob: QpProblem) -> CondensedQp:
     ])
 
     # Soft output limits: one slack per output that has any finite limit.
-    soft = np.flatnonzero(np.isfinite(prob.y_low) | np.isfinite(prob.y_high))
+    limitable = np.zeros(r, dtype=bool) if prob.limitable is None else np.asarray(prob.limitable, dtype=bool)
+    has_high, has_low = np.isfinite(prob.y_high) | limitable, np.isfinite(prob.y_low) | limitable
+    soft = np.flatnonzero(has_low | has_high)
     ns = soft.size
     slack_of = {int(i): col for col, i in enumerate(soft)}
-    rows_hi = np.array([j * r + i for j in range(p) for i in soft if np.isfinite(prob.y_high[i])], dtype=int)
-    rows_lo = np.array([j * r + i for j in range(p) for i in soft if np.isfinite(prob.y_low[i])], dtype=int)
+    rows_hi = np.array([j * r + i for j in range(p) for i in soft if has_high[i]], dtype=int)
+    rows_lo = np.array([j * r + i for j in range(p) for i in soft if has_low[i]], dtype=int)
 
     def output_rows(rows: np.ndarray, slack_sign: float) -> np.ndarray:
         block = np.zeros((rows.size, qm + ns))
@@ -163,6 +171,7 @@ def condense(aug: AugmentedModel, prob: QpProblem) -> CondensedQp:
         cost_map=cost_map, slack_cost=np.full(ns, prob.slack_linear), psi=psi, theta=theta, soft=soft,
         n_moves=qm, n_rate=rate.shape[0], psi_high=psi[rows_hi], psi_low=psi[rows_lo],
         y_high_rows=prob.y_high[rows_hi % r], y_low_rows=prob.y_low[rows_lo % r],
+        high_outputs=rows_hi % r, low_outputs=rows_lo % r,
     )
 
 

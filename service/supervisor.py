@@ -35,13 +35,15 @@ from service.events import (
     OpApplied,
     OpRejected,
     SolverFallback,
+    VariableTakenOut,
     clip,
 )
 from service.ftcs import default_compensation_bounds
 from service.intake import Freshness, admit, signal_problem
+from service.limits import LimitBook
 from service.model import InnovationsModel
 from service.mpc import MpcProblem, MpcStatus
-from service.ops import ParsedOp, Role, SetFtcs, SetMode, SetSetpoint, parse_op
+from service.ops import ParsedOp, Role, SetCv, SetFtcs, SetLimits, SetMode, SetMv, SetSetpoint, parse_op
 from service.wire import Measurement
 
 Mode = Literal["auto", "manual", "fallback"]
@@ -76,6 +78,11 @@ class RetainedSupervisor(BaseModel):
     has_command: bool = False
     ftcs_enabled: bool | None = None
     fingerprint: dict[str, str] | None = None  # what the state was computed for (`fingerprint`); None: older file
+    # Run-time limits ([low, high, target_low, target_high] per settable variable) and per-variable control;
+    # None: an older file (the configured limits, every CV enabled, every MV in service).
+    limits: dict[str, list[Annotated[float, Field(allow_inf_nan=False)]]] | None = None
+    cv_enabled: list[bool] | None = None
+    mv_in_service: list[bool] | None = None
     core: dict[str, Any]
 
 
@@ -129,8 +136,11 @@ class Supervisor:
         self.model = model
         self.config_warnings = check_against_model(config, model)  # ConfigError naming file, section, field
         ftcs_cfg = None if config.ftcs is None else bounded_ftcs(config, model)
+        self.limits = LimitBook(config.limits, config.controller, model.output_names, model.input_names)
         self.core = ControlCore(model, config.controller, ftcs_cfg, ftcs_enabled=bool(ftcs_cfg and ftcs_cfg.active),
-                                ftcs_settle_scans=ftcs_cfg.settling if ftcs_cfg else 0)
+                                ftcs_settle_scans=ftcs_cfg.settling if ftcs_cfg else 0,
+                                limitable_outputs=self.limits.limitable_outputs)
+        self._push_limits()
         self.fingerprint = fingerprint(config, model)
         self.outputs, self.inputs = model.output_names, model.input_names
         self.setpoints = np.array([config.setpoints.get(n, y0) for n, y0 in zip(self.outputs, model.y0, strict=True)])
@@ -145,7 +155,7 @@ class Supervisor:
         self.bad_scans = 0
         self.good_scans = 0
         self.ranges = measurement_ranges(config, model)
-        self.y_limits = (self.core.problem.y_low + model.y0, self.core.problem.y_high + model.y0)
+        self.last_measured: np.ndarray | None = None  # the last compensated outputs (a CV back in starts there)
 
     # -- 1. validate input ------------------------------------------------------------------
 
@@ -235,6 +245,8 @@ class Supervisor:
         msg = accepted[-1].sample if accepted else None
         c.valid_samples += len(accepted)
         t_s = msg.t_s if msg is not None else t_before
+        if self.limits.step():  # limits ramp toward their targets once per scan, in every mode
+            self._push_limits()
         if msg is None:
             c.late_samples += 1
             self.bad_scans += 1
@@ -279,6 +291,11 @@ class Supervisor:
                     retain |= ev.kind in ("compensation_applied", "compensation_reset")
                     # The service's scan count (the FTCS counts its own updates).
                     events.append(ev.model_copy(update={"scan": scan_no}))
+                    taken_out = self._auto_take_out(ev, sample.t_s, scan_no)
+                    if taken_out is not None:
+                        events.append(taken_out)
+                        retain = True
+                self.last_measured = result.y_compensated
             command = result.u
         elif self.mode == "fallback" and (self.has_command or msg is None):
             # In fallback: never compute from stale data; hold or ramp, the predictor runs open loop.
@@ -302,6 +319,66 @@ class Supervisor:
         cmd = dict(zip(self.inputs, map(float, command), strict=True)) if publish else None
         return ScanOutcome(cmd, events, result, msg, retain)
 
+    # -- run-time limits and per-variable control -------------------------------------------------
+
+    def _push_limits(self) -> None:
+        """Hand the limits in force, the MVs held and the CVs enabled to the core (bound vectors only)."""
+        u_low, u_high = self.limits.input_bounds()
+        self.core.set_limits(u_low, u_high, *self.limits.output_limits())
+        self.core.set_outputs_enabled(self.limits.cv_enabled)
+
+    def _auto_take_out(self, ev: Any, t_s: float, scan: int) -> VariableTakenOut | None:
+        """`[limits] auto_take_out`: a compensation beyond its bound on sensor:<cv> takes the CV out,
+        on actuator:<mv> the MV (held at its last command)."""
+        if not self.config.limits.auto_take_out or ev.kind != "compensation_beyond_bound":
+            return None
+        loc = ev.location
+        if loc.type == "sensor" and loc.signal in self.outputs and self.limits.cv_enabled[i := self.outputs.index(
+                loc.signal)]:
+            self.limits.cv_enabled[i] = False
+        elif loc.type == "actuator" and loc.signal in self.inputs and self.limits.mv_in_service[
+                i := self.inputs.index(loc.signal)]:
+            self.limits.mv_in_service[i] = False
+            self.limits.mv_held[i] = self.last_command[i]
+        else:
+            return None
+        self._push_limits()
+        return VariableTakenOut(t_s=t_s, scan=scan, variable=loc.signal,
+                                reason=clip(f"compensation_beyond_bound on {loc.key}: estimate {ev.estimate:.4g} "
+                                            f"would take the compensation beyond its bound {ev.bound:.4g}"))
+
+    def _set_limits(self, req: SetLimits, role: Role) -> str:
+        j = self.limits.check_request(req.variable, req.low, req.high, role)
+        if self.limits.kind(j) == "cv":
+            sp = self.setpoints[j]
+            if not req.low <= sp <= req.high:
+                raise ValueError(f"low: the setpoint of {req.variable} ({sp:g}) lies outside [{req.low}, "
+                                 f"{req.high}]; move the setpoint first")
+        self.limits.set_target(j, req.low, req.high)
+        return f"limits {req.variable} -> [{req.low}, {req.high}] (ramped)"
+
+    def _set_cv(self, req: SetCv) -> str:
+        if req.signal not in self.outputs:
+            raise ValueError(f"signal: {req.signal!r} is not a controlled output {list(self.outputs)}")
+        i = self.outputs.index(req.signal)
+        if req.enabled and not self.limits.cv_enabled[i] and self.last_measured is not None:
+            self.limits.widen_to(i, float(self.last_measured[i]))  # its soft limits ramp in from where it is
+        self.limits.cv_enabled[i] = req.enabled
+        self._push_limits()
+        return f"cv {req.signal} {'enabled' if req.enabled else 'disabled'}"
+
+    def _set_mv(self, req: SetMv) -> str:
+        if req.signal not in self.inputs:
+            raise ValueError(f"signal: {req.signal!r} is not a manipulated input {list(self.inputs)}")
+        i = self.inputs.index(req.signal)
+        if req.in_service and not self.limits.mv_in_service[i]:
+            self.limits.widen_to(len(self.outputs) + i, float(self.limits.mv_held[i]))  # starts from its held value
+        elif not req.in_service and self.limits.mv_in_service[i]:
+            self.limits.mv_held[i] = self.last_command[i]
+        self.limits.mv_in_service[i] = req.in_service
+        self._push_limits()
+        return f"mv {req.signal} {'in service' if req.in_service else f'out of service at {self.last_command[i]:g}'}"
+
     def _fallback_command(self) -> np.ndarray:
         fb = self.config.fallback
         if fb.action == "hold" or not fb.safe_outputs:
@@ -323,7 +400,7 @@ class Supervisor:
         if req is None:
             return self._op_rejected(parsed.error or "malformed request", parsed.echo, t_s, scan)
         try:
-            reason, events = self._apply(req, t_s, scan)
+            reason, events = self._apply(req, t_s, scan, parsed.role)
         except ValueError as err:
             return self._op_rejected(clip(str(err)), parsed.echo, t_s, scan)
         events.insert(0, OpApplied(t_s=t_s, scan=scan, request=req.model_dump(mode="json")))
@@ -334,13 +411,13 @@ class Supervisor:
         return {"accepted": False, "reason": reason}, [OpRejected(t_s=t_s, scan=scan, reason=reason,
                                                                   request=echo)], False
 
-    def _apply(self, req: Any, t_s: float, scan: int) -> tuple[str, list[Any]]:
+    def _apply(self, req: Any, t_s: float, scan: int, role: Role = "operator") -> tuple[str, list[Any]]:
         if isinstance(req, SetSetpoint):
             if req.signal not in self.outputs:
                 raise ValueError(f"signal: {req.signal!r} is not a controlled output {list(self.outputs)}")
             i = self.outputs.index(req.signal)
-            lo = max(self.ranges[req.signal][0], self.y_limits[0][i])
-            hi = min(self.ranges[req.signal][1], self.y_limits[1][i])
+            lo = max(self.ranges[req.signal][0], self.limits.target_low[i])
+            hi = min(self.ranges[req.signal][1], self.limits.target_high[i])
             if not lo <= req.value <= hi:
                 raise ValueError(f"value: {req.value} outside [{lo}, {hi}] for {req.signal}")
             self.setpoints[i] = req.value
@@ -352,6 +429,9 @@ class Supervisor:
                     if name not in self.inputs:
                         raise ValueError(f"outputs: {name!r} is not a manipulated input {list(self.inputs)}")
                     i = self.inputs.index(name)
+                    if not self.limits.mv_in_service[i]:
+                        raise ValueError(f"outputs.{name}: out of service (held at {self.last_command[i]:g}); "
+                                         "put it in service first")
                     lo, hi = self.core.u_low[i], self.core.u_high[i]
                     if not lo <= value <= hi:
                         raise ValueError(f"outputs.{name}: {value} outside [{lo}, {hi}]")
@@ -366,6 +446,12 @@ class Supervisor:
                 self.core.start_settling()
             return f"mode {previous} -> {req.mode}", [ModeChanged(t_s=t_s, scan=scan, previous=previous,
                                                                   mode=req.mode)]
+        if isinstance(req, SetLimits):
+            return self._set_limits(req, role), []
+        if isinstance(req, SetCv):
+            return self._set_cv(req), []
+        if isinstance(req, SetMv):
+            return self._set_mv(req), []
         if isinstance(req, SetFtcs):
             if self.core.ftcs is None:
                 raise ValueError("enabled: FTCS is not configured for this service")
@@ -393,6 +479,9 @@ class Supervisor:
             "valid_samples": c.valid_samples,
             "rejected": dict(c.rejected), "fdt_alarms": c.fdt_alarms, "fct_rejections": c.fct_rejections,
             "solver_fallbacks": c.solver_fallbacks, "last_seq": self.last_seq, "plant_time_s": self.last_t_s,
+            "limits": self.limits.status(),
+            "cv_enabled": dict(zip(self.outputs, map(bool, self.limits.cv_enabled), strict=True)),
+            "mv_in_service": dict(zip(self.inputs, map(bool, self.limits.mv_in_service), strict=True)),
         }
 
     def retained_state(self) -> dict[str, Any]:
@@ -401,6 +490,8 @@ class Supervisor:
             setpoints=self.setpoints.tolist(), manual_outputs=self.manual_outputs.tolist(),
             last_command=self.last_command.tolist(), has_command=self.has_command,
             ftcs_enabled=self.core.ftcs_enabled, fingerprint=self.fingerprint, core=self.core.retained_state(),
+            limits=self.limits.retained(), cv_enabled=self.limits.cv_enabled.tolist(),
+            mv_in_service=self.limits.mv_in_service.tolist(),
         ).model_dump()
 
     def restore(self, state: dict[str, Any], source: str = "retained state", state_dir: str = "DIR") -> None:
@@ -424,10 +515,20 @@ class Supervisor:
         sp, mo, lc = (np.asarray(v, dtype=float) for v in (kept.setpoints, kept.manual_outputs, kept.last_command))
         if sp.shape != (r,) or mo.shape != (m,) or lc.shape != (m,):
             raise ValueError(f"{source}: setpoints/outputs do not fit the model{fix}")
+        for name, flags, size in (("cv_enabled", kept.cv_enabled, r), ("mv_in_service", kept.mv_in_service, m)):
+            if flags is not None and len(flags) != size:
+                raise ValueError(f"{source}: {name}: {len(flags)} entries, the model has {size}{fix}")
         try:
             self.core.restore(kept.core)
         except (ValueError, KeyError) as err:
             raise ValueError(f"{source}: {err}{fix}") from None
+        self.limits.restore(kept.limits or {})
+        if kept.cv_enabled is not None:
+            self.limits.cv_enabled[:] = kept.cv_enabled
+        if kept.mv_in_service is not None:
+            self.limits.mv_in_service[:] = kept.mv_in_service
+        self.limits.mv_held[:] = lc  # an MV out of service was held at its last command
+        self._push_limits()
         self.setpoints, self.manual_outputs = sp, self.core.clip_command(mo)
         self.last_command = self.core.clip_command(lc)
         self.has_command = kept.has_command
