@@ -141,8 +141,9 @@ class LimitBook:
         if not moved.any():
             return False
         r = self.ramp[s]
-        self.low[s] += np.clip(self.target_low[s] - self.low[s], -r, r)
-        self.high[s] += np.clip(self.target_high[s] - self.high[s], -r, r)
+        for now, target in ((self.low, self.target_low), (self.high, self.target_high)):
+            gap = target[s] - now[s]  # within one ramp the target itself (exactly), else one ramp toward it
+            now[s] = np.where(np.abs(gap) <= r, target[s], now[s] + np.sign(gap) * r)
         return True
 
     def widen_to(self, j: int, value: float) -> None:

@@ -1,0 +1,297 @@
+"""Run-time limits and per-variable control (service.limits), against independent computations: the KKT
+conditions of the QP built independently (tests/test_mpc.py) with the limits in force, an MPC configured
+without a CV, the limit trajectory, the CSTH emulator in closed loop."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from test_mpc import closed_loop_problems, independent_qp, kkt_certificate
+
+from plant_emulator.csth import CsthConfig, CsthPlant
+from service import model as model_io
+from service.config import BUILTIN_CSTH, ConfigError, ServiceConfig
+from service.estimator import augment
+from service.mpc import Mpc, MpcProblem, MpcStatus
+from service.synthetic import csth_like
+from service.wire import Measurement, encode
+
+# -- the MPC: limits and enabled outputs as vectors -------------------------------------------------
+
+
+def test_run_time_limits_are_the_exact_optimum_of_the_qp_with_those_limits():
+    """Limits set at run time (inputs tightened, soft limits on both outputs that had none configured) give
+    the optimum of the QP built independently with those limits, to 1e-6 by its KKT conditions, with the
+    limits active; the move stays within the input limits in force."""
+    u_low, u_high = np.array([-0.6, -0.8]), np.array([0.7, 0.5])
+    y_low, y_high = np.array([-0.3, -0.35]), np.array([0.3, 0.35])
+    active, runtimes = 0, {}
+    for mpc, aug, prob, z, y, r, u_prev in closed_loop_problems("csth", seeds=[1, 2], scans=40):
+        if id(mpc) not in runtimes:  # one MPC per plant, with both outputs limitable
+            runtimes[id(mpc)] = Mpc(aug, replace(prob, limitable=np.ones(2, dtype=bool)))
+            runtimes[id(mpc)].set_limits(u_low, u_high, y_low, y_high)
+        runtime = runtimes[id(mpc)]
+        u_prev = np.clip(u_prev, u_low, u_high)
+        res = runtime.solve(z, y, r, u_prev)
+        mpc.solve(z, y, r, u_prev)  # the closed loop of the helper goes on with its own MPC
+        assert res.status is MpcStatus.SOLVED
+        assert np.all(res.u >= u_low) and np.all(res.u <= u_high)
+        limited = replace(prob, u_low=u_low, u_high=u_high, y_low=y_low, y_high=y_high)
+        hess, grad0, g, h, is_limit = independent_qp(aug, limited, z, y, r, u_prev)
+        bound, violation, rows = kkt_certificate(hess, grad0, g, h, runtime.last_solution)
+        assert violation < 1e-7 and bound < 1e-6
+        active += int(np.any(rows & is_limit))
+    assert active > 20  # the run-time limits were active in most scans
+
+
+def csth_mpc(**updates):
+    model, cfg = csth_like(seed=2)
+    cfg = cfg.model_copy(update=dict(prediction_horizon=60, u_low=[-1.0, -1.0], u_high=[1.0, 1.0],
+                                     y_low=[-0.2, -0.2], y_high=[0.2, 0.2]) | updates)
+    aug = augment(model, "ssmpc-a", 1e-4)
+    return aug, MpcProblem.from_config(cfg, model), cfg, model
+
+
+def test_a_disabled_cv_has_no_weight_and_no_limits_but_is_still_predicted():
+    """With output 0 disabled the move is that of an MPC configured without it (WE 0, no limits on it), and the
+    optimum of the independent QP built that way (KKT); enabled again, the move is the original MPC's."""
+    aug, prob, cfg, model = csth_mpc()
+    mpc = Mpc(aug, prob)
+    without = Mpc(aug, MpcProblem.from_config(cfg.model_copy(update=dict(we=[0.0, cfg.we[1]], y_low=[None, -0.2],
+                                                                         y_high=[None, 0.2])), model))
+    reference = Mpc(aug, prob)
+    rng = np.random.default_rng(5)
+    z, y, r, u_prev = rng.normal(scale=0.3, size=aug.na), rng.normal(size=2), np.array([0.6, -0.1]), np.zeros(2)
+    enabled = mpc.solve(z, y, r, u_prev).u
+    mpc.set_outputs_enabled(np.array([False, True]))
+    disabled = mpc.solve(z, y, r, u_prev)
+    np.testing.assert_allclose(disabled.u, without.solve(z, y, r, u_prev).u, atol=1e-7)
+    assert np.max(np.abs(disabled.u - enabled)) > 1e-2  # output 0 did weigh before
+    # The independent QP without output 0: the product's solution without output 0's slack (0, its rows relaxed).
+    hess, grad0, g, h, _ = independent_qp(aug, without.prob, z, y, r, u_prev)
+    x = np.delete(mpc.last_solution, mpc.last_solution.size - 2)  # slacks are ordered by output
+    bound, violation, _ = kkt_certificate(hess, grad0, g, h, x)
+    assert violation < 1e-7 and bound < 1e-6
+    assert mpc.predicted_outputs(z).shape == (prob.p, 2) and np.all(np.isfinite(mpc.predicted_outputs(z)[:, 0]))
+    mpc.set_outputs_enabled(np.ones(2, dtype=bool))
+    np.testing.assert_allclose(mpc.solve(z, y, r, u_prev).u, reference.solve(z, y, r, u_prev).u, atol=1e-9)
+
+
+# -- the service: CSTH emulator in closed loop -------------------------------------------------------
+
+LEVEL_LIMITS = {"variables": {"level": {"engineering_low": 6.0, "engineering_high": 18.0, "operator_low": 8.0,
+                                        "operator_high": 16.0},
+                              "temperature": {"engineering_low": 6.0, "engineering_high": 18.0},
+                              "level_setpoint": {"operator_low": 6.0, "operator_high": 18.0, "ramp_per_scan": 0.05}}}
+
+
+def make_sup(limits=None, **extra):
+    from service.supervisor import Supervisor
+
+    cfg = ServiceConfig.model_validate(BUILTIN_CSTH | {"limits": LEVEL_LIMITS if limits is None else limits} | extra)
+    return Supervisor(cfg, model_io.load(cfg.model))
+
+
+def op(sup, role="operator", **request):
+    reply, _, _ = sup.handle_op(json.dumps(request).encode(), role)
+    return reply
+
+
+def run(sup, plant, scans, start, ops=None):
+    """Closed loop; `ops` maps a scan number to the requests sent before it. Returns the commands (scans × m)."""
+    names, inputs = plant.spec.measurement_names, plant.spec.input_names
+    commands = []
+    for k in range(start, start + scans):
+        for request in (ops or {}).get(k, []):
+            assert op(sup, **request)["accepted"]
+        measured, _ = plant.measure()
+        values = dict(zip(names[:2], map(float, measured[:2]), strict=True))
+        out = sup.scan([encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=values))])
+        u = np.array([out.command[n] for n in inputs])
+        assert np.all(u >= sup.core.u_low) and np.all(u <= sup.core.u_high)
+        commands.append(u)
+        plant.step(u, np.zeros(1))
+    return np.array(commands)
+
+
+SETPOINT_STEPS = {60: [{"op": "set_setpoint", "signal": "level", "value": 13.0}],
+                  140: [{"op": "set_setpoint", "signal": "temperature", "value": 11.6}],
+                  220: [{"op": "set_setpoint", "signal": "level", "value": 11.5}]}
+
+
+def test_an_mv_out_of_service_never_moves_and_the_mpc_plans_with_the_other():
+    """steam_valve out of service at scan 30: through setpoint steps on both outputs (300 scans, noise on) its
+    command is exactly the value it was taken out at, while level_setpoint moves; the same run with it in
+    service moves it. Back in service it starts from its held value."""
+    plant = CsthPlant(CsthConfig(noise="generated"), rng=4)
+    sup = make_sup()
+    ops = SETPOINT_STEPS | {30: [{"op": "set_mv", "signal": "steam_valve", "in_service": False}]}
+    u = run(sup, plant, 300, 0, ops)
+    held = u[29, 1]
+    assert np.all(u[30:, 1] == held)
+    assert np.ptp(u[30:, 0]) > 0.5
+    assert sup.status()["mv_in_service"] == {"level_setpoint": True, "steam_valve": False}
+    free = run(make_sup(), CsthPlant(CsthConfig(noise="generated"), rng=4), 300, 0, SETPOINT_STEPS)
+    assert np.ptp(free[30:, 1]) > 0.5  # in service, the same run moves it
+    # Back in service: its limits in force contain the held value and the core starts from it.
+    assert op(sup, op="set_mv", signal="steam_valve", in_service=True)["accepted"]
+    limits = sup.status()["limits"]["steam_valve"]
+    assert limits["low"] <= held <= limits["high"]
+    assert sup.core.u_prev[1] + sup.model.u0[1] == held
+
+
+def test_a_limit_change_never_steps_the_command_by_more_than_the_ramp():
+    """level_setpoint's high limit is cut 3 mA below its steady command (ramp 0.05 mA/scan): the limit in force
+    moves by exactly the ramp per scan to its target, the command stays under it and never moves by more
+    than the ramp; with a ramp of 100 the same change steps the command by 3 mA."""
+
+    def cut(ramp):
+        limits = json.loads(json.dumps(LEVEL_LIMITS))
+        limits["variables"]["level_setpoint"]["ramp_per_scan"] = ramp
+        sup, plant = make_sup(limits), CsthPlant(CsthConfig(noise="off"), rng=0)
+        u0 = run(sup, plant, 80, 0)[-1]
+        target = float(u0[0]) - 3.0
+        assert op(sup, op="set_limits", variable="level_setpoint", low=6.0, high=target)["accepted"]
+        highs, commands = [], []
+        for k in range(80, 330):  # 20 → about 9 mA at 0.05 mA per scan: 220 scans
+            commands.append(run(sup, plant, 1, k)[0])
+            highs.append(sup.status()["limits"]["level_setpoint"]["high"])
+        return u0, target, np.array(highs), np.array(commands)
+
+    u0, target, highs, u = cut(0.05)
+    dh = np.diff(np.concatenate([[20.0], highs]))  # from the configured 20 mA
+    assert np.all(dh <= 0) and np.all(dh >= -0.05 - 1e-12) and highs[-1] == target
+    assert np.all(u[:, 0] <= highs + 1e-9)
+    steps = np.abs(np.diff(np.vstack([u0, u]), axis=0))
+    assert steps[:, 0].max() <= 0.05 + 1e-9 and steps[:, 0].max() > 0.049  # walked in at the ramp
+    _, _, _, stepped = cut(100.0)
+    assert abs(stepped[0, 0] - u0[0]) > 2.9
+    # The other input follows the process the limit changes, smoothly: far smaller moves than after the step.
+    assert steps[:, 1].max() < 0.25 * np.abs(np.diff(np.vstack([u0, stepped]), axis=0))[:, 1].max()
+
+
+def test_a_cv_limit_ramps_in_and_holds_as_a_soft_limit():
+    """A tightened high limit on level below its value ramps in at the default ramp (1 % of the 12 mA
+    engineering span per scan) and level settles within it (the soft limit met once it can be)."""
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    sup = make_sup()
+    run(sup, plant, 60, 0)
+    assert op(sup, op="set_setpoint", signal="level", value=11.0)["accepted"]
+    assert op(sup, op="set_limits", variable="level", low=8.0, high=11.5)["accepted"]
+    highs = []
+    for k in range(60, 400):
+        run(sup, plant, 1, k)
+        highs.append(sup.status()["limits"]["level"]["high"])
+    assert np.all(np.diff(highs) >= -0.12 - 1e-12) and highs[-1] == 11.5
+    assert sup.last_measured[0] <= 11.5 + 1e-3
+
+
+BAD_REQUESTS = [
+    ({"op": "set_limits", "variable": "level", "low": 12.0, "high": 12.0}, "operator", "low:"),
+    ({"op": "set_limits", "variable": "level", "low": 13.0, "high": 12.0}, "operator", "low:"),
+    ({"op": "set_limits", "variable": "level", "low": 7.0, "high": 15.0}, "operator", "low: 7.0 below the operator"),
+    ({"op": "set_limits", "variable": "level", "low": 9.0, "high": 19.0}, "engineer", "high: 19.0 above the engin"),
+    ({"op": "set_limits", "variable": "level", "low": 9.0, "high": 11.0}, "operator", "setpoint of level"),
+    ({"op": "set_limits", "variable": "flow", "low": 9.0, "high": 11.0}, "operator", "variable: 'flow'"),
+    ({"op": "set_limits", "variable": "level", "low": "9", "high": 11.0}, "operator", "low"),
+    ({"op": "set_limits", "variable": "level", "low": float("nan"), "high": 11.0}, "operator", "low"),
+    ({"op": "set_limits", "variable": "level", "low": 9.0, "high": float("inf")}, "operator", "high"),
+    ({"op": "set_limits", "variable": "level", "low": 9.0}, "operator", "high"),
+    ({"op": "set_limits", "variable": "level", "low": 9.0, "high": 11.0, "rate": 1}, "operator", "rate"),
+    ({"op": "set_cv", "signal": "pressure", "enabled": False}, "operator", "signal: 'pressure'"),
+    ({"op": "set_cv", "signal": "level", "enabled": "false"}, "operator", "enabled"),
+    ({"op": "set_mv", "signal": "level", "in_service": False}, "operator", "signal: 'level'"),
+    ({"op": "set_mv", "signal": "steam_valve", "in_service": 0}, "operator", "in_service"),
+]
+
+
+@pytest.mark.parametrize(("request_", "role", "reason"), BAD_REQUESTS)
+def test_bad_requests_are_refused_with_the_field_and_change_nothing(request_, role, reason):
+    sup = make_sup()
+    sup.scan([encode(Measurement(plant_id="csth", seq=0, t_s=0.0, values={"level": 12.0, "temperature": 11.0}))])
+    before = (json.dumps(sup.status()), json.dumps(sup.retained_state()))
+    reply = op(sup, role, **request_)
+    assert not reply["accepted"] and reason in reply["reason"], reply
+    assert (json.dumps(sup.status()), json.dumps(sup.retained_state())) == before
+
+
+def test_limits_need_engineering_bounds_and_the_role_decides_the_bounds():
+    sup = make_sup(limits={})  # the built-in CSTH: no CV limits configured, so none to set
+    reply = op(sup, op="set_limits", variable="level", low=8.0, high=16.0)
+    assert not reply["accepted"] and "engineering bounds" in reply["reason"]
+    # An MV's engineering bounds default to its configured limits (4–20 mA).
+    assert op(sup, op="set_limits", variable="steam_valve", low=5.0, high=19.0)["accepted"]
+    assert not op(sup, op="set_limits", variable="steam_valve", low=3.0, high=19.0)["accepted"]
+    sup = make_sup()
+    assert not op(sup, op="set_limits", variable="level", low=7.0, high=16.0)["accepted"]
+    assert op(sup, "engineer", op="set_limits", variable="level", low=7.0, high=16.0)["accepted"]
+    assert sup.status()["limits"]["level"]["target_low"] == 7.0
+    out = op(sup, op="set_mv", signal="steam_valve", in_service=False)
+    assert out["accepted"]
+    reply = op(sup, op="set_mode", mode="manual", outputs={"steam_valve": 12.0})
+    assert not reply["accepted"] and "outputs.steam_valve: out of service" in reply["reason"]
+
+
+def test_per_variable_control_and_limits_survive_a_restart_and_older_files_still_load():
+    sup = make_sup()
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    run(sup, plant, 20, 0, {5: [{"op": "set_mv", "signal": "steam_valve", "in_service": False},
+                                {"op": "set_cv", "signal": "temperature", "enabled": False},
+                                {"op": "set_limits", "variable": "level", "low": 9.0, "high": 15.0}]})
+    state = json.loads(json.dumps(sup.retained_state()))
+    again = make_sup()
+    again.restore(state)
+    status = again.status()
+    assert status["mv_in_service"]["steam_valve"] is False and status["cv_enabled"]["temperature"] is False
+    assert status["limits"] == sup.status()["limits"]
+    assert again.core.u_low[1] == again.core.u_high[1] == sup.last_command[1]
+    assert list(again.core.mpc.outputs_enabled) == [True, False]
+    older = {k: v for k, v in state.items() if k not in ("limits", "cv_enabled", "mv_in_service")}
+    fresh = make_sup()
+    fresh.restore(older)
+    assert all(fresh.status()["mv_in_service"].values()) and all(fresh.status()["cv_enabled"].values())
+
+
+def test_a_compensation_beyond_its_bound_takes_the_cv_out_when_configured():
+    """A forged 6 mA temperature offset (beyond its 4.35 mA bound): with auto_take_out the temperature CV
+    leaves the controller with a variable_taken_out event; without it (the default) it stays in."""
+    from test_supervisor import run_with_temperature_bias
+
+    sup = make_sup(limits=LEVEL_LIMITS | {"auto_take_out": True})
+    events = run_with_temperature_bias(sup, 6.0, scans=260)
+    taken = [e for e in events if e.kind == "variable_taken_out"]
+    assert [(e.variable, e.level) for e in taken] == [("temperature", "WARN")]
+    assert "sensor:temperature" in taken[0].reason
+    assert sup.status()["cv_enabled"] == {"level": True, "temperature": False}
+    assert not sup.core.mpc.outputs_enabled[1]
+    default = make_sup()
+    events = run_with_temperature_bias(default, 6.0, scans=260)
+    assert any(e.kind == "compensation_beyond_bound" for e in events)
+    assert not any(e.kind == "variable_taken_out" for e in events) and all(default.status()["cv_enabled"].values())
+
+
+def test_an_actuator_compensation_beyond_its_bound_takes_the_mv_out_held_at_its_command():
+    from service.events import EVENT
+
+    sup = make_sup(limits=LEVEL_LIMITS | {"auto_take_out": True})
+    run(sup, CsthPlant(CsthConfig(noise="off"), rng=0), 10, 0)
+    beyond = EVENT.validate_python({"kind": "compensation_beyond_bound", "t_s": 9.0, "scan": 10, "step": "isolation",
+                                    "location": {"type": "actuator", "signal": "steam_valve"}, "estimate": 9.0,
+                                    "cumulative": 0.0, "bound": 8.0})
+    taken = sup._auto_take_out(beyond, 9.0, 10)
+    assert taken.kind == "variable_taken_out" and taken.variable == "steam_valve"
+    assert sup.core.u_low[1] == sup.core.u_high[1] == sup.last_command[1]
+    assert sup._auto_take_out(beyond, 9.0, 10) is None  # already out: no second event
+
+
+def test_limits_config_errors_name_the_field():
+    cases = [({"variables": {"flow": {}}}, "[limits] variables.flow: 'flow' is not"),
+             ({"variables": {"level": {"engineering_low": 6.0, "engineering_high": 18.0, "operator_low": 5.0}}},
+              "[limits] variables.level: operator bounds"),
+             ({"variables": {"level": {"operator_low": 5.0}}}, "[limits] variables.level: engineering bounds are not"),
+             ({"variables": {"steam_valve": {"engineering_low": 5.0}}}, "the configured limits [4, 20] lie outside")]
+    for limits, text in cases:
+        with pytest.raises(ConfigError, match=None) as err:
+            make_sup(limits=limits)
+        assert text in str(err.value), str(err.value)
