@@ -5,8 +5,8 @@ adapter (`service.traces`) and the panels cannot drift apart. Signal names are e
 any name the model carries is a single path part. A fault location "<type>:<signal>" becomes
 the two parts "<type>/<signal>".
 
-    outputs/<y>/{measured,compensated,truth,setpoint,reference}
-    inputs/<u>/{command,true}
+    outputs/<y>/{measured,compensated,truth,setpoint,reference,limit_low,limit_high,predicted_end}
+    inputs/<u>/{command,true,limit_low,limit_high}
     predictions/<y>               p scalars per scan: ŷ(k+1|k) ... ŷ(k+p|k)
     innovations/<y>
     fdi/fdt/{stat,threshold}      fdi/fct/{sum,threshold}
@@ -14,6 +14,8 @@ the two parts "<type>/<signal>".
     fault/compensation/<type>/<signal>
     events                        text log with levels
     health/{scan_ms,jitter_ms,overruns}, health/mode (text log, on change)
+    status/variables              markdown: mode, each CV and MV (in / out, limits, at a limit), on change
+    alarms                        markdown: the alarm list (priority, state, shelved), on change
 
 See docs/operator-view.md for what each panel tells the operator.
 """
@@ -28,9 +30,12 @@ import rerun.blueprint as rrb
 SCAN_TIMELINE = "scan"
 PLANT_TIMELINE = "plant_time"
 
-OUTPUT_ROLES = ("measured", "compensated", "truth", "setpoint", "reference")
-INPUT_ROLES = ("command", "true")
+OUTPUT_ROLES = ("measured", "compensated", "truth", "setpoint", "reference", "limit_low", "limit_high",
+                "predicted_end")
+INPUT_ROLES = ("command", "true", "limit_low", "limit_high")
 EVENTS = "events"
+VARIABLES = "status/variables"
+ALARMS = "alarms"
 MODE = "health/mode"
 HEALTH = ("scan_ms", "jitter_ms", "overruns")
 
@@ -107,8 +112,9 @@ def operator_blueprint(
     *,
     window_s: float = 1800.0,
 ) -> rrb.Blueprint:
-    """Four columns: outputs (one panel each), inputs and predictions, FDI statistics against
-    their thresholds, and faults (events, compensation in force) with scan health.
+    """Four columns: outputs (one panel each, with their limits in force and the prediction at the end
+    of the horizon), inputs (with their limits) and predictions, FDI statistics against their
+    thresholds, and the alarm list, the variables' status, events, compensation in force and scan health.
     `hypotheses` are the GLR locations ("sensor:<y>", "actuator:<u>", ...); the GLR and
     compensation panels list exactly those. `window_s` is the visible history in plant seconds."""
 
@@ -126,6 +132,8 @@ def operator_blueprint(
     ]
     compensated = [compensation_path(h) for h in hypotheses if not h.startswith("disturbance:")]
     faults = [
+        rrb.TextDocumentView(name="Alarms", origin=ALARMS),
+        rrb.TextDocumentView(name="Variables", origin=VARIABLES),
         rrb.TextLogView(name="Events", origin="/", contents=[EVENTS, MODE]),
         plot("Compensation in force", "fault/compensation", compensated or ["fault/compensation/**"]),
         plot("Scan health", "health", [health_path(h) for h in HEALTH]),

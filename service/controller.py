@@ -98,6 +98,11 @@ class ControlCore:
                             np.asarray(y_low) - model.y0, np.asarray(y_high) - model.y0)
         self._u_low, self._u_high = np.asarray(u_low) - model.u0, np.asarray(u_high) - model.u0
 
+    def output_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The output limits in force (absolute; ±inf: none)."""
+        low, high = self.mpc.output_limits()
+        return low + self.model.y0, high + self.model.y0
+
     def set_outputs_enabled(self, enabled: np.ndarray) -> None:
         """Outputs in the controller's cost and limits (True) or left out (False; still predicted)."""
         self.mpc.set_outputs_enabled(enabled)

@@ -215,7 +215,7 @@ class Controller:
         return scan_trace(sup.core, out.result, scan=sup.counters.scans, t_s=sup.last_t_s, measured=measured,
                           truth=truth, setpoint=sup.setpoints, command=sup.last_command, mode=sup.mode,
                           scan_ms=self.clock.stats.last_scan_ms, jitter_ms=jitter_ms,
-                          overruns=self.clock.stats.overruns)
+                          overruns=self.clock.stats.overruns, limits=sup.limits)
 
     def close(self) -> None:
         with self.lock:

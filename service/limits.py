@@ -24,7 +24,7 @@ ramp back, so its soft limits do not kick.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -151,10 +151,14 @@ class LimitBook:
         if self.settable[j] and math.isfinite(value):
             self.low[j], self.high[j] = min(self.low[j], value), max(self.high[j], value)
 
+    def input_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The MVs' limits in force (whether or not in service)."""
+        r = len(self.outputs)
+        return self.low[r:].copy(), self.high[r:].copy()
+
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The MVs' bounds in force: the limits, or the held value (low = high) for an MV out of service."""
-        r = len(self.outputs)
-        low, high = self.low[r:].copy(), self.high[r:].copy()
+        low, high = self.input_limits()
         out = ~self.mv_in_service
         low[out] = high[out] = self.mv_held[out]
         return low, high
@@ -218,14 +222,3 @@ def check_limits(section: LimitsSection, controller: MpcConfig, outputs: list[st
             errors.append((where, "engineering bounds are not finite on both sides: its limits could not be set"))
     return errors
 
-
-def status_flags(book: LimitBook, last_command: np.ndarray, measured: np.ndarray | None) -> dict[str, Any]:
-    """`at_limit` per variable: "low", "high" or None (an MV's command, a CV's last measured value)."""
-    r = len(book.outputs)
-    values = np.concatenate([np.full(r, np.nan) if measured is None else measured, last_command])
-    flags: dict[str, Any] = {}
-    for j, n in enumerate(book.names):
-        tol = 1e-9 * max(1.0, abs(values[j])) if math.isfinite(values[j]) else 0.0
-        flags[n] = ("high" if values[j] >= book.high[j] - tol else "low" if values[j] <= book.low[j] + tol
-                    else None)
-    return flags

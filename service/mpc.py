@@ -254,6 +254,10 @@ class Mpc:
         self._apply_input_bounds()
         self._apply_output_limits()
 
+    def output_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The output limits in force (deviation; ±inf: none), whether or not the output is enabled."""
+        return self._limit_y_low.copy(), self._limit_y_high.copy()
+
     def _apply_input_bounds(self) -> None:
         self._u_low = self._limit_u_low + self._offset
         self._u_high = self._limit_u_high + self._offset

@@ -8,7 +8,7 @@ traces with `scan_trace` and their event lines with `trace_event`, and hand them
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, get_args
+from typing import TYPE_CHECKING, NamedTuple, get_args
 
 import numpy as np
 from pydantic import BaseModel
@@ -17,8 +17,20 @@ from service.events import Level, event_text, level_of
 
 if TYPE_CHECKING:
     from service.controller import ControlCore, ScanResult
+    from service.limits import LimitBook
 
 TRACE_LEVELS: tuple[str, ...] = get_args(Level)
+
+
+class AlarmRow(NamedTuple):
+    """One row of the operator's alarm list (the alarm book's `rows()`): priority 1 is the highest;
+    state is an ISA-18.2 state (active_unacknowledged, active_acknowledged, returned_unacknowledged, normal)."""
+
+    alarm: str
+    priority: int
+    state: str
+    shelved: bool
+    text: str
 
 
 @dataclass(frozen=True)
@@ -50,6 +62,28 @@ class ScanTrace:
     jitter_ms: float
     overruns: int
     mode: str
+    # Limits in force per output / input (low, high; ±inf: none), None: not known to the builder.
+    output_limits: tuple[np.ndarray, np.ndarray] | None = None
+    input_limits: tuple[np.ndarray, np.ndarray] | None = None
+    cv_enabled: tuple[bool, ...] | None = None  # per output: in the controller (None: all)
+    mv_in_service: tuple[bool, ...] | None = None  # per input: in service (None: all)
+    alarms: tuple[AlarmRow, ...] = ()
+
+    def at_limit(self) -> dict[str, str | None]:
+        """Per variable, "low" or "high" when it is at (or beyond) a limit in force, else None: an output's
+        compensated value (its measurement when no compensated one), an input's command."""
+        out = self.compensated if self.compensated is not None else self.measured
+        flags: dict[str, str | None] = {}
+        for names, values, limits in ((self.output_names, out, self.output_limits),
+                                      (self.input_names, self.command, self.input_limits)):
+            for i, name in enumerate(names):
+                flags[name] = None
+                if values is None or limits is None:
+                    continue
+                v, lo, hi = float(values[i]), float(limits[0][i]), float(limits[1][i])
+                tol = 1e-9 * max(1.0, abs(v))  # a command clipped to a limit equals it to rounding
+                flags[name] = "high" if v >= hi - tol else "low" if v <= lo + tol else None
+        return flags
 
 
 @dataclass(frozen=True)
@@ -80,10 +114,13 @@ def scan_trace(
     scan_ms: float = 0.0,
     jitter_ms: float = 0.0,
     overruns: int = 0,
+    limits: LimitBook | None = None,
+    alarms: tuple[AlarmRow, ...] = (),
 ) -> ScanTrace:
     """The trace of the scan `core` has just run; `result` is None when it held the command
     (no usable measurement, fallback). Call it before the next scan: the predictions are
-    those of the core's current plan."""
+    those of the core's current plan. `limits`: the service's run-time limits (in force, CVs in,
+    MVs in service); without it, the core's limits in force and every MV in service."""
     model = core.model
     step = result.ftcs if result is not None else None
     yc = None if result is None else result.y_compensated
@@ -101,6 +138,10 @@ def scan_trace(
         glr=None if step is None else step.glr,
         compensation=core.ftcs.compensation if core.ftcs is not None else {},
         scan_ms=scan_ms, jitter_ms=jitter_ms, overruns=overruns, mode=mode,
+        output_limits=limits.output_limits() if limits is not None else core.output_limits(),
+        input_limits=limits.input_limits() if limits is not None else (core.u_low, core.u_high),
+        cv_enabled=tuple(map(bool, core.mpc.outputs_enabled)),
+        mv_in_service=None if limits is None else tuple(map(bool, limits.mv_in_service)), alarms=tuple(alarms),
     )
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 from rerun.chunk import RrdReader
-from test_traces import EVENTS, HYP, INP, OUT, read_rrd, synthetic
+from test_traces import CONFIRM_SCAN, EVENTS, HYP, INP, OUT, read_rrd, synthetic
 
 from service.traces import RerunSettings, TraceSink, web_viewer_url
 
@@ -43,6 +43,8 @@ TITLES = {
     "FCT sum vs threshold",
     "GLR statistic per hypothesis",
     "Innovations",
+    "Alarms",
+    "Variables",
     "Events",
     "Compensation in force",
     "Scan health",
@@ -157,6 +159,14 @@ def test_web_viewer_opens_on_operator_view(free_port, tmp_path: Path) -> None:
             assert [v[0] for _, _, v in rows] == [float(traces[s].truth[0]) for s in submitted]
             events = temporal["/events"]["TextLog:text"]
             assert [(s, v[0]) for s, _, v in events] == [(e.scan, e.text) for e in EVENTS if e.scan in submitted]
+            # The limits panels' data and the alarm list are in what the viewer holds.
+            high = temporal["/outputs/temperature/limit_high"]["Scalars:scalars"]
+            assert [v[0] for _, _, v in high] == [float(traces[s].output_limits[1][0]) for s in submitted]
+            alarms = {s: v[0] for s, _, v in temporal["/alarms"]["TextDocument:text"]}
+            assert alarms[0] == "No alarms."
+            assert "| 2 | fault_isolated | active unacknowledged |" in alarms[CONFIRM_SCAN]
+            variables = temporal["/status/variables"]["TextDocument:text"]
+            assert "| level | CV | enabled |" in variables[0][2][0]
 
             time.sleep(3.0)  # the plots draw the last data a few frames later
             ARTIFACT.parent.mkdir(exist_ok=True)
@@ -204,6 +214,11 @@ def test_running_service_serves_the_operator_view(free_port, tmp_path: Path) -> 
 
             first = poll(measured_scans, 60.0, "the service's measured temperature")
             poll(lambda: max(measured_scans() or [-1]) > max(first), 60.0, "new scans from the service")
+            # The service draws its MVs' limits in force (4–20 mA) and its variables' status.
+            temporal, _, _ = read_rrd(export(page, "recording", tmp_path))
+            assert {v[0] for _, _, v in temporal["/inputs/steam_valve/limit_high"]["Scalars:scalars"]} == {20.0}
+            variables = temporal["/status/variables"]["TextDocument:text"][0][2][0]
+            assert "| steam_valve | MV | in service | 4 … 20 |" in variables
             time.sleep(3.0)
             page.screenshot(path=str(ARTIFACT.with_name("operator-view-service.png")))
             browser.close()

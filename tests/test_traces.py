@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from service.scan_trace import TRACE_LEVELS
+from service.scan_trace import TRACE_LEVELS, AlarmRow
 from service.traces import (
     NullSink,
     RerunSettings,
@@ -33,6 +33,20 @@ HYP = ("sensor:temperature", "actuator:flow")
 P = 4
 MISSING_SCAN = 17  # the measurement sample was invalid at this scan
 CONFIRM_SCAN = 30  # GLR statistics are logged on this scan only
+LEVEL_OUT_SCAN = 25  # level leaves the controller
+FLOW_OUT_SCAN = 35  # flow is taken out of service
+ACK_SCAN = 45  # the alarm is acknowledged and shelved
+TEMPERATURE_LIMITS = (58.5, 61.5)  # level has none: no limit lines for it
+STEAM_HIGH = 0.32  # the steam valve command reaches it at scan 20
+
+
+def alarm_rows(k: int) -> tuple[AlarmRow, ...]:
+    if k < CONFIRM_SCAN:
+        return ()
+    acked = k >= ACK_SCAN
+    return (AlarmRow("fault_isolated", 2, "active_acknowledged" if acked else "active_unacknowledged", acked,
+                     "fault isolated: sensor:temperature"),
+            AlarmRow("solver_fallback", 1, "returned_unacknowledged", False, "solver fell back"))
 
 
 def synthetic(n: int, seed: int = 7) -> list[ScanTrace]:
@@ -66,6 +80,11 @@ def synthetic(n: int, seed: int = 7) -> list[ScanTrace]:
                 jitter_ms=0.2,
                 overruns=k // 20,
                 mode="auto" if k < 40 else "fallback",
+                output_limits=(np.array([TEMPERATURE_LIMITS[0], -np.inf]), np.array([TEMPERATURE_LIMITS[1], np.inf])),
+                input_limits=(np.array([0.0, 0.0]), np.array([STEAM_HIGH, 1.0])),
+                cv_enabled=(True, k < LEVEL_OUT_SCAN),
+                mv_in_service=(True, k < FLOW_OUT_SCAN),
+                alarms=alarm_rows(k),
             )
         )
     return traces
@@ -114,8 +133,13 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict, lis
 def test_entity_layout(recording: tuple) -> None:
     temporal, static, _ = recording
     expected = {
-        *(f"/outputs/{y}/{r}" for y in OUT for r in ("measured", "compensated", "truth", "setpoint", "reference")),
-        *(f"/inputs/{u}/{r}" for u in (r"steam\ valve", "flow") for r in ("command", "true")),
+        *(f"/outputs/{y}/{r}" for y in OUT for r in ("measured", "compensated", "truth", "setpoint", "reference",
+                                                      "predicted_end")),
+        "/outputs/temperature/limit_low", "/outputs/temperature/limit_high",  # level has no limits
+        *(f"/inputs/{u}/{r}" for u in (r"steam\ valve", "flow")
+          for r in ("command", "true", "limit_low", "limit_high")),
+        "/status/variables",
+        "/alarms",
         *(f"/predictions/{y}" for y in OUT),
         *(f"/innovations/{y}" for y in OUT),
         "/fdi/fdt/stat",
@@ -179,11 +203,41 @@ def test_events_at_their_scans(recording: tuple) -> None:
     assert [(s, v[0]) for s, _, v in mode] == [(0, "mode: auto"), (40, "mode: fallback")]
 
 
+def test_limits_and_the_prediction_end_are_drawn_on_the_variable_plots(recording: tuple) -> None:
+    temporal, static, _ = recording
+    high = temporal["/outputs/temperature/limit_high"]["Scalars:scalars"]
+    assert [v[0] for _, _, v in high] == [TEMPERATURE_LIMITS[1]] * 50
+    steam = temporal[r"/inputs/steam\ valve/limit_high"]["Scalars:scalars"]
+    assert [v[0] for _, _, v in steam] == [STEAM_HIGH] * 50
+    assert static["/outputs/temperature/limit_high"]["SeriesLines:names"] == ["temperature limit high"]
+    end = temporal["/outputs/level/predicted_end"]["Scalars:scalars"]
+    assert [v[0] for _, _, v in end] == [float(tr.predicted[-1, 1]) for tr in synthetic(50)]
+
+
+def test_variables_and_alarms_panels_show_state_on_change(recording: tuple) -> None:
+    temporal, _, _ = recording
+    docs = temporal["/status/variables"]["TextDocument:text"]
+    by_scan = {s: v[0] for s, _, v in docs}
+    assert "**Mode: auto**" in by_scan[0] and "| level | CV | enabled |" in by_scan[0]
+    assert "| steam valve | MV | in service | 0 … 0.32 |  |" in by_scan[0]
+    assert "| steam valve | MV | in service | 0 … 0.32 | high |" in by_scan[20]  # the command reached 0.32
+    assert "| level | CV | **disabled** | – … – |" in by_scan[LEVEL_OUT_SCAN]
+    assert "| flow | MV | **out of service (held)** |" in by_scan[FLOW_OUT_SCAN]
+    assert "**Mode: fallback**" in by_scan[40]
+    assert set(by_scan) == {0, 20, LEVEL_OUT_SCAN, FLOW_OUT_SCAN, 40}  # logged when it changes only
+    alarms = {s: v[0] for s, _, v in temporal["/alarms"]["TextDocument:text"]}
+    assert set(alarms) == {0, CONFIRM_SCAN, ACK_SCAN} and alarms[0] == "No alarms."
+    rows = alarms[CONFIRM_SCAN].splitlines()[2:]
+    assert rows[0].startswith("| 1 | solver_fallback | returned unacknowledged |")  # priority 1 first
+    assert rows[1] == "| 2 | fault_isolated | active unacknowledged |  | fault isolated: sensor:temperature |"
+    assert "| 2 | fault_isolated | active acknowledged | shelved |" in alarms[ACK_SCAN]
+
+
 def test_blueprint_travels_in_the_recording(recording: tuple) -> None:
     _, _, views = recording
     assert {"Output temperature", "Output level", "Input steam valve", "Input flow"} <= set(views)
     assert {"FDT statistic vs threshold", "FCT sum vs threshold", "GLR statistic per hypothesis"} <= set(views)
-    assert {"Events", "Compensation in force", "Scan health"} <= set(views)
+    assert {"Alarms", "Variables", "Events", "Compensation in force", "Scan health"} <= set(views)
 
 
 def _file_scans(path: Path) -> list[int]:

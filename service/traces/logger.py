@@ -15,11 +15,13 @@ import numpy as np
 import rerun as rr
 
 from dashboards.operator import (
+    ALARMS,
     EVENTS,
     HEALTH,
     MODE,
     PLANT_TIMELINE,
     SCAN_TIMELINE,
+    VARIABLES,
     compensation_path,
     glr_path,
     health_path,
@@ -30,7 +32,7 @@ from dashboards.operator import (
     prediction_path,
 )
 from dashboards.style import PALETTE
-from service.scan_trace import ScanTrace, TraceEvent
+from service.scan_trace import AlarmRow, ScanTrace, TraceEvent
 
 _log = logging.getLogger(__name__)
 
@@ -50,7 +52,10 @@ _OUTPUT_STYLE = {
     "truth": ("line", [44, 160, 44]),
     "setpoint": ("line", [20, 20, 20]),
     "reference": ("line", [148, 103, 189]),
+    "predicted_end": ("line", [158, 202, 225]),  # ŷ(k+p|k): where the output is heading
 }
+_LIMIT_COLOR = [214, 39, 40]
+_LIMIT_ROLES = ("limit_low", "limit_high")
 _INPUT_STYLE = {"command": ("line", [31, 119, 180]), "true": ("line", [255, 127, 14])}
 _STAT = [31, 119, 180]
 _THRESHOLD = [214, 39, 40]
@@ -80,6 +85,7 @@ class TraceLogger:
         self.hypotheses = tuple(hypotheses)
         self._horizon: int | None = None
         self._mode: str | None = None
+        self._documents: dict[str, str] = {}  # what each markdown panel shows now (logged on change)
         self._styled: set[str] = set()
 
     def begin(self) -> None:
@@ -93,11 +99,16 @@ class TraceLogger:
         )
         for name in self.output_names:
             for role, (kind, color) in _OUTPUT_STYLE.items():
-                rec.log(output_path(name, role), _series(kind, color, f"{name} {role}"), static=True)
+                rec.log(output_path(name, role), _series(kind, color, f"{name} {role.replace('_', ' ')}"), static=True)
             rec.log(innovation_path(name), rr.SeriesLines(names=[f"{name} innovation"]), static=True)
         for name in self.input_names:
             for role, (kind, color) in _INPUT_STYLE.items():
                 rec.log(input_path(name, role), _series(kind, color, f"{name} {role}"), static=True)
+        for names, path_of in ((self.output_names, output_path), (self.input_names, input_path)):
+            for name in names:
+                for role in _LIMIT_ROLES:
+                    rec.log(path_of(name, role), _series("line", _LIMIT_COLOR, f"{name} {role.replace('_', ' ')}"),
+                            static=True)
         for group, value in (("fdt", "stat"), ("fct", "sum")):
             rec.log(f"fdi/{group}/{value}", rr.SeriesLines(colors=_STAT, names=[value]), static=True)
             rec.log(f"fdi/{group}/threshold", rr.SeriesLines(colors=_THRESHOLD, names=["threshold"]), static=True)
@@ -161,6 +172,13 @@ class TraceLogger:
             self._style_horizon(pred.shape[0])
             for i, name in enumerate(self.output_names):
                 rec.log(prediction_path(name), rr.Scalars(pred[:, i]))
+                rec.log(output_path(name, "predicted_end"), rr.Scalars(float(pred[-1, i])))
+        for names, limits, path_of in ((self.output_names, tr.output_limits, output_path),
+                                       (self.input_names, tr.input_limits, input_path)):
+            for role, values in zip(_LIMIT_ROLES, limits or (), strict=True):
+                for name, v in zip(names, np.asarray(values, dtype=float), strict=True):
+                    if np.isfinite(v):  # no line where there is no limit
+                        rec.log(path_of(name, role), rr.Scalars(float(v)))
         for path, value in (
             ("fdi/fdt/stat", tr.fdt_stat),
             ("fdi/fdt/threshold", tr.fdt_threshold),
@@ -180,6 +198,13 @@ class TraceLogger:
         if tr.mode != self._mode:
             self._mode = tr.mode
             rec.log(MODE, rr.TextLog(f"mode: {tr.mode}", level=rr.TextLogLevel.INFO))
+        self._document(VARIABLES, variables_markdown(tr))
+        self._document(ALARMS, alarms_markdown(tr.alarms))
+
+    def _document(self, path: str, text: str) -> None:
+        if self._documents.get(path) != text:
+            self._documents[path] = text
+            self.rec.log(path, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
 
     def event(self, ev: TraceEvent) -> None:
         self._at(ev.scan, ev.t_s)
@@ -191,6 +216,40 @@ class TraceLogger:
         except RuntimeError as exc:  # a viewer that never answered: what it did not get is lost
             _log.warning("rerun flush incomplete: %s", exc)
         self.rec.disconnect()
+
+
+def _limit_text(low: float, high: float) -> str:
+    def num(x: float) -> str:
+        return f"{x:.4g}" if np.isfinite(x) else "–"
+
+    return f"{num(low)} … {num(high)}"
+
+
+def variables_markdown(tr: ScanTrace) -> str:
+    """The Variables panel: the mode, then one row per CV and MV — in the controller / in service, the
+    limits in force and whether it is at one."""
+    at = tr.at_limit()
+    lines = [f"**Mode: {tr.mode}**", "", "| variable | kind | status | limits in force | at limit |",
+             "|---|---|---|---|---|"]
+    for kind, names, flags, limits, on, off in (
+            ("CV", tr.output_names, tr.cv_enabled, tr.output_limits, "enabled", "**disabled**"),
+            ("MV", tr.input_names, tr.mv_in_service, tr.input_limits, "in service", "**out of service (held)**")):
+        for i, name in enumerate(names):
+            state = on if flags is None or flags[i] else off
+            lim = "–" if limits is None else _limit_text(float(limits[0][i]), float(limits[1][i]))
+            lines.append(f"| {name} | {kind} | {state} | {lim} | {at[name] or ''} |")
+    return "\n".join(lines)
+
+
+def alarms_markdown(rows: Sequence[AlarmRow]) -> str:
+    """The Alarms panel: one row per alarm, highest priority first (1 is the highest)."""
+    if not rows:
+        return "No alarms."
+    lines = ["| priority | alarm | state | shelved | text |", "|---|---|---|---|---|"]
+    for row in sorted(rows, key=lambda a: (a.priority, a.alarm)):
+        lines.append(f"| {row.priority} | {row.alarm} | {row.state.replace('_', ' ')} | "
+                     f"{'shelved' if row.shelved else ''} | {row.text.replace('|', '/')} |")
+    return "\n".join(lines)
 
 
 def write_recording(
