@@ -181,7 +181,7 @@ class LimitBook:
         return {n: [float(self.low[j]), float(self.high[j]), float(self.target_low[j]), float(self.target_high[j])]
                 for j, n in enumerate(self.names) if self.settable[j]}
 
-    def restore(self, kept: dict[str, list[float]]) -> None:
+    def restore(self, kept: dict[str, tuple[float, float, float, float]]) -> None:
         """Limits from retained state, clipped into today's engineering bounds (the configuration wins);
         variables no longer settable keep their configured limits."""
         for name, (low, high, t_low, t_high) in kept.items():

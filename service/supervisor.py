@@ -64,6 +64,9 @@ def bounded_ftcs(config: ServiceConfig, model: InnovationsModel) -> FtcsSection:
     return config.ftcs.model_validate(config.ftcs.model_dump() | {"compensation_bounds": bounds})
 
 
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
 class RetainedSupervisor(BaseModel):
     """The supervisor's retained state (the core's own part is checked by the core)."""
 
@@ -80,7 +83,7 @@ class RetainedSupervisor(BaseModel):
     fingerprint: dict[str, str] | None = None  # what the state was computed for (`fingerprint`); None: older file
     # Run-time limits ([low, high, target_low, target_high] per settable variable) and per-variable control;
     # None: an older file (the configured limits, every CV enabled, every MV in service).
-    limits: dict[str, list[Annotated[float, Field(allow_inf_nan=False)]]] | None = None
+    limits: dict[str, tuple[Finite, Finite, Finite, Finite]] | None = None
     cv_enabled: list[bool] | None = None
     mv_in_service: list[bool] | None = None
     core: dict[str, Any]

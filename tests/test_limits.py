@@ -253,6 +253,27 @@ def test_per_variable_control_and_limits_survive_a_restart_and_older_files_still
     assert all(fresh.status()["mv_in_service"].values()) and all(fresh.status()["cv_enabled"].values())
 
 
+def test_a_cv_back_in_has_its_limits_widened_to_where_it_is_and_ramped_back():
+    """level leaves the controller, its low limit is raised above its value meanwhile; back in, the limit in
+    force starts at level's value (no soft-limit kick) and ramps back to the target at the ramp."""
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    sup = make_sup()
+    run(sup, plant, 30, 0, {5: [{"op": "set_cv", "signal": "level", "enabled": False},
+                                {"op": "set_setpoint", "signal": "level", "value": 13.0},
+                                {"op": "set_limits", "variable": "level", "low": 12.8, "high": 16.0}]})
+    run(sup, plant, 60, 30)
+    level = float(sup.last_measured[0])
+    assert level < 12.8 and sup.status()["limits"]["level"]["low"] == 12.8  # ramped in while out
+    assert op(sup, op="set_cv", signal="level", enabled=True)["accepted"]
+    assert sup.status()["limits"]["level"]["low"] == level
+    lows = []
+    for k in range(90, 100):
+        run(sup, plant, 1, k)
+        lows.append(sup.status()["limits"]["level"]["low"])
+    np.testing.assert_allclose(np.diff([level, *lows])[: int((12.8 - level) // 0.12)], 0.12)
+    assert lows[-1] == 12.8
+
+
 def test_a_compensation_beyond_its_bound_takes_the_cv_out_when_configured():
     """A forged 6 mA temperature offset (beyond its 4.35 mA bound): with auto_take_out the temperature CV
     leaves the controller with a variable_taken_out event; without it (the default) it stays in."""
