@@ -9,7 +9,8 @@ signal name and vector size, setpoints within limits and ranges, the sample time
 warnings; every error names the file, the section and the field. Environment variables override deployment
 settings: APC_ZENOH_CONNECT / APC_ZENOH_LISTEN (comma-separated endpoints),
 APC_ZENOH_MODE, APC_STATE_DIR; the shipped model is found through APC_MODELS_DIR
-(`service.paths`). The [zenoh] and [rerun] tables are `service.settings`.
+(`service.paths`). The [zenoh] and [rerun] tables are `service.settings`; [limits] (run-time limits
+and per-variable control) is `service.limits`.
 """
 
 from __future__ import annotations
