@@ -151,6 +151,28 @@ class LimitBook:
         if self.settable[j] and math.isfinite(value):
             self.low[j], self.high[j] = min(self.low[j], value), max(self.high[j], value)
 
+    def set_cv(self, i: int, enabled: bool, value: float | None) -> bool:
+        """CV i in (its limits in force widened to contain its current `value`, if known) or out.
+        Returns whether it changed."""
+        if enabled == self.cv_enabled[i]:
+            return False
+        if enabled and value is not None:
+            self.widen_to(i, value)
+        self.cv_enabled[i] = enabled
+        return True
+
+    def set_mv(self, i: int, in_service: bool, command: float) -> bool:
+        """MV i out of service (held at `command`, its last) or back in (its limits in force widened to
+        contain the held value, so it starts from there). Returns whether it changed."""
+        if in_service == self.mv_in_service[i]:
+            return False
+        if in_service:
+            self.widen_to(len(self.outputs) + i, float(self.mv_held[i]))
+        else:
+            self.mv_held[i] = command
+        self.mv_in_service[i] = in_service
+        return True
+
     def input_limits(self) -> tuple[np.ndarray, np.ndarray]:
         """The MVs' limits in force (whether or not in service)."""
         r = len(self.outputs)

@@ -274,6 +274,7 @@ class Supervisor:
             retain = True
 
         result = None
+        beyond: list[Any] = []  # compensation_beyond_bound events of this scan (`_auto_take_out`)
         if msg is not None and self.mode != "fallback":
             # 2–4. compensate → estimate → optimise (inside the core), once per sample, in order:
             # the core steps with the plant's samples, not with the scans. A sample that came late
@@ -294,10 +295,8 @@ class Supervisor:
                     retain |= ev.kind in ("compensation_applied", "compensation_reset")
                     # The service's scan count (the FTCS counts its own updates).
                     events.append(ev.model_copy(update={"scan": scan_no}))
-                    taken_out = self._auto_take_out(ev, sample.t_s, scan_no)
-                    if taken_out is not None:
-                        events.append(taken_out)
-                        retain = True
+                    if ev.kind == "compensation_beyond_bound":
+                        beyond.append(ev)
                 self.last_measured = result.y_compensated
             command = result.u
         elif self.mode == "fallback" and (self.has_command or msg is None):
@@ -320,6 +319,11 @@ class Supervisor:
             self.last_command = command
             self.has_command = True
         cmd = dict(zip(self.inputs, map(float, command), strict=True)) if publish else None
+        for ev in beyond:  # after the command: an MV taken out is held at the command just published
+            taken_out = self._auto_take_out(ev, t_s, scan_no)
+            if taken_out is not None:
+                events.append(taken_out)
+                retain = True
         return ScanOutcome(cmd, events, result, msg, retain)
 
     # -- run-time limits and per-variable control -------------------------------------------------
@@ -332,18 +336,18 @@ class Supervisor:
 
     def _auto_take_out(self, ev: Any, t_s: float, scan: int) -> VariableTakenOut | None:
         """`[limits] auto_take_out`: a compensation beyond its bound on sensor:<cv> takes the CV out,
-        on actuator:<mv> the MV (held at its last command)."""
+        on actuator:<mv> the MV (held at its last command), from the next scan on."""
         if not self.config.limits.auto_take_out or ev.kind != "compensation_beyond_bound":
             return None
         loc = ev.location
-        if loc.type == "sensor" and loc.signal in self.outputs and self.limits.cv_enabled[i := self.outputs.index(
-                loc.signal)]:
-            self.limits.cv_enabled[i] = False
-        elif loc.type == "actuator" and loc.signal in self.inputs and self.limits.mv_in_service[
-                i := self.inputs.index(loc.signal)]:
-            self.limits.mv_in_service[i] = False
-            self.limits.mv_held[i] = self.last_command[i]
+        if loc.type == "sensor" and loc.signal in self.outputs:
+            changed = self.limits.set_cv(self.outputs.index(loc.signal), False, None)
+        elif loc.type == "actuator" and loc.signal in self.inputs:
+            i = self.inputs.index(loc.signal)
+            changed = self.limits.set_mv(i, False, float(self.last_command[i]))
         else:
+            changed = False
+        if not changed:  # not a CV or MV, or out already
             return None
         self._push_limits()
         return VariableTakenOut(t_s=t_s, scan=scan, variable=loc.signal,
@@ -355,8 +359,8 @@ class Supervisor:
         if self.limits.kind(j) == "cv":
             sp = self.setpoints[j]
             if not req.low <= sp <= req.high:
-                raise ValueError(f"low: the setpoint of {req.variable} ({sp:g}) lies outside [{req.low}, "
-                                 f"{req.high}]; move the setpoint first")
+                raise ValueError(f"{'low' if sp < req.low else 'high'}: the setpoint of {req.variable} ({sp:g}) lies "
+                                 f"outside [{req.low}, {req.high}]; move the setpoint first")
         self.limits.set_target(j, req.low, req.high)
         return f"limits {req.variable} -> [{req.low}, {req.high}] (ramped)"
 
@@ -364,9 +368,7 @@ class Supervisor:
         if req.signal not in self.outputs:
             raise ValueError(f"signal: {req.signal!r} is not a controlled output {list(self.outputs)}")
         i = self.outputs.index(req.signal)
-        if req.enabled and not self.limits.cv_enabled[i] and self.last_measured is not None:
-            self.limits.widen_to(i, float(self.last_measured[i]))  # its soft limits ramp in from where it is
-        self.limits.cv_enabled[i] = req.enabled
+        self.limits.set_cv(i, req.enabled, None if self.last_measured is None else float(self.last_measured[i]))
         self._push_limits()
         return f"cv {req.signal} {'enabled' if req.enabled else 'disabled'}"
 
@@ -374,11 +376,7 @@ class Supervisor:
         if req.signal not in self.inputs:
             raise ValueError(f"signal: {req.signal!r} is not a manipulated input {list(self.inputs)}")
         i = self.inputs.index(req.signal)
-        if req.in_service and not self.limits.mv_in_service[i]:
-            self.limits.widen_to(len(self.outputs) + i, float(self.limits.mv_held[i]))  # starts from its held value
-        elif not req.in_service and self.limits.mv_in_service[i]:
-            self.limits.mv_held[i] = self.last_command[i]
-        self.limits.mv_in_service[i] = req.in_service
+        self.limits.set_mv(i, req.in_service, float(self.last_command[i]))
         self._push_limits()
         return f"mv {req.signal} {'in service' if req.in_service else f'out of service at {self.last_command[i]:g}'}"
 
