@@ -6,7 +6,7 @@ at the operating point, and the retained state in the state directory restored i
 no Zenoh session is opened, no directory created and nothing written. Prints the configuration
 (JSON), then the warnings, then what is in force on start: the configuration's values or the
 retained ones (on a restart retained setpoints, mode, manual outputs, FTCS switch and
-compensation win over the file; docs/your-plant.md, "Config and retained state").
+compensation, limits, CVs and MVs out win over the file; docs/your-plant.md, "Config and retained state").
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 
 from service import model as model_io
 from service.config import ConfigError, ServiceConfig
+from service.limits import LimitBook
 from service.mpc import MpcStatus
 from service.runtime.retain import RetainedStore
 from service.supervisor import Supervisor
@@ -40,6 +41,15 @@ def in_force(sup: Supervisor, cfg: ServiceConfig, retained: dict[str, Any] | Non
     lines.append(f"mode {status['mode']} (retained {retained.get('mode')!r}: auto resumes through fallback)")
     comp = {k: v for k, v in status["compensation"].items() if v}
     lines.append(f"compensation in force {comp} (retained)" if comp else "no compensation in force")
+    out = [f"CV {n}" for n, on in status["cv_enabled"].items() if not on]
+    out += [f"MV {n}" for n, on in status["mv_in_service"].items() if not on]
+    lines.append(f"out of the controller: {', '.join(out)} (retained)" if out else
+                 "every CV in the controller, every MV in service")
+    configured_limits = LimitBook(cfg.limits, cfg.controller, sup.outputs, sup.inputs).status()
+    for name, limits in status["limits"].items():
+        if limits != configured_limits[name]:
+            lines.append(f"limits {name} [{limits['low']:.6g}, {limits['high']:.6g}] ramping to "
+                         f"[{limits['target_low']:.6g}, {limits['target_high']:.6g}] (retained)")
     return lines
 
 

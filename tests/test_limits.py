@@ -247,6 +247,11 @@ def test_per_variable_control_and_limits_survive_a_restart_and_older_files_still
     assert status["limits"] == sup.status()["limits"]
     assert again.core.u_low[1] == again.core.u_high[1] == sup.last_command[1]
     assert list(again.core.mpc.outputs_enabled) == [True, False]
+    from service.check import in_force
+
+    lines = in_force(again, again.config, state)
+    assert "out of the controller: CV temperature, MV steam_valve (retained)" in lines
+    assert any(line.startswith("limits level [") and "ramping to [9, 15] (retained)" in line for line in lines)
     older = {k: v for k, v in state.items() if k not in ("limits", "cv_enabled", "mv_in_service")}
     fresh = make_sup()
     fresh.restore(older)
