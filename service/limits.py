@@ -185,6 +185,11 @@ class LimitBook:
         low[out] = high[out] = self.mv_held[out]
         return low, high
 
+    def bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What the core is given (`ControlCore.set_limits`): the MVs' bounds in force (held ones low =
+        high), then the CVs' limits in force."""
+        return *self.input_bounds(), *self.output_limits()
+
     def output_limits(self) -> tuple[np.ndarray, np.ndarray]:
         r = len(self.outputs)
         return self.low[:r].copy(), self.high[:r].copy()

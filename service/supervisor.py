@@ -330,8 +330,7 @@ class Supervisor:
 
     def _push_limits(self) -> None:
         """Hand the limits in force, the MVs held and the CVs enabled to the core (bound vectors only)."""
-        u_low, u_high = self.limits.input_bounds()
-        self.core.set_limits(u_low, u_high, *self.limits.output_limits())
+        self.core.set_limits(*self.limits.bounds())
         self.core.set_outputs_enabled(self.limits.cv_enabled)
 
     def _auto_take_out(self, ev: Any, t_s: float, scan: int) -> VariableTakenOut | None:

@@ -321,3 +321,23 @@ def test_limits_config_errors_name_the_field():
         with pytest.raises(ConfigError, match=None) as err:
             make_sup(limits=limits)
         assert text in str(err.value), str(err.value)
+
+
+def test_apc_simulate_with_a_service_config_starts_with_the_services_limits(tmp_path):
+    """`apc simulate --config` runs the service's [limits] as the service starts with them: level, settable
+    through its engineering bounds, has them in force (soft rows in the QP), as in the service."""
+    from service import simulate as sim
+
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('[plant]\nkind = "csth"\nseed = 3\nduration_s = 5\n')
+    config = tmp_path / "service.toml"
+    config.write_text('plant_id = "csth"\nmodel = "shipped:csth"\n[controller]\nwe = [0.1, 1.0]\nwu = [0.5, 0.6]\n'
+                      'u_low = [4, 4]\nu_high = [20, 20]\n[limits.variables.level]\nengineering_low = 6.0\n'
+                      'engineering_high = 18.0\n')
+    setup = sim.setup_from_settings(sim.SimulationSettings(scenario=scenario, config=config))
+    run_ = sim.simulate(setup, True, 3, record=True)
+    low, high = run_.traces[0].output_limits
+    assert (low[0], high[0]) == (6.0, 18.0) and np.isinf(low[1]) and np.isinf(high[1])
+    sup_limits = make_sup(limits={"variables": {"level": {"engineering_low": 6.0, "engineering_high": 18.0}}})
+    assert sup_limits.status()["limits"]["level"] == {"low": 6.0, "high": 18.0, "target_low": 6.0,
+                                                     "target_high": 18.0}

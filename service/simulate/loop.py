@@ -18,6 +18,7 @@ import numpy as np
 
 from plant_emulator.scenario import ScenarioPlant
 from service.controller import ControlCore
+from service.limits import LimitBook
 from service.scan_trace import ScanTrace, TraceEvent, scan_trace, trace_event
 from service.simulate.setup import Setup, check_fit
 
@@ -45,7 +46,14 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
     model = setup.model
     sp = ScenarioPlant(setup.scenario, seed=seed)
     check_fit(model, sp)
-    core = ControlCore(model, setup.mpc, setup.ftcs, ftcs_enabled, ftcs_settle_scans=setup.settle_scans)
+    # With a service config: its [limits] as the service starts with them (CVs with settable limits get
+    # their QP rows and their engineering bounds where no limit is configured).
+    book = None if setup.limits is None else LimitBook(setup.limits, setup.mpc, model.output_names,
+                                                        model.input_names)
+    core = ControlCore(model, setup.mpc, setup.ftcs, ftcs_enabled, ftcs_settle_scans=setup.settle_scans,
+                       limitable_outputs=None if book is None else book.limitable_outputs)
+    if book is not None:
+        core.set_limits(*book.bounds())
     names = model.output_names
     n = sp.n_samples
     setpoint = model.y0 if setup.setpoint is None else setup.setpoint

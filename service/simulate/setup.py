@@ -17,6 +17,7 @@ from service import model as model_io
 from service.config import ServiceConfig, check_against_model, load_config
 from service.estimator import Formulation
 from service.ftcs import FtcsConfig
+from service.limits import LimitsSection
 from service.model import InnovationsModel
 from service.mpc import MpcConfig
 from service.paths import shipped_model_path
@@ -51,6 +52,7 @@ class Setup:
     base_seed: int
     setpoint: np.ndarray | None = None  # None: the model's y0
     settle_scans: int = 0  # FTCS tracking-only scans at the start (the service config's ftcs.settle_scans)
+    limits: LimitsSection | None = None  # the service config's [limits]: the limits in force at its start
 
     @property
     def window(self) -> int:
@@ -77,7 +79,8 @@ def setup_from_config(scenario: Scenario, cfg: ServiceConfig, model: Innovations
     ftcs = ftcs.model_copy(update={"disturbance_hypothesis": ftcs.disturbance_hypothesis or disturbance_hypothesis})
     setpoint = np.array([cfg.setpoints.get(n, y0) for n, y0 in zip(model.output_names, model.y0, strict=True)])
     return Setup(scenario, model, cfg.controller, ftcs, scenario.plant.seed if seed is None else seed,
-                 setpoint=setpoint, settle_scans=cfg.ftcs.settling if cfg.ftcs is not None else 0)
+                 setpoint=setpoint, settle_scans=cfg.ftcs.settling if cfg.ftcs is not None else 0,
+                 limits=cfg.limits)
 
 
 def model_path(settings: SimulationSettings, scenario: Scenario, cfg: ServiceConfig | None) -> Path:
