@@ -211,7 +211,13 @@ def test_sensor_bias_through_router_with_kill9_restart_ops_and_garbage(router, t
         reply = watch.op({"op": "set_setpoint", "signal": "temperature", "value": 99})
         assert reply["accepted"] is False and "outside" in reply["reason"]
         assert watch.op(b"{nonsense")["accepted"] is False
+        reply = watch.op({"op": "set_limits", "variable": "steam_valve", "low": 3.0, "high": 19.0})
+        assert reply["accepted"] is False and reply["reason"].startswith("low: 3.0 below the operator bound 4")
+        assert before["limits"]["steam_valve"] == {"low": 4.0, "high": 20.0, "target_low": 4.0, "target_high": 20.0}
+        assert before["mv_in_service"] == {"level_setpoint": True, "steam_valve": True}
+        assert before["cv_enabled"] == {"level": True, "temperature": True}
         assert watch.status()["setpoints"] == before["setpoints"]
+        assert watch.status()["limits"] == before["limits"]
         reply = watch.op({"op": "set_setpoint", "signal": "level", "value": before["setpoints"]["level"]})
         assert reply["accepted"] is True
 
