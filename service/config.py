@@ -9,7 +9,8 @@ signal name and vector size, setpoints within limits and ranges, the sample time
 warnings; every error names the file, the section and the field. Environment variables override deployment
 settings: APC_ZENOH_CONNECT / APC_ZENOH_LISTEN (comma-separated endpoints),
 APC_ZENOH_MODE, APC_STATE_DIR; the shipped model is found through APC_MODELS_DIR
-(`service.paths`). The [zenoh] and [rerun] tables are `service.settings`.
+(`service.paths`). The [zenoh] and [rerun] tables are `service.settings`; [limits] (run-time limits
+and per-variable control) is `service.limits`.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from service.alarms import AlarmsConfig
 from service.errors import describe
 from service.ftcs import FtcsConfig
 from service.ftcs.locations import parse_location
+from service.limits import LimitsSection, check_limits
 from service.model import InnovationsModel
 from service.mpc import MpcConfig
 from service.paths import shipped_model_path
@@ -99,6 +101,7 @@ class ServiceConfig(BaseModel):
     eventlog: EventLogSettings = Field(default_factory=EventLogSettings)
     alarms: AlarmsConfig = Field(default_factory=AlarmsConfig, description="alarm priorities, shelving, "
                                  "suppression (docs/alarms.md)")
+    limits: LimitsSection = Field(default_factory=LimitsSection)
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 
@@ -244,6 +247,8 @@ def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str
             "(the predictor steps once per scan; identify the model at the scan period)")
     if errors:
         raise ConfigError("\n".join(errors))
+    for name, text in check_limits(cfg.limits, ctl, outputs, inputs):  # the sizes fit the model now
+        err("limits", name, text)
 
     def limit(values: list[float | None] | None, i: int, missing: float) -> float:
         return missing if values is None or values[i] is None else float(values[i])

@@ -158,9 +158,19 @@ class AlarmChanged(_ServiceEvent):
         return self
 
 
+class VariableTakenOut(_ServiceEvent):
+    """The service took a CV out of the controller or an MV out of service by itself
+    (`[limits] auto_take_out`); an operator puts it back with set_cv / set_mv."""
+
+    kind: Literal["variable_taken_out"] = "variable_taken_out"
+    level: Literal["WARN"] = "WARN"
+    variable: str
+    reason: str
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
-    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged
+    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

@@ -79,6 +79,31 @@ class UnshelveAlarm(_Op):
 
 AlarmOp = AckAlarm | ShelveAlarm | UnshelveAlarm
 
+class SetLimits(_Op):
+    """Low and high limit of a CV (output) or an MV (input), ramped in (`service.limits`)."""
+
+    op: Literal["set_limits"]
+    variable: Name
+    low: StrictFinite
+    high: StrictFinite
+
+
+class SetCv(_Op):
+    """A controlled output in the controller (enabled) or left out of its cost and limits."""
+
+    op: Literal["set_cv"]
+    signal: Name
+    enabled: bool
+
+
+class SetMv(_Op):
+    """A manipulated input in service, or out of service (held at its last value)."""
+
+    op: Literal["set_mv"]
+    signal: Name
+    in_service: bool
+
+
 Role = Literal["operator", "engineer"]
 ROLE_RANK: dict[str, int] = {"operator": 1, "engineer": 2}
 
@@ -86,9 +111,11 @@ ROLE_RANK: dict[str, int] = {"operator": 1, "engineer": 2}
 REQUIRED_ROLE: dict[str, Role] = {
     "set_setpoint": "operator", "set_mode": "operator", "set_ftcs": "engineer", "reset_compensation": "engineer",
     "ack_alarm": "operator", "shelve_alarm": "operator", "unshelve_alarm": "operator",
+    # An operator sets limits within the operator bounds, an engineer within the engineering bounds.
+    "set_limits": "operator", "set_cv": "operator", "set_mv": "operator",
 }
 
-Request = SetSetpoint | SetMode | SetFtcs | ResetCompensation | AlarmOp
+Request = SetSetpoint | SetMode | SetFtcs | ResetCompensation | SetLimits | SetCv | SetMv | AlarmOp
 OpRequest = TypeAdapter(Annotated[Request, Field(discriminator="op")])
 
 

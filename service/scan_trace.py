@@ -13,10 +13,12 @@ from typing import TYPE_CHECKING, get_args
 import numpy as np
 from pydantic import BaseModel
 
+from service.alarms import AlarmRow
 from service.events import Level, event_text, level_of
 
 if TYPE_CHECKING:
     from service.controller import ControlCore, ScanResult
+    from service.limits import LimitBook
 
 TRACE_LEVELS: tuple[str, ...] = get_args(Level)
 
@@ -50,6 +52,28 @@ class ScanTrace:
     jitter_ms: float
     overruns: int
     mode: str
+    # Limits in force per output / input (low, high; ±inf: none), None: not known to the builder.
+    output_limits: tuple[np.ndarray, np.ndarray] | None = None
+    input_limits: tuple[np.ndarray, np.ndarray] | None = None
+    cv_enabled: tuple[bool, ...] | None = None  # per output: in the controller (None: all)
+    mv_in_service: tuple[bool, ...] | None = None  # per input: in service (None: all)
+    alarms: tuple[AlarmRow, ...] = ()
+
+    def at_limit(self) -> dict[str, str | None]:
+        """Per variable, "low" or "high" when it is at (or beyond) a limit in force, else None: an output's
+        compensated value (its measurement when no compensated one), an input's command."""
+        out = self.compensated if self.compensated is not None else self.measured
+        flags: dict[str, str | None] = {}
+        for names, values, limits in ((self.output_names, out, self.output_limits),
+                                      (self.input_names, self.command, self.input_limits)):
+            for i, name in enumerate(names):
+                flags[name] = None
+                if values is None or limits is None:
+                    continue
+                v, lo, hi = float(values[i]), float(limits[0][i]), float(limits[1][i])
+                tol = 1e-9 * max(1.0, abs(v))  # a command clipped to a limit equals it to rounding
+                flags[name] = "high" if v >= hi - tol else "low" if v <= lo + tol else None
+        return flags
 
 
 @dataclass(frozen=True)
@@ -80,10 +104,13 @@ def scan_trace(
     scan_ms: float = 0.0,
     jitter_ms: float = 0.0,
     overruns: int = 0,
+    limits: LimitBook | None = None,
+    alarms: tuple[AlarmRow, ...] = (),
 ) -> ScanTrace:
     """The trace of the scan `core` has just run; `result` is None when it held the command
     (no usable measurement, fallback). Call it before the next scan: the predictions are
-    those of the core's current plan."""
+    those of the core's current plan. `limits`: the service's run-time limits (in force, CVs in,
+    MVs in service); without it, the core's limits in force and every MV in service."""
     model = core.model
     step = result.ftcs if result is not None else None
     yc = None if result is None else result.y_compensated
@@ -101,6 +128,10 @@ def scan_trace(
         glr=None if step is None else step.glr,
         compensation=core.ftcs.compensation if core.ftcs is not None else {},
         scan_ms=scan_ms, jitter_ms=jitter_ms, overruns=overruns, mode=mode,
+        output_limits=limits.output_limits() if limits is not None else core.output_limits(),
+        input_limits=limits.input_limits() if limits is not None else (core.u_low, core.u_high),
+        cv_enabled=tuple(map(bool, core.mpc.outputs_enabled)),
+        mv_in_service=None if limits is None else tuple(map(bool, limits.mv_in_service)), alarms=tuple(alarms),
     )
 
 

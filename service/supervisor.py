@@ -37,14 +37,29 @@ from service.events import (
     OpApplied,
     OpRejected,
     SolverFallback,
+    VariableTakenOut,
     WatchdogStall,
     clip,
 )
 from service.ftcs import default_compensation_bounds
 from service.intake import Freshness, admit, signal_problem
+from service.limits import LimitBook
 from service.model import InnovationsModel
 from service.mpc import MpcProblem, MpcStatus
-from service.ops import AckAlarm, ParsedOp, Role, SetFtcs, SetMode, SetSetpoint, ShelveAlarm, UnshelveAlarm, parse_op
+from service.ops import (
+    AckAlarm,
+    ParsedOp,
+    Role,
+    SetCv,
+    SetFtcs,
+    SetLimits,
+    SetMode,
+    SetMv,
+    SetSetpoint,
+    ShelveAlarm,
+    UnshelveAlarm,
+    parse_op,
+)
 from service.wire import Measurement
 
 Mode = Literal["auto", "manual", "fallback"]
@@ -65,6 +80,9 @@ def bounded_ftcs(config: ServiceConfig, model: InnovationsModel) -> FtcsSection:
     return config.ftcs.model_validate(config.ftcs.model_dump() | {"compensation_bounds": bounds})
 
 
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
 class RetainedSupervisor(BaseModel):
     """The supervisor's retained state (the core's own part is checked by the core)."""
 
@@ -79,6 +97,11 @@ class RetainedSupervisor(BaseModel):
     has_command: bool = False
     ftcs_enabled: bool | None = None
     fingerprint: dict[str, str] | None = None  # what the state was computed for (`fingerprint`); None: older file
+    # Run-time limits ([low, high, target_low, target_high] per settable variable) and per-variable control;
+    # None: an older file (the configured limits, every CV enabled, every MV in service).
+    limits: dict[str, tuple[Finite, Finite, Finite, Finite]] | None = None
+    cv_enabled: list[bool] | None = None
+    mv_in_service: list[bool] | None = None
     core: dict[str, Any]
     alarms: dict[str, Any] | None = None  # the alarm book's (service/alarms.py); None: a file from before alarms
 
@@ -133,8 +156,11 @@ class Supervisor:
         self.model = model
         self.config_warnings = check_against_model(config, model)  # ConfigError naming file, section, field
         ftcs_cfg = None if config.ftcs is None else bounded_ftcs(config, model)
+        self.limits = LimitBook(config.limits, config.controller, model.output_names, model.input_names)
         self.core = ControlCore(model, config.controller, ftcs_cfg, ftcs_enabled=bool(ftcs_cfg and ftcs_cfg.active),
-                                ftcs_settle_scans=ftcs_cfg.settling if ftcs_cfg else 0)
+                                ftcs_settle_scans=ftcs_cfg.settling if ftcs_cfg else 0,
+                                limitable_outputs=self.limits.limitable_outputs)
+        self._push_limits()
         self.fingerprint = fingerprint(config, model)
         self.outputs, self.inputs = model.output_names, model.input_names
         self.setpoints = np.array([config.setpoints.get(n, y0) for n, y0 in zip(self.outputs, model.y0, strict=True)])
@@ -149,7 +175,6 @@ class Supervisor:
         self.bad_scans = 0
         self.good_scans = 0
         self.ranges = measurement_ranges(config, model)
-        self.y_limits = (self.core.problem.y_low + model.y0, self.core.problem.y_high + model.y0)
         ftcs = self.core.ftcs
         locations = [*ftcs.compensation, *ftcs.innovation_offset] if ftcs is not None else []
         bounded = list(ftcs.config.compensation_bounds) if ftcs is not None else []
@@ -157,6 +182,7 @@ class Supervisor:
         # Watchdog events the daemon reports from its clock thread while a scan holds the lock
         # (deque: append and popleft are atomic); the alarm book takes them at the end of a scan.
         self._watchdog_reports: deque[WatchdogStall] = deque()
+        self.last_measured: np.ndarray | None = None  # the last compensated outputs (a CV back in starts there)
 
     # -- 1. validate input ------------------------------------------------------------------
 
@@ -246,6 +272,8 @@ class Supervisor:
         msg = accepted[-1].sample if accepted else None
         c.valid_samples += len(accepted)
         t_s = msg.t_s if msg is not None else t_before
+        if self.limits.step():  # limits ramp toward their targets once per scan, in every mode
+            self._push_limits()
         if msg is None:
             c.late_samples += 1
             self.bad_scans += 1
@@ -270,6 +298,7 @@ class Supervisor:
             retain = True
 
         result = None
+        beyond: list[Any] = []  # compensation_beyond_bound events of this scan (`_auto_take_out`)
         if msg is not None and self.mode != "fallback":
             # 2–4. compensate → estimate → optimise (inside the core), once per sample, in order:
             # the core steps with the plant's samples, not with the scans. A sample that came late
@@ -290,6 +319,9 @@ class Supervisor:
                     retain |= ev.kind in ("compensation_applied", "compensation_reset")
                     # The service's scan count (the FTCS counts its own updates).
                     events.append(ev.model_copy(update={"scan": scan_no}))
+                    if ev.kind == "compensation_beyond_bound":
+                        beyond.append(ev)
+                self.last_measured = result.y_compensated
             command = result.u
         elif self.mode == "fallback" and (self.has_command or msg is None):
             # In fallback: never compute from stale data; hold or ramp, the predictor runs open loop.
@@ -311,6 +343,11 @@ class Supervisor:
             self.last_command = command
             self.has_command = True
         cmd = dict(zip(self.inputs, map(float, command), strict=True)) if publish else None
+        for ev in beyond:  # after the command: an MV taken out is held at the command just published
+            taken_out = self._auto_take_out(ev, t_s, scan_no)
+            if taken_out is not None:
+                events.append(taken_out)
+                retain = True
         alarm_events = self._alarm_scan(events, result, t_s, scan_no)
         events += alarm_events
         return ScanOutcome(cmd, events, result, msg, retain or bool(alarm_events))
@@ -326,6 +363,59 @@ class Supervisor:
         """The daemon's watchdog saw this controller's scan stuck: for the alarm book (safe from any
         thread, never blocks; the daemon logs the event itself)."""
         self._watchdog_reports.append(event)
+
+    # -- run-time limits and per-variable control -------------------------------------------------
+
+    def _push_limits(self) -> None:
+        """Hand the limits in force, the MVs held and the CVs enabled to the core (bound vectors only)."""
+        self.core.set_limits(*self.limits.bounds())
+        self.core.set_outputs_enabled(self.limits.cv_enabled)
+
+    def _auto_take_out(self, ev: Any, t_s: float, scan: int) -> VariableTakenOut | None:
+        """`[limits] auto_take_out`: a compensation beyond its bound on sensor:<cv> takes the CV out,
+        on actuator:<mv> the MV (held at its last command), from the next scan on."""
+        if not self.config.limits.auto_take_out or ev.kind != "compensation_beyond_bound":
+            return None
+        loc = ev.location
+        if loc.type == "sensor" and loc.signal in self.outputs:
+            changed = self.limits.set_cv(self.outputs.index(loc.signal), False, None)
+        elif loc.type == "actuator" and loc.signal in self.inputs:
+            i = self.inputs.index(loc.signal)
+            changed = self.limits.set_mv(i, False, float(self.last_command[i]))
+        else:
+            changed = False
+        if not changed:  # not a CV or MV, or out already
+            return None
+        self._push_limits()
+        return VariableTakenOut(t_s=t_s, scan=scan, variable=loc.signal,
+                                reason=clip(f"compensation_beyond_bound on {loc.key}: estimate {ev.estimate:.4g} "
+                                            f"would take the compensation beyond its bound {ev.bound:.4g}"))
+
+    def _set_limits(self, req: SetLimits, role: Role) -> str:
+        j = self.limits.check_request(req.variable, req.low, req.high, role)
+        if self.limits.kind(j) == "cv":
+            sp = self.setpoints[j]
+            if not req.low <= sp <= req.high:
+                raise ValueError(f"{'low' if sp < req.low else 'high'}: the setpoint of {req.variable} ({sp:g}) lies "
+                                 f"outside [{req.low}, {req.high}]; move the setpoint first")
+        self.limits.set_target(j, req.low, req.high)
+        return f"limits {req.variable} -> [{req.low}, {req.high}] (ramped)"
+
+    def _set_cv(self, req: SetCv) -> str:
+        if req.signal not in self.outputs:
+            raise ValueError(f"signal: {req.signal!r} is not a controlled output {list(self.outputs)}")
+        i = self.outputs.index(req.signal)
+        self.limits.set_cv(i, req.enabled, None if self.last_measured is None else float(self.last_measured[i]))
+        self._push_limits()
+        return f"cv {req.signal} {'enabled' if req.enabled else 'disabled'}"
+
+    def _set_mv(self, req: SetMv) -> str:
+        if req.signal not in self.inputs:
+            raise ValueError(f"signal: {req.signal!r} is not a manipulated input {list(self.inputs)}")
+        i = self.inputs.index(req.signal)
+        self.limits.set_mv(i, req.in_service, float(self.last_command[i]))
+        self._push_limits()
+        return f"mv {req.signal} {'in service' if req.in_service else f'out of service at {self.last_command[i]:g}'}"
 
     def _fallback_command(self) -> np.ndarray:
         fb = self.config.fallback
@@ -353,7 +443,7 @@ class Supervisor:
             return self._op_rejected(parsed.error or "malformed request", parsed.echo, t_s, scan, who)
         before = audit.flatten(self.status())
         try:
-            reason, events = self._apply(req, t_s, scan)
+            reason, events = self._apply(req, t_s, scan, parsed.role)
         except ValueError as err:
             named = audit.named(before, req.model_dump(mode="json"))
             return self._op_rejected(clip(str(err)), parsed.echo, t_s, scan, who | {"before": named})
@@ -370,13 +460,13 @@ class Supervisor:
         return {"accepted": False, "reason": reason}, [OpRejected(t_s=t_s, scan=scan, reason=reason,
                                                                   request=echo, **audit_fields)], False
 
-    def _apply(self, req: Any, t_s: float, scan: int) -> tuple[str, list[Any]]:
+    def _apply(self, req: Any, t_s: float, scan: int, role: Role = "operator") -> tuple[str, list[Any]]:
         if isinstance(req, SetSetpoint):
             if req.signal not in self.outputs:
                 raise ValueError(f"signal: {req.signal!r} is not a controlled output {list(self.outputs)}")
             i = self.outputs.index(req.signal)
-            lo = max(self.ranges[req.signal][0], self.y_limits[0][i])
-            hi = min(self.ranges[req.signal][1], self.y_limits[1][i])
+            lo = max(self.ranges[req.signal][0], self.limits.target_low[i])
+            hi = min(self.ranges[req.signal][1], self.limits.target_high[i])
             if not lo <= req.value <= hi:
                 raise ValueError(f"value: {req.value} outside [{lo}, {hi}] for {req.signal}")
             self.setpoints[i] = req.value
@@ -388,6 +478,9 @@ class Supervisor:
                     if name not in self.inputs:
                         raise ValueError(f"outputs: {name!r} is not a manipulated input {list(self.inputs)}")
                     i = self.inputs.index(name)
+                    if not self.limits.mv_in_service[i]:
+                        raise ValueError(f"outputs.{name}: out of service (held at {self.last_command[i]:g}); "
+                                         "put it in service first")
                     lo, hi = self.core.u_low[i], self.core.u_high[i]
                     if not lo <= value <= hi:
                         raise ValueError(f"outputs.{name}: {value} outside [{lo}, {hi}]")
@@ -402,6 +495,12 @@ class Supervisor:
                 self.core.start_settling()
             return f"mode {previous} -> {req.mode}", [ModeChanged(t_s=t_s, scan=scan, previous=previous,
                                                                   mode=req.mode)]
+        if isinstance(req, SetLimits):
+            return self._set_limits(req, role), []
+        if isinstance(req, SetCv):
+            return self._set_cv(req), []
+        if isinstance(req, SetMv):
+            return self._set_mv(req), []
         if isinstance(req, SetFtcs):
             if self.core.ftcs is None:
                 raise ValueError("enabled: FTCS is not configured for this service")
@@ -432,6 +531,9 @@ class Supervisor:
             "rejected": dict(c.rejected), "fdt_alarms": c.fdt_alarms, "fct_rejections": c.fct_rejections,
             "solver_fallbacks": c.solver_fallbacks, "last_seq": self.last_seq, "plant_time_s": self.last_t_s,
             "alarms": self.alarms.status(), "alarm_clock_s": self.alarms.clock_s,
+            "limits": self.limits.status(),
+            "cv_enabled": dict(zip(self.outputs, map(bool, self.limits.cv_enabled), strict=True)),
+            "mv_in_service": dict(zip(self.inputs, map(bool, self.limits.mv_in_service), strict=True)),
         }
 
     def retained_state(self) -> dict[str, Any]:
@@ -441,6 +543,8 @@ class Supervisor:
             last_command=self.last_command.tolist(), has_command=self.has_command,
             ftcs_enabled=self.core.ftcs_enabled, fingerprint=self.fingerprint, core=self.core.retained_state(),
             alarms=self.alarms.retained_state(),
+            limits=self.limits.retained(), cv_enabled=self.limits.cv_enabled.tolist(),
+            mv_in_service=self.limits.mv_in_service.tolist(),
         ).model_dump()
 
     def restore(self, state: dict[str, Any], source: str = "retained state", state_dir: str = "DIR") -> None:
@@ -465,12 +569,22 @@ class Supervisor:
         if sp.shape != (r,) or mo.shape != (m,) or lc.shape != (m,):
             raise ValueError(f"{source}: setpoints/outputs do not fit the model{fix}")
         mode: Mode = "manual" if kept.mode == "manual" else "fallback"  # no fresh data yet: auto via fallback
+        for name, flags, size in (("cv_enabled", kept.cv_enabled, r), ("mv_in_service", kept.mv_in_service, m)):
+            if flags is not None and len(flags) != size:
+                raise ValueError(f"{source}: {name}: {len(flags)} entries, the model has {size}{fix}")
         try:
             if kept.alarms is not None:
                 self.alarms.restore(kept.alarms, mode)
             self.core.restore(kept.core)
         except (ValueError, KeyError) as err:
             raise ValueError(f"{source}: {err}{fix}") from None
+        self.limits.restore(kept.limits or {})
+        if kept.cv_enabled is not None:
+            self.limits.cv_enabled[:] = kept.cv_enabled
+        if kept.mv_in_service is not None:
+            self.limits.mv_in_service[:] = kept.mv_in_service
+        self.limits.mv_held[:] = lc  # an MV out of service was held at its last command
+        self._push_limits()
         self.setpoints, self.manual_outputs = sp, self.core.clip_command(mo)
         self.last_command = self.core.clip_command(lc)
         self.has_command = kept.has_command

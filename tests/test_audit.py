@@ -54,7 +54,10 @@ def test_a_rejected_request_records_the_values_it_names_and_no_after(csth) -> No
     status = sup.status()
     reply, ev = _op(sup, {"op": "set_setpoint", "signal": "level", "value": 1000.0})
     assert not reply["accepted"] and isinstance(ev, OpRejected)
-    assert ev.before == {f"setpoints.{n}": v for n, v in status["setpoints"].items()} and ev.after is None
+    # Every entry that names the signal (its setpoint, and its limits and CV state), nothing else.
+    assert {f"setpoints.{n}": v for n, v in status["setpoints"].items()}.items() <= ev.before.items()
+    assert all(".level." in f".{path}." or path == "setpoints.temperature" for path in ev.before), ev.before
+    assert ev.after is None
     assert sup.status() == status
     _, ev = _op(sup, {"op": "reset_compensation", "location": "sensor:bogus"}, role="engineer")
     assert ev.before == {f"compensation.{loc}": v for loc, v in status["compensation"].items()}
