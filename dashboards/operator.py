@@ -11,7 +11,7 @@ the two parts "<type>/<signal>".
     innovations/<y>
     fdi/fdt/{stat,threshold}      fdi/fct/{sum,threshold}
     fdi/glr/<type>/<signal>       GLR statistic T of each hypothesis (confirmation scans)
-    fault/compensation/<type>/<signal>
+    fault/compensation/<type>/<signal>, and its /{low95,high95}: the estimate's 95 % interval
     events                        text log with levels
     health/{scan_ms,jitter_ms,overruns}, health/mode (text log, on change)
     status/variables              markdown: mode, each CV and MV (in / out, limits, at a limit), on change
@@ -78,6 +78,14 @@ def compensation_path(location: str) -> str:
     return f"fault/compensation/{location_parts(location)}"
 
 
+INTERVAL_SIDES = ("low95", "high95")
+
+
+def compensation_interval_path(location: str, side: str) -> str:
+    """One side ("low95" or "high95") of the 95 % interval of a compensation in force."""
+    return f"{compensation_path(location)}/{side}"
+
+
 def health_path(name: str) -> str:
     return f"health/{name}"
 
@@ -130,7 +138,8 @@ def operator_blueprint(
         plot("GLR statistic per hypothesis", "fdi/glr", [glr_path(h) for h in hypotheses] or ["fdi/glr/**"]),
         plot("Innovations", "innovations", [innovation_path(y) for y in output_names]),
     ]
-    compensated = [compensation_path(h) for h in hypotheses if not h.startswith("disturbance:")]
+    compensated = [path for h in hypotheses if not h.startswith("disturbance:")
+                   for path in (compensation_path(h), *(compensation_interval_path(h, s) for s in INTERVAL_SIDES))]
     faults = [
         rrb.TextDocumentView(name="Alarms", origin=ALARMS),
         rrb.TextDocumentView(name="Variables", origin=VARIABLES),

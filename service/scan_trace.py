@@ -58,6 +58,8 @@ class ScanTrace:
     cv_enabled: tuple[bool, ...] | None = None  # per output: in the controller (None: all)
     mv_in_service: tuple[bool, ...] | None = None  # per input: in service (None: all)
     alarms: tuple[AlarmRow, ...] = ()
+    # [low, high] 95 % interval of each estimated compensation in force (FaultTolerance.compensation_interval_95).
+    compensation_interval_95: dict[str, list[float]] | None = None
 
     def at_limit(self) -> dict[str, str | None]:
         """Per variable, "low" or "high" when it is at (or beyond) a limit in force, else None: an output's
@@ -132,6 +134,7 @@ def scan_trace(
         input_limits=limits.input_limits() if limits is not None else (core.u_low, core.u_high),
         cv_enabled=tuple(map(bool, core.mpc.outputs_enabled)),
         mv_in_service=None if limits is None else tuple(map(bool, limits.mv_in_service)), alarms=tuple(alarms),
+        compensation_interval_95=core.ftcs.compensation_interval_95 if core.ftcs is not None else None,
     )
 
 

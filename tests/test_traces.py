@@ -85,6 +85,7 @@ def synthetic(n: int, seed: int = 7) -> list[ScanTrace]:
                 cv_enabled=(True, k < LEVEL_OUT_SCAN),
                 mv_in_service=(True, k < FLOW_OUT_SCAN),
                 alarms=alarm_rows(k),
+                compensation_interval_95={"sensor:temperature": [-0.9, -0.7]} if k >= CONFIRM_SCAN else {},
             )
         )
     return traces
@@ -147,6 +148,8 @@ def test_entity_layout(recording: tuple) -> None:
         "/fdi/glr/sensor/temperature",
         "/fdi/glr/actuator/flow",
         "/fault/compensation/sensor/temperature",
+        "/fault/compensation/sensor/temperature/low95",
+        "/fault/compensation/sensor/temperature/high95",
         "/events",
         "/health/scan_ms",
         "/health/jitter_ms",
@@ -189,6 +192,10 @@ def test_fdi_and_faults(recording: tuple) -> None:
     assert [(s, v) for s, _, v in glr] == [(CONFIRM_SCAN, [12.5])]
     comp = temporal["/fault/compensation/sensor/temperature"]["Scalars:scalars"]
     assert [v[0] for s, _, v in comp if s >= CONFIRM_SCAN] == [-0.8] * (50 - CONFIRM_SCAN)
+    # The estimate's 95 % interval either side, from the isolation on.
+    for side, bound in (("low95", -0.9), ("high95", -0.7)):
+        drawn = temporal[f"/fault/compensation/sensor/temperature/{side}"]["Scalars:scalars"]
+        assert [(s, v[0]) for s, _, v in drawn] == [(k, bound) for k in range(CONFIRM_SCAN, 50)]
     fdt = temporal["/fdi/fdt/stat"]["Scalars:scalars"]
     assert [v[0] for _, _, v in fdt] == [float(k % 9) for k in range(50)]
 

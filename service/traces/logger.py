@@ -18,10 +18,12 @@ from dashboards.operator import (
     ALARMS,
     EVENTS,
     HEALTH,
+    INTERVAL_SIDES,
     MODE,
     PLANT_TIMELINE,
     SCAN_TIMELINE,
     VARIABLES,
+    compensation_interval_path,
     compensation_path,
     glr_path,
     health_path,
@@ -126,6 +128,9 @@ class TraceLogger:
         self.rec.log(glr_path(loc), rr.SeriesPoints(colors=color, names=[loc], marker_sizes=4.0), static=True)
         if not loc.startswith("disturbance:"):
             self.rec.log(compensation_path(loc), rr.SeriesLines(colors=color, names=[loc]), static=True)
+            for side in INTERVAL_SIDES:  # thin lines either side: how far the estimate can be trusted
+                self.rec.log(compensation_interval_path(loc, side),
+                             rr.SeriesLines(colors=color, names=[f"{loc} {side}"], widths=0.5), static=True)
 
     def _style_horizon(self, p: int) -> None:
         if p == self._horizon:
@@ -193,6 +198,10 @@ class TraceLogger:
         for loc, value in tr.compensation.items():
             self._style_location(loc, len(self._styled))
             rec.log(compensation_path(loc), rr.Scalars(float(value)))
+        for loc, interval in (tr.compensation_interval_95 or {}).items():
+            self._style_location(loc, len(self._styled))
+            for side, value in zip(INTERVAL_SIDES, interval, strict=True):
+                rec.log(compensation_interval_path(loc, side), rr.Scalars(float(value)))
         for h, value in zip(HEALTH, (tr.scan_ms, tr.jitter_ms, tr.overruns), strict=True):
             rec.log(health_path(h), rr.Scalars(float(value)))
         if tr.mode != self._mode:
