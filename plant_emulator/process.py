@@ -5,7 +5,13 @@ plant i with seed + i) on one session and one clock: all publish at the same dea
 plant and sample it publishes the measurement on `plant/<id>/meas` and the ground truth on
 `plant/<id>/truth`; it holds the latest command from `plant/<id>/cmd` (zero-order hold) and
 applies it at the next sample. Bad commands are counted and ignored, never fatal. A liveliness
-token `plant/<id>/alive` is held while it runs. SIGINT/SIGTERM stop it cleanly (exit 0).
+token `plant/<id>/alive` is held while it runs.
+
+Commands of a hot-standby pair carry an epoch: a command of an older epoch than the newest applied
+is refused (`service.redundancy.EpochFence`), counted, and reported on `plant/<id>/stale` (the
+commander that sent it steps down). `plant/<id>/status` answers the counters (JSON): commands
+applied, the fence's `epoch`, `stale_commands`, `steps_with_two_epochs`, `applied_by_epoch`.
+SIGINT/SIGTERM stop it cleanly (exit 0).
 
     apc emulate --scenario FILE [--time-scale S] [--zenoh-config FILE] [--id NAME] [--count N] ...
     python -m plant_emulator.process --scenario FILE ...
@@ -24,15 +30,17 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from plant_emulator.opcua_server import add_opcua_arguments, run_opcua
 from plant_emulator.scenario import Sample, ScenarioError, ScenarioPlant, clip_to_ranges, load_scenario
 from service.bus import Bus, BusError, Publisher, add_zenoh_arguments, zenoh_settings_from_args
+from service.redundancy import EpochFence
 from service.runtime.clock import ScanClock
 from service.runtime.dropqueue import DropOldestQueue
-from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
+from service.wire import Command, Keys, Measurement, StaleCommand, Truth, WireError, decode, encode
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,6 +71,8 @@ class CommandHold:
     clipped: int = 0
     other_plant: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
+    fence: EpochFence = field(default_factory=EpochFence)
+    on_stale: Callable[[StaleCommand], None] | None = None
 
     def take(self, payload: bytes) -> Command | None:
         """Hold the command if it is valid for this plant; returns it (None: counted and ignored)."""
@@ -79,6 +89,11 @@ class CommandHold:
         if unknown:
             self.rejected["unknown_input"] += 1
             return None
+        if not self.fence.admit(cmd.epoch):  # an older commander of a pair: never applied
+            if self.on_stale is not None:
+                self.on_stale(StaleCommand(plant_id=cmd.plant_id, seq=cmd.seq, epoch=cmd.epoch or 0,
+                                           newest_epoch=self.fence.newest))
+            return None
         merged = {**self._current(), **cmd.values}
         vec, mask = clip_to_ranges(spec, [merged[n] for n in spec.input_names])
         self.clipped += int(mask.any())
@@ -88,6 +103,10 @@ class CommandHold:
 
     def _current(self) -> dict[str, float]:
         return self.values or self.plant.sample().commands
+
+    def counters(self) -> dict[str, object]:
+        return {"plant_id": self.keys.plant_id, "applied": self.applied, "clipped": self.clipped,
+                "other_plant": self.other_plant, "rejected": dict(self.rejected)} | self.fence.as_dict()
 
 
 def _publish(meas_pub: Publisher, truth_pub: Publisher, keys: Keys, s: Sample) -> None:
@@ -129,6 +148,7 @@ class PlantOnBus:
             cmd = self.hold.take(payload)
             if log and cmd is not None:
                 self.receipts.append((cmd.seq, received_s))
+        self.hold.fence.end_step()  # what is taken now is applied at this step
 
 
 def plant_ids(args: argparse.Namespace, kind: str) -> list[str]:
@@ -183,8 +203,10 @@ def run(args: argparse.Namespace) -> int:
         for k, plant in zip(keys, plants, strict=True):
             inbox: DropOldestQueue[tuple[float, bytes]] = DropOldestQueue(256)
             bus.on_payload(k.cmd, lambda payload, inbox=inbox: inbox.push((time.monotonic(), payload)))
-            on_bus.append(PlantOnBus(k, plant, CommandHold(k, plant), bus.publisher(k.meas),
-                                     bus.publisher(k.truth), inbox))
+            stale_pub = bus.publisher(k.stale)
+            hold = CommandHold(k, plant, on_stale=lambda notice, pub=stale_pub: pub.put(encode(notice)))
+            on_bus.append(PlantOnBus(k, plant, hold, bus.publisher(k.meas), bus.publisher(k.truth), inbox))
+            bus.queryable(k.plant_status, lambda _payload, hold=hold: json.dumps(hold.counters()).encode())
             bus.token(k.plant_alive)
         first = plants[0]
         if not args.quiet:
@@ -228,7 +250,9 @@ def run(args: argparse.Namespace) -> int:
         f"{plants_part}samples={published} commands applied={sum(h.applied for h in holds)} "
         f"clipped={sum(h.clipped for h in holds)} rejected={sum(rejected_by.values())}"
         f"{f' ({detail})' if detail else ''} other_plant={sum(h.other_plant for h in holds)} "
-        f"dropped={sum(p.inbox.dropped for p in on_bus)}",
+        f"dropped={sum(p.inbox.dropped for p in on_bus)} "
+        f"stale_epoch={sum(h.fence.stale for h in holds)} "
+        f"steps_with_two_epochs={sum(h.fence.steps_with_two_epochs for h in holds)}",
         flush=True,
     )
     return 0

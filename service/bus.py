@@ -112,6 +112,16 @@ class Scope:
         """Declare a liveliness token on `key`, alive until `close()`."""
         self._keep(self._session.liveliness().declare_token(key))
 
+    def on_liveliness(self, key: str, callback: Callable[[str, bool], None]) -> None:
+        """Call `callback(key, alive)` on Zenoh's callback thread when a liveliness token matching
+        `key` appears (True; those alive already are reported at once) or goes (False: undeclared,
+        or its session lost: a killed process, a lost link)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        self._keep(self._session.liveliness().declare_subscriber(key, on_sample, history=True))
+
     def close(self) -> None:
         for entity in reversed(self._declared):
             entity.undeclare()

@@ -28,6 +28,7 @@ from service.ftcs.locations import parse_location
 from service.model import InnovationsModel
 from service.mpc import MpcConfig
 from service.paths import shipped_model_path
+from service.redundancy import RedundancySettings
 from service.settings import RerunSettings, ZenohSettings
 
 
@@ -96,6 +97,7 @@ class ServiceConfig(BaseModel):
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     rerun: RerunSettings | None = None
     eventlog: EventLogSettings = Field(default_factory=EventLogSettings)
+    redundancy: RedundancySettings = Field(default_factory=RedundancySettings)  # a hot-standby pair
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 

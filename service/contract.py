@@ -20,7 +20,8 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from service.events import EVENT, Level
 from service.ops import OpRequest
-from service.wire import Command, Measurement, Name, Truth
+from service.redundancy import Replica
+from service.wire import Command, Measurement, Name, StaleCommand, Truth
 
 SCHEMA_PATH = Path(__file__).resolve().parents[1] / "docs" / "messages.schema.json"
 
@@ -34,6 +35,16 @@ class OpReply(BaseModel):
     reason: str = Field(description="what was done, or why it was refused")
     durable: bool = Field(description="the change (state and events) was on disk before the reply "
                           "(false: the disk did not confirm within 2 s; the change is in force)")
+
+
+class RedundancyStatus(BaseModel):
+    """This instance's place in a hot-standby pair (docs/availability.md); a single service: role single."""
+
+    model_config = ConfigDict(extra="allow")  # a pair's instance adds its counters (takeovers, step_downs, …)
+
+    role: Literal["single", "primary", "standby"]
+    epoch: int = Field(ge=0, description="the epoch its commands carry (0: a single service, commands without one)")
+    instance: str
 
 
 class StatusReply(BaseModel):
@@ -80,6 +91,7 @@ class StatusReply(BaseModel):
     scan_errors: int
     period_s: float
     time_scale: float
+    redundancy: RedundancyStatus | None = Field(None, description="the pair role (absent from older services)")
 
 
 class EventRecord(BaseModel):
@@ -102,12 +114,21 @@ KEYS: dict[str, tuple[str, str, str]] = {
     "apc/<id>/status": ("StatusReply", "service", "queryable: empty query → reply"),
     "apc/<id>/ops": ("OperatorRequest → OpReply", "service", "queryable: request → reply"),
     "apc/<id>/alive": ("—", "service", "liveliness token"),
+    "apc/<id>/primary/<instance>": ("—", "a pair's primary", "liveliness token while it is primary"),
+    "apc/<id>/retained": ("Replica", "a pair's primary", "put, after each write of its state or events"),
+    "apc/<id>/standby/status": ("StatusReply", "a pair's standby", "queryable: empty query → reply"),
+    "apc/<id>/standby/sync": ("{last_event_id} → {ok, last_event_id}", "a pair's standby",
+                              "queryable: the primary waits for it before answering an accepted request"),
+    "plant/<id>/stale": ("StaleCommand", "plant (emulator, OPC UA bridge)", "put, per command of an older epoch"),
+    "plant/<id>/status": ("{applied, epoch, stale_commands, steps_with_two_epochs, …}", "emulator",
+                          "queryable: the command counters"),
 }
 
 MESSAGES: dict[str, TypeAdapter[Any]] = {
     "Measurement": TypeAdapter(Measurement), "Truth": TypeAdapter(Truth), "Command": TypeAdapter(Command),
     "Event": EVENT, "EventRecord": TypeAdapter(EventRecord), "OperatorRequest": OperatorRequest,
     "OpReply": TypeAdapter(OpReply), "StatusReply": TypeAdapter(StatusReply),
+    "Replica": TypeAdapter(Replica), "StaleCommand": TypeAdapter(StaleCommand),
 }
 
 

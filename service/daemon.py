@@ -39,6 +39,7 @@ from service.config import ConfigError, ServiceConfig, load_config
 from service.events import Restarted, ScanError, WatchdogStall, clip
 from service.intake import Freshness, MeasurementInbox
 from service.ops import ROLE_RANK, Role, parse_op
+from service.redundancy import RedundancySettings
 from service.runtime.clock import ScanClock
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
@@ -46,6 +47,7 @@ from service.runtime.scheduler import Scheduler
 from service.runtime.statewriter import StateWriter
 from service.scan_trace import ScanTrace, scan_trace, trace_event
 from service.settings import RerunSettings
+from service.standby import Pair, command_epoch_of
 from service.supervisor import ScanOutcome, Supervisor
 from service.traces import make_sink
 from service.wire import Command, Keys, Truth, WireError, decode, encode
@@ -85,6 +87,8 @@ class Controller:
         self.watchdog_stalls = 0
         self.max_scans: int | None = None
         self.previous_scan_wall: float | None = None
+        # One of a hot-standby pair (service.standby), or None: a single service, as before.
+        self.pair = Pair(self) if config.redundancy.mode == "auto" else None
 
     # -- edges ------------------------------------------------------------------------------
 
@@ -98,12 +102,13 @@ class Controller:
         self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else Inbox(1)
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
         self.events_pub = self.bus.publisher(self.keys.events)
-        self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()))
+        self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()),
+                                  replicate=None if self.pair is None else self.pair.replicate)
         self.writer.start()
-        self.bus.queryable(self.keys.status, self._on_status)
-        self.bus.queryable(self.keys.ops, self._on_ops)
-        for role in ROLE_RANK:
-            self.bus.queryable(self.keys.ops_for(role), lambda payload, role=role: self._on_ops(payload, role))
+        if self.pair is None:
+            self.declare_service_keys(self.bus)
+        else:
+            self.pair.attach(bus)  # type: ignore[arg-type]  # a pair runs in its own `Daemon` (a Bus)
         self.bus.token(self.keys.apc_alive)
         hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
         self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
@@ -111,6 +116,20 @@ class Controller:
         if self.restored:
             ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
                            compensation=self.sup.status()["compensation"])
+            self._report(ev)
+
+    def declare_service_keys(self, scope: Scope) -> None:
+        """The status and ops queryables (of a pair: the primary's, declared while it is primary)."""
+        scope.queryable(self.keys.status, self._on_status)
+        scope.queryable(self.keys.ops, self._on_ops)
+        for role in ROLE_RANK:
+            scope.queryable(self.keys.ops_for(role), lambda payload, role=role: self._on_ops(payload, role))
+
+    def _report(self, ev: Any) -> None:
+        """An event of this controller: the numbered log, or (a pair's standby) its own role log."""
+        if self.pair is not None and not self.pair.numbered:
+            self.pair.role_event(ev)
+        else:
             self.writer.submit(None, [ev])
 
     def on_stall(self, stuck_s: float) -> None:
@@ -118,7 +137,7 @@ class Controller:
         self.watchdog_stalls += 1
         ev = WatchdogStall(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
                            reason=f"scan stuck for {stuck_s:.3f} s")
-        self.writer.submit(None, [ev])
+        self._report(ev)
 
     def _on_status(self, _payload: bytes) -> bytes:
         # A scan stuck past LOCK_WAIT_S changes nothing meanwhile: the status is read without the lock
@@ -130,7 +149,9 @@ class Controller:
             status |= {"watchdog_stalls": self.watchdog_stalls, "restored": self.restored,
                        "meas_dropped": self.meas_inbox.dropped, "trace_dropped": self.sink.dropped,
                        "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
-                       "period_s": self.config.period_s, "time_scale": self.time_scale}
+                       "period_s": self.config.period_s, "time_scale": self.time_scale,
+                       "redundancy": self.pair.status() if self.pair is not None else
+                       {"role": "single", "epoch": 0, "instance": self.config.redundancy.instance}}
         finally:
             if locked:
                 self.lock.release()
@@ -156,6 +177,8 @@ class Controller:
         done = threading.Event()
         self.writer.submit(state, events, durable=True, done=done)
         reply["durable"] = done.wait(self.DURABLE_WAIT_S)
+        if self.pair is not None and reply["accepted"]:
+            self.pair.confirm()  # the standby has it before the operator hears "accepted"
         for ev in events:
             self.sink.event(trace_event(ev, self.sup.counters.scans, self.sup.last_t_s))
         return json.dumps(reply).encode()
@@ -173,7 +196,7 @@ class Controller:
             self.scan_errors += 1
             ev = ScanError(t_s=self.sup.last_t_s, scan=self.sup.counters.scans,
                            reason=clip(f"{type(err).__name__}: {err}"), command="held (not republished)")
-            self.writer.submit(None, [ev])
+            self._report(ev)
 
     def _freshness(self, now_wall: float) -> Freshness:
         previous = self.previous_scan_wall if self.previous_scan_wall is not None else now_wall - self.period_wall
@@ -183,12 +206,19 @@ class Controller:
     def _scan(self, jitter_ms: float) -> None:
         samples = self.meas_inbox.drain()
         with self.lock:
+            if self.pair is not None:
+                pair_samples = self.pair.before_scan(samples)  # None: a standby's scan, nothing sent
+                if pair_samples is None:
+                    return
+                samples = pair_samples
             out = self.sup.scan(samples, self._freshness(time.time()))
-            if out.command is not None:  # answers the sample it was computed from, or the last one
+            if out.command is not None and (self.pair is None or self.pair.may_command()):
+                # answers the sample it was computed from, or the last one
                 seq, t_s = (out.measurement.seq, out.measurement.t_s) if out.measurement is not None \
                     else (max(self.sup.last_seq, 0), self.sup.last_t_s)
                 self.cmd_pub.put(encode(Command(plant_id=self.config.plant_id, seq=seq, t_s=t_s,
-                                                values=out.command, source="apc")))
+                                                values=out.command, source="apc",
+                                                epoch=command_epoch_of(self.pair))))
             # The state goes out every scan (so a restart resumes from this scan's command, no
             # bump); fsynced when it changed or every `retain_every_scans`.
             durable = out.retain or self.sup.counters.scans % self.config.retain_every_scans == 0
@@ -224,6 +254,8 @@ class Controller:
             self.writer.submit(state, [])
             self.sink.close()
             self.writer.close()
+            if self.pair is not None:
+                self.pair.close()
             self.bus.close()
         if not self.quiet:
             s = self.clock.stats.as_dict() | {k: v for k, v in self.sup.status().items()
@@ -265,6 +297,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(also APC_STATE_DIR)")
     parser.add_argument("--id", dest="plant_id", help="plant id: keys plant/<id>/..., apc/<id>/...")
     add_zenoh_arguments(parser)
+    parser.add_argument("--redundancy", choices=("single", "auto"), help="auto: one of a hot-standby pair for "
+                        "the plant id (docs/availability.md; the config's [redundancy] table); default single")
+    parser.add_argument("--instance", help="this instance's name in a pair (default: [redundancy] instance, the "
+                        "host name)")
     parser.add_argument("--rrd", type=Path, help="also write the operator traces to this Rerun file")
     parser.add_argument("--max-scans", type=int, help="stop after this many scans (tests, demos)")
     parser.add_argument("--quiet", action="store_true", help="no summary line on exit")
@@ -302,6 +338,10 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     if args.plant_id is not None:
         updates["plant_id"] = args.plant_id
     updates["zenoh"] = zenoh_settings_from_args(args, cfg.zenoh)
+    if args.redundancy is not None or args.instance is not None:
+        given = cfg.redundancy.model_dump(exclude_unset=True)
+        given |= {k: v for k, v in (("mode", args.redundancy), ("instance", args.instance)) if v is not None}
+        updates["redundancy"] = RedundancySettings.model_validate(given)  # ValidationError names the field
     if args.rrd is not None:
         updates["rerun"] = (cfg.rerun or RerunSettings()).with_file(args.rrd)  # "also": other sinks stay
     Keys(updates.get("plant_id", cfg.plant_id))  # raises ValueError naming plant_id if unusable

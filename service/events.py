@@ -109,9 +109,21 @@ class Restarted(_ServiceEvent):
     compensation: dict[str, float]
 
 
+class RoleChanged(_ServiceEvent):
+    """An instance of a hot-standby pair took or left the primary role (service.standby)."""
+
+    kind: Literal["role_changed"] = "role_changed"
+    level: Literal["WARN"] = "WARN"
+    previous: str = Field(description="single | primary | standby")
+    role: str = Field(description="primary | standby")
+    epoch: int = Field(description="the epoch this instance commands with (as primary)")
+    instance: str
+    reason: str
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
-    | ModeChanged | WatchdogStall | ScanError | Restarted
+    | ModeChanged | WatchdogStall | ScanError | Restarted | RoleChanged
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

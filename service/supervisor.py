@@ -77,6 +77,9 @@ class RetainedSupervisor(BaseModel):
     ftcs_enabled: bool | None = None
     fingerprint: dict[str, str] | None = None  # what the state was computed for (`fingerprint`); None: older file
     core: dict[str, Any]
+    # The stream position the state was computed at (a standby catches up from it; a restart ignores it).
+    last_seq: int | None = None
+    last_t_s: Annotated[float, Field(allow_inf_nan=False)] | None = None
 
 
 def _digest(data: Any) -> str:
@@ -401,6 +404,7 @@ class Supervisor:
             setpoints=self.setpoints.tolist(), manual_outputs=self.manual_outputs.tolist(),
             last_command=self.last_command.tolist(), has_command=self.has_command,
             ftcs_enabled=self.core.ftcs_enabled, fingerprint=self.fingerprint, core=self.core.retained_state(),
+            last_seq=self.last_seq, last_t_s=self.last_t_s,
         ).model_dump()
 
     def restore(self, state: dict[str, Any], source: str = "retained state", state_dir: str = "DIR") -> None:
@@ -435,3 +439,18 @@ class Supervisor:
         # A restarted service has no fresh data yet: auto resumes through the fallback path.
         self.mode = "manual" if kept.mode == "manual" else "fallback"
         self.core.start_settling()
+
+    def restore_hot(self, state: dict[str, Any], source: str = "replica") -> None:
+        """Follow a primary's state (a hot standby, service.standby): checked as `restore` checks a
+        restart's, but the mode in force and the stream position are kept, since the standby holds
+        every sample since that state and catches the core up on them (`scan`) before it commands.
+        A state of the wrong shape or fingerprint raises ValueError and changes nothing."""
+        self.restore(state, source)  # raises ValueError (naming the field) before anything changes
+        kept = RetainedSupervisor.model_validate(state)
+        self.mode = kept.mode
+        self.last_seq = -1 if kept.last_seq is None else kept.last_seq
+        self.last_t_s = 0.0 if kept.last_t_s is None else kept.last_t_s
+        self._candidate = None
+        self.bad_scans = self.good_scans = 0
+        # The FDI predictor's state is the primary's own, not a stale one: no settling (a restart's).
+        self.core.settling = 0 if kept.mode == "auto" else self.core.settling

@@ -52,6 +52,21 @@ class Command(_Message):
 
     values: Values
     source: Name
+    # The commander's epoch in a hot-standby pair (service.redundancy); None: a single service,
+    # which a plant adapter treats as epoch 0. A plant applies only epoch ≥ the newest it applied.
+    epoch: Annotated[int, Field(strict=True, ge=0)] | None = None
+
+
+class StaleCommand(BaseModel):
+    """What a plant adapter publishes when it refuses a command of an older epoch than the newest
+    it applied (plant/<id>/stale): a commander that sees it with a newer epoch than its own steps down."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    plant_id: Name
+    seq: Seq = Field(description="the refused command's seq")
+    epoch: Annotated[int, Field(strict=True, ge=0)] = Field(description="the refused command's epoch")
+    newest_epoch: Annotated[int, Field(strict=True, ge=0)] = Field(description="the newest epoch applied")
 
 
 M = TypeVar("M", bound=BaseModel)
@@ -141,6 +156,38 @@ class Keys:
     def apc_alive(self) -> str:
         """The service's liveliness token."""
         return self._key("apc", self.plant_id, "alive")
+
+    # -- a hot-standby pair (service.redundancy, docs/availability.md) ----------------------------
+
+    @property
+    def primary(self) -> str:
+        """The liveliness token of the pair's primary (the instance that commands)."""
+        return self._key("apc", self.plant_id, "primary")
+
+    @property
+    def retained(self) -> str:
+        """The primary's retained state, every scan (service.redundancy.Replica)."""
+        return self._key("apc", self.plant_id, "retained")
+
+    @property
+    def standby_status(self) -> str:
+        """The standby's status (the primary answers `status`; a standby never answers ops)."""
+        return self._key("apc", self.plant_id, "standby", "status")
+
+    @property
+    def standby_sync(self) -> str:
+        """The standby's acknowledgement of a replica (an accepted request waits for it)."""
+        return self._key("apc", self.plant_id, "standby", "sync")
+
+    @property
+    def stale(self) -> str:
+        """The plant's notice of a refused command of an older epoch (StaleCommand)."""
+        return self._key("plant", self.plant_id, "stale")
+
+    @property
+    def plant_status(self) -> str:
+        """The emulator's counters (a queryable): commands applied, stale epochs refused."""
+        return self._key("plant", self.plant_id, "status")
 
 
 @dataclass(frozen=True)

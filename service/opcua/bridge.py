@@ -9,6 +9,9 @@ read-back that differs are published as `BridgeEvent`s on `bridge/<id>/events`.
 The session is supervised: a lost connection (socket closed, the periodic server-state read
 failing, a session timeout) closes it, and the bridge reconnects with exponential back-off.
 A new session forgets every earlier sample, so no command computed before the loss is written.
+Commands of a hot-standby pair carry an epoch: one older than the newest written is never written
+(`service.redundancy.EpochFence`, the emulator's rule), counted as `cmd_stale_epoch` and reported
+on `plant/<id>/stale`, so the old commander steps down.
 The bridge holds `bridge/<id>/alive` while it runs and answers `bridge/<id>/status`.
 SIGINT/SIGTERM stop it (exit 0); a bad bridge file or Zenoh setting exits 2.
 """
@@ -33,7 +36,8 @@ from service.bus import Bus
 from service.opcua.config import BridgeConfig
 from service.opcua.mapping import CommandGate, SampleAssembler, raw_writes
 from service.opcua.messages import BridgeEvent, BridgeKeys
-from service.wire import Command, Keys, WireError, decode, encode
+from service.redundancy import EpochFence
+from service.wire import Command, Keys, StaleCommand, WireError, decode, encode
 
 SECURITY_POLICY = "Basic256Sha256"
 MESSAGE_MODES = {"sign": ua.MessageSecurityMode.Sign, "sign_encrypt": ua.MessageSecurityMode.SignAndEncrypt}
@@ -54,6 +58,7 @@ class Bridge:
         self.bridge_keys = BridgeKeys(config.plant_id, config.namespace)
         self.assembler = SampleAssembler(config)
         self.gate = CommandGate(config.period_wall_s)
+        self.fence = EpochFence()
         self.counts: Counter[str] = Counter()
         self.connected = False
         self.last_error = ""
@@ -68,6 +73,7 @@ class Bridge:
         self.meas_pub = self.bus.publisher(self.keys.meas)
         self.events_pub = self.bus.publisher(self.bridge_keys.events)
         self.cmd_inbox = self.bus.subscribe(self.keys.cmd, maxlen=64)
+        self.stale_pub = self.bus.publisher(self.keys.stale)
         self.bus.queryable(self.bridge_keys.status, lambda _p: json.dumps(self.status()).encode())
         self.bus.token(self.bridge_keys.alive)
 
@@ -192,6 +198,11 @@ class Bridge:
         refusal = self.gate.refusal(cmd, time.time())
         if refusal is not None:
             self._count(f"cmd_{refusal}")  # never written: computed from data too old
+            return
+        if not self.fence.admit(cmd.epoch):  # an older commander of a pair: never written
+            self._count("cmd_stale_epoch")
+            self.stale_pub.put(encode(StaleCommand(plant_id=cmd.plant_id, seq=cmd.seq, epoch=cmd.epoch or 0,
+                                                   newest_epoch=self.fence.newest)))
             return
         writes, unknown = raw_writes(cmd, self.config.inputs)
         if unknown:

@@ -66,6 +66,25 @@ class EventLog:
             self._rotate()
         return out
 
+    def mirror(self, records: list[dict[str, Any]], last_id: int | None = None) -> None:
+        """Records another log numbered (a hot standby mirrors its primary's, service.standby): those
+        above this log's last id are written with their own ids and fsynced; `last_id` (the other
+        log's last id) then moves the numbering past records this log never received, so the next
+        record appended here repeats no id of the pair."""
+        lines = []
+        for rec in sorted(records, key=lambda r: int(r["id"])):
+            if int(rec["id"]) > self.last_id:
+                self.last_id = int(rec["id"])
+                lines.append(json.dumps(rec, sort_keys=True, default=str) + "\n")
+        if lines:
+            self._file.write("".join(lines).encode())
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            if self._file.tell() >= self.max_bytes:
+                self._rotate()
+        if last_id is not None:
+            self.last_id = max(self.last_id, last_id)
+
     def _rotate(self) -> None:
         self._file.close()
         oldest = self.rotated(self.keep)

@@ -32,8 +32,12 @@ class StateWriter:
     RETRY_S = 1.0
     MAX_PENDING_EVENTS = 100_000
 
-    def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None]) -> None:
-        self.store, self.log, self.publish_event = store, log, publish_event
+    def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None],
+                 replicate: Callable[[dict[str, Any] | None, list[dict[str, Any]]], None] | None = None) -> None:
+        """`replicate(state, records)` (a hot-standby primary, service.standby) is called after each
+        write, before a waiting request is told it is done: an accepted request is on disk and sent."""
+        self.store, self.log, self.publish_event, self.replicate = store, log, publish_event, replicate
+        self._mirrored: list[tuple[list[dict[str, Any]], int | None]] = []
         self._cond = threading.Condition()
         self._state: dict[str, Any] | None = None
         self._durable = False
@@ -59,14 +63,26 @@ class StateWriter:
                 self._done.append(done)
             self._cond.notify()
 
+    def mirror(self, records: list[dict[str, Any]], last_id: int | None = None) -> None:
+        """Queue records numbered by the pair's primary for the log (`EventLog.mirror`), ahead of
+        any event submitted after this call; never blocks."""
+        with self._cond:
+            self._mirrored.append((records, last_id))
+            self._cond.notify()
+
     def _run(self) -> None:
         while True:
             with self._cond:
-                self._cond.wait_for(lambda: self._state is not None or self._events or self._done or self._closing)
+                self._cond.wait_for(lambda: self._state is not None or self._events or self._done or self._closing
+                                    or self._mirrored)
                 state, durable, events, done = self._state, self._durable, self._events, self._done
                 self._state, self._durable, self._events, self._done = None, False, [], []
+                mirrored, self._mirrored = self._mirrored, []
                 closing = self._closing
             try:
+                for records, last_id in mirrored:
+                    self.log.mirror(records, last_id)
+                mirrored = []
                 if state is not None:
                     self.store.save(state, durable=durable)
                 published = self.log.append(events)
@@ -76,6 +92,7 @@ class StateWriter:
                 if closing:
                     return
                 with self._cond:  # kept, in order, for the next attempt: an alarm is never thrown away
+                    self._mirrored[:0] = mirrored
                     self._events[:0] = events[-self.MAX_PENDING_EVENTS:]
                     self._done[:0] = done
                     self._durable |= durable
@@ -83,6 +100,8 @@ class StateWriter:
                         self._state = state
                     self._cond.wait(self.RETRY_S)  # no hot loop on a disk that keeps failing
                 continue
+            if self.replicate is not None and (state is not None or published):
+                self.replicate(state, published)
             for ev in done:
                 ev.set()
             for rec in published:

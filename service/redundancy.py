@@ -1,0 +1,145 @@
+"""The hot-standby pair's rules, without I/O: roles, epochs, the plant's fence, the replica message.
+
+Two `apc serve` instances for one plant (docs/availability.md). The *primary* commands the plant
+and publishes a `Replica` (its retained state, stream position, last event id, epoch) every
+scan; the *standby* follows it and takes over when the primary's liveliness token goes.
+
+Never two commanders: every command carries the commander's *epoch*. A takeover makes the new
+primary's epoch the highest it has seen + 1 (persisted before its first command, so a restart
+never reuses one); a plant adapter applies only commands of epoch ≥ the newest it applied
+(`EpochFence`, None = a single service = 0) and reports a refused one. A primary that sees a
+newer epoch (a command, a replica, the plant's refusal notice) steps down at once
+(`RolePolicy.observe`); at equal epochs (two instances that started at the same moment) the
+one with the larger instance name yields.
+
+The daemon's side (Zenoh keys, scopes, the standby's scan) is `service.standby`.
+"""
+
+from __future__ import annotations
+
+import socket
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Role = Literal["single", "primary", "standby"]
+Epoch = Annotated[int, Field(strict=True, ge=0)]
+InstanceName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+
+
+def command_epoch(epoch: int | None) -> int:
+    """A command's epoch as a plant compares it: a single service's (None) is 0."""
+    return 0 if epoch is None else epoch
+
+
+class RedundancySettings(BaseModel):
+    """The [redundancy] table of the service configuration (`--redundancy auto` sets `mode`)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    mode: Literal["single", "auto"] = Field("single", description="single: no pair (as before); auto: one of "
+                                            "a hot-standby pair, primary or standby as the other allows")
+    instance: InstanceName = Field(default_factory=lambda: _host_name(),
+                                   description="this instance's name (default: the host name); the two must differ")
+    startup_wait_s: float = Field(2.0, gt=0, description="how long (wall-clock s) a starting instance listens "
+                                  "for a primary before it takes the role itself")
+    hot_state_periods: float = Field(3.0, gt=0, description="a takeover continues the mode in force (no "
+                                     "fallback) only from a replica received within this many periods")
+    sync_wait_s: float = Field(0.5, gt=0, description="how long an accepted operator request waits for the "
+                               "standby's acknowledgement before it is answered")
+
+
+def _host_name() -> str:
+    name = "".join(c if c.isalnum() or c in "_.-" else "-" for c in socket.gethostname())[:64]
+    return name or "apc"
+
+
+class Replica(BaseModel):
+    """What the primary publishes on apc/<id>/retained after each write of its state or events.
+
+    `state` is the retained state (service.supervisor.RetainedSupervisor, checked with its
+    fingerprint as a restart checks it) or None when only events were written; `events` are the
+    records just logged (with their ids); `last_event_id` is the log's last id after them."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    format: Literal["apc-replica/1"] = "apc-replica/1"
+    instance: InstanceName
+    epoch: Epoch
+    last_event_id: Epoch
+    state: dict[str, Any] | None = None
+    events: list[dict[str, Any]] = Field(default_factory=list)
+
+
+@dataclass
+class EpochFence:
+    """A plant adapter's rule: apply a command only if its epoch is ≥ the newest applied.
+
+    `admit` answers for one command and counts what it refused; `steps_with_two_epochs` counts
+    the plant steps in which commands of more than one epoch were applied (`end_step` closes a
+    step): a fence that works keeps it at 0 while the pair hands over by a takeover."""
+
+    newest: int = 0
+    stale: int = 0
+    steps_with_two_epochs: int = 0
+    applied_by_epoch: dict[int, int] = field(default_factory=dict)
+    _this_step: set[int] = field(default_factory=set)
+
+    def admit(self, epoch: int | None) -> bool:
+        e = command_epoch(epoch)
+        if e < self.newest:
+            self.stale += 1
+            return False
+        self.newest = e
+        self._this_step.add(e)
+        self.applied_by_epoch[e] = self.applied_by_epoch.get(e, 0) + 1
+        return True
+
+    def end_step(self) -> None:
+        self.steps_with_two_epochs += len(self._this_step) > 1
+        self._this_step = set()
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"epoch": self.newest, "stale_commands": self.stale,
+                "steps_with_two_epochs": self.steps_with_two_epochs,
+                "applied_by_epoch": {str(k): v for k, v in sorted(self.applied_by_epoch.items())}}
+
+
+@dataclass
+class RolePolicy:
+    """One instance's role and epoch. `epoch` is the epoch it commands with as primary (as standby:
+    the one it last commanded with); `seen` the highest epoch it has seen anywhere (its own
+    persisted one included), so that a takeover's `seen + 1` is new to the whole pair."""
+
+    instance: str
+    role: Role = "standby"
+    epoch: int = 0
+    seen: int = 0
+
+    def see(self, epoch: int) -> None:
+        self.seen = max(self.seen, epoch)
+
+    def become_primary(self) -> int:
+        """Take the primary role with a new epoch (persist it before the first command)."""
+        self.epoch = self.seen + 1
+        self.seen = self.epoch
+        self.role = "primary"
+        return self.epoch
+
+    def observe(self, epoch: int, instance: str | None = None) -> bool:
+        """Another commander's epoch (from a command, a replica or the plant's refusal; `instance`
+        when known). Returns whether this primary must step down: the other is newer, or as new
+        and of a smaller instance name (the tie of two simultaneous starts)."""
+        self.see(epoch)
+        if self.role != "primary" or instance == self.instance:
+            return False
+        if epoch > self.epoch:
+            return True
+        return epoch == self.epoch and instance is not None and instance < self.instance
+
+    def step_down(self) -> None:
+        self.role = "standby"
+
+    def as_status(self) -> dict[str, Any]:
+        return {"role": self.role, "epoch": self.epoch, "instance": self.instance}

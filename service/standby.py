@@ -1,0 +1,333 @@
+"""One controller's side of a hot-standby pair on the bus: roles, replication, takeover.
+
+`Pair` is what a `daemon.Controller` with `[redundancy] mode = "auto"` holds; the rules are
+`service.redundancy` (pure). Keys (docs/availability.md):
+
+- the primary holds the liveliness token apc/<id>/primary/<instance>, answers apc/<id>/status and
+  the ops keys, commands with its epoch, and after each write of its state or events publishes a
+  `Replica` on apc/<id>/retained (from the writer thread: after the fsync, before an accepted
+  request is answered; the request then also waits for the standby's acknowledgement on
+  apc/<id>/standby/sync, at most `sync_wait_s`);
+- the standby answers apc/<id>/standby/status (never ops), publishes nothing to the plant, keeps
+  every admitted sample newer than the state it follows, restores each newer replica (the same
+  pydantic models and fingerprint check as a restart, `Supervisor.restore_hot`), and mirrors the
+  primary's events (from the replica and from apc/<id>/events) into its own log with their ids.
+
+Takeover, in the standby's scan after the last other primary token went: a new epoch (seen + 1,
+fsynced to `epoch.json` before the first command), the log's numbering moved past the primary's
+last id, the primary's keys declared, and the core caught up on the samples since the state
+(the supervisor steps once per sample) before the scan's command. From a replica received within
+`hot_state_periods` the mode in force continues: the state is the primary's of a scan or two ago
+and every sample since is in hand, so the command is what the primary would have sent; from an
+older one (or none) the takeover is a restart (auto resumes through fallback).
+
+A primary steps down at once (the next command is not sent) when it sees a newer epoch: another
+instance's replica, a command on plant/<id>/cmd, or the plant's refusal on plant/<id>/stale.
+A standby's own role events go to `STATE_DIR/role.jsonl`, not to the pair's numbered log.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from collections import deque
+from typing import TYPE_CHECKING, Any
+
+from pydantic import ValidationError
+
+from service.events import RoleChanged, record
+from service.redundancy import Replica, RolePolicy, command_epoch
+from service.runtime.eventlog import EventLog
+from service.runtime.retain import RetainedStore
+from service.wire import Command, Measurement, StaleCommand, WireError, decode
+
+if TYPE_CHECKING:
+    from service.bus import Bus, Scope
+    from service.daemon import Controller
+
+# A replica carries the retained state and the events just logged: a few kB; refused beyond this.
+MAX_REPLICA_BYTES = 1 << 20
+# Samples a standby keeps beyond the state it follows (more: the state is old, the takeover a restart).
+BUFFER_SAMPLES = 64
+
+
+class Pair:
+    """The redundancy edge of one controller (see the module docstring)."""
+
+    def __init__(self, ctl: Controller) -> None:
+        self.ctl = ctl
+        self.settings = ctl.config.redundancy
+        self.epoch_store = RetainedStore(ctl.config.state_dir, "epoch.json")
+        persisted = self.epoch_store.load() or {}
+        epoch = int(persisted.get("epoch", 0))
+        self.policy = RolePolicy(self.settings.instance, role="standby", epoch=epoch, seen=epoch)
+        self.role_log = EventLog(ctl.config.state_dir, name="role")
+        self.buffer: deque[Measurement] = deque(maxlen=BUFFER_SAMPLES)
+        self._cond = threading.Condition()  # guards what Zenoh's callbacks set
+        self._others: set[str] = set()  # other instances holding the primary token
+        self._replica: Replica | None = None  # the newest replica with a state, not yet followed
+        self._replica_wall = 0.0  # when the followed state arrived (time.time())
+        self._followed_wall: float | None = None
+        self._primary_last_id = 0  # the primary's last event id, as its replicas say
+        self._step_down: str | None = None
+        # Stepped down for a newer epoch: no takeover until that primary's token is seen to go (in a
+        # split this instance cannot see it, and taking over again would depose the newer primary).
+        self._deposed = False
+        self.replicas = 0
+        self.replicas_refused = 0
+        self.takeovers = 0
+        self.step_downs = 0
+        self.last_refusal: str | None = None
+        self._scope: Scope | None = None
+
+    # -- start ------------------------------------------------------------------------------
+
+    def attach(self, bus: Bus) -> None:
+        """Subscribe, listen for a primary (`startup_wait_s`), then take the role the pair leaves."""
+        self.bus = bus
+        keys = self.ctl.keys
+        self.replica_pub = bus.publisher(keys.retained)
+        bus.on_payload(keys.retained, self._on_replica)
+        bus.on_payload(keys.events, self._on_event)
+        bus.on_payload(keys.cmd, self._on_command)
+        bus.on_payload(keys.stale, self._on_stale)
+        bus.on_liveliness(f"{keys.primary}/*", self._on_primary_token)
+        with self._cond:
+            self._cond.wait_for(lambda: bool(self._others), timeout=self.settings.startup_wait_s)
+            other = sorted(self._others)
+        if other:
+            self._enter_standby("single", f"primary {other[0]} is running")
+        else:
+            self._enter_primary("single", "no primary running", numbered=True)
+
+    def close(self) -> None:
+        if self._scope is not None:
+            self._scope.close()
+        self.role_log.close()
+
+    # -- Zenoh's callbacks (quick, never block) ------------------------------------------------
+
+    def _on_primary_token(self, key: str, alive: bool) -> None:
+        instance = key.rsplit("/", 1)[-1]
+        if instance == self.policy.instance:
+            return
+        with self._cond:
+            if alive:
+                self._others.add(instance)
+            else:
+                self._others.discard(instance)
+                self._deposed = False  # the primary this instance yielded to is gone: it may take over
+            self._cond.notify_all()
+
+    def _on_replica(self, payload: bytes) -> None:
+        if len(payload) > MAX_REPLICA_BYTES:
+            return
+        try:
+            rep = Replica.model_validate_json(payload)
+        except ValidationError:
+            with self._cond:
+                self.replicas_refused += 1
+            return
+        if rep.instance == self.policy.instance:
+            return
+        with self._cond:
+            self._observe(rep.epoch, rep.instance)
+            if self.policy.role != "standby":
+                return
+            self.replicas += 1
+            self._primary_last_id = max(self._primary_last_id, rep.last_event_id)
+            if rep.state is not None:
+                self._replica, self._replica_wall = rep, time.time()
+            self._cond.notify_all()
+        if rep.events:
+            self.ctl.writer.mirror(rep.events)
+
+    def _on_event(self, payload: bytes) -> None:
+        if self.policy.role != "standby":
+            return
+        try:
+            rec = json.loads(payload)
+            if isinstance(rec, dict) and isinstance(rec.get("id"), int):
+                self.ctl.writer.mirror([rec])
+        except ValueError:
+            return
+
+    def _on_command(self, payload: bytes) -> None:
+        try:
+            cmd = decode(Command, payload)
+        except WireError:
+            return
+        if cmd.epoch is not None:
+            with self._cond:
+                self._observe(cmd.epoch, None)
+
+    def _on_stale(self, payload: bytes) -> None:
+        try:
+            notice = decode(StaleCommand, payload)
+        except WireError:
+            return
+        with self._cond:
+            self._observe(notice.newest_epoch, None)
+
+    def _observe(self, epoch: int, instance: str | None) -> None:
+        if self.policy.observe(epoch, instance) and self._step_down is None:
+            self._step_down = f"epoch {epoch}{f' of {instance}' if instance else ''} is newer than {self.policy.epoch}"
+
+    # -- the scan (under the controller's lock) ---------------------------------------------------
+
+    def before_scan(self, samples: list[Measurement]) -> list[Measurement] | None:
+        """The samples this scan's supervisor runs on, or None: a standby's scan (nothing sent)."""
+        if self.policy.role == "primary":
+            with self._cond:
+                reason, self._step_down = self._step_down, None
+            if reason is None:
+                return samples
+            with self._cond:
+                self._deposed = True
+            self._enter_standby("primary", reason)
+        self.buffer.extend(samples)
+        self._follow()
+        with self._cond:
+            waits = bool(self._others) or self._deposed
+        fresh = [s for s in self.buffer if s.seq > self.ctl.sup.last_seq]
+        if waits or not fresh:  # a primary commands, or there is no plant data to command from
+            return None
+        return self._take_over(fresh)
+
+    def may_command(self) -> bool:
+        """Whether the scan's command goes out: a primary with no newer epoch seen (it steps down
+        at the next scan; a command computed meanwhile is not sent)."""
+        with self._cond:
+            return self.policy.role == "primary" and self._step_down is None
+
+    def _follow(self) -> None:
+        with self._cond:
+            rep, self._replica = self._replica, None
+            received = self._replica_wall
+        if rep is None or rep.state is None:
+            return
+        try:
+            self.ctl.sup.restore_hot(rep.state, f"replica from {rep.instance}")
+        except ValueError as err:
+            self.replicas_refused += 1
+            if self.last_refusal is None:
+                print(f"apc serve: standby: {err}", file=sys.stderr, flush=True)
+            self.last_refusal = str(err)
+            return
+        self._followed_wall = received
+        self.ctl.writer.submit(rep.state, [])  # a restarted standby resumes from the newest state
+        last = self.ctl.sup.last_seq
+        while self.buffer and self.buffer[0].seq <= last:
+            self.buffer.popleft()
+
+    def _take_over(self, fresh: list[Measurement]) -> list[Measurement]:
+        ctl = self.ctl
+        period = ctl.period_wall
+        now = time.time()
+        hot = self._followed_wall is not None and now - self._followed_wall <= self.settings.hot_state_periods * period
+        if not hot and ctl.sup.mode == "auto" and ctl.sup.has_command:
+            ctl.sup.mode = "fallback"  # as after a restart: no command from a state this old
+            ctl.sup.core.start_settling()
+        with self._cond:
+            last_id = self._primary_last_id
+        ctl.writer.mirror([], last_id)  # numbering continues after the primary's last event
+        reason = (f"primary gone; {'hot' if hot else 'cold'} state, {len(fresh)} samples caught up")
+        self._enter_primary("standby", reason, numbered=True)
+        self.takeovers += 1
+        # The samples since the state arrived after it: the window starts one period before it.
+        ctl.previous_scan_wall = (self._followed_wall if hot else now) - period
+        self.buffer.clear()
+        return fresh
+
+    # -- roles ---------------------------------------------------------------------------------
+
+    def _enter_primary(self, previous: str, reason: str, numbered: bool) -> None:
+        epoch = self.policy.become_primary()
+        self.epoch_store.save({"epoch": epoch}, durable=True)  # before the first command of this epoch
+        self._declare(primary=True)
+        self._announce(RoleChanged(t_s=self.ctl.sup.last_t_s, scan=self.ctl.sup.counters.scans, previous=previous,
+                                   role="primary", epoch=epoch, instance=self.policy.instance, reason=reason),
+                       numbered)
+
+    def _enter_standby(self, previous: str, reason: str) -> None:
+        if previous == "primary":
+            self.step_downs += 1
+        self.policy.step_down()
+        self._declare(primary=False)
+        self._announce(RoleChanged(t_s=self.ctl.sup.last_t_s, scan=self.ctl.sup.counters.scans, previous=previous,
+                                   role="standby", epoch=self.policy.epoch, instance=self.policy.instance,
+                                   reason=reason), numbered=False)
+
+    def _announce(self, ev: RoleChanged, numbered: bool) -> None:
+        if numbered:
+            self.ctl.writer.submit(None, [ev], durable=True)
+        else:
+            self.role_event(ev)
+        if not self.ctl.quiet:
+            print(f"apc serve: {ev.instance}: {ev.previous} -> {ev.role} (epoch {ev.epoch}): {ev.reason}", flush=True)
+
+    def role_event(self, ev: Any) -> None:
+        """An event of this instance while it is not the primary: its own log, not the pair's numbering."""
+        self.role_log.append([record(ev)])
+
+    @property
+    def numbered(self) -> bool:
+        """Whether this instance's events belong to the pair's numbered log (it is the primary)."""
+        return self.policy.role == "primary"
+
+    def _declare(self, primary: bool) -> None:
+        """The keys of the role: the primary's token, status and ops; or the standby's status and sync."""
+        if self._scope is not None:
+            self._scope.close()
+        scope = self._scope = self.bus.scope()
+        keys = self.ctl.keys
+        if primary:
+            self.ctl.declare_service_keys(scope)
+            scope.token(f"{keys.primary}/{self.policy.instance}")
+        else:
+            scope.queryable(keys.standby_status, self.ctl._on_status)
+            scope.queryable(keys.standby_sync, self._on_sync)
+
+    # -- replication ---------------------------------------------------------------------------
+
+    def replicate(self, state: dict[str, Any] | None, records: list[dict[str, Any]]) -> None:
+        """The writer's hook (its thread): a primary publishes what it just wrote."""
+        if self.policy.role != "primary":
+            return
+        rep = Replica(instance=self.policy.instance, epoch=self.policy.epoch,
+                      last_event_id=self.ctl.log.last_id, state=state, events=records)
+        self.replica_pub.put(rep.model_dump_json().encode())
+
+    def confirm(self) -> bool:
+        """An accepted request (its replica sent): whether the standby acknowledged it (True also
+        when there is no standby to wait for; `sync_wait_s` at most)."""
+        if self.policy.role != "primary":
+            return True
+        payload = json.dumps({"last_event_id": self.ctl.log.last_id}).encode()
+        replies = self.bus.query(self.ctl.keys.standby_sync, payload, timeout=self.settings.sync_wait_s)
+        return all(json.loads(r).get("ok") for r in replies)
+
+    def _on_sync(self, payload: bytes) -> bytes:
+        try:
+            wanted = int(json.loads(payload)["last_event_id"])
+        except (ValueError, KeyError, TypeError):
+            return b'{"ok": false}'
+        with self._cond:
+            ok = self._cond.wait_for(lambda: self._primary_last_id >= wanted, timeout=self.settings.sync_wait_s)
+        return json.dumps({"ok": ok, "last_event_id": self._primary_last_id}).encode()
+
+    def status(self) -> dict[str, Any]:
+        return self.policy.as_status() | {
+            "takeovers": self.takeovers, "step_downs": self.step_downs, "replicas": self.replicas,
+            "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer),
+            "seen_epoch": self.policy.seen}
+
+
+def command_epoch_of(pair: Pair | None) -> int | None:
+    """The epoch a controller's commands carry: None for a single service (a plant reads it as 0)."""
+    return None if pair is None else pair.policy.epoch
+
+
+__all__ = ["Pair", "command_epoch", "command_epoch_of"]
