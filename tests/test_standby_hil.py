@@ -49,7 +49,8 @@ pytestmark = pytest.mark.hil
 
 SIZE = float(os.environ.get("APC_CAMPAIGN_SIZE", "1.0"))
 SCALE = 10.0  # 100 ms scans: a takeover is counted in plant samples, so the scale only sets the wall time
-ISOLATION_AT_S = 120  # the temperature sensor bias of the scenario below
+# The faults of the scenario below (plant s): the campaign's "after an isolation" kills wait for them.
+FAULTS_AT_S = (300, 1500)
 
 SCENARIO = f"""
 [plant]
@@ -59,8 +60,13 @@ duration_s = 100000
 [[faults]]
 kind = "sensor_bias"
 signal = "temperature"
-at_s = {ISOLATION_AT_S}
+at_s = {FAULTS_AT_S[0]}
 magnitude = 0.4
+[[faults]]
+kind = "actuator_bias"
+signal = "steam_valve"
+at_s = {FAULTS_AT_S[1]}
+magnitude = 3.0
 """
 
 ROUTER = """
@@ -300,29 +306,31 @@ def test_random_kill_campaign(tmp_path, free_port):
     pair = Pair(tmp_path, f"tcp/127.0.0.1:{free_port()}")
     rng = random.Random(17)
     figures: dict[str, list] = {"samples": [], "bumps": [], "moments": []}
-    lost, setpoint = 0, None
+    lost, setpoint, isolations = 0, None, 0
     names = ["a", "b"]
     try:
         start_pair(pair)
         epoch = pair.primary()["redundancy"]["epoch"]
         pair.wait_commands(30, epoch)
         for k in range(kills):
-            moment = ("request", "random", "isolation")[k % 3] if k < 3 or rng.random() < 0.8 else "random"
+            moment = ("request", "random", "isolation")[k % 3]
             primary, standby = names
             if moment == "request":
                 setpoint = round(rng.uniform(11.0, 13.0), 3)
                 assert pair.watch.op({"op": "set_setpoint", "signal": "level", "value": setpoint})["accepted"]
             elif moment == "isolation":
-                if k > 2 and not pair.watch.published_events:
-                    moment = "random"
+                # Right after an isolation while a fault is still to come (up to 60 s for it), else
+                # right after the next event of any kind.
                 pair.watch.events.drain()
-                deadline = time.monotonic() + 10
-                got = False
-                while time.monotonic() < deadline and not got:
-                    rec = pair.watch.events.get(timeout=0.05)
-                    got = rec is not None and json.loads(rec)["kind"] in ("fault_isolated", "compensation_applied")
-                if not got:
-                    moment = "event"  # no isolation in sight: the next event instead
+                deadline = time.monotonic() + (60 if isolations < len(FAULTS_AT_S) else 10)
+                got = None
+                while time.monotonic() < deadline and got is None:
+                    rec = pair.watch.events.get(timeout=0.01)
+                    kind = json.loads(rec)["kind"] if rec is not None else None
+                    if kind == "fault_isolated" or (kind is not None and isolations >= len(FAULTS_AT_S)):
+                        got = kind
+                isolations += got == "fault_isolated"
+                moment = "isolation" if got == "fault_isolated" else "event" if got else "random"
             else:
                 time.sleep(rng.uniform(0.0, 1.0))
             pair.kill(primary)

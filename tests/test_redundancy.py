@@ -1,0 +1,156 @@
+"""The hot-standby pair's rules without a bus: the plant's epoch fence, roles and epochs, the
+standby's follow-and-catch-up against the primary that ran every sample, the mirrored event log,
+and the writer's replication before an accepted request is answered."""
+
+import json
+import threading
+
+import numpy as np
+import pytest
+
+from plant_emulator.csth import CsthConfig, CsthPlant
+from service import model as model_io
+from service.config import ServiceConfig
+from service.redundancy import EpochFence, RedundancySettings, Replica, RolePolicy
+from service.runtime.eventlog import EventLog, read_all
+from service.runtime.retain import RetainedStore
+from service.runtime.statewriter import StateWriter
+from service.supervisor import Supervisor
+from service.wire import Measurement
+
+
+def test_the_fence_applies_only_epochs_at_least_the_newest_applied():
+    steps = [[None, 1], [1, 0], [None, 2], [1, 2], [3, 2]]
+    epochs = [e for step in steps for e in step]
+    fence = EpochFence()
+    applied = []
+    for step in steps:
+        applied += [fence.admit(e) for e in step]
+        fence.end_step()
+    # Brute force: a command is applied iff its epoch (None = 0) is ≥ every epoch applied before it.
+    expected, newest = [], 0
+    for e in epochs:
+        ok = (e or 0) >= newest
+        expected.append(ok)
+        newest = max(newest, e or 0) if ok else newest
+    assert applied == expected
+    assert fence.stale == expected.count(False) == 4 and fence.newest == 3
+    # Only the first step applied two epochs (0, then 1); in the others the older one was refused.
+    assert fence.steps_with_two_epochs == 1
+    assert fence.as_dict()["applied_by_epoch"] == {"0": 1, "1": 2, "2": 2, "3": 1}
+
+
+def test_roles_and_epochs():
+    a = RolePolicy("a", epoch=4, seen=4)
+    assert a.become_primary() == 5 and a.role == "primary"
+    assert not a.observe(5)  # its own epoch on a command: no one else
+    assert not a.observe(5, "a")
+    assert not a.observe(5, "b")  # a tie: the larger name yields, "a" < "b" stays
+    assert a.observe(5, "A")  # "A" < "a": this one yields
+    assert a.observe(6) and a.seen == 6
+    a.step_down()
+    assert a.role == "standby" and not a.observe(9) and a.seen == 9
+    assert a.become_primary() == 10  # never an epoch the pair used
+    assert a.as_status() == {"role": "primary", "epoch": 10, "instance": "a"}
+
+
+def test_settings_and_replica_refuse_what_they_should():
+    with pytest.raises(ValueError, match="instance"):
+        RedundancySettings(mode="auto", instance="a b")
+    with pytest.raises(ValueError, match="mode"):
+        RedundancySettings(mode="pair")
+    assert RedundancySettings().mode == "single"
+    with pytest.raises(ValueError, match="epoch"):
+        Replica.model_validate({"instance": "a", "epoch": -1, "last_event_id": 0})
+    with pytest.raises(ValueError, match="extra"):
+        Replica.model_validate({"instance": "a", "epoch": 1, "last_event_id": 0, "more": 1})
+
+
+def _samples(n: int) -> list[Measurement]:
+    """The CSTH's own (noisy) measurements with the commands of a controller held at u0: plausible data."""
+    plant = CsthPlant(CsthConfig(), rng=3)
+    names = plant.spec.measurement_names
+    out = []
+    for k in range(n):
+        measured, _ = plant.measure()
+        out.append(Measurement(plant_id="csth", seq=k, t_s=float(k),
+                               values=dict(zip(names[:2], map(float, measured[:2]), strict=True))))
+        plant.step(np.array([12.0, 12.0]), np.zeros(1))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["auto", "manual"])
+def test_a_standby_that_catches_up_commands_as_the_primary_would(mode):
+    """The primary scans every sample; the standby follows its state at sample 30 (a JSON round trip,
+    as on the bus) and catches up on samples 31 … 35 in one scan: its command equals the primary's."""
+    cfg = ServiceConfig.builtin_csth()
+    model = model_io.load(cfg.model)
+    primary, standby = Supervisor(cfg, model), Supervisor(cfg, model)
+    samples = _samples(36)
+    for s in samples[:20]:
+        primary.scan([s])
+    reply, _, _ = primary.handle_op(json.dumps({"op": "set_setpoint", "signal": "level", "value": 12.6}).encode())
+    assert reply["accepted"]
+    if mode == "manual":
+        primary.handle_op(b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 11.0}}')
+    for s in samples[20:31]:
+        primary.scan([s])
+    standby.restore_hot(json.loads(json.dumps(primary.retained_state())))
+    assert standby.mode == mode and standby.last_seq == 30  # no fallback: the state is hot
+    out = None
+    for s in samples[31:]:
+        out = primary.scan([s])
+    caught_up = standby.scan(samples[31:])
+    assert caught_up.measurement.seq == 35 and standby.counters.valid_samples == 5
+    np.testing.assert_allclose(list(caught_up.command.values()), list(out.command.values()), rtol=1e-9, atol=1e-12)
+    assert standby.setpoints.tolist() == primary.setpoints.tolist()
+    # Against the restart path, which has no fresh data: fallback (or manual), no command computed.
+    restarted = Supervisor(cfg, model)
+    restarted.restore(primary.retained_state())
+    assert restarted.mode == ("fallback" if mode == "auto" else "manual")
+
+
+def test_a_replica_for_another_model_changes_nothing():
+    cfg = ServiceConfig.builtin_csth()
+    model = model_io.load(cfg.model)
+    standby = Supervisor(cfg, model)
+    state = Supervisor(cfg, model).retained_state()
+    state["fingerprint"] = state["fingerprint"] | {"model": "0" * 16}
+    state["setpoints"] = [1.0, 2.0]
+    before = standby.retained_state()
+    with pytest.raises(ValueError, match="model"):
+        standby.restore_hot(state)
+    assert standby.retained_state() == before
+
+
+def test_the_mirrored_log_continues_the_primary_s_numbering(tmp_path):
+    primary = EventLog(tmp_path / "a")
+    records = primary.append([{"kind": "x", "n": i} for i in range(3)])
+    mirror = EventLog(tmp_path / "b")
+    mirror.mirror(records[1:])  # joined late: 2 and 3
+    mirror.mirror(records)  # again, from the bus: nothing twice
+    mirror.mirror([], last_id=5)  # the primary's last id (4 and 5 never reached this side)
+    assert [r["id"] for r in mirror.append([{"kind": "takeover"}])] == [6]
+    mirror.close()
+    again = EventLog(tmp_path / "b")  # a restart continues after the newest record
+    assert again.last_id == 6
+    again.close()
+    assert [r["id"] for r in read_all(tmp_path / "b")] == [2, 3, 6]
+    assert read_all(tmp_path / "b")[0] == records[1]
+
+
+def test_the_writer_replicates_before_a_request_is_answered(tmp_path):
+    seen = []
+    done = threading.Event()
+
+    def replicate(state, records):
+        seen.append((state, [r["id"] for r in records], done.is_set()))
+
+    writer = StateWriter(RetainedStore(tmp_path), EventLog(tmp_path), lambda rec: None, replicate=replicate)
+    writer.start()
+    from service.events import ModeChanged
+
+    writer.submit({"s": 1}, [ModeChanged(t_s=0.0, scan=1, previous="auto", mode="manual")], durable=True, done=done)
+    assert done.wait(5)
+    writer.close()
+    assert seen == [({"s": 1}, [1], False)]
