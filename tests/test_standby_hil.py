@@ -79,6 +79,28 @@ signal.sigwait([signal.SIGTERM, signal.SIGINT])
 """
 
 
+SECURED_ROUTER = """
+import sys, signal, zenoh
+s = zenoh.open(zenoh.Config.from_file(sys.argv[1]))
+print("up", flush=True)
+signal.sigwait([signal.SIGTERM, signal.SIGINT])
+"""
+ZENOH_DIR = ROOT / "docker" / "zenoh"
+
+
+def secured_profile(tmp_path: Path, endpoint: str) -> dict[str, Path]:
+    """docker/zenoh's secured profile (router with access control, the identities' client configs)
+    on loopback: only the router's endpoint, its dictionary's path and the clients' endpoint differ."""
+    out = {}
+    for name in ("zenoh-router", "zenoh-service", "zenoh-plant", "zenoh-operator"):
+        text = (ZENOH_DIR / f"{name}.json5").read_text()
+        text = text.replace("/etc/zenoh/credentials.txt", str(ZENOH_DIR / "credentials.txt"))
+        text = text.replace("tcp/[::]:7447", endpoint).replace("tcp/zenoh-router:7447", endpoint)
+        out[name] = tmp_path / f"{name}.json5"
+        out[name].write_text(text)
+    return out
+
+
 def command_config(tmp_path: Path) -> Path:
     path = tmp_path / "pair.toml"
     base = (ROOT / "examples" / "csth-service.toml").read_text()
@@ -206,7 +228,15 @@ def start_pair(pair: Pair) -> None:
 
 
 def test_kill_after_accepted_request_and_rejoin(tmp_path, free_port):
-    pair = Pair(tmp_path, f"tcp/127.0.0.1:{free_port()}")
+    """On the deployment's secured profile (docker/zenoh: every key the pair uses must be allowed)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    profile = secured_profile(tmp_path, endpoint)
+    router = subprocess.Popen([sys.executable, "-c", SECURED_ROUTER, str(profile["zenoh-router"])],
+                              stdout=subprocess.PIPE, text=True)
+    assert router.stdout.readline().strip() == "up"
+    service = ["--zenoh-config", str(profile["zenoh-service"])]
+    zen = {"a": service, "b": service, "emulator": ["--zenoh-config", str(profile["zenoh-plant"])]}
+    pair = Pair(tmp_path, endpoint, zen, watch=ZenohSettings(config_file=profile["zenoh-operator"]))
     try:
         start_pair(pair)
         epoch_a = pair.primary()["redundancy"]["epoch"]
@@ -228,6 +258,8 @@ def test_kill_after_accepted_request_and_rejoin(tmp_path, free_port):
         plant = pair.plant()
     finally:
         pair.close()
+        router.send_signal(signal.SIGTERM)
+        router.wait(timeout=10)
     samples, bump = takeover(pair.seen, epoch_a, epoch_b)
     p99 = float(np.percentile(normal_moves(pair.seen), 99))
     print(f"standby: takeover {samples} samples, bump {bump:.4f} mA (p99 move {p99:.4f}), plant {plant}")

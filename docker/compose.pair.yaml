@@ -1,0 +1,45 @@
+# A hot-standby pair of the control service (docs/availability.md), as an override of compose.yaml:
+#   docker compose -f docker/compose.yaml -f docker/compose.pair.yaml up --build
+# `service` becomes instance a of the pair and `service-b` instance b; each has its own state
+# volume (retained state, event log, epoch). In a plant the two run on different hosts (the
+# systemd unit apc-pair@.service); here they share the router, which is what a test can reach.
+services:
+  service:
+    command:
+      - serve
+      - --config
+      - /etc/apc/service.toml
+      - --zenoh-config
+      - /etc/apc/zenoh-service.json5
+      - --state-dir
+      - /var/lib/apc
+      - --redundancy
+      - auto
+      - --instance
+      - a
+
+  service-b:
+    image: apc-service:latest
+    command:
+      - serve
+      - --config
+      - /etc/apc/service.toml
+      - --zenoh-config
+      - /etc/apc/zenoh-service.json5
+      - --state-dir
+      - /var/lib/apc
+      - --redundancy
+      - auto
+      - --instance
+      - b
+    volumes:
+      - ./service.toml:/etc/apc/service.toml:ro
+      - ./zenoh/zenoh-service.json5:/etc/apc/zenoh-service.json5:ro
+      - apc-state-b:/var/lib/apc
+    depends_on:
+      - zenoh-router
+      - service
+    restart: unless-stopped
+
+volumes:
+  apc-state-b:
