@@ -335,6 +335,8 @@ def run(args: argparse.Namespace) -> int:
     if args.fleet is None and len(args.configs) <= 1:
         return daemon.run(args)
     try:
+        if args.redundancy == "auto":  # a pair's instance owns its session and its role keys
+            raise ConfigError("--redundancy auto: one controller per process (not with a fleet)")
         plan = plan_from_args(args)
         if args.workers is not None and args.workers < 1:
             raise ConfigError("--workers: need at least 1")

@@ -86,6 +86,8 @@ class Pair:
 
     def attach(self, bus: Bus) -> None:
         """Subscribe, listen for a primary (`startup_wait_s`), then take the role the pair leaves."""
+        if not hasattr(bus, "scope"):
+            raise ValueError("[redundancy] mode = \"auto\": one controller per process (not in a fleet)")
         self.bus = bus
         keys = self.ctl.keys
         self.replica_pub = bus.publisher(keys.retained)
