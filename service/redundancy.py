@@ -44,8 +44,9 @@ class RedundancySettings(BaseModel):
                                    description="this instance's name (default: the host name); the two must differ")
     startup_wait_s: float = Field(2.0, gt=0, description="how long (wall-clock s) a starting instance listens "
                                   "for a primary before it takes the role itself")
-    hot_state_periods: float = Field(3.0, gt=0, description="a takeover continues the mode in force (no "
-                                     "fallback) only from a replica received within this many periods")
+    hot_state_periods: float = Field(10.0, gt=0, description="a takeover continues the mode in force (no "
+                                     "fallback) only from a replica received within this many periods (and "
+                                     "with every sample since it in hand)")
     sync_wait_s: float = Field(0.5, gt=0, description="how long an accepted operator request waits for the "
                                "standby's acknowledgement before it is answered")
 

@@ -17,9 +17,10 @@ Takeover, in the standby's scan after the last other primary token went: a new e
 fsynced to `epoch.json` before the first command), the log's numbering moved past the primary's
 last id, the primary's keys declared, and the core caught up on the samples since the state
 (the supervisor steps once per sample) before the scan's command. From a replica received within
-`hot_state_periods` the mode in force continues: the state is the primary's of a scan or two ago
-and every sample since is in hand, so the command is what the primary would have sent; from an
-older one (or none) the takeover is a restart (auto resumes through fallback).
+`hot_state_periods` and with every sample since it in hand, the mode in force continues: the
+state is the primary's of a scan or two ago, so the command is what the primary would have sent;
+from an older one, after lost samples, or with none, the takeover is a restart (auto resumes
+through fallback).
 
 A primary steps down at once (the next command is not sent) when it sees a newer epoch: another
 instance's replica, a command on plant/<id>/cmd, or the plant's refusal on plant/<id>/stale.
@@ -228,7 +229,9 @@ class Pair:
         ctl = self.ctl
         period = ctl.period_wall
         now = time.time()
-        hot = self._followed_wall is not None and now - self._followed_wall <= self.settings.hot_state_periods * period
+        # Hot: a recent state, and every sample since it in hand (the first one follows it directly).
+        hot = (self._followed_wall is not None and now - self._followed_wall <= self.settings.hot_state_periods * period
+               and fresh[0].seq == ctl.sup.last_seq + 1)
         if not hot and ctl.sup.mode == "auto" and ctl.sup.has_command:
             ctl.sup.mode = "fallback"  # as after a restart: no command from a state this old
             ctl.sup.core.start_settling()
