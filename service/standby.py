@@ -34,19 +34,21 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from pydantic import ValidationError
 
+from service.config import ServiceConfig
 from service.events import RoleChanged, record
-from service.redundancy import Replica, RolePolicy, command_epoch
+from service.redundancy import Replica, RolePolicy
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
-from service.wire import Command, Measurement, StaleCommand, WireError, decode
+from service.runtime.statewriter import StateWriter
+from service.supervisor import Supervisor
+from service.wire import Command, Keys, Measurement, StaleCommand, WireError, decode
 
 if TYPE_CHECKING:
     from service.bus import Bus, Scope
-    from service.daemon import Controller
 
 # A replica carries the retained state and the events just logged: a few kB; refused beyond this.
 MAX_REPLICA_BYTES = 1 << 20
@@ -54,10 +56,27 @@ MAX_REPLICA_BYTES = 1 << 20
 BUFFER_SAMPLES = 64
 
 
+class Host(Protocol):
+    """What a `Pair` uses of the controller that holds it (`daemon.Controller`)."""
+
+    config: ServiceConfig
+    keys: Keys
+    sup: Supervisor
+    writer: StateWriter
+    log: EventLog
+    period_wall: float
+    quiet: bool
+    previous_scan_wall: float | None
+
+    def declare_service_keys(self, scope: Scope) -> None: ...
+
+    def _on_status(self, payload: bytes) -> bytes: ...
+
+
 class Pair:
     """The redundancy edge of one controller (see the module docstring)."""
 
-    def __init__(self, ctl: Controller) -> None:
+    def __init__(self, ctl: Host) -> None:
         self.ctl = ctl
         self.settings = ctl.config.redundancy
         self.epoch_store = RetainedStore(ctl.config.state_dir, "epoch.json")
@@ -335,4 +354,4 @@ def command_epoch_of(pair: Pair | None) -> int | None:
     return None if pair is None else pair.policy.epoch
 
 
-__all__ = ["Pair", "command_epoch", "command_epoch_of"]
+__all__ = ["Host", "Pair", "command_epoch_of"]

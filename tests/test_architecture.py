@@ -18,7 +18,7 @@ PACKAGES = ("service", "plant_emulator", "dashboards")
 COMMANDS = ("service.cli", "service.daemon", "service.fleet", "service.fleet_bench", "service.simulate",
             "service.reproduce", "service.demo", "service.bench", "service.identification.run",
             "plant_emulator.process", "service.opcua.cli", "service.opcua.bench", "service.opcua.__main__",
-            "service.check", "service.excite", "service.state_cli")
+            "service.check", "service.excite", "service.state_cli", "service.standby")
 # Adapters: the only code that touches a transport or a viewer library.
 ADAPTERS = ("service.bus", "service.traces", "dashboards", "service.opcua.bridge", "service.opcua.certs",
             "plant_emulator.opcua_server")
