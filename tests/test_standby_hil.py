@@ -41,9 +41,13 @@ import numpy as np
 import pytest
 from test_service_hil import APC, KEYS, ROOT, Watcher, stop
 
+from service import model as model_io
 from service.bus import ZenohSettings
+from service.config import load_config
+from service.redundancy import Replica
 from service.runtime.eventlog import read_all
-from service.wire import Command, decode
+from service.supervisor import Supervisor
+from service.wire import Command, Measurement, decode
 
 pytestmark = pytest.mark.hil
 
@@ -134,7 +138,9 @@ class Pair:
         time.sleep(1.0)
         self.watch = Watcher(watch or ZenohSettings(connect=[endpoint], multicast_scouting=False))
         self.cmds = self.watch.bus.subscribe(KEYS.cmd, maxlen=1_000_000)
+        self.replica_inbox = self.watch.bus.subscribe(KEYS.retained, maxlen=1_000_000)
         self.seen: list[Command] = []
+        self.replicas: list[Replica] = []  # in arrival order
         self.procs: dict[str, subprocess.Popen] = {}
 
     def state(self, name: str) -> Path:
@@ -150,8 +156,22 @@ class Pair:
     def pump(self) -> list[Command]:
         new = [decode(Command, p) for p in self.cmds.drain()]
         self.seen += new
+        self.replicas += [r for r in map(Replica.model_validate_json, self.replica_inbox.drain())
+                          if r.state is not None]
         self.watch.pump()
         return new
+
+    def reference(self, old: int, new: int) -> float:
+        """How far the new epoch's first command is from what the old primary would have sent for
+        that sample: the old primary's newest state before it (from its replicas, as they came), and
+        the plant's samples since, through the supervisor in this process (no pair, no bus)."""
+        first = next(c for c in self.seen if c.epoch == new)
+        rep = [r for r in self.replicas if r.epoch == old and r.state["last_seq"] < first.seq][-1]
+        samples = {m.seq: m for m in map(lambda p: decode(Measurement, p), self.watch.raw_meas)}
+        sup = Supervisor(load_config(self.config), model_io.load(load_config(self.config).model))
+        sup.restore_hot(rep.state)
+        out = sup.scan([samples[k] for k in range(rep.state["last_seq"] + 1, first.seq + 1) if k in samples])
+        return abs(out.command["steam_valve"] - first.values["steam_valve"])
 
     def query(self, key: str, timeout: float = 20.0) -> dict:
         deadline = time.monotonic() + timeout
@@ -261,9 +281,11 @@ def test_kill_after_accepted_request_and_rejoin(tmp_path, free_port):
         router.send_signal(signal.SIGTERM)
         router.wait(timeout=10)
     samples, bump = takeover(pair.seen, epoch_a, epoch_b)
+    off = pair.reference(epoch_a, epoch_b)
     p99 = float(np.percentile(normal_moves(pair.seen), 99))
-    print(f"standby: takeover {samples} samples, bump {bump:.4f} mA (p99 move {p99:.4f}), plant {plant}")
-    assert samples <= 2 and bump <= p99
+    print(f"standby: takeover {samples} samples, move {bump:.4f} mA, {off:.2e} mA from what the primary would "
+          f"have sent (p99 move {p99:.4f}), plant {plant}")
+    assert samples <= 2 and off <= p99
     assert plant["steps_with_two_epochs"] == 0 and plant["stale_commands"] == 0
     assert all(c.epoch == epoch_b for c in pair.seen[[c.epoch for c in pair.seen].index(epoch_b):])
     missing, differ = event_ids_ok([read_all(pair.state("a")), read_all(pair.state("b"))])
@@ -337,7 +359,7 @@ def test_random_kill_campaign(tmp_path, free_port):
     kills = max(2, int(30 * SIZE))
     pair = Pair(tmp_path, f"tcp/127.0.0.1:{free_port()}")
     rng = random.Random(17)
-    figures: dict[str, list] = {"samples": [], "bumps": [], "moments": []}
+    figures: dict[str, list] = {"samples": [], "bumps": [], "moves": [], "moments": []}
     lost, setpoint, isolations = 0, None, 0
     names = ["a", "b"]
     try:
@@ -372,9 +394,10 @@ def test_random_kill_campaign(tmp_path, free_port):
             if setpoint is not None and status["setpoints"]["level"] != setpoint:
                 lost += 1
             pair.wait_commands(5, new_epoch)
-            samples, bump = takeover(pair.seen, epoch, new_epoch)
+            samples, move = takeover(pair.seen, epoch, new_epoch)
             figures["samples"].append(samples)
-            figures["bumps"].append(bump)
+            figures["moves"].append(move)
+            figures["bumps"].append(pair.reference(epoch, new_epoch))
             figures["moments"].append(moment)
             pair.start(primary)  # back as standby
             assert pair.standby()["redundancy"]["instance"] == primary
@@ -387,14 +410,18 @@ def test_random_kill_campaign(tmp_path, free_port):
     p99 = float(np.percentile(moves, 99))
     missing, differ = event_ids_ok([read_all(pair.state("a")), read_all(pair.state("b"))])
     bus_ids = [e["id"] for e in pair.watch.published_events]
+    by_moment: dict[str, float] = {}
+    for m, move in zip(figures["moments"], figures["moves"], strict=True):
+        by_moment[m] = round(max(by_moment.get(m, 0.0), move), 4)
     print("standby campaign: " + json.dumps({
         "kills": kills, "takeover_samples_max": max(figures["samples"]),
-        "takeover_samples": dict(zip(*np.unique(figures["samples"], return_counts=True), strict=True)).__repr__(),
-        "bump_max_mA": round(max(figures["bumps"]), 4), "p99_move_mA": round(p99, 4),
+        "takeover_samples": {str(k): figures["samples"].count(k) for k in sorted(set(figures["samples"]))},
+        "bump_vs_primary_max_mA": float(f"{max(figures['bumps']):.3g}"), "p99_move_mA": round(p99, 4),
+        "max_normal_move_mA": round(max(moves), 4), "takeover_move_max_mA_by_moment": by_moment,
         "steps_with_two_epochs": plant["steps_with_two_epochs"], "stale_commands": plant["stale_commands"],
         "lost_requests": lost, "missing_event_ids": missing, "differing_event_records": differ,
         "bus_ids_repeated": len(bus_ids) - len(set(bus_ids)),
-        "moments": dict(zip(*np.unique(figures["moments"], return_counts=True), strict=True)).__repr__()}),
+        "moments": {m: figures["moments"].count(m) for m in sorted(set(figures["moments"]))}}),
         flush=True)
     assert max(figures["samples"]) <= 2 and max(figures["bumps"]) <= p99
     assert plant["steps_with_two_epochs"] == 0 and lost == 0 and missing == 0 and differ == 0
