@@ -25,7 +25,7 @@ from service.bus import Bus, ZenohSettings
 from service.opcua.messages import BridgeKeys
 from service.runtime.eventlog import read_all
 from service.simulate import default_model_path, make_setup, simulate
-from service.wire import Command, Keys, Measurement, decode, encode
+from service.wire import Command, Keys, Measurement, StaleCommand, decode, encode
 
 pytestmark = pytest.mark.hil
 
@@ -184,6 +184,20 @@ def test_refused_and_stale_writes_become_events_and_counts(tmp_path, free_port) 
         assert status["counts"]["writes_acknowledged"] == 1
         assert not any(e["kind"] == "readback_mismatch" for e in watch.events)
         assert status["connected"] is True
+        # A hot-standby pair (docs/availability.md): once epoch 2 was written, an epoch-1 command
+        # (the old primary's) is never written, and the plant says so on plant/<id>/stale.
+        stale = watch.bus.subscribe(KEYS.stale)
+        for epoch in (2, 1):
+            watch.meas_inbox.drain()
+            latest = decode(Measurement, watch.meas_inbox.get(timeout=5))
+            pub.put(encode(Command(plant_id="csth", seq=latest.seq, t_s=latest.t_s, values={"level_setpoint": 12.5},
+                                   source="test", epoch=epoch)))
+            time.sleep(0.1)
+        wait_until(lambda: watch.query(BRIDGE_KEYS.status)["counts"].get("cmd_stale_epoch", 0) == 1, 10,
+                   "stale epoch count")
+        assert watch.query(BRIDGE_KEYS.status)["counts"]["writes_acknowledged"] == 2
+        notice = decode(StaleCommand, stale.get(timeout=5))
+        assert (notice.epoch, notice.newest_epoch) == (1, 2)
     finally:
         bridge_rc, bridge_out = stop(bridge)
         _, emu_out = stop(emulator)
