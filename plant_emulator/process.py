@@ -10,7 +10,8 @@ token `plant/<id>/alive` is held while it runs.
 Commands of a hot-standby pair carry an epoch: a command of an older epoch than the newest applied
 is refused (`service.redundancy.EpochFence`), counted, and reported on `plant/<id>/stale` (the
 commander that sent it steps down). `plant/<id>/status` answers the counters (JSON): commands
-applied, the fence's `epoch`, `stale_commands`, `steps_with_two_epochs`, `applied_by_epoch`.
+applied, the fence's `epoch`, `stale_commands`, `steps_with_two_epochs` (steps run on inputs of two
+commanders), `handover_steps` (steps in which two commanders' commands were taken), `applied_by_epoch`.
 SIGINT/SIGTERM stop it cleanly (exit 0).
 
     apc emulate --scenario FILE [--time-scale S] [--zenoh-config FILE] [--id NAME] [--count N] ...
@@ -73,6 +74,7 @@ class CommandHold:
     rejected: Counter[str] = field(default_factory=Counter)
     fence: EpochFence = field(default_factory=EpochFence)
     on_stale: Callable[[StaleCommand], None] | None = None
+    epoch_of: dict[str, int] = field(default_factory=dict)  # input → epoch of the command that set it
 
     def take(self, payload: bytes) -> Command | None:
         """Hold the command if it is valid for this plant; returns it (None: counted and ignored)."""
@@ -98,6 +100,7 @@ class CommandHold:
         vec, mask = clip_to_ranges(spec, [merged[n] for n in spec.input_names])
         self.clipped += int(mask.any())
         self.applied += 1
+        self.epoch_of |= dict.fromkeys(cmd.values, self.fence.newest)
         self.values = dict(zip(spec.input_names, map(float, vec), strict=True))
         return cmd
 
@@ -148,7 +151,7 @@ class PlantOnBus:
             cmd = self.hold.take(payload)
             if log and cmd is not None:
                 self.receipts.append((cmd.seq, received_s))
-        self.hold.fence.end_step()  # what is taken now is applied at this step
+        self.hold.fence.end_step(self.hold.epoch_of.values())  # what is held now is applied at this step
 
 
 def plant_ids(args: argparse.Namespace, kind: str) -> list[str]:

@@ -18,6 +18,7 @@ The daemon's side (Zenoh keys, scopes, the standby's scan) is `service.standby`.
 from __future__ import annotations
 
 import socket
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
@@ -77,13 +78,17 @@ class Replica(BaseModel):
 class EpochFence:
     """A plant adapter's rule: apply a command only if its epoch is ≥ the newest applied.
 
-    `admit` answers for one command and counts what it refused; `steps_with_two_epochs` counts
-    the plant steps in which commands of more than one epoch were applied (`end_step` closes a
-    step): a fence that works keeps it at 0 while the pair hands over by a takeover."""
+    `admit` answers for one command and counts what it refused. `end_step(epochs)` closes a plant
+    step with the epochs of the commands that set the inputs it runs on; `steps_with_two_epochs`
+    counts the steps that ran on inputs of two commanders (one input still the old primary's
+    while another is the new one's). Two commanders' commands taken in one step, the older
+    replaced by the newer before the step, are counted apart (`handover_steps`): the plant ran on
+    the newer only."""
 
     newest: int = 0
     stale: int = 0
     steps_with_two_epochs: int = 0
+    handover_steps: int = 0
     applied_by_epoch: dict[int, int] = field(default_factory=dict)
     _this_step: set[int] = field(default_factory=set)
 
@@ -97,13 +102,14 @@ class EpochFence:
         self.applied_by_epoch[e] = self.applied_by_epoch.get(e, 0) + 1
         return True
 
-    def end_step(self) -> None:
-        self.steps_with_two_epochs += len(self._this_step) > 1
+    def end_step(self, in_force: Iterable[int]) -> None:
+        self.steps_with_two_epochs += len(set(in_force)) > 1
+        self.handover_steps += len(self._this_step) > 1
         self._this_step = set()
 
     def as_dict(self) -> dict[str, Any]:
         return {"epoch": self.newest, "stale_commands": self.stale,
-                "steps_with_two_epochs": self.steps_with_two_epochs,
+                "steps_with_two_epochs": self.steps_with_two_epochs, "handover_steps": self.handover_steps,
                 "applied_by_epoch": {str(k): v for k, v in sorted(self.applied_by_epoch.items())}}
 
 

@@ -26,7 +26,7 @@ def test_the_fence_applies_only_epochs_at_least_the_newest_applied():
     applied = []
     for step in steps:
         applied += [fence.admit(e) for e in step]
-        fence.end_step()
+        fence.end_step([fence.newest])  # each command sets every input: the newest applied is in force
     # Brute force: a command is applied iff its epoch (None = 0) is ≥ every epoch applied before it.
     expected, newest = [], 0
     for e in epochs:
@@ -35,7 +35,10 @@ def test_the_fence_applies_only_epochs_at_least_the_newest_applied():
         newest = max(newest, e or 0) if ok else newest
     assert applied == expected
     assert fence.stale == expected.count(False) == 4 and fence.newest == 3
-    # Only the first step applied two epochs (0, then 1); in the others the older one was refused.
+    # Only the first step took two epochs' commands (0, then 1); in the others the older one was
+    # refused. The plant ran on one commander's inputs in every step.
+    assert fence.handover_steps == 1 and fence.steps_with_two_epochs == 0
+    fence.end_step([3, 2])  # one input still set by epoch 2 while another is epoch 3's
     assert fence.steps_with_two_epochs == 1
     assert fence.as_dict()["applied_by_epoch"] == {"0": 1, "1": 2, "2": 2, "3": 1}
 
