@@ -91,6 +91,7 @@ class Pair:
         self._replica_wall = 0.0  # when the followed state arrived (time.time())
         self._followed_wall: float | None = None
         self._primary_last_id = 0  # the primary's last event id, as its replicas say
+        self._followed_epoch = 0  # the epoch of the primary whose replicas it follows
         self._step_down: str | None = None
         # Stepped down for a newer epoch: no takeover until that primary's token is seen to go (in a
         # split this instance cannot see it, and taking over again would depose the newer primary).
@@ -156,8 +157,10 @@ class Pair:
             return
         with self._cond:
             self._observe(rep.epoch, rep.instance)
-            if self.policy.role != "standby":
+            # A standby follows the newest primary: not one of an older epoch that has yet to step down.
+            if self.policy.role != "standby" or rep.epoch < self._followed_epoch:
                 return
+            self._followed_epoch = rep.epoch
             self.replicas += 1
             self._primary_last_id = max(self._primary_last_id, rep.last_event_id)
             if rep.state is not None:
@@ -195,7 +198,8 @@ class Pair:
 
     def _observe(self, epoch: int, instance: str | None) -> None:
         if self.policy.observe(epoch, instance) and self._step_down is None:
-            self._step_down = f"epoch {epoch}{f' of {instance}' if instance else ''} is newer than {self.policy.epoch}"
+            self._step_down = (f"epoch {epoch}{f' of {instance}' if instance else ''} is newer than "
+                               f"{self.policy.epoch} (or as new, of a smaller instance name)")
 
     # -- the scan (under the controller's lock) ---------------------------------------------------
 
