@@ -32,10 +32,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from service import model as model_io
 from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
+from service.errors import describe
 from service.events import Restarted, ScanError, WatchdogStall, clip
 from service.intake import Freshness, MeasurementInbox
 from service.ops import ROLE_RANK, Role, parse_op
@@ -341,7 +343,10 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     if args.redundancy is not None or args.instance is not None:
         given = cfg.redundancy.model_dump(exclude_unset=True)
         given |= {k: v for k, v in (("mode", args.redundancy), ("instance", args.instance)) if v is not None}
-        updates["redundancy"] = RedundancySettings.model_validate(given)  # ValidationError names the field
+        try:
+            updates["redundancy"] = RedundancySettings.model_validate(given)
+        except ValidationError as err:
+            raise ConfigError(f"--redundancy/--instance: redundancy.{describe(err)}") from None
     if args.rrd is not None:
         updates["rerun"] = (cfg.rerun or RerunSettings()).with_file(args.rrd)  # "also": other sinks stay
     Keys(updates.get("plant_id", cfg.plant_id))  # raises ValueError naming plant_id if unusable

@@ -157,3 +157,18 @@ def test_the_writer_replicates_before_a_request_is_answered(tmp_path):
     assert done.wait(5)
     writer.close()
     assert seen == [({"s": 1}, [1], False)]
+
+
+def test_the_flags_set_the_redundancy_table_and_a_bad_name_is_named():
+    import argparse
+
+    from service.config import ConfigError
+    from service.daemon import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = config_from_args(parser.parse_args(["--redundancy", "auto", "--instance", "host-2"]))
+    assert (cfg.redundancy.mode, cfg.redundancy.instance) == ("auto", "host-2")
+    assert config_from_args(parser.parse_args([])).redundancy.mode == "single"
+    with pytest.raises(ConfigError, match=r"redundancy\.instance"):
+        config_from_args(parser.parse_args(["--redundancy", "auto", "--instance", "a b"]))
