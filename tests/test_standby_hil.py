@@ -292,7 +292,11 @@ def test_kill_after_accepted_request_and_rejoin(tmp_path, free_port):
     # scan of the new primary may come a period late, which this single kill tolerates.
     assert samples <= 3 and off <= p99
     assert plant["steps_with_two_epochs"] == 0 and plant["stale_commands"] == 0
-    assert all(c.epoch == epoch_b for c in pair.seen[[c.epoch for c in pair.seen].index(epoch_b):])
+    # One commander at a time: before the takeover only a's epoch (the standby sent nothing), after
+    # it only b's (a, back as standby, sends nothing either).
+    handover = [c.epoch for c in pair.seen].index(epoch_b)
+    assert {c.epoch for c in pair.seen[:handover]} == {epoch_a}
+    assert {c.epoch for c in pair.seen[handover:]} == {epoch_b}
     missing, differ = event_ids_ok([read_all(pair.state("a")), read_all(pair.state("b"))])
     assert missing == 0 and differ == 0
     bus_ids = [e["id"] for e in pair.watch.published_events]
