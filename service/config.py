@@ -31,6 +31,7 @@ from service.limits import LimitsSection, check_limits
 from service.model import InnovationsModel
 from service.mpc import MpcConfig
 from service.paths import shipped_model_path
+from service.redundancy import RedundancySettings
 from service.settings import RerunSettings, ZenohSettings
 
 
@@ -102,6 +103,7 @@ class ServiceConfig(BaseModel):
     alarms: AlarmsConfig = Field(default_factory=AlarmsConfig, description="alarm priorities, shelving, "
                                  "suppression (docs/alarms.md)")
     limits: LimitsSection = Field(default_factory=LimitsSection)
+    redundancy: RedundancySettings = Field(default_factory=RedundancySettings)  # a hot-standby pair
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 

@@ -168,9 +168,21 @@ class VariableTakenOut(_ServiceEvent):
     reason: str
 
 
+class RoleChanged(_ServiceEvent):
+    """An instance of a hot-standby pair took or left the primary role (service.standby)."""
+
+    kind: Literal["role_changed"] = "role_changed"
+    level: Literal["WARN"] = "WARN"
+    previous: str = Field(description="single | primary | standby")
+    role: str = Field(description="primary | standby")
+    epoch: int = Field(description="the epoch this instance commands with (as primary)")
+    instance: str
+    reason: str
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
-    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut
+    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 
