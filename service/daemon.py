@@ -21,6 +21,7 @@ is on disk.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import signal
@@ -143,12 +144,12 @@ class Controller:
     def _on_ops(self, payload: bytes, role: Role = "operator", requester: str | None = None) -> bytes:
         # Size cap, parsing and the role check outside the scan lock.
         parsed = parse_op(payload, role, requester)
+        if parsed.request is not None and not self.lock.acquire(timeout=self.LOCK_WAIT_S):
+            # Refused unread, like a malformed request: its op_rejected record needs no lock (the writer's).
+            parsed = dataclasses.replace(parsed, request=None, error="the scan is stuck; nothing changed")
         if parsed.request is None:  # refused before it could change anything: the scan lock is not needed
             reply, events, _ = self.sup.apply_op(parsed)
             state = None
-        elif not self.lock.acquire(timeout=self.LOCK_WAIT_S):
-            return json.dumps({"accepted": False, "reason": "the scan is stuck; nothing changed",
-                               "durable": False}).encode()
         else:
             try:
                 reply, events, retain = self.sup.apply_op(parsed)

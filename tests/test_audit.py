@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 
 import pytest
+from test_contract import daemon_without_bus
 
 from service import audit
 from service import model as model_io
 from service.config import ServiceConfig
 from service.events import OpApplied, OpRejected, parse_record, record
+from service.runtime.eventlog import read_all
 from service.supervisor import Supervisor
 
 
@@ -83,3 +85,23 @@ def test_changes_and_named_on_views_of_other_ops() -> None:
         "limits.level.low": 3.0, "limits.level.high": 20.0, "cv_enabled.level": True}
     assert set(audit.named(before, {"op": "ack_alarm", "alarm": "a1"})) == {"alarms"}
     assert audit.changes({"a": 1}, {"b": 2}) == ({"a": 1, "b": None}, {"a": None, "b": 2})
+
+
+def test_a_request_refused_because_the_scan_holds_the_lock_is_still_audited(tmp_path) -> None:
+    """The scan lock not taken in time: refused, nothing changed, and the refusal in the event log
+    with its role, requester and reason (the writer needs no scan lock)."""
+    d = daemon_without_bus(tmp_path)
+    d.LOCK_WAIT_S = 0.01
+    try:
+        status = d.sup.status()
+        with d.lock:  # a scan in flight that does not end
+            reply = json.loads(d._on_ops(b'{"op": "set_setpoint", "signal": "level", "value": 12.5}',
+                                         "engineer", "7a3f"))
+        assert (reply["accepted"], reply["reason"]) == (False, "the scan is stuck; nothing changed")
+        assert d.sup.status() == status
+    finally:
+        d.writer.close()
+    [rec] = read_all(tmp_path)
+    assert (rec["kind"], rec["role"], rec["requester"], rec["reason"]) == (
+        "op_rejected", "engineer", "7a3f", "the scan is stuck; nothing changed")
+    assert '"set_setpoint"' in rec["request"] and rec["before"] is None
