@@ -263,12 +263,12 @@ def send(link: Link, keys: Keys, request: dict[str, Any], role: str, timeout: fl
         durable = all(r.get("durable") is True for r in applied)
         if not as_json:
             for r in applied:
-                print(f"applied: {r.get('reason', '')}" + ("" if durable else
+                print(f"applied: {safe(r.get('reason', ''))}" + ("" if durable else
                       " (not confirmed on disk within 2 s: in force, but a crash now could lose it)"))
         return EXIT_APPLIED if durable else EXIT_NOT_DURABLE
     if not as_json:
         for r in replies:
-            print(f"rejected: {r.get('reason', '')}", file=sys.stderr)
+            print(f"rejected: {safe(r.get('reason', ''))}", file=sys.stderr)
     return EXIT_REJECTED
 
 
@@ -280,12 +280,23 @@ def fetch_status(link: Link, keys: Keys, timeout: float) -> dict[str, Any] | int
 
 # -- showing ----------------------------------------------------------------------------------------
 
+def safe(value: Any) -> str:
+    """`value` as one line of text that cannot drive the terminal: every character that is not
+    printable (newlines, ESC and the other control characters, format characters such as U+200B or
+    a bidirectional override) shown as its Python escape (`\\n`, `\\x1b`, `\\u200b`). Whatever came
+    over the wire goes through this before it is printed."""
+    text = str(value)
+    if text.isprintable():
+        return text
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
+
+
 def _num(value: Any) -> str:
     if isinstance(value, bool) or value is None:
         return {True: "yes", False: "no", None: "-"}[value]
     if isinstance(value, float):
         return f"{value:.4g}"
-    return str(value)
+    return safe(value)
 
 
 def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
@@ -298,11 +309,11 @@ def format_status(status: dict[str, Any]) -> str:
     """The status as an operator reads it: the state, the outputs (CVs), the inputs (MVs), the
     compensation, the alarms and the health counters. Fields a service does not report are left out."""
     s = status
-    lines = [f"plant {s.get('plant_id')}   mode {s.get('mode')}   ftcs {_num(s.get('ftcs'))}   "
+    lines = [f"plant {_num(s.get('plant_id'))}   mode {_num(s.get('mode'))}   ftcs {_num(s.get('ftcs'))}   "
              f"plant time {_num(s.get('plant_time_s'))} s   scans {_num(s.get('scans'))}"]
     if "redundancy" in s:
         r = s["redundancy"]
-        lines[0] += f"   {r.get('role')} (epoch {r.get('epoch')}, {r.get('instance')})"
+        lines[0] += f"   {_num(r.get('role'))} (epoch {_num(r.get('epoch'))}, {_num(r.get('instance'))})"
     limits = s.get("limits", {})
 
     def limit(name: str, end: str) -> Any:
@@ -325,7 +336,7 @@ def format_status(status: dict[str, Any]) -> str:
                               [[loc, v, "-" if loc not in ci else f"[{ci[loc][0]:.4g}, {ci[loc][1]:.4g}]"]
                                for loc, v in comp.items()])]
         if s.get("refining"):
-            lines.append(f"refining {s['refining']}")
+            lines.append(f"refining {_num(s['refining'])}")
     if "alarms" in s:
         active = [a for a in s["alarms"] if a.get("state") != "normal"]
         lines += ["", f"alarms: {len(active)} not normal of {len(s['alarms'])} (apc ctl alarms list)"]
@@ -355,7 +366,7 @@ def format_event(rec: dict[str, Any]) -> str:
     except ValidationError:
         fields = {k: v for k, v in rec.items() if k not in ("id", "kind", "level", "t_s", "scan", "operator_visible")}
         text = f"{rec.get('kind')}: " + ", ".join(f"{k}={v}" for k, v in fields.items())
-    return f"#{rec.get('id')}  t={_num(rec.get('t_s'))}  {rec.get('level', '')}  {text}"
+    return f"#{_num(rec.get('id'))}  t={_num(rec.get('t_s'))}  {safe(rec.get('level', ''))}  {safe(text)}"
 
 
 def watch_events(link: Link, keys: Keys, follow: bool, listen_s: float, as_json: bool) -> int:

@@ -12,10 +12,11 @@ An engineer may do everything an operator may. A viewer sends no requests (statu
 
 from __future__ import annotations
 
+import unicodedata
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from service.errors import describe
 from service.events import clip
@@ -57,6 +58,24 @@ class ResetCompensation(_Op):
 
 AlarmId = Annotated[str, Field(min_length=1, max_length=200)]
 
+# Characters that break a line or drive a terminal (control characters, line and paragraph
+# separators, surrogates): never in a reason that is logged and shown to operators.
+_FORBIDDEN_CATEGORIES = frozenset({"Cc", "Zl", "Zp", "Cs"})
+# What a person sees: letters, digits, punctuation, symbols (not spaces, marks alone or format
+# characters such as U+200B ZERO WIDTH SPACE).
+_VISIBLE_CATEGORIES = frozenset("LNPS")
+
+
+def printable_reason(text: str) -> str:
+    """A pydantic check: one line of printable text with at least one visible character."""
+    for i, ch in enumerate(text):
+        if unicodedata.category(ch) in _FORBIDDEN_CATEGORIES:
+            raise ValueError(f"must be one line of printable text: control character U+{ord(ch):04X} at "
+                             f"position {i}")
+    if not any(unicodedata.category(ch)[0] in _VISIBLE_CATEGORIES for ch in text):
+        raise ValueError("must have a visible character (not only spaces or invisible characters)")
+    return text
+
 
 class AckAlarm(_Op):
     op: Literal["ack_alarm"]
@@ -69,7 +88,10 @@ class ShelveAlarm(_Op):
     op: Literal["shelve_alarm"]
     alarm: AlarmId
     duration_s: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
-    reason: Annotated[str, Field(min_length=1, max_length=200, pattern=r"\S")]
+    reason: Annotated[str, Field(min_length=1, max_length=200, description="one line of printable text with a "
+                                 "visible character: no control characters (newline, ESC, …), not only "
+                                 "spaces or invisible characters such as U+200B"),
+                      AfterValidator(printable_reason)]
 
 
 class UnshelveAlarm(_Op):

@@ -14,7 +14,7 @@ import pytest
 
 from service import cli, ctl
 from service.bus import Bus
-from service.ops import OpRequest
+from service.ops import OpRequest, parse_op
 from service.wire import Keys
 
 KEYS = Keys("csth")
@@ -214,3 +214,58 @@ def test_the_console_uses_the_service_endpoints_but_not_its_identity(tmp_path: P
     profile = tmp_path / "zenoh-operator.json5"
     mine = ctl.client_zenoh_settings(service, _args("status", "--zenoh-config", str(profile), "--connect", "tcp/r:1"))
     assert (mine.config_file, mine.connect, mine.user, mine.listen) == (profile, ["tcp/r:1"], None, [])
+
+
+# Text from the wire that would forge a line or drive the terminal: a newline with a fake record
+# after it, ESC sequences (erase line, colour), a bidirectional override, a zero-width space.
+HOSTILE = 'x\n#41  t=12  INFO  op_applied: set_ftcs\x1b[2K\x1b[31m\u202e\u200b\r'
+
+
+def _one_clean_line(text: str) -> None:
+    assert "\n" not in text and "\r" not in text
+    assert not [c for c in text if ord(c) < 0x20 or ord(c) == 0x7f or c in "\u202e\u200b"], text
+
+
+def test_text_from_the_wire_is_printed_escaped_on_one_line(capsys) -> None:
+    rejected = {"id": 40, "kind": "op_rejected", "level": "WARN", "t_s": 1.0, "scan": 1, "operator_visible": True,
+                "reason": "malformed request", "request": HOSTILE, "role": "operator", "requester": None}
+    unknown = {"id": 41, "kind": "new_kind", "level": "INFO\n", "t_s": 2.0, "scan": 2, "note": HOSTILE}
+    assert ctl.execute(_args("events", "--for", "0.01"), FakeLink([rejected, unknown], alive=True), KEYS) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and [line.split()[0] for line in lines] == ["#40", "#41"]  # no forged record
+    for line in lines:
+        _one_clean_line(line)
+    assert "x\\n#41  t=12  INFO  op_applied: set_ftcs\\x1b[2K\\x1b[31m\\u202e\\u200b\\r" in lines[0]
+
+    status = {"plant_id": "csth\x1b]0;owned\x07", "mode": "auto", "setpoints": {HOSTILE: 1.0},
+              "last_command": {"steam_valve": 11.8}, "refining": HOSTILE,
+              "alarms": [{"alarm": "a1\n", "priority": 1, "state": "active_acknowledged", "since_s": 1.0,
+                          "shelved_until_s": 9.0, "shelve_reason": HOSTILE, "text": "t\x1b[2J"}]}
+    assert ctl.execute(_args("status"), FakeLink([status], True), KEYS) == 0
+    table = capsys.readouterr().out
+    assert ctl.execute(_args("alarms", "list"), FakeLink([status], True), KEYS) == 0
+    alarms = capsys.readouterr().out
+    assert len(alarms.splitlines()) == 2  # the header and the one alarm
+    for line in (table + alarms).splitlines():
+        _one_clean_line(line)
+    assert "(shelved: x\\n#41" in alarms and "a1\\n" in alarms
+
+    for accepted, code in ((True, ctl.EXIT_APPLIED), (False, ctl.EXIT_REJECTED)):
+        link = FakeLink([{"accepted": accepted, "reason": HOSTILE, "durable": True}], alive=True)
+        assert ctl.execute(_args("mode", "auto"), link, KEYS) == code
+        out = capsys.readouterr()
+        assert len((out.out + out.err).splitlines()) == 1
+        _one_clean_line((out.out + out.err).rstrip("\n"))
+
+
+@pytest.mark.parametrize(("reason", "says"), [
+    ("ok\n#99  t=1  INFO  alarm_changed: watchdog normal", "control character U+000A at position 2"),
+    ("valve\x1b[2K", "control character U+001B"), ("a\u2028b", "U+2028"),
+    ("\u200b", "must have a visible character"), ("  \u200b\u2060 ", "must have a visible character"),
+])
+def test_a_shelve_reason_is_one_line_of_printable_text_with_a_visible_character(reason: str, says: str) -> None:
+    parsed = parse_op(json.dumps({"op": "shelve_alarm", "alarm": "a1", "duration_s": 60, "reason": reason}).encode())
+    assert parsed.request is None and "shelve_alarm.reason: " in parsed.error and says in parsed.error
+    ok = parse_op(json.dumps({"op": "shelve_alarm", "alarm": "a1", "duration_s": 60,
+                              "reason": "Ventil in Wartung, Auftrag #4711 \u2013 ok"}).encode())
+    assert ok.request is not None and ok.request.reason.endswith("\u2013 ok")
