@@ -22,7 +22,8 @@ Exit codes:
   0  applied (and on disk), or the status/events were shown
   1  rejected by the service (the reason is printed; nothing changed), or it lacks what was asked
   2  usage or configuration error (bad arguments, unreadable --config, the Zenoh session cannot open)
-  3  no reply, and the service is not running (its liveliness token apc/<id>/alive is not seen)
+  3  no reply, and the service is not running (its liveliness token apc/<id>/alive is not seen;
+     events: the token is not seen before it listens)
   4  applied, but not durable: the service did not confirm the change on disk within 2 s
   5  no reply although the service is running: this identity may not send on that key (the
      router drops what its access control denies), or the service is not answering
@@ -122,7 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     action("status", "the service's status: a table (--json: the status JSON)")
     p = action("events", "events as the service publishes them (no history: the log is on the service host)")
     p.add_argument("--follow", action="store_true", help="until Ctrl-C")
-    p.add_argument("--for", dest="listen_s", type=finite_float, default=5.0,
+    p.add_argument("--for", dest="listen_s", type=positive_seconds, default=5.0,
                    help="without --follow: listen this many seconds (default 5)")
     p = action("set-setpoint", "set_setpoint: the setpoint of a controlled output")
     p.add_argument("name")
@@ -316,8 +317,11 @@ def format_status(status: dict[str, Any]) -> str:
         lines[0] += f"   {_num(r.get('role'))} (epoch {_num(r.get('epoch'))}, {_num(r.get('instance'))})"
     limits = s.get("limits", {})
 
-    def limit(name: str, end: str) -> Any:
-        return limits.get(name, {}).get(end)
+    def limit(name: str, end: str) -> str:
+        """The limit in force, and `→ target` while it ramps to another one."""
+        entry = limits.get(name, {})
+        in_force, target = entry.get(end), entry.get(f"target_{end}", entry.get(end))
+        return _num(in_force) if target == in_force else f"{_num(in_force)} → {_num(target)}"
 
     outputs = list(s.get("setpoints", {}))
     if outputs:
@@ -370,12 +374,14 @@ def format_event(rec: dict[str, Any]) -> str:
 
 
 def watch_events(link: Link, keys: Keys, follow: bool, listen_s: float, as_json: bool) -> int:
-    """Print events as they arrive: until Ctrl-C with `follow`, else for `listen_s` seconds."""
+    """Print events as they arrive: until Ctrl-C with `follow`, else for `listen_s` seconds; exit 3
+    at once when the service is not running."""
     inbox = Inbox(4096)
     link.on_payload(keys.events, inbox.push)
     if not link.wait_for_token(keys.apc_alive, ALIVE_WAIT_S):
-        print(f"apc ctl: the service is not running (no liveliness token {keys.apc_alive}); listening anyway",
-              file=sys.stderr)
+        print(f"apc ctl: the service is not running (no liveliness token {keys.apc_alive} within "
+              f"{ALIVE_WAIT_S:g} s)", file=sys.stderr)
+        return EXIT_ABSENT
     end = time.monotonic() + listen_s
     while follow or time.monotonic() < end:
         show(inbox.get(0.2), as_json)

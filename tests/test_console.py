@@ -65,7 +65,8 @@ def test_arguments_that_make_no_request_are_usage_errors(argv: list[str], capsys
 
 @pytest.mark.parametrize("argv", [["set-setpoint", "level", "nan"], ["mode", "manual", "--output", "steam_valve"],
                                   ["ftcs", "maybe"], ["status", "--role", "viewer"],
-                                  ["status", "--timeout", "0"]])
+                                  ["status", "--timeout", "0"], ["events", "--for", "-3"], ["events", "--for", "0"],
+                                  ["events", "--for", "inf"]])
 def test_arguments_that_do_not_parse_exit_2(argv: list[str]) -> None:
     with pytest.raises(SystemExit) as exit_:
         cli.main(["ctl", *argv])
@@ -147,6 +148,11 @@ def test_status_table_json_and_alarms(capsys) -> None:
     assert "mode auto" in table and "1 not normal of 1" in table
     assert [line.split() for line in table.splitlines() if line.startswith("level ")] == [
         ["level", "12.5", "3", "20", "no"]]
+    # Limits ramping to a target show both: in force → target.
+    status["limits"] |= {"steam_valve": {"low": 4.5, "high": 20.0, "target_low": 6.0, "target_high": 20.0}}
+    assert ctl.execute(_args("status"), FakeLink([status], True), KEYS) == ctl.EXIT_APPLIED
+    assert [line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("steam_valve ")] == [
+        ["steam_valve", "11.8", "11", "4.5", "→", "6", "20", "yes"]]
     assert ctl.execute(_args("alarms", "list"), FakeLink([status], True), KEYS) == ctl.EXIT_APPLIED
     assert "active_unacknowledged" in capsys.readouterr().out
     del status["alarms"]
@@ -193,13 +199,16 @@ def test_events_prints_what_was_published_while_it_listened(capsys) -> None:
                 "previous": "auto", "mode": "manual"},
                {"id": 8, "kind": "fallback_left", "level": "INFO", "t_s": 13.0, "scan": 4, "operator_visible": True,
                 "healthy_scans": 5}]
-    assert ctl.execute(_args("events", "--for", "0"), FakeLink(records, alive=False), KEYS) == ctl.EXIT_APPLIED
-    out = capsys.readouterr()
-    assert out.out.splitlines() == ["#7  t=12  INFO  mode_changed: previous=auto, mode=manual",
-                                    "#8  t=13  INFO  fallback_left: healthy_scans=5"]
-    assert "not running" in out.err
-    assert ctl.execute(_args("events", "--for", "0", "--json"), FakeLink(records, alive=True), KEYS) == 0
+    assert ctl.execute(_args("events", "--for", "0.01"), FakeLink(records, alive=True), KEYS) == ctl.EXIT_APPLIED
+    assert capsys.readouterr().out.splitlines() == ["#7  t=12  INFO  mode_changed: previous=auto, mode=manual",
+                                                    "#8  t=13  INFO  fallback_left: healthy_scans=5"]
+    assert ctl.execute(_args("events", "--for", "0.01", "--json"), FakeLink(records, alive=True), KEYS) == 0
     assert [json.loads(line) for line in capsys.readouterr().out.splitlines()] == records
+    # No service: exit 3 as every other action, at once (also with --follow).
+    for argv in (("events", "--for", "0.01"), ("events", "--follow")):
+        assert ctl.execute(_args(*argv), FakeLink(records, alive=False), KEYS) == ctl.EXIT_ABSENT
+        out = capsys.readouterr()
+        assert "not running" in out.err and out.out == ""
 
 
 def test_the_console_uses_the_service_endpoints_but_not_its_identity(tmp_path: Path) -> None:
