@@ -57,8 +57,8 @@ def test_a_rejected_request_records_the_values_it_names_and_no_after(csth) -> No
     reply, ev = _op(sup, {"op": "set_setpoint", "signal": "level", "value": 1000.0})
     assert not reply["accepted"] and isinstance(ev, OpRejected)
     # Every entry that names the signal (its setpoint, and its limits and CV state), nothing else.
-    assert {f"setpoints.{n}": v for n, v in status["setpoints"].items()}.items() <= ev.before.items()
-    assert all(".level." in f".{path}." or path == "setpoints.temperature" for path in ev.before), ev.before
+    assert ev.before["setpoints.level"] == status["setpoints"]["level"]
+    assert all(".level." in f".{path}." for path in ev.before), ev.before
     assert ev.after is None
     assert sup.status() == status
     _, ev = _op(sup, {"op": "reset_compensation", "location": "sensor:bogus"}, role="engineer")
@@ -78,12 +78,11 @@ def test_changes_and_named_on_views_of_other_ops() -> None:
                             "alarms": [{"alarm": "a1", "state": "active_unacknowledged"}], "mode": "auto"})
     after = audit.flatten({"limits": {"level": {"low": 4.0, "high": 20.0}}, "cv_enabled": {"level": True},
                            "alarms": [{"alarm": "a1", "state": "active_acknowledged"}], "mode": "auto"})
-    assert audit.changes(before, after) == (
-        {"limits.level.low": 3.0, "alarms": [{"alarm": "a1", "state": "active_unacknowledged"}]},
-        {"limits.level.low": 4.0, "alarms": [{"alarm": "a1", "state": "active_acknowledged"}]})
+    assert audit.changes(before, after) == ({"limits.level.low": 3.0, "alarms.a1.state": "active_unacknowledged"},
+                                            {"limits.level.low": 4.0, "alarms.a1.state": "active_acknowledged"})
     assert audit.named(before, {"op": "set_cv", "signal": "level", "enabled": False}) == {
         "limits.level.low": 3.0, "limits.level.high": 20.0, "cv_enabled.level": True}
-    assert set(audit.named(before, {"op": "ack_alarm", "alarm": "a1"})) == {"alarms"}
+    assert set(audit.named(before, {"op": "ack_alarm", "alarm": "a1"})) == {"alarms.a1.state"}
     assert audit.changes({"a": 1}, {"b": 2}) == ({"a": 1, "b": None}, {"a": None, "b": 2})
 
 
@@ -105,3 +104,32 @@ def test_a_request_refused_because_the_scan_holds_the_lock_is_still_audited(tmp_
     assert (rec["kind"], rec["role"], rec["requester"], rec["reason"]) == (
         "op_rejected", "engineer", "7a3f", "the scan is stuck; nothing changed")
     assert '"set_setpoint"' in rec["request"] and rec["before"] is None
+
+
+def test_a_list_of_records_is_compared_record_by_record() -> None:
+    two = [{"alarm": "a1", "state": "normal", "priority": 1}, {"alarm": "a2", "state": "normal", "priority": 2}]
+    assert audit.flatten({"alarms": two}) == {"alarms.a1.state": "normal", "alarms.a1.priority": 1,
+                                              "alarms.a2.state": "normal", "alarms.a2.priority": 2}
+    # A record gone or new shows as null on the other side; `id` or `name` key a list too.
+    assert audit.changes(audit.flatten({"alarms": two[:1]}), audit.flatten({"alarms": two[1:]}))[1] == {
+        "alarms.a1.state": None, "alarms.a1.priority": None, "alarms.a2.state": "normal", "alarms.a2.priority": 2}
+    assert audit.flatten({"tasks": [{"id": 3, "x": 1}]}) == {"tasks.3.x": 1}
+    # Anything else stays one entry: scalars, records without a unique key, an empty list.
+    for value in ([1.0, 2.0], [{"alarm": "a1"}, {"alarm": "a1"}], [{"state": "x"}], [{"alarm": True}], []):
+        assert audit.flatten({"alarms": value}) == {"alarms": value}
+
+
+def test_shelving_one_alarm_records_that_alarm_only(csth) -> None:
+    sup = Supervisor(*csth)
+    alarms = sup.status()["alarms"]
+    assert len(alarms) > 10
+    target = alarms[3]["alarm"]
+    reply, ev = _op(sup, {"op": "shelve_alarm", "alarm": target, "duration_s": 60.0, "reason": "valve in maintenance"})
+    assert reply["accepted"] and isinstance(ev, OpApplied)
+    [after] = [a for a in sup.status()["alarms"] if a["alarm"] == target]
+    changed = {k for k in after if after[k] != alarms[3][k]}
+    assert changed == {"shelved_until_s", "shelve_reason"}
+    assert ev.before == {f"alarms.{target}.{k}": alarms[3][k] for k in changed}
+    assert ev.after == {f"alarms.{target}.{k}": after[k] for k in changed}
+    reply, ev = _op(sup, {"op": "ack_alarm", "alarm": target})  # nothing to acknowledge: its entries only
+    assert not reply["accepted"] and set(ev.before) == {f"alarms.{target}.{k}" for k in alarms[3] if k != "alarm"}
