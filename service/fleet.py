@@ -11,13 +11,17 @@ The process has keys of its own, under its fleet name: `apc-fleet/<name>/status`
 controller's state and figures, the process's CPU and memory), `apc-fleet/<name>/ops`
 (`{"op": "start" | "stop" | "reload", "controller": "<plant id>"}`: one controller, the others
 untouched; reload re-reads its configuration and model and resumes from its retained state) and
-the liveliness token `apc-fleet/<name>/alive`.
+the liveliness token `apc-fleet/<name>/alive`. The ops key is an engineer's (the secured router
+lets only engineers query it), and every request on it, applied or refused, is an op_applied or
+op_rejected record (role, requester, the controller's state before and after) in the process's
+own log, STATE_DIR/fleet-<name>.jsonl, fsynced before the reply.
 
 A fleet file (TOML):
 
     [fleet]
     name = "site-a"            # default "fleet"
     workers = 2                # scan worker threads (default 2)
+    state_dir = "state"        # its request log (relative to this file; default: the state root, else "state")
     [zenoh]                    # the one session (default: the first controller's [zenoh])
     connect = ["tcp/10.0.0.1:7447"]
     mode = "client"
@@ -44,20 +48,25 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from service import daemon
+from service import audit, daemon
 from service.bus import Bus, zenoh_settings_from_args
 from service.check import check_service
 from service.config import ConfigError, ServiceConfig, load_config
 from service.daemon import Controller, serve_until_stopped
 from service.errors import describe
-from service.events import clip
-from service.ops import MAX_REQUEST_BYTES
+from service.events import OpApplied, OpRejected, clip, record
+from service.ops import MAX_REQUEST_BYTES, Role
+from service.runtime.eventlog import EventLog
 from service.runtime.scheduler import Scheduler
 from service.settings import ZenohSettings
 from service.wire import FleetKeys, Name
 
 # How long stopping a controller waits for its scan in flight.
 STOP_WAIT_S = 2.0
+# Whose key apc-fleet/<name>/ops is: the secured router lets only engineers query it (docs/security.md).
+OPS_ROLE: Role = "engineer"
+# What a fleet request changes of a controller, as its audit record shows it.
+AUDITED = ("state", "error", "starts")
 
 
 class FleetSection(BaseModel):
@@ -65,6 +74,7 @@ class FleetSection(BaseModel):
 
     name: Name = "fleet"
     workers: int = Field(2, ge=1, le=64)
+    state_dir: Path | None = None
 
 
 class MemberEntry(BaseModel):
@@ -115,6 +125,11 @@ class FleetPlan:
     workers: int
     zenoh: ZenohSettings
     members: list[Member] = field(default_factory=list)
+    state_dir: Path = Path("state")  # the process's request log: fleet-<name>.jsonl there
+
+    def ops_log(self) -> EventLog:
+        """The process's log of its own requests (opened, and its directory made, here)."""
+        return EventLog(self.state_dir, name=f"fleet-{self.name}")
 
 
 class Fleet:
@@ -128,20 +143,27 @@ class Fleet:
         self.members = {m.name: m for m in plan.members}
         self.stop_event = threading.Event()
         self.max_scans: int | None = None
-        self._ops_lock = threading.Lock()  # one start/stop/reload at a time
+        self._ops_lock = threading.Lock()  # one start/stop/reload at a time, and one writer of the log
+        self.log: EventLog | None = None  # opened by `run`
         self.started_at = time.monotonic()
 
     def run(self, max_scans: int | None = None) -> int:
         """Start every controller, run until a signal (or, with `max_scans`, until each has scanned
         that often); 0, or 2 when no controller could start."""
         self.max_scans = max_scans
+        try:
+            self.log = self.plan.ops_log()
+        except OSError as err:
+            print(f"apc serve: state_dir: cannot open the fleet's request log in {self.plan.state_dir}: {err}",
+                  file=sys.stderr)
+            return 2
         self.bus = Bus(self.plan.zenoh)
         shortest = min((m.load().period_s for m in self.members.values() if self._loads(m)), default=1.0)
         self.scheduler = Scheduler(self.plan.workers, replace_after_s=0.1 * shortest / self.time_scale)
         try:
             self.scope = self.bus.scope()
             self.scope.queryable(self.keys.status, lambda _payload: json.dumps(self.status()).encode())
-            self.scope.queryable(self.keys.ops, self._on_ops)
+            self.scope.queryable(self.keys.ops, self._on_ops, with_requester=True)
             self.scope.token(self.keys.alive)
             for member in self.members.values():
                 self._start(member)
@@ -154,6 +176,9 @@ class Fleet:
                 self._stop(member)
             self.scope.close()
             self.bus.close()
+            with self._ops_lock:  # a request still in flight is answered, not recorded (said on stderr)
+                self.log.close()
+                self.log = None
         return 0
 
     @staticmethod
@@ -199,30 +224,70 @@ class Fleet:
         member.controller, member.state = None, "stopped"
         return True, f"{member.name} stopped"
 
-    def _on_ops(self, payload: bytes) -> bytes:
+    def _on_ops(self, payload: bytes, requester: str | None = None) -> bytes:
+        """A request on the ops key, applied or refused, and its audit record in the log before the
+        reply: the state of the controller it names before and after (refused: before only;
+        refused unread: neither), at that controller's plant time and scan count (0 when none runs)."""
+        who: dict[str, Any] = {"role": OPS_ROLE, "requester": requester, "before": None, "after": None}
+        with self._ops_lock:
+            parsed = self._parse(payload)
+            if isinstance(parsed, str):
+                accepted, reason, t_s, scan = False, parsed, 0.0, 0
+            else:
+                req, member = parsed
+                view, running = self._view(member), member.controller
+                accepted, reason = self._apply(req, member)
+                who["before"], who["after"] = audit.changes(view, self._view(member)) if accepted else (view, None)
+                clock = running or member.controller
+                t_s, scan = (clock.sup.last_t_s, clock.sup.counters.scans) if clock is not None else (0.0, 0)
+            ev = (OpApplied(t_s=t_s, scan=scan, request=req.model_dump(mode="json"), **who) if accepted
+                  else OpRejected(t_s=t_s, scan=scan, reason=reason, request=payload[:200].decode(errors="replace"),
+                                  **who))
+            return _reply(accepted, reason, self._record(ev))
+
+    def _parse(self, payload: bytes) -> tuple[FleetOp, Member] | str:
+        """The request and the controller it names, or why it is refused."""
         if len(payload) > MAX_REQUEST_BYTES:
-            return _reply(False, f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}")
+            return f"request too large: {len(payload)} bytes > {MAX_REQUEST_BYTES}"
         try:
             req = FLEET_OP.validate_json(payload)
         except ValidationError as err:
-            return _reply(False, clip(f"malformed request: {describe(err)}"))
+            return clip(f"malformed request: {describe(err)}")
         member = self.members.get(req.controller)
         if member is None:
-            return _reply(False, f"controller: {req.controller!r} is not one of {sorted(self.members)}")
-        with self._ops_lock:
-            if req.op == "start":
-                return _reply(*self._start(member))
-            if req.op == "stop":
-                return _reply(*self._stop(member))
-            try:  # reload: a configuration that does not load leaves the running controller alone
-                member.load()
-            except (ConfigError, ValueError) as err:
-                return _reply(False, clip(f"reload: {err}"))
-            if member.controller is not None:
-                stopped, reason = self._stop(member)
-                if not stopped:
-                    return _reply(False, reason)
-            return _reply(*self._start(member))
+            return f"controller: {req.controller!r} is not one of {sorted(self.members)}"
+        return req, member
+
+    def _apply(self, req: FleetOp, member: Member) -> tuple[bool, str]:
+        if req.op == "start":
+            return self._start(member)
+        if req.op == "stop":
+            return self._stop(member)
+        try:  # reload: a configuration that does not load leaves the running controller alone
+            member.load()
+        except (ConfigError, ValueError) as err:
+            return False, clip(f"reload: {err}")
+        if member.controller is not None:
+            stopped, reason = self._stop(member)
+            if not stopped:
+                return False, reason
+        return self._start(member)
+
+    @staticmethod
+    def _view(member: Member) -> dict[str, Any]:
+        """What a request may change of one controller, as status paths (service.audit)."""
+        return {f"controllers.{member.name}.{k}": getattr(member, k) for k in AUDITED}
+
+    def _record(self, ev: OpApplied | OpRejected) -> bool:
+        """Append and fsync one audit record; False (and said on stderr) when it is not on disk."""
+        try:
+            if self.log is None:
+                raise OSError("the fleet's log is not open")
+            self.log.append([record(ev)])
+        except OSError as err:
+            print(f"apc serve: fleet request log: {err}; not recorded: {json.dumps(record(ev))}", file=sys.stderr)
+            return False
+        return True
 
     # -- status --------------------------------------------------------------------------------------
 
@@ -249,8 +314,8 @@ class Fleet:
                 "uptime_s": round(time.monotonic() - self.started_at, 3), "time_scale": self.time_scale}
 
 
-def _reply(accepted: bool, reason: str) -> bytes:
-    return json.dumps({"accepted": accepted, "reason": reason}).encode()
+def _reply(accepted: bool, reason: str, durable: bool) -> bytes:
+    return json.dumps({"accepted": accepted, "reason": reason, "durable": durable}).encode()
 
 
 def rss_mb() -> float:
@@ -298,9 +363,10 @@ def plan_from_args(args: argparse.Namespace, env: dict[str, str] | None = None) 
         entries = [(None if e.config is None else base / e.config, e.plant_id,
                     None if e.state_dir is None else base / e.state_dir) for e in spec.controllers]
         name, workers, zenoh = spec.fleet.name, spec.fleet.workers, spec.zenoh
+        fleet_dir = None if spec.fleet.state_dir is None else base / spec.fleet.state_dir
     else:
         entries = [(path, None, None) for path in args.configs]
-        name, workers, zenoh = "fleet", 2, None
+        name, workers, zenoh, fleet_dir = "fleet", 2, None, None
     if args.workers is not None:
         workers = args.workers
     if args.fleet_name is not None:
@@ -321,7 +387,8 @@ def plan_from_args(args: argparse.Namespace, env: dict[str, str] | None = None) 
         raise ConfigError("state_dir: each controller needs its own (or give --state-dir ROOT)")
     first = next((m.load().zenoh for m in members if Fleet._loads(m)), ZenohSettings())
     FleetKeys(name)
-    return FleetPlan(name, workers, zenoh_settings_from_args(args, zenoh or first), members)
+    return FleetPlan(name, workers, zenoh_settings_from_args(args, zenoh or first), members,
+                     fleet_dir or state_root or FleetPlan.state_dir)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -350,7 +417,7 @@ def _check(plan: FleetPlan) -> int:
     """`apc serve --check` for each controller (service.check), after the process's own settings;
     2 if any controller fails."""
     print(json.dumps({"name": plan.name, "workers": plan.workers, "zenoh": plan.zenoh.effective(),
-                      "controllers": [m.name for m in plan.members]}, indent=1))
+                      "controllers": [m.name for m in plan.members], "state_dir": str(plan.state_dir)}, indent=1))
     failed = False
     for m in plan.members:
         print(f"== controller {m.name}", flush=True)

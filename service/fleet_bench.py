@@ -178,7 +178,7 @@ def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any
             made.append(TimedController(cfg, window, scans))
             return made[-1]
 
-        fleet = Fleet(FleetPlan("bench", workers, client, members), quiet=True, make_controller=make)
+        fleet = Fleet(FleetPlan("bench", workers, client, members, state_dir=tmp), quiet=True, make_controller=make)
         rss_before = rss_mb()
         fleet.run(max_scans=scans)
         timed = [c.records for c in made]

@@ -12,6 +12,8 @@ import pytest
 from plant_emulator import process
 from service import fleet
 from service.config import ConfigError
+from service.events import parse_record
+from service.runtime.eventlog import read_all
 
 
 def serve_args(*argv: str) -> argparse.Namespace:
@@ -87,18 +89,50 @@ def test_fleet_file_names_members_resolves_paths_and_names_bad_fields(tmp_path: 
 
 def test_process_requests_are_refused_with_a_reason_before_touching_a_controller(tmp_path: Path) -> None:
     a = write_config(tmp_path / "a.toml", "csth-a")
-    plan = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(a.with_name("b.toml"))), env={})
+    plan = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(a.with_name("b.toml")),
+                                           "--state-dir", str(tmp_path / "state")), env={})
     host = fleet.Fleet(plan)
-    for payload, reason in [
+    host.log = plan.ops_log()
+    refused = [
         (b"{nonsense", "malformed request"),
         (json.dumps({"op": "restart", "controller": "csth-a"}).encode(), "malformed request"),
         (json.dumps({"op": "stop", "controller": "csth-a", "extra": 1}).encode(), "malformed request"),
         (json.dumps({"op": "stop", "controller": "nobody"}).encode(), "is not one of"),
         (b"x" * 5000, "too large"),
-    ]:
-        reply = json.loads(host._on_ops(payload))
+    ]
+    for payload, reason in refused:
+        reply = json.loads(host._on_ops(payload, "7a3f"))
         assert reply["accepted"] is False and reason in reply["reason"], (payload[:40], reply)
+        assert reply["durable"] is True
+    # A request for a controller that is not running: refused, with its state as the request found it.
+    stop = json.dumps({"op": "stop", "controller": "csth-a"}).encode()
+    assert json.loads(host._on_ops(stop, None))["reason"] == "csth-a: not running (stopped)"
     assert all(m.controller is None for m in plan.members)
+
+    # Each one is in the process's log under the state root, as the engineer's (the key's role).
+    records = read_all(tmp_path / "state", name="fleet-fleet")
+    assert [(r["kind"], r["role"], r["requester"]) for r in records] == (
+        [("op_rejected", "engineer", "7a3f")] * len(refused) + [("op_rejected", "engineer", None)])
+    assert [reason in r["reason"] for r, (_, reason) in zip(records, refused, strict=False)] == [True] * len(refused)
+    assert all(r["before"] is None and r["after"] is None for r in records[:-1])  # refused unread
+    assert records[-1]["before"] == {"controllers.csth-a.state": "stopped", "controllers.csth-a.error": None,
+                                     "controllers.csth-a.starts": 0}
+    assert records[-1]["request"] == stop.decode() and records[-1]["after"] is None
+    for rec in records:
+        parse_record(rec)
+
+
+def test_the_process_log_is_in_its_own_state_dir(tmp_path: Path) -> None:
+    a = write_config(tmp_path / "a.toml", "csth-a")
+    spec = tmp_path / "site.toml"
+    spec.write_text('[fleet]\nname = "site-a"\nstate_dir = "fleet-state"\n[[controllers]]\nconfig = "a.toml"\n')
+    assert fleet.plan_from_args(serve_args("--fleet", str(spec)), env={}).state_dir == tmp_path / "fleet-state"
+    spec.write_text('[fleet]\nname = "site-a"\n[[controllers]]\nconfig = "a.toml"\n')
+    plan = fleet.plan_from_args(serve_args("--fleet", str(spec)), env={"APC_STATE_DIR": str(tmp_path / "root")})
+    assert plan.state_dir == tmp_path / "root"
+    assert plan.ops_log().path == tmp_path / "root" / "fleet-site-a.jsonl"
+    without_root = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(tmp_path / "b.toml")), env={})
+    assert without_root.state_dir == Path("state")  # as a controller's default state_dir
 
 
 def test_emulator_ids_from_count_or_repeated_id() -> None:

@@ -27,6 +27,7 @@ from service.config import ServiceConfig, load_config
 from service.contract import StatusReply
 from service.daemon import Controller
 from service.fleet import Fleet, FleetPlan, Member
+from service.runtime.eventlog import read_all
 from service.supervisor import Supervisor
 from service.wire import Command, FleetKeys, Keys, Measurement, decode
 
@@ -99,7 +100,8 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
     members.append(Member("csth-3", 3, lambda: load_config(bad_config).model_copy(
         update={"state_dir": tmp_path / "csth-3"})))
     members.append(Member("csth-4", 4, lambda: configs[4]))
-    fleet = Fleet(FleetPlan("hil", 2, client, members), time_scale=SCALE, quiet=True, make_controller=make_controller)
+    fleet = Fleet(FleetPlan("hil", 2, client, members, state_dir=tmp_path), time_scale=SCALE, quiet=True,
+                  make_controller=make_controller)
     runner = threading.Thread(target=fleet.run, daemon=True)
     try:
         assert watch.wait_for_token(Keys("csth-2").plant_alive, timeout=30)
@@ -126,7 +128,7 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
 
         # Stop csth-2: the others go on; start it again: it resumes from its retained state.
         def op(request: dict) -> dict:
-            return json.loads(watch.query(KEYS.ops, json.dumps(request).encode(), timeout=10)[0])
+            return json.loads(watch.query(KEYS.ops, json.dumps(request).encode(), timeout=10, identify=True)[0])
 
         scans_1 = json.loads(watch.query(KEYS.status)[0])["controllers"]["csth-1"]["scans"]
         assert op({"op": "stop", "controller": "csth-2"})["accepted"] is True
@@ -146,6 +148,7 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
         # The first sample csth-1 took: its stream is contiguous from there (none lost).
         own = json.loads(watch.query(Keys("csth-1").status)[0])
         first_seq = own["last_seq"] - own["valid_samples"] + 1
+        watch_zid = watch.zid
     finally:
         StallingController.release.set()
         fleet.stop_event.set()
@@ -157,6 +160,23 @@ def test_a_failing_controller_never_disturbs_the_others_and_ops_touch_one_contro
         watch.close()
         router.close()
     assert not runner.is_alive()
+
+    # Each process request, applied or refused, is in the process's log: the engineer's key, who sent
+    # it, and what it changed of the controller it names.
+    records = read_all(tmp_path, name="fleet-hil")
+    assert [(r["kind"], r["role"], r["requester"]) for r in records] == [
+        (kind, "engineer", watch_zid) for kind in ("op_applied", "op_rejected", "op_rejected", "op_applied",
+                                                   "op_rejected", "op_applied")]
+    assert [r["request"] for r in records[::3]] == [{"op": "stop", "controller": "csth-2"},
+                                                    {"op": "start", "controller": "csth-2"}]
+    assert (records[0]["before"], records[0]["after"]) == ({"controllers.csth-2.state": "running"},
+                                                           {"controllers.csth-2.state": "stopped"})
+    assert records[0]["t_s"] > 0 and records[0]["scan"] > 100  # csth-2's clock when it was stopped
+    assert records[2]["before"] is None and "is not one of" in records[2]["reason"]
+    assert records[3]["after"] == {"controllers.csth-2.state": "running", "controllers.csth-2.starts": 2}
+    assert "missing.json" in records[4]["reason"] and records[4]["before"]["controllers.csth-3.state"] == "failed"
+    assert records[5]["after"] == {"controllers.csth-3.state": "running", "controllers.csth-3.error": None,
+                                   "controllers.csth-3.starts": 1}
 
     # csth-1 computed what a lone controller computes from the same samples, from the first one it
     # took (its first command for each sample; a scan without a new sample repeats the last one).

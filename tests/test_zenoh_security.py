@@ -27,7 +27,10 @@ import zenoh
 from conftest import loopback_endpoint
 
 from service.bus import Bus, Inbox, ZenohSettings
-from service.wire import Keys
+from service.config import ServiceConfig
+from service.fleet import Fleet, FleetPlan, Member
+from service.runtime.eventlog import read_all
+from service.wire import FleetKeys, Keys
 
 pytestmark = pytest.mark.hil
 
@@ -213,6 +216,34 @@ def test_only_operators_reach_the_ops_queryable(connect: Callable[[str], Bus]) -
     assert plant.query(KEYS.ops, b"from-plant") == []
     # The router dropped the plant's query itself: the service never saw it.
     assert b"from-operator" in asked and b"from-plant" not in asked
+
+
+def test_only_engineers_reach_a_fleets_ops_and_each_request_is_in_its_log(
+    connect: Callable[[str], Bus], tmp_path: Path,
+) -> None:
+    """Stopping, starting or reloading a controller of a fleet is an engineer's: the router drops an
+    operator's (and a viewer's) request on apc-fleet/<name>/ops, the fleet's status stays theirs.
+    Behind it the fleet's own handler (no controller running: the request is refused, and logged)."""
+    service, engineer = connect("service"), connect("engineer")
+    operator, viewer = connect("operator"), connect("viewer")
+    keys = FleetKeys("site-a")
+    plan = FleetPlan("site-a", 1, ZenohSettings(), [Member("csth-1", 0, ServiceConfig.builtin_csth)],
+                     state_dir=tmp_path)
+    host = Fleet(plan)
+    host.log = plan.ops_log()
+    service.queryable(keys.ops, host._on_ops, with_requester=True)
+    service.queryable(keys.status, lambda payload: b"fleet status")
+    stop = json.dumps({"op": "stop", "controller": "csth-1"}).encode()
+    deadline = time.monotonic() + WAIT_S
+    while not (replies := engineer.query(keys.ops, stop, timeout=1.0, identify=True)):
+        assert time.monotonic() < deadline, "no reply to the engineer on the fleet's ops key"
+    assert json.loads(replies[0]) == {"accepted": False, "reason": "csth-1: not running (stopped)", "durable": True}
+    for person in (operator, viewer):
+        assert person.query(keys.ops, stop, timeout=1.0, identify=True) == []
+    assert operator.query(keys.status) == [b"fleet status"]  # the router has handled the operator's queries
+    # Only what the router let through reached the fleet, each a record with the key's role and requester.
+    records = read_all(tmp_path, name="fleet-site-a")
+    assert [(r["kind"], r["role"], r["requester"]) for r in records] == [("op_rejected", "engineer", engineer.zid)]
 
 
 def test_only_the_plant_can_announce_plant_liveliness(connect: Callable[[str], Bus]) -> None:
