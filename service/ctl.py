@@ -22,7 +22,8 @@ Exit codes:
   0  applied (and on disk), or the status/events were shown
   1  rejected by the service (the reason is printed; nothing changed), or it lacks what was asked
   2  usage or configuration error (bad arguments, unreadable --config, the Zenoh session cannot open)
-  3  no reply, and the service is not running (its liveliness token apc/<id>/alive is not seen)
+  3  no reply, and the service is not running (its liveliness token apc/<id>/alive is not seen;
+     events: the token is not seen before it listens)
   4  applied, but not durable: the service did not confirm the change on disk within 2 s
   5  no reply although the service is running: this identity may not send on that key (the
      router drops what its access control denies), or the service is not answering
@@ -122,7 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     action("status", "the service's status: a table (--json: the status JSON)")
     p = action("events", "events as the service publishes them (no history: the log is on the service host)")
     p.add_argument("--follow", action="store_true", help="until Ctrl-C")
-    p.add_argument("--for", dest="listen_s", type=finite_float, default=5.0,
+    p.add_argument("--for", dest="listen_s", type=positive_seconds, default=5.0,
                    help="without --follow: listen this many seconds (default 5)")
     p = action("set-setpoint", "set_setpoint: the setpoint of a controlled output")
     p.add_argument("name")
@@ -263,12 +264,12 @@ def send(link: Link, keys: Keys, request: dict[str, Any], role: str, timeout: fl
         durable = all(r.get("durable") is True for r in applied)
         if not as_json:
             for r in applied:
-                print(f"applied: {r.get('reason', '')}" + ("" if durable else
+                print(f"applied: {safe(r.get('reason', ''))}" + ("" if durable else
                       " (not confirmed on disk within 2 s: in force, but a crash now could lose it)"))
         return EXIT_APPLIED if durable else EXIT_NOT_DURABLE
     if not as_json:
         for r in replies:
-            print(f"rejected: {r.get('reason', '')}", file=sys.stderr)
+            print(f"rejected: {safe(r.get('reason', ''))}", file=sys.stderr)
     return EXIT_REJECTED
 
 
@@ -280,12 +281,23 @@ def fetch_status(link: Link, keys: Keys, timeout: float) -> dict[str, Any] | int
 
 # -- showing ----------------------------------------------------------------------------------------
 
+def safe(value: Any) -> str:
+    """`value` as one line of text that cannot drive the terminal: every character that is not
+    printable (newlines, ESC and the other control characters, format characters such as U+200B or
+    a bidirectional override) shown as its Python escape (`\\n`, `\\x1b`, `\\u200b`). Whatever came
+    over the wire goes through this before it is printed."""
+    text = str(value)
+    if text.isprintable():
+        return text
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
+
+
 def _num(value: Any) -> str:
     if isinstance(value, bool) or value is None:
         return {True: "yes", False: "no", None: "-"}[value]
     if isinstance(value, float):
         return f"{value:.4g}"
-    return str(value)
+    return safe(value)
 
 
 def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
@@ -298,15 +310,18 @@ def format_status(status: dict[str, Any]) -> str:
     """The status as an operator reads it: the state, the outputs (CVs), the inputs (MVs), the
     compensation, the alarms and the health counters. Fields a service does not report are left out."""
     s = status
-    lines = [f"plant {s.get('plant_id')}   mode {s.get('mode')}   ftcs {_num(s.get('ftcs'))}   "
+    lines = [f"plant {_num(s.get('plant_id'))}   mode {_num(s.get('mode'))}   ftcs {_num(s.get('ftcs'))}   "
              f"plant time {_num(s.get('plant_time_s'))} s   scans {_num(s.get('scans'))}"]
     if "redundancy" in s:
         r = s["redundancy"]
-        lines[0] += f"   {r.get('role')} (epoch {r.get('epoch')}, {r.get('instance')})"
+        lines[0] += f"   {_num(r.get('role'))} (epoch {_num(r.get('epoch'))}, {_num(r.get('instance'))})"
     limits = s.get("limits", {})
 
-    def limit(name: str, end: str) -> Any:
-        return limits.get(name, {}).get(end)
+    def limit(name: str, end: str) -> str:
+        """The limit in force, and `→ target` while it ramps to another one."""
+        entry = limits.get(name, {})
+        in_force, target = entry.get(end), entry.get(f"target_{end}", entry.get(end))
+        return _num(in_force) if target == in_force else f"{_num(in_force)} → {_num(target)}"
 
     outputs = list(s.get("setpoints", {}))
     if outputs:
@@ -325,7 +340,7 @@ def format_status(status: dict[str, Any]) -> str:
                               [[loc, v, "-" if loc not in ci else f"[{ci[loc][0]:.4g}, {ci[loc][1]:.4g}]"]
                                for loc, v in comp.items()])]
         if s.get("refining"):
-            lines.append(f"refining {s['refining']}")
+            lines.append(f"refining {_num(s['refining'])}")
     if "alarms" in s:
         active = [a for a in s["alarms"] if a.get("state") != "normal"]
         lines += ["", f"alarms: {len(active)} not normal of {len(s['alarms'])} (apc ctl alarms list)"]
@@ -355,16 +370,18 @@ def format_event(rec: dict[str, Any]) -> str:
     except ValidationError:
         fields = {k: v for k, v in rec.items() if k not in ("id", "kind", "level", "t_s", "scan", "operator_visible")}
         text = f"{rec.get('kind')}: " + ", ".join(f"{k}={v}" for k, v in fields.items())
-    return f"#{rec.get('id')}  t={_num(rec.get('t_s'))}  {rec.get('level', '')}  {text}"
+    return f"#{_num(rec.get('id'))}  t={_num(rec.get('t_s'))}  {safe(rec.get('level', ''))}  {safe(text)}"
 
 
 def watch_events(link: Link, keys: Keys, follow: bool, listen_s: float, as_json: bool) -> int:
-    """Print events as they arrive: until Ctrl-C with `follow`, else for `listen_s` seconds."""
+    """Print events as they arrive: until Ctrl-C with `follow`, else for `listen_s` seconds; exit 3
+    at once when the service is not running."""
     inbox = Inbox(4096)
     link.on_payload(keys.events, inbox.push)
     if not link.wait_for_token(keys.apc_alive, ALIVE_WAIT_S):
-        print(f"apc ctl: the service is not running (no liveliness token {keys.apc_alive}); listening anyway",
-              file=sys.stderr)
+        print(f"apc ctl: the service is not running (no liveliness token {keys.apc_alive} within "
+              f"{ALIVE_WAIT_S:g} s)", file=sys.stderr)
+        return EXIT_ABSENT
     end = time.monotonic() + listen_s
     while follow or time.monotonic() < end:
         show(inbox.get(0.2), as_json)
