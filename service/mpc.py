@@ -272,11 +272,21 @@ class Mpc:
         self._y_high_rows, self._y_low_rows = high[qp.high_outputs], low[qp.low_outputs]
 
     def steady_target(self, r: np.ndarray, d_hat: np.ndarray) -> np.ndarray:
-        """us,k: inputs within limits whose steady state best meets the setpoint (weights WE)."""
+        """us,k: inputs within limits whose steady state best meets the setpoint (weights WE).
+
+        An input whose bounds are one value (an MV out of service, held: low = high) is that value;
+        it is substituted out and only the free inputs are fitted (lsq_linear needs low < high)."""
         w = np.sqrt(np.maximum(self._we, 1e-12))
-        res = lsq_linear(w[:, None] * self._g_ss, w * (r - self._g_d @ d_hat), bounds=(self._u_low, self._u_high),
-                         method="bvls")
-        return res.x
+        a, b = w[:, None] * self._g_ss, w * (r - self._g_d @ d_hat)
+        held = self._u_low >= self._u_high
+        if not held.any():
+            return lsq_linear(a, b, bounds=(self._u_low, self._u_high), method="bvls").x
+        us = self._u_low.copy()
+        free = ~held
+        if free.any():
+            us[free] = lsq_linear(a[:, free], b - a[:, held] @ us[held],
+                                  bounds=(self._u_low[free], self._u_high[free]), method="bvls").x
+        return us
 
     def set_input_offset(self, offset: np.ndarray) -> None:
         """Work in true-input space u_true = u_command + offset (actuator bias compensation).

@@ -341,3 +341,44 @@ def test_apc_simulate_with_a_service_config_starts_with_the_services_limits(tmp_
     sup_limits = make_sup(limits={"variables": {"level": {"engineering_low": 6.0, "engineering_high": 18.0}}})
     assert sup_limits.status()["limits"]["level"] == {"low": 6.0, "high": 18.0, "target_low": 6.0,
                                                      "target_high": 18.0}
+
+
+# -- review of issue 16: the findings, each against an independent computation -----------------------
+
+
+def test_the_steady_target_of_a_held_input_is_its_value_and_the_free_one_the_1d_optimum():
+    """With WS > 0 and input 1 held (low = high, an MV out of service) the steady-state target keeps input 1 at
+    its value and input 0 is the closed-form optimum of the 1-D weighted least squares, clipped into its bounds
+    (a convex 1-D quadratic); the MPC solves (lsq_linear refuses low = high, this used to raise every scan)."""
+    aug, prob, _, _ = csth_mpc(ws=[0.1, 0.1])
+    mpc = Mpc(aug, prob)
+    held = 0.3
+    mpc.set_limits(np.array([-1.0, held]), np.array([1.0, held]), prob.y_low, prob.y_high)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        r, d_hat = rng.normal(scale=0.3, size=2), rng.normal(scale=0.1, size=aug.nd)
+        us = mpc.steady_target(r, d_hat)
+        w = np.sqrt(prob.we)
+        a, b = w[:, None] * mpc._g_ss, w * (r - mpc._g_d @ d_hat)
+        rest = b - a[:, 1] * held
+        expected = np.clip(a[:, 0] @ rest / (a[:, 0] @ a[:, 0]), -1.0, 1.0)
+        assert us[1] == held
+        assert us[0] == pytest.approx(expected, abs=1e-9)
+    mpc.set_limits(np.array([0.2, held]), np.array([0.2, held]), prob.y_low, prob.y_high)  # all held
+    assert mpc.steady_target(r, d_hat).tolist() == [0.2, held]
+    res = mpc.solve(rng.normal(scale=0.1, size=aug.na), np.zeros(2), np.zeros(2), np.array([0.2, held]))
+    assert res.status is MpcStatus.SOLVED and res.u.tolist() == [0.2, held]
+
+
+def test_with_ws_an_mv_out_of_service_keeps_the_service_controlling():
+    """`[controller] ws` set and steam_valve out of service: every scan solves (no solver fallback, no exception),
+    steam_valve stays at its held value and level_setpoint still moves with a setpoint step."""
+    from service.mpc import MpcConfig
+
+    sup = make_sup(controller=MpcConfig.csth().model_dump() | {"ws": [0.1, 0.1]})
+    plant = CsthPlant(CsthConfig(noise="generated"), rng=2)
+    ops = {20: [{"op": "set_mv", "signal": "steam_valve", "in_service": False}],
+           30: [{"op": "set_setpoint", "signal": "level", "value": 13.0}]}
+    u = run(sup, plant, 80, 0, ops)
+    assert sup.counters.solver_fallbacks == 0
+    assert np.all(u[20:, 1] == u[19, 1]) and np.ptp(u[30:, 0]) > 0.3
