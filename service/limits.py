@@ -12,7 +12,8 @@ Each variable (a controlled output, CV, or a manipulated input, MV) has
 - a target (the last accepted `set_limits`) and the limits in force, which move toward the target by
   at most `ramp_per_scan` each scan (default: `ramp_fraction_per_scan` of the engineering span), so that
   a limit change never steps the command: an MV command outside a tightened limit is walked in by the
-  ramp, and a CV's soft limit moves no faster than the ramp either.
+  ramp, and a CV's soft limit moves no faster than the ramp either. An MV's ramp is at most its rate
+  limit (`[controller] du_max`), whatever is configured, so the command can always follow its limit.
 
 An MV out of service is held at its value when it was taken out (its bounds in force are low = high =
 that value); back in service its limits in force are widened to contain that value and ramp back to
@@ -89,6 +90,10 @@ class LimitBook:
             self.op_high[j] = self.eng_high[j] if v.operator_high is None else v.operator_high
             span = self.eng_high[j] - self.eng_low[j]
             self.ramp[j] = v.ramp_per_scan if v.ramp_per_scan is not None else section.ramp_fraction_per_scan * span
+        # An MV's limit may move no faster than its rate limit: a command at the old limit can then always
+        # follow it within du_max, so the QP stays feasible and no move breaks du_max (move_box).
+        du_max = np.array([_limit(controller.du_max, i, math.inf) for i in range(m)])
+        self.ramp[r:] = np.minimum(self.ramp[r:], du_max)
         self.settable = np.isfinite(self.eng_low) & np.isfinite(self.eng_high)
         # In force at start: the configured limit; on a side with none, the engineering bound (settable only).
         low = np.array([lo for lo, _ in configured])

@@ -382,3 +382,24 @@ def test_with_ws_an_mv_out_of_service_keeps_the_service_controlling():
     u = run(sup, plant, 80, 0, ops)
     assert sup.counters.solver_fallbacks == 0
     assert np.all(u[20:, 1] == u[19, 1]) and np.ptp(u[30:, 0]) > 0.3
+
+
+@pytest.mark.parametrize("ramp", [None, 0.2, 0.5])
+def test_an_mv_limit_never_ramps_faster_than_du_max_so_the_qp_stays_feasible(ramp):
+    """du_max 0.1 mA/scan and level_setpoint's high limit cut far below its command with a ramp (the default
+    0.16 mA/scan, 0.2, 0.5) above du_max: the limit in force moves by at most du_max per scan, every scan
+    solves (no solver fallback) and no command moves by more than du_max; the limit reaches its target."""
+    from service.mpc import MpcConfig
+
+    limits = {"variables": {} if ramp is None else {"level_setpoint": {"ramp_per_scan": ramp}}}
+    sup = make_sup(limits, controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]})
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    u0 = run(sup, plant, 40, 0)[-1]
+    assert op(sup, op="set_limits", variable="level_setpoint", low=4.0, high=8.0)["accepted"]
+    highs, commands = [20.0], [u0]
+    for k in range(40, 200):
+        commands.append(run(sup, plant, 1, k)[0])
+        highs.append(sup.status()["limits"]["level_setpoint"]["high"])
+    assert sup.counters.solver_fallbacks == 0
+    assert np.abs(np.diff(highs)).max() <= 0.1 + 1e-12 and highs[-1] == 8.0
+    assert np.abs(np.diff(np.array(commands), axis=0)).max() <= 0.1 + 1e-9
