@@ -183,6 +183,9 @@ class Supervisor:
         # (deque: append and popleft are atomic); the alarm book takes them at the end of a scan.
         self._watchdog_reports: deque[WatchdogStall] = deque()
         self.last_measured: np.ndarray | None = None  # the last compensated outputs (a CV back in starts there)
+        # The commands published, oldest first, in the scans the core waited through (no sample, not yet
+        # held for): a lost sample's catch-up, or a fallback's entry, holds with what was actually applied.
+        self._waited: list[np.ndarray] = []
 
     # -- 1. validate input ------------------------------------------------------------------
 
@@ -289,8 +292,7 @@ class Supervisor:
                                           f"{self.bad_scans} scans", action=fb.action))
             self.mode = "fallback"
             retain = True
-            for _ in range(self.bad_scans - 1):  # the silent scans the core waited through: time passed
-                self.core.hold(self.last_command)
+            self._catch_up()  # the silent scans the core waited through: time passed
         elif self.mode == "fallback" and fb.recover == "auto" and self.good_scans >= fb.recover_after_scans:
             events.append(FallbackLeft(t_s=t_s, scan=scan_no, healthy_scans=self.good_scans))
             self.mode = "auto"
@@ -304,9 +306,10 @@ class Supervisor:
             # the core steps with the plant's samples, not with the scans. A sample that came late
             # is caught up (not held for), a lost one is a step with the last command held.
             manual = self.manual_outputs if self.mode == "manual" else None
+            waited, self._waited = self._waited, []
             for sample, lost in accepted:
-                for _ in range(lost):
-                    self.core.hold(self.last_command)
+                for _ in range(lost):  # each with the command published while the core waited for it
+                    self.core.hold(waited.pop(0) if waited else self.last_command)
                 y = np.array([sample.values[n] for n in self.outputs])
                 result = self.core.scan(y, self.setpoints, sample.t_s, manual)
                 if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
@@ -328,10 +331,11 @@ class Supervisor:
             command = self._fallback_command()
             self.core.hold(command)
         else:
-            # No sample yet this scan (or none published yet): hold the command. The core waits for
-            # the sample (a late one is caught up next scan; a lost one is held for when the next
-            # sample shows the gap).
-            command = self.last_command.copy()
+            # No sample yet this scan (or none published yet): hold the command, or in manual publish the
+            # operator's outputs (operator control needs no measurement). The core waits for the sample (a
+            # late one is caught up next scan; a lost one is held for when the next sample shows the gap).
+            manual_now = self.mode == "manual" and self.has_command
+            command = self.manual_outputs.copy() if manual_now else self.last_command.copy()
 
         # 5. guard: never publish NaN or a value outside the limits.
         if not np.all(np.isfinite(command)):
@@ -342,6 +346,12 @@ class Supervisor:
         if publish:
             self.last_command = command
             self.has_command = True
+            if result is None and self.mode != "fallback":  # the core did not step this scan
+                if self.bad_scans >= fb.after_scans:  # silent for a fallback's worth (manual): open loop
+                    self._catch_up()
+                    self.core.hold(command)
+                else:
+                    self._waited.append(command.copy())
         cmd = dict(zip(self.inputs, map(float, command), strict=True)) if publish else None
         for ev in beyond:  # after the command: an MV taken out is held at the command just published
             taken_out = self._auto_take_out(ev, t_s, scan_no)
@@ -416,6 +426,12 @@ class Supervisor:
         self.limits.set_mv(i, req.in_service, float(self.last_command[i]))
         self._push_limits()
         return f"mv {req.signal} {'in service' if req.in_service else f'out of service at {self.last_command[i]:g}'}"
+
+    def _catch_up(self) -> None:
+        """Hold the core for each scan it waited through, with the command published then."""
+        for command in self._waited:
+            self.core.hold(command)
+        self._waited = []
 
     def _fallback_command(self) -> np.ndarray:
         fb = self.config.fallback

@@ -467,3 +467,49 @@ def test_a_tampered_retained_state_is_refused(sup):
     nan["core"]["ftcs"]["x"][0] = float("nan")
     with pytest.raises(ValueError):
         fresh.restore(nan)
+
+
+# -- review of issue 16: manual without data, the fallback refusal, the catch-up ----------------------
+
+
+def counting_holds(sup):
+    """Wrap core.hold to record the commands it holds with (the reference: what was published)."""
+    held = []
+    original = sup.core.hold
+
+    def hold(u):
+        held.append(np.array(u, dtype=float))
+        original(u)
+
+    sup.core.hold = hold
+    return held
+
+
+def test_manual_outputs_are_published_without_data_and_the_catch_up_holds_with_them():
+    """In auto a sample goes missing (command c0 held), the operator goes to manual with steam 6.0: the very
+    next scan, still without a sample, publishes 6.0 (operator control needs no measurement); when the next
+    sample shows the two lost ones, the core holds for them with c0 and then the manual outputs, as published."""
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    cfg = ServiceConfig.builtin_csth().model_copy(update={"max_seq_step": 3})  # two lost samples continue it
+    sup, reference = (Supervisor(cfg, model_io.load(cfg.model)) for _ in range(2))  # fed the same: the same state
+    names = plant.spec.measurement_names
+    for k in range(20):
+        payload = [meas(k, dict(zip(names[:2], map(float, plant.measure()[0][:2]), strict=True)))]
+        out = sup.scan(payload)
+        assert reference.scan(payload).command == out.command
+        plant.step(np.array([out.command[n] for n in plant.spec.input_names]), np.zeros(1))
+    c0 = sup.scan([]).command
+    reply, _, _ = sup.handle_op(b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 6.0}}')
+    assert reply["accepted"]
+    out = sup.scan([])
+    assert out.command == {"level_setpoint": c0["level_setpoint"], "steam_valve": 6.0}
+    held = counting_holds(sup)
+    y = dict(zip(plant.spec.measurement_names[:2], map(float, plant.measure()[0][:2]), strict=True))
+    sup.scan([meas(22, y)])
+    applied = [np.array(list(c0.values())), np.array(list(out.command.values()))]
+    assert len(held) == 2 and all(np.array_equal(h, a) for h, a in zip(held, applied, strict=True))
+    for u in applied:  # an independent replay of the core: held with what was applied, then the sample
+        reference.core.hold(u)
+    reference.core.scan(np.array(list(y.values())), reference.setpoints, 22.0, applied[-1])
+    np.testing.assert_array_equal(sup.core.predictor.x, reference.core.predictor.x)
+
