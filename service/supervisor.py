@@ -504,8 +504,11 @@ class Supervisor:
                 self.manual_outputs = outputs
             elif req.outputs:
                 raise ValueError("outputs: only with mode 'manual'")
-            elif self.mode == "fallback" and self.bad_scans > 0:
-                raise ValueError("mode: measurements are not healthy yet; staying in fallback")
+            elif self.bad_scans >= self.config.fallback.after_scans or (self.mode == "fallback"
+                                                                         and self.bad_scans > 0):
+                # In any mode (manual too): auto now would only fall back again on the next silent scan.
+                raise ValueError(f"mode: measurements are not healthy yet ({self.bad_scans} scans without a valid "
+                                 f"sample); staying in {self.mode}")
             previous, self.mode = self.mode, req.mode
             if req.mode == "auto" and previous != "auto":
                 self.core.start_settling()

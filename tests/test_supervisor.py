@@ -513,3 +513,24 @@ def test_manual_outputs_are_published_without_data_and_the_catch_up_holds_with_t
     reference.core.scan(np.array(list(y.values())), reference.setpoints, 22.0, applied[-1])
     np.testing.assert_array_equal(sup.core.predictor.x, reference.core.predictor.x)
 
+
+def test_auto_is_refused_while_data_is_missing_in_any_mode_and_silent_scans_are_held_once():
+    """Fallback (recover = operator) with the data still missing: auto is refused from fallback and also after a
+    detour through manual, with the same reason; the core is held exactly once per silent scan throughout
+    (it was held 5 times for 1 scan when manual then auto re-entered fallback)."""
+    sup = make_sup(recover="operator")
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    closed_loop(sup, plant, 10)
+    held = counting_holds(sup)
+    for _ in range(4):
+        sup.scan([])
+    assert sup.mode == "fallback" and len(held) == 4
+    refused = b'{"op": "set_mode", "mode": "auto"}'
+    assert "not healthy yet" in sup.handle_op(refused)[0]["reason"]
+    assert sup.handle_op(b'{"op": "set_mode", "mode": "manual"}')[0]["accepted"]
+    reply, events, _ = sup.handle_op(refused)
+    assert not reply["accepted"] and "not healthy yet" in reply["reason"] and sup.mode == "manual"
+    assert [e.kind for e in events] == ["op_rejected"]
+    for _ in range(3):
+        sup.scan([])
+    assert len(held) == 7  # one hold per silent scan, in manual too (open loop with the applied outputs)
