@@ -390,8 +390,7 @@ class Supervisor:
         if loc.type == "sensor" and loc.signal in self.outputs:
             changed = self.limits.set_cv(self.outputs.index(loc.signal), False, None)
         elif loc.type == "actuator" and loc.signal in self.inputs:
-            i = self.inputs.index(loc.signal)
-            changed = self.limits.set_mv(i, False, float(self.last_command[i]))
+            changed = self._mv_service(self.inputs.index(loc.signal), False)
         else:
             changed = False
         if not changed:  # not a CV or MV, or out already
@@ -423,7 +422,7 @@ class Supervisor:
         if req.signal not in self.inputs:
             raise ValueError(f"signal: {req.signal!r} is not a manipulated input {list(self.inputs)}")
         i = self.inputs.index(req.signal)
-        self.limits.set_mv(i, req.in_service, float(self.last_command[i]))
+        self._mv_service(i, req.in_service)
         self._push_limits()
         return f"mv {req.signal} {'in service' if req.in_service else f'out of service at {self.last_command[i]:g}'}"
 
@@ -432,6 +431,14 @@ class Supervisor:
         for command in self._waited:
             self.core.hold(command)
         self._waited = []
+
+    def _mv_service(self, i: int, in_service: bool) -> bool:
+        """MV i out of service (held at its last command) or back in; whether it changed. The operator's
+        manual output for it follows the held value, so back in service in manual it starts there."""
+        changed = self.limits.set_mv(i, in_service, float(self.last_command[i]))
+        if changed and not in_service:
+            self.manual_outputs[i] = self.last_command[i]
+        return changed
 
     def _fallback_command(self) -> np.ndarray:
         fb = self.config.fallback
@@ -606,6 +613,8 @@ class Supervisor:
         self._push_limits()
         self.setpoints, self.manual_outputs = sp, self.core.clip_command(mo)
         self.last_command = self.core.clip_command(lc)
+        out = ~self.limits.mv_in_service  # an MV out of service: its manual output is its held value
+        self.manual_outputs[out] = self.last_command[out]
         self.has_command = kept.has_command
         self.core.set_ftcs(self.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
         # A restarted service has no fresh data yet: auto resumes through the fallback path.

@@ -403,3 +403,18 @@ def test_an_mv_limit_never_ramps_faster_than_du_max_so_the_qp_stays_feasible(ram
     assert sup.counters.solver_fallbacks == 0
     assert np.abs(np.diff(highs)).max() <= 0.1 + 1e-12 and highs[-1] == 8.0
     assert np.abs(np.diff(np.array(commands), axis=0)).max() <= 0.1 + 1e-9
+
+
+def test_an_mv_out_of_service_in_manual_is_shown_and_put_back_at_its_held_value():
+    """Manual with steam_valve 15, then steam_valve out of service before the next scan: it is held at the command
+    it had, and status shows that as its manual output; put back in service it stays there (no step to the stale
+    15), and the other MV keeps the operator's value throughout."""
+    sup, plant = make_sup(), CsthPlant(CsthConfig(noise="off"), rng=0)
+    before = run(sup, plant, 30, 0)[-1]
+    assert op(sup, op="set_mode", mode="manual", outputs={"steam_valve": 15.0})["accepted"]
+    assert op(sup, op="set_mv", signal="steam_valve", in_service=False)["accepted"]
+    u = run(sup, plant, 5, 30)
+    assert np.all(u[:, 1] == before[1]) and sup.status()["manual_outputs"]["steam_valve"] == before[1]
+    assert op(sup, op="set_mv", signal="steam_valve", in_service=True)["accepted"]
+    after = run(sup, plant, 3, 35)
+    assert np.all(after[:, 1] == before[1]) and np.all(after[:, 0] == before[0])
