@@ -127,13 +127,19 @@ class LimitBook:
                              f"limits or [limits.variables.{name}] engineering_low/engineering_high)")
         if not low < high:
             raise ValueError(f"low: {low} must be below high {high}")
-        b_low, b_high = (self.eng_low[j], self.eng_high[j]) if role == "engineer" else (self.op_low[j],
-                                                                                        self.op_high[j])
+        b_low, b_high = self.role_bounds(j, role)
         if low < b_low:
             raise ValueError(f"low: {low} below the {role} bound {b_low:g} of {name}")
         if high > b_high:
             raise ValueError(f"high: {high} above the {role} bound {b_high:g} of {name}")
         return j
+
+    def role_bounds(self, j: int, role: str) -> tuple[float, float]:
+        """What `role` may set variable j's limits to, and its manual output (an MV) or setpoint (a CV) to:
+        the engineering bounds for an engineer, the operator bounds otherwise."""
+        if role == "engineer":
+            return float(self.eng_low[j]), float(self.eng_high[j])
+        return float(self.op_low[j]), float(self.op_high[j])
 
     def set_target(self, j: int, low: float, high: float) -> None:
         self.target_low[j], self.target_high[j] = low, high

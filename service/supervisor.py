@@ -488,10 +488,12 @@ class Supervisor:
             if req.signal not in self.outputs:
                 raise ValueError(f"signal: {req.signal!r} is not a controlled output {list(self.outputs)}")
             i = self.outputs.index(req.signal)
-            lo = max(self.ranges[req.signal][0], self.limits.target_low[i])
-            hi = min(self.ranges[req.signal][1], self.limits.target_high[i])
+            # Within the measurement range, the limits it ramps to and what the role may set (its bounds).
+            role_low, role_high = self.limits.role_bounds(i, role)
+            lo = max(self.ranges[req.signal][0], self.limits.target_low[i], role_low)
+            hi = min(self.ranges[req.signal][1], self.limits.target_high[i], role_high)
             if not lo <= req.value <= hi:
-                raise ValueError(f"value: {req.value} outside [{lo}, {hi}] for {req.signal}")
+                raise ValueError(f"value: {req.value} outside [{lo:g}, {hi:g}] for {req.signal} ({role})")
             self.setpoints[i] = req.value
             return f"setpoint {req.signal} = {req.value}", []
         if isinstance(req, SetMode):
@@ -504,9 +506,11 @@ class Supervisor:
                     if not self.limits.mv_in_service[i]:
                         raise ValueError(f"outputs.{name}: out of service (held at {self.last_command[i]:g}); "
                                          "put it in service first")
-                    lo, hi = self.core.u_low[i], self.core.u_high[i]
+                    # Within the limits in force and what the role may set (its bounds for this MV).
+                    role_low, role_high = self.limits.role_bounds(len(self.outputs) + i, role)
+                    lo, hi = max(self.core.u_low[i], role_low), min(self.core.u_high[i], role_high)
                     if not lo <= value <= hi:
-                        raise ValueError(f"outputs.{name}: {value} outside [{lo}, {hi}]")
+                        raise ValueError(f"outputs.{name}: {value} outside [{lo:g}, {hi:g}] ({role})")
                     outputs[i] = value
                 self.manual_outputs = outputs
             elif req.outputs:

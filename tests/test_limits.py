@@ -418,3 +418,22 @@ def test_an_mv_out_of_service_in_manual_is_shown_and_put_back_at_its_held_value(
     assert op(sup, op="set_mv", signal="steam_valve", in_service=True)["accepted"]
     after = run(sup, plant, 3, 35)
     assert np.all(after[:, 1] == before[1]) and np.all(after[:, 0] == before[0])
+
+
+def test_manual_outputs_and_setpoints_stay_within_the_role_bounds():
+    """level_setpoint's operator bounds are [6, 18] and level's [8, 16] (engineering [4, 20] and [6, 18]): an
+    operator's manual output 19.9 and setpoint 17.5 are refused, naming the field, and change nothing; an
+    engineer may set both (within the engineering bounds, not beyond them)."""
+    sup, plant = make_sup(), CsthPlant(CsthConfig(noise="off"), rng=0)
+    run(sup, plant, 5, 0)
+    before = json.dumps(sup.status(), sort_keys=True)
+    manual = {"op": "set_mode", "mode": "manual", "outputs": {"level_setpoint": 19.9}}
+    reply = op(sup, **manual)
+    assert not reply["accepted"] and reply["reason"].startswith("outputs.level_setpoint: 19.9 outside [6, 18]")
+    reply = op(sup, op="set_setpoint", signal="level", value=17.5)
+    assert not reply["accepted"] and reply["reason"].startswith("value: 17.5 outside [8, 16]")
+    assert json.dumps(sup.status(), sort_keys=True) == before
+    assert op(sup, role="engineer", op="set_setpoint", signal="level", value=17.5)["accepted"]
+    assert not op(sup, role="engineer", op="set_setpoint", signal="level", value=18.5)["accepted"]
+    assert op(sup, role="engineer", **manual)["accepted"]
+    assert run(sup, plant, 1, 5)[0][0] == 19.9
