@@ -603,12 +603,12 @@ class Supervisor:
             if flags is not None and len(flags) != size:
                 raise ValueError(f"{source}: {name}: {len(flags)} entries, the model has {size}{fix}")
         try:
+            self.limits.restore(kept.limits or {})
             if kept.alarms is not None:
                 self.alarms.restore(kept.alarms, mode)
             self.core.restore(kept.core)
         except (ValueError, KeyError) as err:
             raise ValueError(f"{source}: {err}{fix}") from None
-        self.limits.restore(kept.limits or {})
         if kept.cv_enabled is not None:
             self.limits.cv_enabled[:] = kept.cv_enabled
         if kept.mv_in_service is not None:

@@ -437,3 +437,25 @@ def test_manual_outputs_and_setpoints_stay_within_the_role_bounds():
     assert not op(sup, role="engineer", op="set_setpoint", signal="level", value=18.5)["accepted"]
     assert op(sup, role="engineer", **manual)["accepted"]
     assert run(sup, plant, 1, 5)[0][0] == 19.9
+
+
+@pytest.mark.parametrize(("kept", "reason"), [
+    ([15.0, 5.0, 6.0, 14.0], "limits.steam_valve: in force low 15 above high 5"),
+    ([6.0, 14.0, 14.0, 6.0], "limits.steam_valve: target low 14 not below")])
+def test_retained_inverted_limits_are_refused_naming_the_field_and_change_nothing(kept, reason):
+    """A retained steam_valve limits entry with low above high (in force or target) is refused with the field and
+    the fix, the service unchanged (it used to load and step the command 11.8 → 5 at restart); limits beyond
+    today's engineering bounds are clipped into them (a configuration may narrow them)."""
+    sup, plant = make_sup(), CsthPlant(CsthConfig(noise="off"), rng=0)
+    run(sup, plant, 20, 0)
+    state = json.loads(json.dumps(sup.retained_state()))
+    again = make_sup()
+    before = json.dumps(again.status(), sort_keys=True)
+    state["limits"]["steam_valve"] = kept
+    with pytest.raises(ValueError, match=reason) as err:
+        again.restore(state)
+    assert "apc state reset" in str(err.value) and json.dumps(again.status(), sort_keys=True) == before
+    state["limits"]["steam_valve"] = [2.0, 25.0, 3.0, 21.0]
+    again.restore(state)
+    assert again.status()["limits"]["steam_valve"] == {"low": 4.0, "high": 20.0, "target_low": 4.0,
+                                                       "target_high": 20.0}
