@@ -6,11 +6,14 @@ that arrived since the last scan and publishes what it returns; the tests drive 
 directly. It owns the ControlCore, the mode machine, the setpoints and the
 counters; it touches no socket, file or clock (times are passed in).
 
-Modes: "auto" (MPC), "manual" (operator outputs; the estimator keeps tracking
-the applied input so the return to auto is bumpless), "fallback" (measurements
-missing or invalid for `fallback.after_scans` scans: hold the last command or ramp
-to safe outputs; back to auto after `recover_after_scans` healthy scans, or when
-an operator asks, as configured).
+Modes: "auto" (MPC), "manual" (operator outputs, published with or without a
+sample; the estimator keeps tracking the applied input so the return to auto is
+bumpless), "fallback" (measurements missing or invalid for `fallback.after_scans`
+scans: hold the last command or, while they stay missing, ramp to safe outputs;
+back to auto after `recover_after_scans` healthy scans, or when an operator asks,
+as configured). A restart resumes in fallback (or manual); that fallback is
+announced (`fallback_entered`) if it lasts: silence for `after_scans`, or
+`recover = "operator"`.
 """
 
 from __future__ import annotations
@@ -186,6 +189,9 @@ class Supervisor:
         # The commands published, oldest first, in the scans the core waited through (no sample, not yet
         # held for): a lost sample's catch-up, or a fallback's entry, holds with what was actually applied.
         self._waited: list[np.ndarray] = []
+        # Restored in fallback (a restart) and not yet announced: the fallback alarm is raised when the
+        # silence after the restart reaches fallback.after_scans, or at once when only an operator ends it.
+        self._restart_fallback_pending = False
 
     # -- 1. validate input ------------------------------------------------------------------
 
@@ -287,12 +293,20 @@ class Supervisor:
 
         # Mode transitions driven by data health.
         fb = self.config.fallback
+        self._restart_fallback_pending &= self.mode == "fallback"  # left since the restart: nothing to announce
         if self.mode == "auto" and self.has_command and self.bad_scans >= fb.after_scans:
             events.append(FallbackEntered(t_s=t_s, scan=scan_no, reason="measurements missing or invalid for "
                                           f"{self.bad_scans} scans", action=fb.action))
             self.mode = "fallback"
             retain = True
             self._catch_up()  # the silent scans the core waited through: time passed
+        elif self.mode == "fallback" and self._restart_fallback_pending and (
+                fb.recover == "operator" or self.bad_scans >= fb.after_scans):
+            why = ("only an operator's set_mode returns it to auto (fallback.recover = operator)"
+                   if fb.recover == "operator" else f"measurements missing or invalid for {self.bad_scans} scans")
+            events.append(FallbackEntered(t_s=t_s, scan=scan_no, reason=f"after a restart: {why}", action=fb.action))
+            self._restart_fallback_pending = False
+            retain = True
         elif self.mode == "fallback" and fb.recover == "auto" and self.good_scans >= fb.recover_after_scans:
             events.append(FallbackLeft(t_s=t_s, scan=scan_no, healthy_scans=self.good_scans))
             self.mode = "auto"
@@ -441,8 +455,10 @@ class Supervisor:
         return changed
 
     def _fallback_command(self) -> np.ndarray:
+        """Hold, or ramp to the safe outputs — only while measurements are missing for fallback.after_scans
+        (what causes a fallback): a fallback with healthy data (recovering, or after a restart) holds."""
         fb = self.config.fallback
-        if fb.action == "hold" or not fb.safe_outputs:
+        if fb.action == "hold" or not fb.safe_outputs or self.bad_scans < fb.after_scans:
             return self.last_command.copy()
         target = np.array([fb.safe_outputs.get(n, u) for n, u in zip(self.inputs, self.last_command, strict=True)])
         step = np.clip(target - self.last_command, -fb.ramp_per_scan, fb.ramp_per_scan)
@@ -623,4 +639,5 @@ class Supervisor:
         self.core.set_ftcs(self.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
         # A restarted service has no fresh data yet: auto resumes through the fallback path.
         self.mode = mode
+        self._restart_fallback_pending = mode == "fallback"
         self.core.start_settling()

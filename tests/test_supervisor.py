@@ -534,3 +534,56 @@ def test_auto_is_refused_while_data_is_missing_in_any_mode_and_silent_scans_are_
     for _ in range(3):
         sup.scan([])
     assert len(held) == 7  # one hold per silent scan, in manual too (open loop with the applied outputs)
+
+
+def restarted(**fallback):
+    """A service run 20 scans in closed loop, and a second one restored from its retained state; with the plant."""
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    first = make_sup(**fallback)
+    closed_loop(first, plant, 20)
+    again = make_sup(**fallback)
+    again.restore(json.loads(json.dumps(first.retained_state())))
+    return again, plant
+
+
+def fallback_alarm(sup):
+    return next(a["state"] for a in sup.status()["alarms"] if a["alarm"] == "fallback")
+
+
+def test_a_restart_in_fallback_holds_while_data_is_healthy_and_ramps_only_in_silence():
+    """action = ramp, safe outputs 4 mA: restarted with healthy data the command is the retained one, bit for bit,
+    until auto returns (it ramped 2 mA down in 4 scans); restarted into silence it ramps at the configured rate
+    once the silence reaches after_scans, and the fallback alarm is raised then, saying it follows a restart."""
+    ramp = dict(action="ramp", safe_outputs={"level_setpoint": 4.0, "steam_valve": 4.0}, ramp_per_scan=0.5)
+    sup, plant = restarted(**ramp)
+    held = sup.last_command.copy()
+    for k in range(20, 25):  # recover_after_scans = 5: auto in the 5th
+        assert sup.mode == "fallback"
+        closed_loop(sup, plant, 1, start_seq=k)
+        if sup.mode == "fallback":
+            assert np.array_equal(sup.last_command, held)
+    assert sup.mode == "auto" and fallback_alarm(sup) == "normal"
+    sup, _ = restarted(**ramp)
+    held = sup.last_command.copy()
+    outs = [sup.scan([]) for _ in range(5)]
+    commands = np.array([[o.command[n] for n in sup.inputs] for o in outs])
+    assert np.array_equal(commands[:2], [held, held])  # 1, 2 silent scans: hold
+    np.testing.assert_allclose(commands[2:], [held - 0.5, held - 1.0, held - 1.5])
+    entered = [e for o in outs for e in o.events if e.kind == "fallback_entered"]
+    assert len(entered) == 1 and entered[0].reason.startswith("after a restart: measurements missing")
+    assert entered[0] in outs[2].events and fallback_alarm(sup) == "active_unacknowledged"
+
+
+def test_a_restart_in_fallback_that_only_an_operator_ends_raises_the_alarm_at_once():
+    """recover = operator: the first scan after the restart raises the fallback alarm (healthy data alone never
+    ends that fallback, so the operator must be told); the operator's auto returns it."""
+    sup, plant = restarted(recover="operator")
+    assert fallback_alarm(sup) == "normal"
+    out = closed_loop(sup, plant, 1, start_seq=20)
+    entered = [e for e in out.events if e.kind == "fallback_entered"]
+    assert len(entered) == 1 and "after a restart" in entered[0].reason and "operator" in entered[0].reason
+    assert fallback_alarm(sup) == "active_unacknowledged"
+    closed_loop(sup, plant, 10, start_seq=21)
+    assert sup.mode == "fallback"
+    assert sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')[0]["accepted"]
+    assert fallback_alarm(sup) == "returned_unacknowledged"
