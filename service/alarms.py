@@ -38,22 +38,23 @@ from service.events import AlarmChanged, AlarmPriority, AlarmState, clip
 from service.ops import AckAlarm, AlarmOp, ShelveAlarm
 
 AlarmSource = Literal["fault_isolated", "compensation_beyond_bound", "fallback", "watchdog", "solver_fallback",
-                      "variable_taken_out"]
+                      "variable_taken_out", "scan_error"]
 SOURCES: tuple[str, ...] = get_args(AlarmSource)
 # The sources with one alarm per location or variable; the others have one alarm each.
 PER_SUBJECT = ("fault_isolated", "compensation_beyond_bound", "variable_taken_out")
 
 # Why each default: a failed instrument or forged data the FTCS refuses to compensate, a controller
-# that stopped controlling (fallback) or a stuck scan need the operator now; an isolated fault is
+# that stopped controlling (fallback), a stuck scan or a scan that raised (no command goes out while
+# the mode may still say auto) need the operator now; an isolated fault is
 # compensated and a variable taken out leaves the controller running on the others (act soon); a
 # solver fallback is the previous plan's next move, still guarded, and clears itself (advisory).
 DEFAULT_PRIORITY: dict[str, int] = {
-    "compensation_beyond_bound": 1, "fallback": 1, "watchdog": 1,
+    "compensation_beyond_bound": 1, "fallback": 1, "watchdog": 1, "scan_error": 1,
     "fault_isolated": 2, "variable_taken_out": 2, "solver_fallback": 3,
 }
-# Manual is operator control: the controller's own alarms are expected there. A stuck scan is not:
-# it also stops the operator's outputs, so the watchdog is annunciated in manual too.
-DEFAULT_SUPPRESS_IN_MANUAL: tuple[str, ...] = tuple(s for s in SOURCES if s != "watchdog")
+# Manual is operator control: the controller's own alarms are expected there. A stuck or failing scan
+# is not: it also stops the operator's outputs, so the watchdog and scan errors are annunciated in manual too.
+DEFAULT_SUPPRESS_IN_MANUAL: tuple[str, ...] = tuple(s for s in SOURCES if s not in ("watchdog", "scan_error"))
 
 ACTIVE = ("active_unacknowledged", "active_acknowledged")
 
@@ -68,6 +69,8 @@ class AlarmsConfig(BaseModel):
     max_shelve_s: float = Field(8 * 3600.0, gt=0, description="longest shelve an operator may ask for (a shift)")
     watchdog_return_scans: int = Field(3, ge=1, description="scans done without a stall before the watchdog "
                                        "alarm returns")
+    scan_error_return_scans: int = Field(3, ge=1, description="scans done without an error before the scan "
+                                         "error alarm returns")
     suppress_in_manual: list[AlarmSource] = Field(
         default_factory=lambda: list(DEFAULT_SUPPRESS_IN_MANUAL),
         description="sources not annunciated while the controller is in manual")
@@ -135,10 +138,10 @@ def source_of(alarm: str) -> str:
 
 def alarm_ids(fault_locations: Iterable[str], bounded_locations: Iterable[str], variables: Iterable[str]) -> list[str]:
     """Every alarm a service can raise: fault isolated per FTCS location, beyond the bound per bounded
-    location, taken out per variable (output or input), and fallback, watchdog, solver fallback."""
+    location, taken out per variable (output or input), and fallback, watchdog, solver fallback, scan error."""
     return ([alarm_id("fault_isolated", loc) for loc in fault_locations]
             + [alarm_id("compensation_beyond_bound", loc) for loc in bounded_locations]
-            + ["fallback", "watchdog", "solver_fallback"]
+            + ["fallback", "watchdog", "solver_fallback", "scan_error"]
             + [alarm_id("variable_taken_out", name) for name in variables])
 
 
@@ -171,6 +174,8 @@ def condition_changes(ev: Any) -> list[tuple[str, bool, str]]:
         return [("fallback", True, f"fallback: {ev.reason}; {ev.action}")]
     if kind == "watchdog":
         return [("watchdog", True, f"watchdog: {ev.reason}")]
+    if kind == "scan_error":
+        return [("scan_error", True, f"scan error: {ev.reason}; command {ev.command}")]
     if kind == "solver_fallback":
         return [("solver_fallback", True, f"MPC solver fallback ({ev.solver_status}): the previous plan's next move")]
     if kind == "variable_taken_out":
@@ -191,7 +196,7 @@ def _describe(alarm: str) -> str:
     return {"fault_isolated": f"fault isolated at {subject}",
             "compensation_beyond_bound": f"compensation at {subject} beyond its bound",
             "fallback": "fallback: measurements missing or invalid", "watchdog": "watchdog: a scan stuck",
-            "solver_fallback": "MPC solver fallback",
+            "solver_fallback": "MPC solver fallback", "scan_error": "scan error: a scan raised, its command held",
             "variable_taken_out": f"{subject} taken out automatically"}[source]
 
 
@@ -224,7 +229,7 @@ class _Alarm:
     since_s: float = 0.0
     shelved_until_s: float | None = None
     shelve_reason: str | None = None
-    clean_scans: int = 0  # scans done without a new stall (the watchdog's return)
+    clean_scans: int = 0  # scans done without a new stall or error (the watchdog and scan error return)
 
 
 class AlarmBook:
@@ -305,18 +310,19 @@ class AlarmBook:
 
     def end_scan(self, period_s: float, solved: bool, t_s: float, scan: int) -> list[AlarmChanged]:
         """A scan is done: the clock moves on by `period_s`; shelves expire; the watchdog counts the
-        scan; `solved`: the MPC ran and solved this scan (the solver fallback's return)."""
+        scan, and so do scan errors; `solved`: the MPC ran and solved this scan (the solver fallback's return)."""
         self.clock_s += period_s
         out: list[AlarmChanged] = []
         for a in self._alarms.values():
             if a.shelved_until_s is not None and a.shelved_until_s <= self.clock_s:
                 out += self._unshelve(a, "shelve expired", t_s, scan)
-        watchdog = self._alarms.get("watchdog")
-        if watchdog is not None and watchdog.condition and "watchdog" not in self._triggered:
-            watchdog.clean_scans += 1
-            if watchdog.clean_scans >= self.config.watchdog_return_scans:
-                out += self._condition(watchdog, False, f"{watchdog.clean_scans} scans done without a stall",
-                                       t_s, scan)
+        for alarm, return_scans, what in (("watchdog", self.config.watchdog_return_scans, "a stall"),
+                                          ("scan_error", self.config.scan_error_return_scans, "an error")):
+            a = self._alarms.get(alarm)
+            if a is not None and a.condition and alarm not in self._triggered:
+                a.clean_scans += 1
+                if a.clean_scans >= return_scans:
+                    out += self._condition(a, False, f"{a.clean_scans} scans done without {what}", t_s, scan)
         solver = self._alarms.get("solver_fallback")
         if solver is not None and solver.condition and solved and "solver_fallback" not in self._triggered:
             out += self._condition(solver, False, "the MPC solved", t_s, scan)

@@ -39,6 +39,7 @@ from service.events import (
     ModeChanged,
     OpApplied,
     OpRejected,
+    ScanError,
     SolverFallback,
     VariableTakenOut,
     WatchdogStall,
@@ -192,6 +193,7 @@ class Supervisor:
         # Restored in fallback (a restart) and not yet announced: the fallback alarm is raised when the
         # silence after the restart reaches fallback.after_scans, or at once when only an operator ends it.
         self._restart_fallback_pending = False
+        self._undelivered: list[Any] = []  # alarm_changed events of scans that raised (`scan`)
 
     # -- 1. validate input ------------------------------------------------------------------
 
@@ -270,7 +272,24 @@ class Supervisor:
 
     def scan(self, samples: list[bytes | Measurement], window: Freshness | None = None) -> ScanOutcome:
         """One scan over the samples (raw payloads, or samples already admitted) that arrived
-        since the last one; `window`: the wall-time freshness window (None: not checked)."""
+        since the last one; `window`: the wall-time freshness window (None: not checked).
+
+        A scan that raises (a defect: the daemon reports a `scan_error` and holds the command) raises
+        the `scan_error` alarm first, so the status shows it at once even if every scan raises; its
+        `alarm_changed` events go out with the next scan that completes."""
+        try:
+            out = self._scan(samples, window)
+        except Exception as err:
+            ev = ScanError(t_s=self.last_t_s, scan=self.counters.scans, reason=clip(f"{type(err).__name__}: {err}"),
+                           command="held (not republished)")
+            self._undelivered += self._alarm_scan([ev], None, self.last_t_s, self.counters.scans)
+            raise
+        if self._undelivered:
+            out.events[:0], self._undelivered = self._undelivered, []
+            out.retain = True
+        return out
+
+    def _scan(self, samples: list[bytes | Measurement], window: Freshness | None) -> ScanOutcome:
         c = self.counters
         c.scans += 1
         scan_no = c.scans

@@ -332,6 +332,40 @@ def test_the_watchdog_reaches_the_alarm_book_through_the_daemon(tmp_path):
         d.writer.close()
 
 
+
+def test_a_scan_that_raises_is_an_alarm_in_manual_too_and_returns_after_clean_scans(tmp_path):
+    """A defect makes every scan raise (the daemon counts a scan error and holds the command): the status shows
+    the scan_error alarm (priority 1) active at once, in manual too (a failing scan stops the operator's outputs);
+    its alarm_changed goes out with the next scan that completes, and it returns after scan_error_return_scans
+    (3) scans without an error."""
+    from test_contract import daemon_without_bus
+
+    d = daemon_without_bus(tmp_path)
+    try:
+        y0 = dict(zip(d.model.output_names, map(float, d.model.y0), strict=True))
+        sample = lambda k: encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=y0))  # noqa: E731
+        d.sup.scan([sample(0)])
+        assert json.loads(d._on_ops(b'{"op": "set_mode", "mode": "manual"}'))["accepted"]
+        good_scan = d.sup.core.scan
+
+        def broken(*args, **kwargs):
+            raise ValueError("Each lower bound must be strictly less than each upper bound.")
+
+        d.sup.core.scan = broken
+        for k in (1, 2):
+            d.meas_inbox.push(sample(k))
+            d.scan(0.0)
+        assert d.scan_errors == 2
+        state = alarm(d.sup, "scan_error")
+        assert state["state"] == "active_unacknowledged" and state["priority"] == 1
+        assert "ValueError: Each lower bound" in state["text"]
+        d.sup.core.scan = good_scan
+        events = [[(e.alarm, e.state) for e in d.sup.scan([sample(k)]).events if e.kind == "alarm_changed"]
+                  for k in (3, 4, 5)]
+        assert events == [[("scan_error", "active_unacknowledged")], [], [("scan_error", "returned_unacknowledged")]]
+    finally:
+        d.writer.close()
+
 def test_a_solver_fallback_is_an_alarm_until_the_mpc_solves_again():
     from service.mpc import Mpc, MpcProblem
 
