@@ -27,7 +27,7 @@ from service.alarms import AlarmsConfig
 from service.errors import describe
 from service.ftcs import FtcsConfig
 from service.ftcs.locations import parse_location
-from service.limits import LimitsSection, check_limits
+from service.limits import LimitsSection, VariableLimitsConfig, check_limits
 from service.model import InnovationsModel
 from service.mpc import MpcConfig
 from service.paths import shipped_model_path
@@ -278,6 +278,11 @@ def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str
         if math.isinf(lo) or math.isinf(hi):
             warnings.append(f"{field_path(src, 'controller', 'u_low' if math.isinf(lo) else 'u_high')}: "
                             f"no limit for {name!r}")
+        ramp, du_max = cfg.limits.variables.get(name, VariableLimitsConfig()).ramp_per_scan, limit(ctl.du_max, i,
+                                                                                                    math.inf)
+        if ramp is not None and ramp > du_max:  # the run time caps it (service.limits): say so
+            warnings.append(f"{field_path(src, 'limits', f'variables.{name}.ramp_per_scan')}: {ramp:g} is above "
+                            f"[controller] du_max {du_max:g} of {name!r}: its limits ramp at {du_max:g} per scan")
     if errors:
         raise ConfigError("\n".join(errors))
     return warnings

@@ -459,3 +459,16 @@ def test_retained_inverted_limits_are_refused_naming_the_field_and_change_nothin
     again.restore(state)
     assert again.status()["limits"]["steam_valve"] == {"low": 4.0, "high": 20.0, "target_low": 4.0,
                                                        "target_high": 20.0}
+
+
+def test_a_configured_mv_ramp_above_du_max_is_a_warning_naming_the_field():
+    from service.mpc import MpcConfig
+
+    sup = make_sup({"variables": {"steam_valve": {"ramp_per_scan": 0.5}}},
+                   controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]})
+    [warning] = [w for w in sup.config_warnings if "ramp_per_scan" in w]
+    assert "[limits] variables.steam_valve.ramp_per_scan: 0.5 is above [controller] du_max 0.1" in warning
+    assert sup.limits.ramp[-1] == 0.1
+    assert not [w for w in make_sup({"variables": {"steam_valve": {"ramp_per_scan": 0.05}}},
+                                    controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]}).config_warnings
+                if "ramp_per_scan" in w]
