@@ -472,3 +472,26 @@ def test_a_configured_mv_ramp_above_du_max_is_a_warning_naming_the_field():
     assert not [w for w in make_sup({"variables": {"steam_valve": {"ramp_per_scan": 0.05}}},
                                     controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]}).config_warnings
                 if "ramp_per_scan" in w]
+
+
+@pytest.mark.parametrize("setpoint_filter", [None, [0.9, 0.9]])
+def test_a_cv_back_in_moves_the_command_as_a_setpoint_step_of_its_accrued_error(setpoint_filter):
+    """level out, its setpoint moved 12 → 14 meanwhile, level back in 55 scans later: the largest move after the
+    re-enable is that of the same setpoint step made with level in (within 2 %), with and without a setpoint
+    filter (which softens both). The figures in docs/mpc.md are this test's, printed with -s."""
+    from service.mpc import MpcConfig
+
+    ctrl = MpcConfig.csth().model_dump() | ({} if setpoint_filter is None else {"setpoint_filter": setpoint_filter})
+
+    def largest_move(ops, after):
+        sup, plant = make_sup(controller=ctrl), CsthPlant(CsthConfig(noise="off"), rng=0)
+        u = run(sup, plant, 240, 0, ops)
+        return np.abs(np.diff(u[after - 1:after + 3], axis=0)).max(axis=0)
+
+    step = {"op": "set_setpoint", "signal": "level", "value": 14.0}
+    back_in = largest_move({40: [{"op": "set_cv", "signal": "level", "enabled": False}], 45: [step],
+                            100: [{"op": "set_cv", "signal": "level", "enabled": True}]}, 100)
+    stepped = largest_move({45: [step]}, 45)
+    print(f"setpoint_filter {setpoint_filter}: back in {back_in.round(3)}, setpoint step {stepped.round(3)} mA")
+    np.testing.assert_allclose(back_in, stepped, rtol=0.02)
+    assert stepped[0] > 0.3  # a real move: the test could fail
