@@ -12,7 +12,8 @@ Each variable (a controlled output, CV, or a manipulated input, MV) has
 - a target (the last accepted `set_limits`) and the limits in force, which move toward the target by
   at most `ramp_per_scan` each scan (default: `ramp_fraction_per_scan` of the engineering span), so that
   a limit change never steps the command: an MV command outside a tightened limit is walked in by the
-  ramp, and a CV's soft limit moves no faster than the ramp either.
+  ramp, and a CV's soft limit moves no faster than the ramp either. An MV's ramp is at most its rate
+  limit (`[controller] du_max`), whatever is configured, so the command can always follow its limit.
 
 An MV out of service is held at its value when it was taken out (its bounds in force are low = high =
 that value); back in service its limits in force are widened to contain that value and ramp back to
@@ -89,6 +90,10 @@ class LimitBook:
             self.op_high[j] = self.eng_high[j] if v.operator_high is None else v.operator_high
             span = self.eng_high[j] - self.eng_low[j]
             self.ramp[j] = v.ramp_per_scan if v.ramp_per_scan is not None else section.ramp_fraction_per_scan * span
+        # An MV's limit may move no faster than its rate limit: a command at the old limit can then always
+        # follow it within du_max, so the QP stays feasible and no move breaks du_max (move_box).
+        du_max = np.array([_limit(controller.du_max, i, math.inf) for i in range(m)])
+        self.ramp[r:] = np.minimum(self.ramp[r:], du_max)
         self.settable = np.isfinite(self.eng_low) & np.isfinite(self.eng_high)
         # In force at start: the configured limit; on a side with none, the engineering bound (settable only).
         low = np.array([lo for lo, _ in configured])
@@ -122,13 +127,19 @@ class LimitBook:
                              f"limits or [limits.variables.{name}] engineering_low/engineering_high)")
         if not low < high:
             raise ValueError(f"low: {low} must be below high {high}")
-        b_low, b_high = (self.eng_low[j], self.eng_high[j]) if role == "engineer" else (self.op_low[j],
-                                                                                        self.op_high[j])
+        b_low, b_high = self.role_bounds(j, role)
         if low < b_low:
             raise ValueError(f"low: {low} below the {role} bound {b_low:g} of {name}")
         if high > b_high:
             raise ValueError(f"high: {high} above the {role} bound {b_high:g} of {name}")
         return j
+
+    def role_bounds(self, j: int, role: str) -> tuple[float, float]:
+        """What `role` may set variable j's limits to, and its manual output (an MV) or setpoint (a CV) to:
+        the engineering bounds for an engineer, the operator bounds otherwise."""
+        if role == "engineer":
+            return float(self.eng_low[j]), float(self.eng_high[j])
+        return float(self.op_low[j]), float(self.op_high[j])
 
     def set_target(self, j: int, low: float, high: float) -> None:
         self.target_low[j], self.target_high[j] = low, high
@@ -209,8 +220,15 @@ class LimitBook:
                 for j, n in enumerate(self.names) if self.settable[j]}
 
     def restore(self, kept: dict[str, tuple[float, float, float, float]]) -> None:
-        """Limits from retained state, clipped into today's engineering bounds (the configuration wins);
-        variables no longer settable keep their configured limits."""
+        """Limits from retained state, clipped into today's engineering bounds (the configuration wins: they
+        may have been narrowed since); variables no longer settable keep their configured limits. Raises
+        ValueError naming the field, changing nothing, for limits no run time could have made: low above
+        high in force, or a target without low < high (a damaged or edited file)."""
+        for name, (low, high, t_low, t_high) in kept.items():
+            if low > high:
+                raise ValueError(f"limits.{name}: in force low {low:g} above high {high:g}")
+            if not t_low < t_high:
+                raise ValueError(f"limits.{name}: target low {t_low:g} not below target high {t_high:g}")
         for name, (low, high, t_low, t_high) in kept.items():
             if name not in self.names or not self.settable[j := self.names.index(name)]:
                 continue

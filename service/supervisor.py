@@ -6,11 +6,14 @@ that arrived since the last scan and publishes what it returns; the tests drive 
 directly. It owns the ControlCore, the mode machine, the setpoints and the
 counters; it touches no socket, file or clock (times are passed in).
 
-Modes: "auto" (MPC), "manual" (operator outputs; the estimator keeps tracking
-the applied input so the return to auto is bumpless), "fallback" (measurements
-missing or invalid for `fallback.after_scans` scans: hold the last command or ramp
-to safe outputs; back to auto after `recover_after_scans` healthy scans, or when
-an operator asks, as configured).
+Modes: "auto" (MPC), "manual" (operator outputs, published with or without a
+sample; the estimator keeps tracking the applied input so the return to auto is
+bumpless), "fallback" (measurements missing or invalid for `fallback.after_scans`
+scans: hold the last command or, while they stay missing, ramp to safe outputs;
+back to auto after `recover_after_scans` healthy scans, or when an operator asks,
+as configured). A restart resumes in fallback (or manual); that fallback is
+announced (`fallback_entered`) if it lasts: silence for `after_scans`, or
+`recover = "operator"`.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from service.events import (
     ModeChanged,
     OpApplied,
     OpRejected,
+    ScanError,
     SolverFallback,
     VariableTakenOut,
     WatchdogStall,
@@ -186,6 +190,13 @@ class Supervisor:
         # (deque: append and popleft are atomic); the alarm book takes them at the end of a scan.
         self._watchdog_reports: deque[WatchdogStall] = deque()
         self.last_measured: np.ndarray | None = None  # the last compensated outputs (a CV back in starts there)
+        # The commands published, oldest first, in the scans the core waited through (no sample, not yet
+        # held for): a lost sample's catch-up, or a fallback's entry, holds with what was actually applied.
+        self._waited: list[np.ndarray] = []
+        # Restored in fallback (a restart) and not yet announced: the fallback alarm is raised when the
+        # silence after the restart reaches fallback.after_scans, or at once when only an operator ends it.
+        self._restart_fallback_pending = False
+        self._undelivered: list[Any] = []  # alarm_changed events of scans that raised (`scan`)
 
     # -- 1. validate input ------------------------------------------------------------------
 
@@ -264,7 +275,24 @@ class Supervisor:
 
     def scan(self, samples: list[bytes | Measurement], window: Freshness | None = None) -> ScanOutcome:
         """One scan over the samples (raw payloads, or samples already admitted) that arrived
-        since the last one; `window`: the wall-time freshness window (None: not checked)."""
+        since the last one; `window`: the wall-time freshness window (None: not checked).
+
+        A scan that raises (a defect: the daemon reports a `scan_error` and holds the command) raises
+        the `scan_error` alarm first, so the status shows it at once even if every scan raises; its
+        `alarm_changed` events go out with the next scan that completes."""
+        try:
+            out = self._scan(samples, window)
+        except Exception as err:
+            ev = ScanError(t_s=self.last_t_s, scan=self.counters.scans, reason=clip(f"{type(err).__name__}: {err}"),
+                           command="held (not republished)")
+            self._undelivered += self._alarm_scan([ev], None, self.last_t_s, self.counters.scans)
+            raise
+        if self._undelivered:
+            out.events[:0], self._undelivered = self._undelivered, []
+            out.retain = True
+        return out
+
+    def _scan(self, samples: list[bytes | Measurement], window: Freshness | None) -> ScanOutcome:
         c = self.counters
         c.scans += 1
         scan_no = c.scans
@@ -287,13 +315,20 @@ class Supervisor:
 
         # Mode transitions driven by data health.
         fb = self.config.fallback
+        self._restart_fallback_pending &= self.mode == "fallback"  # left since the restart: nothing to announce
         if self.mode == "auto" and self.has_command and self.bad_scans >= fb.after_scans:
             events.append(FallbackEntered(t_s=t_s, scan=scan_no, reason="measurements missing or invalid for "
                                           f"{self.bad_scans} scans", action=fb.action))
             self.mode = "fallback"
             retain = True
-            for _ in range(self.bad_scans - 1):  # the silent scans the core waited through: time passed
-                self.core.hold(self.last_command)
+            self._catch_up()  # the silent scans the core waited through: time passed
+        elif self.mode == "fallback" and self._restart_fallback_pending and (
+                fb.recover == "operator" or self.bad_scans >= fb.after_scans):
+            why = ("only an operator's set_mode returns it to auto (fallback.recover = operator)"
+                   if fb.recover == "operator" else f"measurements missing or invalid for {self.bad_scans} scans")
+            events.append(FallbackEntered(t_s=t_s, scan=scan_no, reason=f"after a restart: {why}", action=fb.action))
+            self._restart_fallback_pending = False
+            retain = True
         elif self.mode == "fallback" and fb.recover == "auto" and self.good_scans >= fb.recover_after_scans:
             events.append(FallbackLeft(t_s=t_s, scan=scan_no, healthy_scans=self.good_scans))
             self.mode = "auto"
@@ -307,9 +342,10 @@ class Supervisor:
             # the core steps with the plant's samples, not with the scans. A sample that came late
             # is caught up (not held for), a lost one is a step with the last command held.
             manual = self.manual_outputs if self.mode == "manual" else None
+            waited, self._waited = self._waited, []
             for sample, lost in accepted:
-                for _ in range(lost):
-                    self.core.hold(self.last_command)
+                for _ in range(lost):  # each with the command published while the core waited for it
+                    self.core.hold(waited.pop(0) if waited else self.last_command)
                 y = np.array([sample.values[n] for n in self.outputs])
                 result = self.core.scan(y, self.setpoints, sample.t_s, manual)
                 if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
@@ -331,10 +367,11 @@ class Supervisor:
             command = self._fallback_command()
             self.core.hold(command)
         else:
-            # No sample yet this scan (or none published yet): hold the command. The core waits for
-            # the sample (a late one is caught up next scan; a lost one is held for when the next
-            # sample shows the gap).
-            command = self.last_command.copy()
+            # No sample yet this scan (or none published yet): hold the command, or in manual publish the
+            # operator's outputs (operator control needs no measurement). The core waits for the sample (a
+            # late one is caught up next scan; a lost one is held for when the next sample shows the gap).
+            manual_now = self.mode == "manual" and self.has_command
+            command = self.manual_outputs.copy() if manual_now else self.last_command.copy()
 
         # 5. guard: never publish NaN or a value outside the limits.
         if not np.all(np.isfinite(command)):
@@ -345,6 +382,12 @@ class Supervisor:
         if publish:
             self.last_command = command
             self.has_command = True
+            if result is None and self.mode != "fallback":  # the core did not step this scan
+                if self.bad_scans >= fb.after_scans:  # silent for a fallback's worth (manual): open loop
+                    self._catch_up()
+                    self.core.hold(command)
+                else:
+                    self._waited.append(command.copy())
         cmd = dict(zip(self.inputs, map(float, command), strict=True)) if publish else None
         for ev in beyond:  # after the command: an MV taken out is held at the command just published
             taken_out = self._auto_take_out(ev, t_s, scan_no)
@@ -383,8 +426,7 @@ class Supervisor:
         if loc.type == "sensor" and loc.signal in self.outputs:
             changed = self.limits.set_cv(self.outputs.index(loc.signal), False, None)
         elif loc.type == "actuator" and loc.signal in self.inputs:
-            i = self.inputs.index(loc.signal)
-            changed = self.limits.set_mv(i, False, float(self.last_command[i]))
+            changed = self._mv_service(self.inputs.index(loc.signal), False)
         else:
             changed = False
         if not changed:  # not a CV or MV, or out already
@@ -416,13 +458,29 @@ class Supervisor:
         if req.signal not in self.inputs:
             raise ValueError(f"signal: {req.signal!r} is not a manipulated input {list(self.inputs)}")
         i = self.inputs.index(req.signal)
-        self.limits.set_mv(i, req.in_service, float(self.last_command[i]))
+        self._mv_service(i, req.in_service)
         self._push_limits()
         return f"mv {req.signal} {'in service' if req.in_service else f'out of service at {self.last_command[i]:g}'}"
 
+    def _catch_up(self) -> None:
+        """Hold the core for each scan it waited through, with the command published then."""
+        for command in self._waited:
+            self.core.hold(command)
+        self._waited = []
+
+    def _mv_service(self, i: int, in_service: bool) -> bool:
+        """MV i out of service (held at its last command) or back in; whether it changed. The operator's
+        manual output for it follows the held value, so back in service in manual it starts there."""
+        changed = self.limits.set_mv(i, in_service, float(self.last_command[i]))
+        if changed and not in_service:
+            self.manual_outputs[i] = self.last_command[i]
+        return changed
+
     def _fallback_command(self) -> np.ndarray:
+        """Hold, or ramp to the safe outputs — only while measurements are missing for fallback.after_scans
+        (what causes a fallback): a fallback with healthy data (recovering, or after a restart) holds."""
         fb = self.config.fallback
-        if fb.action == "hold" or not fb.safe_outputs:
+        if fb.action == "hold" or not fb.safe_outputs or self.bad_scans < fb.after_scans:
             return self.last_command.copy()
         target = np.array([fb.safe_outputs.get(n, u) for n, u in zip(self.inputs, self.last_command, strict=True)])
         step = np.clip(target - self.last_command, -fb.ramp_per_scan, fb.ramp_per_scan)
@@ -468,10 +526,12 @@ class Supervisor:
             if req.signal not in self.outputs:
                 raise ValueError(f"signal: {req.signal!r} is not a controlled output {list(self.outputs)}")
             i = self.outputs.index(req.signal)
-            lo = max(self.ranges[req.signal][0], self.limits.target_low[i])
-            hi = min(self.ranges[req.signal][1], self.limits.target_high[i])
+            # Within the measurement range, the limits it ramps to and what the role may set (its bounds).
+            role_low, role_high = self.limits.role_bounds(i, role)
+            lo = max(self.ranges[req.signal][0], self.limits.target_low[i], role_low)
+            hi = min(self.ranges[req.signal][1], self.limits.target_high[i], role_high)
             if not lo <= req.value <= hi:
-                raise ValueError(f"value: {req.value} outside [{lo}, {hi}] for {req.signal}")
+                raise ValueError(f"value: {req.value} outside [{lo:g}, {hi:g}] for {req.signal} ({role})")
             self.setpoints[i] = req.value
             return f"setpoint {req.signal} = {req.value}", []
         if isinstance(req, SetMode):
@@ -484,15 +544,20 @@ class Supervisor:
                     if not self.limits.mv_in_service[i]:
                         raise ValueError(f"outputs.{name}: out of service (held at {self.last_command[i]:g}); "
                                          "put it in service first")
-                    lo, hi = self.core.u_low[i], self.core.u_high[i]
+                    # Within the limits in force and what the role may set (its bounds for this MV).
+                    role_low, role_high = self.limits.role_bounds(len(self.outputs) + i, role)
+                    lo, hi = max(self.core.u_low[i], role_low), min(self.core.u_high[i], role_high)
                     if not lo <= value <= hi:
-                        raise ValueError(f"outputs.{name}: {value} outside [{lo}, {hi}]")
+                        raise ValueError(f"outputs.{name}: {value} outside [{lo:g}, {hi:g}] ({role})")
                     outputs[i] = value
                 self.manual_outputs = outputs
             elif req.outputs:
                 raise ValueError("outputs: only with mode 'manual'")
-            elif self.mode == "fallback" and self.bad_scans > 0:
-                raise ValueError("mode: measurements are not healthy yet; staying in fallback")
+            elif self.bad_scans >= self.config.fallback.after_scans or (self.mode == "fallback"
+                                                                         and self.bad_scans > 0):
+                # In any mode (manual too): auto now would only fall back again on the next silent scan.
+                raise ValueError(f"mode: measurements are not healthy yet ({self.bad_scans} scans without a valid "
+                                 f"sample); staying in {self.mode}")
             previous, self.mode = self.mode, req.mode
             if req.mode == "auto" and previous != "auto":
                 self.core.start_settling()
@@ -577,12 +642,12 @@ class Supervisor:
             if flags is not None and len(flags) != size:
                 raise ValueError(f"{source}: {name}: {len(flags)} entries, the model has {size}{fix}")
         try:
+            self.limits.restore(kept.limits or {})
             if kept.alarms is not None:
                 self.alarms.restore(kept.alarms, mode)
             self.core.restore(kept.core)
         except (ValueError, KeyError) as err:
             raise ValueError(f"{source}: {err}{fix}") from None
-        self.limits.restore(kept.limits or {})
         if kept.cv_enabled is not None:
             self.limits.cv_enabled[:] = kept.cv_enabled
         if kept.mv_in_service is not None:
@@ -591,10 +656,13 @@ class Supervisor:
         self._push_limits()
         self.setpoints, self.manual_outputs = sp, self.core.clip_command(mo)
         self.last_command = self.core.clip_command(lc)
+        out = ~self.limits.mv_in_service  # an MV out of service: its manual output is its held value
+        self.manual_outputs[out] = self.last_command[out]
         self.has_command = kept.has_command
         self.core.set_ftcs(self.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
         # A restarted service has no fresh data yet: auto resumes through the fallback path.
         self.mode = mode
+        self._restart_fallback_pending = mode == "fallback"
         self.core.start_settling()
 
     def restore_hot(self, state: dict[str, Any], source: str = "replica") -> None:

@@ -341,3 +341,157 @@ def test_apc_simulate_with_a_service_config_starts_with_the_services_limits(tmp_
     sup_limits = make_sup(limits={"variables": {"level": {"engineering_low": 6.0, "engineering_high": 18.0}}})
     assert sup_limits.status()["limits"]["level"] == {"low": 6.0, "high": 18.0, "target_low": 6.0,
                                                      "target_high": 18.0}
+
+
+# -- review of issue 16: the findings, each against an independent computation -----------------------
+
+
+def test_the_steady_target_of_a_held_input_is_its_value_and_the_free_one_the_1d_optimum():
+    """With WS > 0 and input 1 held (low = high, an MV out of service) the steady-state target keeps input 1 at
+    its value and input 0 is the closed-form optimum of the 1-D weighted least squares, clipped into its bounds
+    (a convex 1-D quadratic); the MPC solves (lsq_linear refuses low = high, this used to raise every scan)."""
+    aug, prob, _, _ = csth_mpc(ws=[0.1, 0.1])
+    mpc = Mpc(aug, prob)
+    held = 0.3
+    mpc.set_limits(np.array([-1.0, held]), np.array([1.0, held]), prob.y_low, prob.y_high)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        r, d_hat = rng.normal(scale=0.3, size=2), rng.normal(scale=0.1, size=aug.nd)
+        us = mpc.steady_target(r, d_hat)
+        w = np.sqrt(prob.we)
+        a, b = w[:, None] * mpc._g_ss, w * (r - mpc._g_d @ d_hat)
+        rest = b - a[:, 1] * held
+        expected = np.clip(a[:, 0] @ rest / (a[:, 0] @ a[:, 0]), -1.0, 1.0)
+        assert us[1] == held
+        assert us[0] == pytest.approx(expected, abs=1e-9)
+    mpc.set_limits(np.array([0.2, held]), np.array([0.2, held]), prob.y_low, prob.y_high)  # all held
+    assert mpc.steady_target(r, d_hat).tolist() == [0.2, held]
+    res = mpc.solve(rng.normal(scale=0.1, size=aug.na), np.zeros(2), np.zeros(2), np.array([0.2, held]))
+    assert res.status is MpcStatus.SOLVED and res.u.tolist() == [0.2, held]
+
+
+def test_with_ws_an_mv_out_of_service_keeps_the_service_controlling():
+    """`[controller] ws` set and steam_valve out of service: every scan solves (no solver fallback, no exception),
+    steam_valve stays at its held value and level_setpoint still moves with a setpoint step."""
+    from service.mpc import MpcConfig
+
+    sup = make_sup(controller=MpcConfig.csth().model_dump() | {"ws": [0.1, 0.1]})
+    plant = CsthPlant(CsthConfig(noise="generated"), rng=2)
+    ops = {20: [{"op": "set_mv", "signal": "steam_valve", "in_service": False}],
+           30: [{"op": "set_setpoint", "signal": "level", "value": 13.0}]}
+    u = run(sup, plant, 80, 0, ops)
+    assert sup.counters.solver_fallbacks == 0
+    assert np.all(u[20:, 1] == u[19, 1]) and np.ptp(u[30:, 0]) > 0.3
+
+
+@pytest.mark.parametrize("ramp", [None, 0.2, 0.5])
+def test_an_mv_limit_never_ramps_faster_than_du_max_so_the_qp_stays_feasible(ramp):
+    """du_max 0.1 mA/scan and level_setpoint's high limit cut far below its command with a ramp (the default
+    0.16 mA/scan, 0.2, 0.5) above du_max: the limit in force moves by at most du_max per scan, every scan
+    solves (no solver fallback) and no command moves by more than du_max; the limit reaches its target."""
+    from service.mpc import MpcConfig
+
+    limits = {"variables": {} if ramp is None else {"level_setpoint": {"ramp_per_scan": ramp}}}
+    sup = make_sup(limits, controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]})
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    u0 = run(sup, plant, 40, 0)[-1]
+    assert op(sup, op="set_limits", variable="level_setpoint", low=4.0, high=8.0)["accepted"]
+    highs, commands = [20.0], [u0]
+    for k in range(40, 200):
+        commands.append(run(sup, plant, 1, k)[0])
+        highs.append(sup.status()["limits"]["level_setpoint"]["high"])
+    assert sup.counters.solver_fallbacks == 0
+    assert np.abs(np.diff(highs)).max() <= 0.1 + 1e-12 and highs[-1] == 8.0
+    assert np.abs(np.diff(np.array(commands), axis=0)).max() <= 0.1 + 1e-9
+
+
+def test_an_mv_out_of_service_in_manual_is_shown_and_put_back_at_its_held_value():
+    """Manual with steam_valve 15, then steam_valve out of service before the next scan: it is held at the command
+    it had, and status shows that as its manual output; put back in service it stays there (no step to the stale
+    15), and the other MV keeps the operator's value throughout."""
+    sup, plant = make_sup(), CsthPlant(CsthConfig(noise="off"), rng=0)
+    before = run(sup, plant, 30, 0)[-1]
+    assert op(sup, op="set_mode", mode="manual", outputs={"steam_valve": 15.0})["accepted"]
+    assert op(sup, op="set_mv", signal="steam_valve", in_service=False)["accepted"]
+    u = run(sup, plant, 5, 30)
+    assert np.all(u[:, 1] == before[1]) and sup.status()["manual_outputs"]["steam_valve"] == before[1]
+    assert op(sup, op="set_mv", signal="steam_valve", in_service=True)["accepted"]
+    after = run(sup, plant, 3, 35)
+    assert np.all(after[:, 1] == before[1]) and np.all(after[:, 0] == before[0])
+
+
+def test_manual_outputs_and_setpoints_stay_within_the_role_bounds():
+    """level_setpoint's operator bounds are [6, 18] and level's [8, 16] (engineering [4, 20] and [6, 18]): an
+    operator's manual output 19.9 and setpoint 17.5 are refused, naming the field, and change nothing; an
+    engineer may set both (within the engineering bounds, not beyond them)."""
+    sup, plant = make_sup(), CsthPlant(CsthConfig(noise="off"), rng=0)
+    run(sup, plant, 5, 0)
+    before = json.dumps(sup.status(), sort_keys=True)
+    manual = {"op": "set_mode", "mode": "manual", "outputs": {"level_setpoint": 19.9}}
+    reply = op(sup, **manual)
+    assert not reply["accepted"] and reply["reason"].startswith("outputs.level_setpoint: 19.9 outside [6, 18]")
+    reply = op(sup, op="set_setpoint", signal="level", value=17.5)
+    assert not reply["accepted"] and reply["reason"].startswith("value: 17.5 outside [8, 16]")
+    assert json.dumps(sup.status(), sort_keys=True) == before
+    assert op(sup, role="engineer", op="set_setpoint", signal="level", value=17.5)["accepted"]
+    assert not op(sup, role="engineer", op="set_setpoint", signal="level", value=18.5)["accepted"]
+    assert op(sup, role="engineer", **manual)["accepted"]
+    assert run(sup, plant, 1, 5)[0][0] == 19.9
+
+
+@pytest.mark.parametrize(("kept", "reason"), [
+    ([15.0, 5.0, 6.0, 14.0], "limits.steam_valve: in force low 15 above high 5"),
+    ([6.0, 14.0, 14.0, 6.0], "limits.steam_valve: target low 14 not below")])
+def test_retained_inverted_limits_are_refused_naming_the_field_and_change_nothing(kept, reason):
+    """A retained steam_valve limits entry with low above high (in force or target) is refused with the field and
+    the fix, the service unchanged (it used to load and step the command 11.8 → 5 at restart); limits beyond
+    today's engineering bounds are clipped into them (a configuration may narrow them)."""
+    sup, plant = make_sup(), CsthPlant(CsthConfig(noise="off"), rng=0)
+    run(sup, plant, 20, 0)
+    state = json.loads(json.dumps(sup.retained_state()))
+    again = make_sup()
+    before = json.dumps(again.status(), sort_keys=True)
+    state["limits"]["steam_valve"] = kept
+    with pytest.raises(ValueError, match=reason) as err:
+        again.restore(state)
+    assert "apc state reset" in str(err.value) and json.dumps(again.status(), sort_keys=True) == before
+    state["limits"]["steam_valve"] = [2.0, 25.0, 3.0, 21.0]
+    again.restore(state)
+    assert again.status()["limits"]["steam_valve"] == {"low": 4.0, "high": 20.0, "target_low": 4.0,
+                                                       "target_high": 20.0}
+
+
+def test_a_configured_mv_ramp_above_du_max_is_a_warning_naming_the_field():
+    from service.mpc import MpcConfig
+
+    sup = make_sup({"variables": {"steam_valve": {"ramp_per_scan": 0.5}}},
+                   controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]})
+    [warning] = [w for w in sup.config_warnings if "ramp_per_scan" in w]
+    assert "[limits] variables.steam_valve.ramp_per_scan: 0.5 is above [controller] du_max 0.1" in warning
+    assert sup.limits.ramp[-1] == 0.1
+    assert not [w for w in make_sup({"variables": {"steam_valve": {"ramp_per_scan": 0.05}}},
+                                    controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]}).config_warnings
+                if "ramp_per_scan" in w]
+
+
+@pytest.mark.parametrize("setpoint_filter", [None, [0.9, 0.9]])
+def test_a_cv_back_in_moves_the_command_as_a_setpoint_step_of_its_accrued_error(setpoint_filter):
+    """level out, its setpoint moved 12 → 14 meanwhile, level back in 55 scans later: the largest move after the
+    re-enable is that of the same setpoint step made with level in (within 2 %), with and without a setpoint
+    filter (which softens both). The figures in docs/mpc.md are this test's, printed with -s."""
+    from service.mpc import MpcConfig
+
+    ctrl = MpcConfig.csth().model_dump() | ({} if setpoint_filter is None else {"setpoint_filter": setpoint_filter})
+
+    def largest_move(ops, after):
+        sup, plant = make_sup(controller=ctrl), CsthPlant(CsthConfig(noise="off"), rng=0)
+        u = run(sup, plant, 240, 0, ops)
+        return np.abs(np.diff(u[after - 1:after + 3], axis=0)).max(axis=0)
+
+    step = {"op": "set_setpoint", "signal": "level", "value": 14.0}
+    back_in = largest_move({40: [{"op": "set_cv", "signal": "level", "enabled": False}], 45: [step],
+                            100: [{"op": "set_cv", "signal": "level", "enabled": True}]}, 100)
+    stepped = largest_move({45: [step]}, 45)
+    print(f"setpoint_filter {setpoint_filter}: back in {back_in.round(3)}, setpoint step {stepped.round(3)} mA")
+    np.testing.assert_allclose(back_in, stepped, rtol=0.02)
+    assert stepped[0] > 0.3  # a real move: the test could fail

@@ -467,3 +467,123 @@ def test_a_tampered_retained_state_is_refused(sup):
     nan["core"]["ftcs"]["x"][0] = float("nan")
     with pytest.raises(ValueError):
         fresh.restore(nan)
+
+
+# -- review of issue 16: manual without data, the fallback refusal, the catch-up ----------------------
+
+
+def counting_holds(sup):
+    """Wrap core.hold to record the commands it holds with (the reference: what was published)."""
+    held = []
+    original = sup.core.hold
+
+    def hold(u):
+        held.append(np.array(u, dtype=float))
+        original(u)
+
+    sup.core.hold = hold
+    return held
+
+
+def test_manual_outputs_are_published_without_data_and_the_catch_up_holds_with_them():
+    """In auto a sample goes missing (command c0 held), the operator goes to manual with steam 6.0: the very
+    next scan, still without a sample, publishes 6.0 (operator control needs no measurement); when the next
+    sample shows the two lost ones, the core holds for them with c0 and then the manual outputs, as published."""
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    cfg = ServiceConfig.builtin_csth().model_copy(update={"max_seq_step": 3})  # two lost samples continue it
+    sup, reference = (Supervisor(cfg, model_io.load(cfg.model)) for _ in range(2))  # fed the same: the same state
+    names = plant.spec.measurement_names
+    for k in range(20):
+        payload = [meas(k, dict(zip(names[:2], map(float, plant.measure()[0][:2]), strict=True)))]
+        out = sup.scan(payload)
+        assert reference.scan(payload).command == out.command
+        plant.step(np.array([out.command[n] for n in plant.spec.input_names]), np.zeros(1))
+    c0 = sup.scan([]).command
+    reply, _, _ = sup.handle_op(b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 6.0}}')
+    assert reply["accepted"]
+    out = sup.scan([])
+    assert out.command == {"level_setpoint": c0["level_setpoint"], "steam_valve": 6.0}
+    held = counting_holds(sup)
+    y = dict(zip(plant.spec.measurement_names[:2], map(float, plant.measure()[0][:2]), strict=True))
+    sup.scan([meas(22, y)])
+    applied = [np.array(list(c0.values())), np.array(list(out.command.values()))]
+    assert len(held) == 2 and all(np.array_equal(h, a) for h, a in zip(held, applied, strict=True))
+    for u in applied:  # an independent replay of the core: held with what was applied, then the sample
+        reference.core.hold(u)
+    reference.core.scan(np.array(list(y.values())), reference.setpoints, 22.0, applied[-1])
+    np.testing.assert_array_equal(sup.core.predictor.x, reference.core.predictor.x)
+
+
+def test_auto_is_refused_while_data_is_missing_in_any_mode_and_silent_scans_are_held_once():
+    """Fallback (recover = operator) with the data still missing: auto is refused from fallback and also after a
+    detour through manual, with the same reason; the core is held exactly once per silent scan throughout
+    (it was held 5 times for 1 scan when manual then auto re-entered fallback)."""
+    sup = make_sup(recover="operator")
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    closed_loop(sup, plant, 10)
+    held = counting_holds(sup)
+    for _ in range(4):
+        sup.scan([])
+    assert sup.mode == "fallback" and len(held) == 4
+    refused = b'{"op": "set_mode", "mode": "auto"}'
+    assert "not healthy yet" in sup.handle_op(refused)[0]["reason"]
+    assert sup.handle_op(b'{"op": "set_mode", "mode": "manual"}')[0]["accepted"]
+    reply, events, _ = sup.handle_op(refused)
+    assert not reply["accepted"] and "not healthy yet" in reply["reason"] and sup.mode == "manual"
+    assert [e.kind for e in events] == ["op_rejected"]
+    for _ in range(3):
+        sup.scan([])
+    assert len(held) == 7  # one hold per silent scan, in manual too (open loop with the applied outputs)
+
+
+def restarted(**fallback):
+    """A service run 20 scans in closed loop, and a second one restored from its retained state; with the plant."""
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    first = make_sup(**fallback)
+    closed_loop(first, plant, 20)
+    again = make_sup(**fallback)
+    again.restore(json.loads(json.dumps(first.retained_state())))
+    return again, plant
+
+
+def fallback_alarm(sup):
+    return next(a["state"] for a in sup.status()["alarms"] if a["alarm"] == "fallback")
+
+
+def test_a_restart_in_fallback_holds_while_data_is_healthy_and_ramps_only_in_silence():
+    """action = ramp, safe outputs 4 mA: restarted with healthy data the command is the retained one, bit for bit,
+    until auto returns (it ramped 2 mA down in 4 scans); restarted into silence it ramps at the configured rate
+    once the silence reaches after_scans, and the fallback alarm is raised then, saying it follows a restart."""
+    ramp = dict(action="ramp", safe_outputs={"level_setpoint": 4.0, "steam_valve": 4.0}, ramp_per_scan=0.5)
+    sup, plant = restarted(**ramp)
+    held = sup.last_command.copy()
+    for k in range(20, 25):  # recover_after_scans = 5: auto in the 5th
+        assert sup.mode == "fallback"
+        closed_loop(sup, plant, 1, start_seq=k)
+        if sup.mode == "fallback":
+            assert np.array_equal(sup.last_command, held)
+    assert sup.mode == "auto" and fallback_alarm(sup) == "normal"
+    sup, _ = restarted(**ramp)
+    held = sup.last_command.copy()
+    outs = [sup.scan([]) for _ in range(5)]
+    commands = np.array([[o.command[n] for n in sup.inputs] for o in outs])
+    assert np.array_equal(commands[:2], [held, held])  # 1, 2 silent scans: hold
+    np.testing.assert_allclose(commands[2:], [held - 0.5, held - 1.0, held - 1.5])
+    entered = [e for o in outs for e in o.events if e.kind == "fallback_entered"]
+    assert len(entered) == 1 and entered[0].reason.startswith("after a restart: measurements missing")
+    assert entered[0] in outs[2].events and fallback_alarm(sup) == "active_unacknowledged"
+
+
+def test_a_restart_in_fallback_that_only_an_operator_ends_raises_the_alarm_at_once():
+    """recover = operator: the first scan after the restart raises the fallback alarm (healthy data alone never
+    ends that fallback, so the operator must be told); the operator's auto returns it."""
+    sup, plant = restarted(recover="operator")
+    assert fallback_alarm(sup) == "normal"
+    out = closed_loop(sup, plant, 1, start_seq=20)
+    entered = [e for e in out.events if e.kind == "fallback_entered"]
+    assert len(entered) == 1 and "after a restart" in entered[0].reason and "operator" in entered[0].reason
+    assert fallback_alarm(sup) == "active_unacknowledged"
+    closed_loop(sup, plant, 10, start_seq=21)
+    assert sup.mode == "fallback"
+    assert sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')[0]["accepted"]
+    assert fallback_alarm(sup) == "returned_unacknowledged"
