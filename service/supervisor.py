@@ -677,5 +677,8 @@ class Supervisor:
         self.last_t_s = 0.0 if kept.last_t_s is None else kept.last_t_s
         self._candidate = None
         self.bad_scans = self.good_scans = 0
+        # Not a restart: the primary's own fallback (if any) was announced by the primary; no scan waited yet.
+        self._restart_fallback_pending = False
+        self._waited = []
         # The FDI predictor's state is the primary's own, not a stale one: no settling (a restart's).
         self.core.settling = 0 if kept.mode == "auto" else self.core.settling
