@@ -94,6 +94,14 @@ def poll(fn, timeout_s: float, what: str):
     pytest.fail(f"the viewer never showed {what() if callable(what) else what} within {timeout_s:.0f} s")
 
 
+def accepts_connections(port: int) -> bool:
+    import socket
+
+    with socket.socket() as sock:
+        sock.settimeout(1.0)
+        return sock.connect_ex(("127.0.0.1", port)) == 0
+
+
 def live_scans(page, tmp_path: Path, entity: str = "/outputs/temperature/truth") -> list[int]:
     """Scan numbers of `entity` in the recording the page holds now."""
     path = export(page, "recording", tmp_path)
@@ -197,7 +205,9 @@ def test_running_service_serves_the_operator_view(free_port, tmp_path: Path) -> 
     service = subprocess.Popen([*apc, "serve", "--config", str(config), "--time-scale", "10", "--quiet",
                                 "--state-dir", str(tmp_path / "state"), "--listen", endpoint, "--no-multicast"],
                                cwd=root)
-    time.sleep(2.0)
+    # The service serves the viewer once it has built its controller: on a busy machine that takes
+    # longer than any fixed wait (a fixed 2 s failed under load with "connection refused").
+    poll(lambda: accepts_connections(web) and accepts_connections(grpc), 90.0, "the service's web server")
     emulator = subprocess.Popen([*apc, "emulate", "--scenario", str(root / "scenarios" / "csth-temperature-bias.toml"),
                                  "--time-scale", "10", "--quiet", "--connect", endpoint, "--no-multicast"], cwd=root)
     titles = {"Output level", "Output temperature", "Input level_setpoint", "Input steam_valve"} | {
