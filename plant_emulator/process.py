@@ -11,7 +11,10 @@ Commands of a hot-standby pair carry an epoch: a command of an older epoch than 
 is refused (`service.redundancy.EpochFence`), counted, and reported on `plant/<id>/stale` (the
 commander that sent it steps down). `plant/<id>/status` answers the counters (JSON): commands
 applied, the fence's `epoch`, `stale_commands`, `steps_with_two_epochs` (steps run on inputs of two
-commanders), `handover_steps` (steps in which two commanders' commands were taken), `applied_by_epoch`.
+commanders), `handover_steps` (steps in which two commanders' commands were taken),
+`steps_with_two_commanders` (steps in which a command of an epoch came from another instance than the
+one that first commanded with it), `applied_by_epoch`, and `steps_by_epoch` ({epoch: [first, last]}:
+the plant steps at which that epoch's first and last command were applied).
 SIGINT/SIGTERM stop it cleanly (exit 0).
 
     apc emulate --scenario FILE [--time-scale S] [--zenoh-config FILE] [--id NAME] [--count N] ...
@@ -91,7 +94,7 @@ class CommandHold:
         if unknown:
             self.rejected["unknown_input"] += 1
             return None
-        if not self.fence.admit(cmd.epoch):  # an older commander of a pair: never applied
+        if not self.fence.admit(cmd.epoch, cmd.instance):  # an older commander of a pair: never applied
             if self.on_stale is not None:
                 self.on_stale(StaleCommand(plant_id=cmd.plant_id, seq=cmd.seq, epoch=cmd.epoch or 0,
                                            newest_epoch=self.fence.newest))
@@ -255,7 +258,8 @@ def run(args: argparse.Namespace) -> int:
         f"{f' ({detail})' if detail else ''} other_plant={sum(h.other_plant for h in holds)} "
         f"dropped={sum(p.inbox.dropped for p in on_bus)} "
         f"stale_epoch={sum(h.fence.stale for h in holds)} "
-        f"steps_with_two_epochs={sum(h.fence.steps_with_two_epochs for h in holds)}",
+        f"steps_with_two_epochs={sum(h.fence.steps_with_two_epochs for h in holds)} "
+        f"steps_with_two_commanders={sum(h.fence.steps_with_two_commanders for h in holds)}",
         flush=True,
     )
     return 0

@@ -133,8 +133,10 @@ KEYS: dict[str, tuple[str, str, str]] = {
     "apc/<id>/standby/sync": ("{last_event_id} → {ok, last_event_id}", "a pair's standby",
                               "queryable: the primary waits for it before answering an accepted request"),
     "plant/<id>/stale": ("StaleCommand", "plant (emulator, OPC UA bridge)", "put, per command of an older epoch"),
-    "plant/<id>/status": ("{applied, epoch, stale_commands, steps_with_two_epochs, handover_steps, …}", "emulator",
-                          "queryable: the command counters"),
+    "apc/<id>/instance/<instance>": ("—", "each instance of a pair", "liveliness token: one instance per name"),
+    "plant/<id>/status": ("{applied, epoch, stale_commands, steps_with_two_epochs, handover_steps, "
+                          "steps_with_two_commanders, steps_by_epoch, …}", "emulator",
+                          "queryable: the command counters (a pair's instances ask it the newest epoch)"),
 }
 
 MESSAGES: dict[str, TypeAdapter[Any]] = {

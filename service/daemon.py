@@ -224,7 +224,8 @@ class Controller:
                     else (max(self.sup.last_seq, 0), self.sup.last_t_s)
                 self.cmd_pub.put(encode(Command(plant_id=self.config.plant_id, seq=seq, t_s=t_s,
                                                 values=out.command, source="apc",
-                                                epoch=command_epoch_of(self.pair))))
+                                                epoch=command_epoch_of(self.pair),
+                                                instance=None if self.pair is None else self.pair.policy.instance)))
             # The state goes out every scan (so a restart resumes from this scan's command, no
             # bump); fsynced when it changed or every `retain_every_scans`.
             durable = out.retain or self.sup.counters.scans % self.config.retain_every_scans == 0

@@ -24,8 +24,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.wire import MAX_EPOCH, Epoch
+
 Role = Literal["single", "primary", "standby"]
-Epoch = Annotated[int, Field(strict=True, ge=0)]
 InstanceName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
 
 
@@ -89,10 +90,16 @@ class EpochFence:
     stale: int = 0
     steps_with_two_epochs: int = 0
     handover_steps: int = 0
+    steps_with_two_commanders: int = 0
     applied_by_epoch: dict[int, int] = field(default_factory=dict)
+    # Per epoch: the plant steps of its first and last applied command (the takeover's figure).
+    steps_by_epoch: dict[int, list[int]] = field(default_factory=dict)
+    step: int = 0  # the plant step the commands taken now are applied at
+    _owner: dict[int, str] = field(default_factory=dict)  # epoch → the instance first seen with it
     _this_step: set[int] = field(default_factory=set)
+    _two_commanders: bool = False
 
-    def admit(self, epoch: int | None) -> bool:
+    def admit(self, epoch: int | None, instance: str | None = None) -> bool:
         e = command_epoch(epoch)
         if e < self.newest:
             self.stale += 1
@@ -100,17 +107,25 @@ class EpochFence:
         self.newest = e
         self._this_step.add(e)
         self.applied_by_epoch[e] = self.applied_by_epoch.get(e, 0) + 1
+        first_last = self.steps_by_epoch.setdefault(e, [self.step, self.step])
+        first_last[1] = self.step
+        if instance is not None and self._owner.setdefault(e, instance) != instance:
+            self._two_commanders = True  # an epoch belongs to one instance: two of them command
         return True
 
     def end_step(self, in_force: Iterable[int]) -> None:
         self.steps_with_two_epochs += len(set(in_force)) > 1
         self.handover_steps += len(self._this_step) > 1
-        self._this_step = set()
+        self.steps_with_two_commanders += self._two_commanders
+        self._this_step, self._two_commanders = set(), False
+        self.step += 1
 
     def as_dict(self) -> dict[str, Any]:
         return {"epoch": self.newest, "stale_commands": self.stale,
                 "steps_with_two_epochs": self.steps_with_two_epochs, "handover_steps": self.handover_steps,
-                "applied_by_epoch": {str(k): v for k, v in sorted(self.applied_by_epoch.items())}}
+                "steps_with_two_commanders": self.steps_with_two_commanders,
+                "applied_by_epoch": {str(k): v for k, v in sorted(self.applied_by_epoch.items())},
+                "steps_by_epoch": {str(k): v for k, v in sorted(self.steps_by_epoch.items())}}
 
 
 @dataclass
@@ -129,6 +144,9 @@ class RolePolicy:
 
     def become_primary(self) -> int:
         """Take the primary role with a new epoch (persist it before the first command)."""
+        if self.seen >= MAX_EPOCH:
+            raise ValueError(f"epoch {self.seen} seen: no new epoch ≤ {MAX_EPOCH} is left (a forged command? "
+                             "only the service identity may put plant/*/cmd)")
         self.epoch = self.seen + 1
         self.seen = self.epoch
         self.role = "primary"
@@ -150,3 +168,15 @@ class RolePolicy:
 
     def as_status(self) -> dict[str, Any]:
         return {"role": self.role, "epoch": self.epoch, "instance": self.instance}
+
+
+def may_take_over(others_alive: bool, quiet_since: float | None, now: float, wait_s: float) -> bool:
+    """Whether a standby takes the primary role: no other primary token alive, and, if it stepped
+    down for a newer epoch, nothing of that commander (its command on plant/<id>/cmd, the plant's
+    newest epoch applied at a later step) for `wait_s` since `quiet_since` (the last such sign, or
+    the step-down). So a step-down never leaves the plant without a commander for good (a commander
+    that died before this instance saw its token, a forged command): the instance re-takes with a
+    new epoch. A live commander on the other side of a split is seen at the plant, not re-deposed."""
+    if others_alive:
+        return False
+    return quiet_since is None or now - quiet_since >= wait_s

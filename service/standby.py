@@ -38,9 +38,10 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from pydantic import ValidationError
 
+from service.bus import BusError
 from service.config import ServiceConfig
 from service.events import RoleChanged, record
-from service.redundancy import Replica, RolePolicy
+from service.redundancy import Replica, RolePolicy, may_take_over
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
@@ -54,6 +55,12 @@ if TYPE_CHECKING:
 MAX_REPLICA_BYTES = 1 << 20
 # Samples a standby keeps beyond the state it follows (more: the state is old, the takeover a restart).
 BUFFER_SAMPLES = 64
+# How often (wall s) an instance asks the plant (plant/<id>/status) for its newest epoch applied.
+PLANT_POLL_S = 0.5
+
+
+class DuplicateInstanceError(BusError):
+    """Another live instance of the pair has this instance's name (`apc serve` exits 2)."""
 
 
 class Host(Protocol):
@@ -82,7 +89,11 @@ class Pair:
         self.epoch_store = RetainedStore(ctl.config.state_dir, "epoch.json")
         persisted = self.epoch_store.load() or {}
         epoch = int(persisted.get("epoch", 0))
-        self.policy = RolePolicy(self.settings.instance, role="standby", epoch=epoch, seen=epoch)
+        # The highest epoch seen anywhere (replicas, commands, the plant), persisted: a restart,
+        # whichever instance comes back first, never takes an epoch the pair used.
+        seen = max(epoch, int(persisted.get("seen", 0)))
+        self.policy = RolePolicy(self.settings.instance, role="standby", epoch=epoch, seen=seen)
+        self._persisted_seen = seen
         self.role_log = EventLog(ctl.config.state_dir, name="role")
         self.buffer: deque[Measurement] = deque(maxlen=BUFFER_SAMPLES)
         self._cond = threading.Condition()  # guards what Zenoh's callbacks set
@@ -93,10 +104,16 @@ class Pair:
         self._primary_last_id = 0  # the primary's last event id, as its replicas say
         self._followed_epoch = 0  # the epoch of the primary whose replicas it follows
         self._step_down: str | None = None
-        # Stepped down for a newer epoch: no takeover until that primary's token is seen to go (in a
-        # split this instance cannot see it, and taking over again would depose the newer primary).
-        self._deposed = False
+        # Stepped down for a newer epoch: the last sign of that commander (the step-down, its command,
+        # the plant applying its epoch at a later step), or None. No takeover while signs keep coming
+        # (`redundancy.may_take_over`); none for `startup_wait_s` and no token: it re-takes.
+        self._quiet_since: float | None = None
+        self._plant_epoch_step: tuple[int, int] | None = None  # (newest epoch, its last step) at the plant
+        # During attach: whether another live instance holds this instance's name (None: checked).
+        self._name_taken: bool | None = False
+        self._closed = threading.Event()
         self.replicas = 0
+        self.retakes = 0  # takeovers after a step-down whose newer commander gave no sign of life
         self.replicas_refused = 0
         self.takeovers = 0
         self.step_downs = 0
@@ -116,16 +133,28 @@ class Pair:
         bus.on_payload(keys.events, self._on_event)
         bus.on_payload(keys.cmd, self._on_command)
         bus.on_payload(keys.stale, self._on_stale)
+        name_key = f"{keys.instance}/{self.policy.instance}"
+        bus.on_liveliness(name_key, self._on_name_token)
         bus.on_liveliness(f"{keys.primary}/*", self._on_primary_token)
         with self._cond:
-            self._cond.wait_for(lambda: bool(self._others), timeout=self.settings.startup_wait_s)
+            self._cond.wait_for(lambda: bool(self._others) or self._name_taken, timeout=self.settings.startup_wait_s)
             other = sorted(self._others)
+            taken, self._name_taken = self._name_taken, None
+        if taken:
+            raise DuplicateInstanceError(
+                f"another instance named {self.policy.instance!r} is running for {self.ctl.config.plant_id} "
+                f"({name_key} is alive): each instance of a pair needs its own [redundancy] instance / --instance "
+                "(with the systemd drop-in: %H, so each host must have a unique host name)")
+        bus.token(name_key)
+        self._poll_plant()  # the plant's newest epoch counts in a takeover's `seen + 1`
+        threading.Thread(target=self._watch_plant, name="apc-pair-plant", daemon=True).start()
         if other:
             self._enter_standby("single", f"primary {other[0]} is running")
         else:
             self._enter_primary("single", "no primary running", numbered=True)
 
     def close(self) -> None:
+        self._closed.set()
         if self._scope is not None:
             self._scope.close()
         self.role_log.close()
@@ -141,8 +170,37 @@ class Pair:
                 self._others.add(instance)
             else:
                 self._others.discard(instance)
-                self._deposed = False  # the primary this instance yielded to is gone: it may take over
+                self._quiet_since = None  # the primary this instance yielded to is gone: it may take over
             self._cond.notify_all()
+
+    def _on_name_token(self, _key: str, alive: bool) -> None:
+        with self._cond:
+            if alive and self._name_taken is False:  # only while attach checks (its own token comes later)
+                self._name_taken = True
+                self._cond.notify_all()
+
+    # -- the plant's view (a thread of its own: a query may wait) ----------------------------------
+
+    def _poll_plant(self) -> None:
+        """Ask the plant its newest epoch applied and that epoch's last step: the epoch counts as
+        seen, and a step that moved is a sign of a live commander (a deposed instance waits)."""
+        try:
+            replies = self.bus.query(self.ctl.keys.plant_status, timeout=PLANT_POLL_S)
+            counters = json.loads(replies[0]) if replies else None
+            newest = int(counters["epoch"])
+            last = int(counters.get("steps_by_epoch", {}).get(str(newest), [0, 0])[1])
+        except (BusError, ValueError, KeyError, TypeError, IndexError):
+            return  # a plant adapter without the queryable: the epochs of commands and notices still count
+        with self._cond:
+            self.policy.see(newest)
+            moved = self._plant_epoch_step is not None and self._plant_epoch_step != (newest, last)
+            self._plant_epoch_step = (newest, last)
+            if moved and newest > self.policy.epoch and self._quiet_since is not None:
+                self._quiet_since = time.time()
+
+    def _watch_plant(self) -> None:
+        while not self._closed.wait(PLANT_POLL_S):
+            self._poll_plant()
 
     def _on_replica(self, payload: bytes) -> None:
         if len(payload) > MAX_REPLICA_BYTES:
@@ -156,7 +214,7 @@ class Pair:
         if rep.instance == self.policy.instance:
             return
         with self._cond:
-            self._observe(rep.epoch, rep.instance)
+            self._observe(rep.epoch, rep.instance, time.time())
             # A standby follows the newest primary: not one of an older epoch that has yet to step down.
             if self.policy.role != "standby" or rep.epoch < self._followed_epoch:
                 return
@@ -184,9 +242,9 @@ class Pair:
             cmd = decode(Command, payload)
         except WireError:
             return
-        if cmd.epoch is not None:
+        if cmd.epoch is not None and cmd.instance != self.policy.instance:
             with self._cond:
-                self._observe(cmd.epoch, None)
+                self._observe(cmd.epoch, cmd.instance, time.time())
 
     def _on_stale(self, payload: bytes) -> None:
         try:
@@ -194,12 +252,18 @@ class Pair:
         except WireError:
             return
         with self._cond:
-            self._observe(notice.newest_epoch, None)
+            self._observe(notice.newest_epoch, None, None)
 
-    def _observe(self, epoch: int, instance: str | None) -> None:
+    def _observe(self, epoch: int, instance: str | None, sign_of_life: float | None) -> None:
+        """Another commander's epoch (under `_cond`): a primary steps down; a deposed standby notes
+        `sign_of_life` (when it saw the commander act) if the epoch is newer than its own."""
         if self.policy.observe(epoch, instance) and self._step_down is None:
+            unknown = "" if self._others else ("; no primary token of it is alive: a commander this instance "
+                                               "does not know")
             self._step_down = (f"epoch {epoch}{f' of {instance}' if instance else ''} is newer than "
-                               f"{self.policy.epoch} (or as new, of a smaller instance name)")
+                               f"{self.policy.epoch} (or as new, of a smaller instance name){unknown}")
+        elif sign_of_life is not None and self._quiet_since is not None and epoch > self.policy.epoch:
+            self._quiet_since = max(self._quiet_since, sign_of_life)
 
     # -- the scan (under the controller's lock) ---------------------------------------------------
 
@@ -209,18 +273,22 @@ class Pair:
             with self._cond:
                 reason, self._step_down = self._step_down, None
             if reason is None:
+                self._persist_seen()
                 return samples
             with self._cond:
-                self._deposed = True
+                self._quiet_since = time.time()
             self._enter_standby("primary", reason)
         self.buffer.extend(samples)
         self._follow()
+        self._persist_seen()
         with self._cond:
-            waits = bool(self._others) or self._deposed
+            waits = not may_take_over(bool(self._others), self._quiet_since, time.time(), self.settings.startup_wait_s)
         fresh = [s for s in self.buffer if s.seq > self.ctl.sup.last_seq]
         if waits or not fresh:  # a primary commands, or there is no plant data to command from
             return None
-        return self._take_over(fresh)
+        with self._cond:
+            retaken, self._quiet_since = self._quiet_since is not None, None
+        return self._take_over(fresh, retaken)
 
     def may_command(self) -> bool:
         """Whether the scan's command goes out: a primary with no newer epoch seen (it steps down
@@ -248,7 +316,15 @@ class Pair:
         while self.buffer and self.buffer[0].seq <= last:
             self.buffer.popleft()
 
-    def _take_over(self, fresh: list[Measurement]) -> list[Measurement]:
+    def _persist_seen(self) -> None:
+        """Persist the highest epoch seen when it grew (before this instance could take over with it)."""
+        with self._cond:
+            seen = self.policy.seen
+        if seen > self._persisted_seen:
+            self.epoch_store.save({"epoch": self.policy.epoch, "seen": seen}, durable=True)
+            self._persisted_seen = seen
+
+    def _take_over(self, fresh: list[Measurement], retaken: bool) -> list[Measurement]:
         ctl = self.ctl
         period = ctl.period_wall
         now = time.time()
@@ -262,6 +338,10 @@ class Pair:
             last_id = self._primary_last_id
         ctl.writer.mirror([], last_id)  # numbering continues after the primary's last event
         reason = (f"primary gone; {'hot' if hot else 'cold'} state, {len(fresh)} samples caught up")
+        if retaken:  # a commander it stepped down for, then never saw: alarm-worthy (role_changed, WARN)
+            self.retakes += 1
+            reason = (f"re-taken: no sign of the commander of epoch {self.policy.seen} for "
+                      f"{self.settings.startup_wait_s:g} s and no primary token; {reason}")
         self._enter_primary("standby", reason, numbered=True)
         self.takeovers += 1
         # The samples since the state arrived after it: the window starts one period before it.
@@ -273,7 +353,8 @@ class Pair:
 
     def _enter_primary(self, previous: str, reason: str, numbered: bool) -> None:
         epoch = self.policy.become_primary()
-        self.epoch_store.save({"epoch": epoch}, durable=True)  # before the first command of this epoch
+        self.epoch_store.save({"epoch": epoch, "seen": epoch}, durable=True)
+        self._persisted_seen = epoch  # before the first command of this epoch
         self._declare(primary=True)
         self._announce(RoleChanged(t_s=self.ctl.sup.last_t_s, scan=self.ctl.sup.counters.scans, previous=previous,
                                    role="primary", epoch=epoch, instance=self.policy.instance, reason=reason),
@@ -349,7 +430,7 @@ class Pair:
     def status(self) -> dict[str, Any]:
         return self.policy.as_status() | {
             "takeovers": self.takeovers, "step_downs": self.step_downs, "replicas": self.replicas,
-            "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer),
+            "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer), "retakes": self.retakes,
             "seen_epoch": self.policy.seen}
 
 

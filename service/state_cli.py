@@ -2,9 +2,11 @@
 
 `show` prints what a restart would resume from (plant id, the fingerprint it was written for,
 mode, setpoints, manual outputs, last command, FTCS switch, compensation in force, the alarms not
-normal or shelved) and the event log files; `reset` renames `retained.json` to
-`retained.json.reset-<UTC time>` (kept for inspection; the event log is untouched), so the next
-`apc serve` starts fresh from its config.
+normal or shelved), the event log files and their last event id, and (one of a hot-standby pair)
+the epoch it last commanded with and the highest it has seen — after both of a pair died, the one
+with the higher last event id was the last primary and restarts first (docs/availability.md);
+`reset` renames `retained.json` to `retained.json.reset-<UTC time>` (kept for inspection; the
+event log is untouched), so the next `apc serve` starts fresh from its config.
 Stop the service first: a running service writes the file every scan.
 """
 
@@ -17,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from service.runtime.eventlog import read_all
 from service.runtime.retain import RetainedStore
 
 STATE_FILE = "retained.json"
@@ -64,5 +67,11 @@ def run(args: argparse.Namespace) -> int:
               if a["state"] != "normal" or a["shelved_until_s"] is not None]
     print(f"  alarms not normal or shelved: {', '.join(alarms) or 'none'}")
     logs = sorted(p.name for p in Path(args.state_dir).glob("events*.jsonl*"))
-    print(f"  event log: {', '.join(logs) or 'none'}")
+    records = read_all(Path(args.state_dir))
+    print(f"  event log: {', '.join(logs) or 'none'} (last event id {records[-1]['id'] if records else 0})")
+    epoch_path = Path(args.state_dir) / "epoch.json"
+    if epoch_path.exists():
+        pair = RetainedStore.read(epoch_path) or {}
+        seen = pair.get("seen", pair.get("epoch"))
+        print(f"  pair: last commanded with epoch {pair.get('epoch')}, highest seen {seen}")
     return 0

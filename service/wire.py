@@ -19,6 +19,12 @@ FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
 Values = dict[Name, FiniteFloat]
 Seq = Annotated[int, Field(strict=True, ge=0)]
+# A hot-standby pair's epoch (service.redundancy): bounded so that it stays exact in JSON (a double)
+# and within OPC UA's int64, and a takeover's `seen + 1` cannot overflow. What keeps a forged huge
+# epoch out is the router's ACL (only the service identity may put plant/*/cmd); this only keeps
+# the arithmetic sound.
+MAX_EPOCH = 2**53
+Epoch = Annotated[int, Field(strict=True, ge=0, le=MAX_EPOCH)]
 PlantTime = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
 
 
@@ -54,7 +60,10 @@ class Command(_Message):
     source: Name
     # The commander's epoch in a hot-standby pair (service.redundancy); None: a single service,
     # which a plant adapter treats as epoch 0. A plant applies only epoch ≥ the newest it applied.
-    epoch: Annotated[int, Field(strict=True, ge=0)] | None = None
+    epoch: Epoch | None = None
+    # The sending instance of a pair (its [redundancy] instance); None: a single service. The plant
+    # counts steps in which one epoch's commands came from two instances (two commanders).
+    instance: Name | None = None
 
 
 class StaleCommand(BaseModel):
@@ -65,8 +74,8 @@ class StaleCommand(BaseModel):
 
     plant_id: Name
     seq: Seq = Field(description="the refused command's seq")
-    epoch: Annotated[int, Field(strict=True, ge=0)] = Field(description="the refused command's epoch")
-    newest_epoch: Annotated[int, Field(strict=True, ge=0)] = Field(description="the newest epoch applied")
+    epoch: Epoch = Field(description="the refused command's epoch")
+    newest_epoch: Epoch = Field(description="the newest epoch applied")
 
 
 M = TypeVar("M", bound=BaseModel)
@@ -163,6 +172,11 @@ class Keys:
     def primary(self) -> str:
         """The liveliness token of the pair's primary (the instance that commands)."""
         return self._key("apc", self.plant_id, "primary")
+
+    @property
+    def instance(self) -> str:
+        """Each instance's liveliness token (apc/<id>/instance/<name>): two instances of one name are refused."""
+        return self._key("apc", self.plant_id, "instance")
 
     @property
     def retained(self) -> str:

@@ -11,12 +11,12 @@ import pytest
 from plant_emulator.csth import CsthConfig, CsthPlant
 from service import model as model_io
 from service.config import ServiceConfig
-from service.redundancy import EpochFence, RedundancySettings, Replica, RolePolicy
+from service.redundancy import EpochFence, RedundancySettings, Replica, RolePolicy, may_take_over
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
 from service.supervisor import Supervisor
-from service.wire import Measurement
+from service.wire import MAX_EPOCH, Command, Measurement, WireError, decode
 
 
 def test_the_fence_applies_only_epochs_at_least_the_newest_applied():
@@ -41,6 +41,56 @@ def test_the_fence_applies_only_epochs_at_least_the_newest_applied():
     fence.end_step([3, 2])  # one input still set by epoch 2 while another is epoch 3's
     assert fence.steps_with_two_epochs == 1
     assert fence.as_dict()["applied_by_epoch"] == {"0": 1, "1": 2, "2": 2, "3": 1}
+
+
+def test_the_fence_counts_two_commanders_of_one_epoch_and_the_steps_of_each_epoch():
+    fence = EpochFence()
+    # (epoch, instance) per command, one list per plant step: a's epoch 1, then b's epoch 2, then a
+    # twin that also commands with epoch 2 (a second instance the pair did not refuse), then b alone.
+    steps = [[(1, "a")], [(1, "a")], [(1, "a"), (2, "b")], [(2, "b")], [(2, "c")], [(2, "b")], [(None, None)]]
+    for step in steps:
+        for epoch, instance in step:
+            fence.admit(epoch, instance)
+        fence.end_step([fence.newest])
+    # Brute force: an epoch's owner is the first instance seen with it; a step counts when a command
+    # of that epoch came from another instance.
+    owners: dict[int, str] = {}
+    expected = sum(any(i is not None and owners.setdefault(e, i) != i for e, i in step if e is not None)
+                   for step in steps)
+    assert fence.steps_with_two_commanders == expected == 1  # the step of c's command
+    # The hand-over step (a's last, b's first) is no two commanders: one replaced the other.
+    assert fence.handover_steps == 1
+    # First and last plant step of each epoch's applied commands (the old epoch-2 command after
+    # the None one is refused: it does not move epoch 2's last step).
+    assert fence.as_dict()["steps_by_epoch"] == {"1": [0, 2], "2": [2, 5]}
+    assert fence.stale == 1
+
+
+def test_epochs_are_bounded_on_the_wire_and_a_takeover_never_passes_the_bound():
+    ok = {"plant_id": "csth", "seq": 1, "t_s": 1.0, "values": {"u": 1.0}, "source": "apc", "instance": "a"}
+    assert decode(Command, json.dumps(ok | {"epoch": MAX_EPOCH}).encode()).epoch == MAX_EPOCH
+    with pytest.raises(WireError):
+        decode(Command, json.dumps(ok | {"epoch": MAX_EPOCH + 1}).encode())
+    with pytest.raises(WireError):
+        decode(Command, json.dumps(ok | {"epoch": 1e30}).encode())
+    p = RolePolicy("a", seen=MAX_EPOCH - 1)
+    assert p.become_primary() == MAX_EPOCH
+    p.step_down()
+    with pytest.raises(ValueError, match="no new epoch"):
+        p.become_primary()
+
+
+def test_a_standby_takes_over_when_no_commander_shows_itself():
+    wait = 2.0
+    # No token and never deposed: at once (the primary went).
+    assert may_take_over(False, None, now=100.0, wait_s=wait)
+    # A live other primary token: never, deposed or not.
+    assert not may_take_over(True, None, now=100.0, wait_s=wait)
+    assert not may_take_over(True, 0.0, now=100.0, wait_s=wait)
+    # Deposed by a newer epoch whose commander never shows (died before its token was seen, a
+    # forged command): it re-takes once `wait` passed since the last sign of it, never before.
+    for quiet_since in (90.0, 97.5, 98.0, 98.5, 99.9):
+        assert may_take_over(False, quiet_since, now=100.0, wait_s=wait) == (100.0 - quiet_since >= wait)
 
 
 def test_roles_and_epochs():

@@ -5,11 +5,13 @@ connect to it. The primary is killed with SIGKILL (at a random moment, right aft
 operator request, right after an isolation); what the test checks is measured at the plant and
 on the bus, independently of the service's own view:
 
-- takeover: the plant samples from the old epoch's last command to the new epoch's first (≤ 2);
+- takeover: the plant steps from the old epoch's last applied command to the new epoch's first, as
+  the plant counts them (its `steps_by_epoch`), ≤ 2;
 - bump: the new primary's first command against the old one's last, within the p99 of the
   normal scan-to-scan move of the same run;
-- the emulator's counter of steps in which two epochs were applied stays 0, and every command
-  after the takeover carries the new epoch;
+- the emulator's counters of steps run on two epochs' inputs and of steps in which one epoch's
+  commands came from two instances (`steps_with_two_commanders`) stay 0, and every command after
+  the takeover carries the new epoch;
 - event ids: the union of both instances' logs is 1 … N without gap, a record with one id is the
   same record in both logs, and the ids seen on the bus are each seen once;
 - an accepted request's effect is in the new primary's status;
@@ -209,11 +211,13 @@ class Pair:
         self.watch.close()
 
 
-def takeover(cmds: list[Command], old: int, new: int) -> tuple[int, float]:
-    """(plant samples from the old epoch's last command to the new one's first, the steam-valve bump)."""
+def takeover(cmds: list[Command], plant: dict, old: int, new: int) -> tuple[int, float]:
+    """(plant steps from the old epoch's last applied command to the new one's first, as the plant
+    counted them; the steam-valve bump between those two commands as the bus saw them)."""
+    steps = plant["steps_by_epoch"]
     last = [c for c in cmds if c.epoch == old][-1]
     first = next(c for c in cmds if c.epoch == new)
-    return first.seq - last.seq, abs(first.values["steam_valve"] - last.values["steam_valve"])
+    return steps[str(new)][0] - steps[str(old)][1], abs(first.values["steam_valve"] - last.values["steam_valve"])
 
 
 def normal_moves(cmds: list[Command]) -> list[float]:
@@ -283,7 +287,7 @@ def test_kill_after_accepted_request_and_rejoin(tmp_path, free_port):
         pair.close()
         router.send_signal(signal.SIGTERM)
         router.wait(timeout=10)
-    samples, bump = takeover(pair.seen, epoch_a, epoch_b)
+    samples, bump = takeover(pair.seen, plant, epoch_a, epoch_b)
     off = pair.reference(epoch_a, epoch_b)
     p99 = float(np.percentile(normal_moves(pair.seen), 99))
     print(f"standby: takeover {samples} samples, move {bump:.4f} mA, {off:.2e} mA from what the primary would "
@@ -292,6 +296,7 @@ def test_kill_after_accepted_request_and_rejoin(tmp_path, free_port):
     # scan of the new primary may come a period late, which this single kill tolerates.
     assert samples <= 3 and off <= p99
     assert plant["steps_with_two_epochs"] == 0 and plant["stale_commands"] == 0
+    assert plant["steps_with_two_commanders"] == 0
     # One commander at a time: before the takeover only a's epoch (the standby sent nothing), after
     # it only b's (a, back as standby, sends nothing either).
     handover = [c.epoch for c in pair.seen].index(epoch_b)
@@ -361,6 +366,7 @@ def test_split_resolved_without_two_commanders(tmp_path, free_port):
     assert after["epoch"] == epoch_a + 1
     assert after["applied_by_epoch"][str(epoch_a)] == during["applied_by_epoch"][str(epoch_a)]
     assert after["steps_with_two_epochs"] == 0  # never inputs of two commanders in one step
+    assert after["steps_with_two_commanders"] == 0
     assert after["handover_steps"] <= 1  # both commanders' commands taken in one step: at most the hand-over
 
 
@@ -404,7 +410,7 @@ def test_random_kill_campaign(tmp_path, free_port):
             if setpoint is not None and status["setpoints"]["level"] != setpoint:
                 lost += 1
             pair.wait_commands(5, new_epoch)
-            samples, move = takeover(pair.seen, epoch, new_epoch)
+            samples, move = takeover(pair.seen, pair.plant(), epoch, new_epoch)
             figures["samples"].append(samples)
             figures["moves"].append(move)
             figures["bumps"].append(pair.reference(epoch, new_epoch))
@@ -429,10 +435,12 @@ def test_random_kill_campaign(tmp_path, free_port):
         "bump_vs_primary_max_mA": float(f"{max(figures['bumps']):.3g}"), "p99_move_mA": round(p99, 4),
         "max_normal_move_mA": round(max(moves), 4), "takeover_move_max_mA_by_moment": by_moment,
         "steps_with_two_epochs": plant["steps_with_two_epochs"], "handover_steps": plant["handover_steps"],
+        "steps_with_two_commanders": plant["steps_with_two_commanders"],
         "stale_commands": plant["stale_commands"],
         "lost_requests": lost, "missing_event_ids": missing, "differing_event_records": differ,
         "bus_ids_repeated": len(bus_ids) - len(set(bus_ids)),
         "moments": {m: figures["moments"].count(m) for m in sorted(set(figures["moments"]))}}),
         flush=True)
     assert max(figures["samples"]) <= 2 and max(figures["bumps"]) <= p99
-    assert plant["steps_with_two_epochs"] == 0 and lost == 0 and missing == 0 and differ == 0
+    assert plant["steps_with_two_epochs"] == 0 and plant["steps_with_two_commanders"] == 0
+    assert lost == 0 and missing == 0 and differ == 0
