@@ -22,8 +22,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from service.events import parse_record
 from service.wire import MAX_EPOCH, Epoch
 
 Role = Literal["single", "primary", "standby"]
@@ -73,6 +74,16 @@ class Replica(BaseModel):
     last_event_id: Epoch
     state: dict[str, Any] | None = None
     events: list[dict[str, Any]] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _events_end_at_last_id(self) -> Replica:
+        # The records just logged: consecutive ids ending at the log's last id (the primary's writer
+        # appends them in one group), so `last_event_id` cannot run ahead of what the replica shows.
+        ids = [rec.get("id") for rec in self.events]
+        if ids and ids != list(range(self.last_event_id - len(ids) + 1, self.last_event_id + 1)):
+            raise ValueError(f"events: ids {ids} are not the consecutive ids ending at last_event_id "
+                             f"{self.last_event_id}")
+        return self
 
 
 @dataclass
@@ -168,6 +179,27 @@ class RolePolicy:
 
     def as_status(self) -> dict[str, Any]:
         return {"role": self.role, "epoch": self.epoch, "instance": self.instance}
+
+
+def mirrorable(records: Iterable[Any], upto_id: int) -> tuple[list[dict[str, Any]], int]:
+    """(the records a standby mirrors into its log, how many it refused): each must be a valid event
+    record (`service.events.parse_record`) with an integer id from 1 to `upto_id`, the last event id
+    the current primary's replicas announced. A record the primary never announced (a forged
+    `{"id": 1000000000, ...}` on apc/<id>/events) would move the pair's numbering: refused."""
+    accepted, refused = [], 0
+    for rec in records:
+        rid = rec.get("id") if isinstance(rec, dict) else None
+        ok = type(rid) is int and 1 <= rid <= upto_id
+        if ok:
+            try:
+                parse_record(rec)
+            except ValidationError:
+                ok = False
+        if ok:
+            accepted.append(rec)
+        else:
+            refused += 1
+    return accepted, refused
 
 
 def may_take_over(others_alive: bool, quiet_since: float | None, now: float, wait_s: float) -> bool:

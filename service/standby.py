@@ -41,7 +41,7 @@ from pydantic import ValidationError
 from service.bus import BusError
 from service.config import ServiceConfig
 from service.events import RoleChanged, record
-from service.redundancy import Replica, RolePolicy, may_take_over
+from service.redundancy import Replica, RolePolicy, may_take_over, mirrorable
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
@@ -115,6 +115,7 @@ class Pair:
         self.replicas = 0
         self.retakes = 0  # takeovers after a step-down whose newer commander gave no sign of life
         self.replicas_refused = 0
+        self.events_refused = 0  # records not mirrored: invalid, or an id the primary never announced
         self.takeovers = 0
         self.step_downs = 0
         self.last_refusal: str | None = None
@@ -224,18 +225,28 @@ class Pair:
             if rep.state is not None:
                 self._replica, self._replica_wall = rep, time.time()
             self._cond.notify_all()
-        if rep.events:
-            self.ctl.writer.mirror(rep.events)
+        self._mirror(rep.events)
 
     def _on_event(self, payload: bytes) -> None:
         if self.policy.role != "standby":
             return
         try:
             rec = json.loads(payload)
-            if isinstance(rec, dict) and isinstance(rec.get("id"), int):
-                self.ctl.writer.mirror([rec])
         except ValueError:
+            rec = None
+        self._mirror([rec])
+
+    def _mirror(self, records: list[Any]) -> None:
+        """Mirror what `redundancy.mirrorable` admits; count the rest."""
+        if not records:
             return
+        with self._cond:
+            upto = self._primary_last_id
+        accepted, refused = mirrorable(records, upto)
+        with self._cond:
+            self.events_refused += refused
+        if accepted:
+            self.ctl.writer.mirror(accepted)
 
     def _on_command(self, payload: bytes) -> None:
         try:
@@ -431,6 +442,7 @@ class Pair:
         return self.policy.as_status() | {
             "takeovers": self.takeovers, "step_downs": self.step_downs, "replicas": self.replicas,
             "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer), "retakes": self.retakes,
+            "events_refused": self.events_refused,
             "seen_epoch": self.policy.seen}
 
 

@@ -11,7 +11,8 @@ import pytest
 from plant_emulator.csth import CsthConfig, CsthPlant
 from service import model as model_io
 from service.config import ServiceConfig
-from service.redundancy import EpochFence, RedundancySettings, Replica, RolePolicy, may_take_over
+from service.events import ModeChanged, record
+from service.redundancy import EpochFence, RedundancySettings, Replica, RolePolicy, may_take_over, mirrorable
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
@@ -91,6 +92,24 @@ def test_a_standby_takes_over_when_no_commander_shows_itself():
     # forged command): it re-takes once `wait` passed since the last sign of it, never before.
     for quiet_since in (90.0, 97.5, 98.0, 98.5, 99.9):
         assert may_take_over(False, quiet_since, now=100.0, wait_s=wait) == (100.0 - quiet_since >= wait)
+
+
+def test_a_standby_mirrors_only_valid_records_the_primary_announced():
+    def ev(i: int) -> dict:
+        return {"id": i} | record(ModeChanged(t_s=float(i), scan=i, previous="auto", mode="manual"))
+
+    good = [ev(1), ev(2), ev(3)]
+    forged = [{"id": 1_000_000_000, "kind": "bogus"}, ev(1_000_000_000), {"id": "4"} | ev(4), ev(0), "x", None]
+    accepted, refused = mirrorable([*good, *forged], upto_id=3)
+    # Independently: only the records whose id is an int within 1..3 and that are events.
+    assert accepted == good and refused == len(forged) == 6
+    assert mirrorable([ev(4)], upto_id=3) == ([], 1)  # not (yet) announced by a replica
+    # A replica's last_event_id is the last of the consecutive ids of the events it carries.
+    Replica(instance="a", epoch=1, last_event_id=3, events=good)
+    Replica(instance="a", epoch=1, last_event_id=1_000, events=[])  # a state-only replica
+    for events, last in ((good, 1_000_000_000), ([ev(1), ev(3)], 3), ([ev(5)], 4)):
+        with pytest.raises(ValueError, match="consecutive"):
+            Replica(instance="a", epoch=1, last_event_id=last, events=events)
 
 
 def test_roles_and_epochs():
