@@ -36,6 +36,9 @@ class OpReply(BaseModel):
     reason: str = Field(description="what was done, or why it was refused")
     durable: bool = Field(description="the change (state and events) was on disk before the reply "
                           "(false: the disk did not confirm within 2 s; the change is in force)")
+    replicated: bool | None = Field(None, description="a hot-standby pair: the standby acknowledged the "
+                                    "change (false: a standby is present but did not within sync_wait_s, or "
+                                    "refuses the primary's replicas; absent: a single service, or no standby)")
 
 
 class RedundancyStatus(BaseModel):

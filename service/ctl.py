@@ -24,7 +24,9 @@ Exit codes:
   2  usage or configuration error (bad arguments, unreadable --config, the Zenoh session cannot open)
   3  no reply, and the service is not running (its liveliness token apc/<id>/alive is not seen;
      events: the token is not seen before it listens)
-  4  applied, but not durable: the service did not confirm the change on disk within 2 s
+  4  applied, but not durable: the service did not confirm the change on disk within 2 s, or (a
+     hot-standby pair) the standby did not acknowledge it within sync_wait_s ("replicated": false:
+     in force on the primary, lost if it dies before the standby catches up)
   5  no reply although the service is running: this identity may not send on that key (the
      router drops what its access control denies), or the service is not answering
 """
@@ -261,12 +263,15 @@ def send(link: Link, keys: Keys, request: dict[str, Any], role: str, timeout: fl
     if as_json:
         print(json.dumps(replies[0] if len(replies) == 1 else replies))
     if applied:
-        durable = all(r.get("durable") is True for r in applied)
+        on_disk = all(r.get("durable") is True for r in applied)
+        replicated = all(r.get("replicated") is not False for r in applied)  # absent/None: no standby
         if not as_json:
             for r in applied:
-                print(f"applied: {safe(r.get('reason', ''))}" + ("" if durable else
-                      " (not confirmed on disk within 2 s: in force, but a crash now could lose it)"))
-        return EXIT_APPLIED if durable else EXIT_NOT_DURABLE
+                print(f"applied: {safe(r.get('reason', ''))}" + ("" if on_disk else
+                      " (not confirmed on disk within 2 s: in force, but a crash now could lose it)")
+                      + ("" if replicated else " (the standby did not acknowledge it: in force on the primary, "
+                         "lost if the primary dies before the standby has it)"))
+        return EXIT_APPLIED if on_disk and replicated else EXIT_NOT_DURABLE
     if not as_json:
         for r in replies:
             print(f"rejected: {safe(r.get('reason', ''))}", file=sys.stderr)

@@ -39,7 +39,7 @@ from service import model as model_io
 from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
 from service.errors import describe
-from service.events import Restarted, ScanError, WatchdogStall, clip
+from service.events import Restarted, ScanError, StandbyUnsynced, WatchdogStall, clip
 from service.intake import Freshness, MeasurementInbox
 from service.ops import ROLE_RANK, Role, parse_op
 from service.redundancy import RedundancySettings
@@ -184,7 +184,13 @@ class Controller:
         self.writer.submit(state, events, durable=True, done=done)
         reply["durable"] = done.wait(self.DURABLE_WAIT_S)
         if self.pair is not None and reply["accepted"]:
-            self.pair.confirm()  # the standby has it before the operator hears "accepted"
+            # The standby has it before the operator hears "accepted"; if it does not, the reply says so.
+            reply["replicated"] = self.pair.confirm()
+            if reply["replicated"] is False:
+                self._report(StandbyUnsynced(
+                    t_s=self.sup.last_t_s, scan=self.sup.counters.scans, instance=self.pair.policy.instance,
+                    last_event_id=self.log.last_id, reason="the standby did not acknowledge an accepted request "
+                    f"within {self.config.redundancy.sync_wait_s:g} s: lost if this primary dies before it has it"))
         for ev in events:
             self.sink.event(trace_event(ev, self.sup.counters.scans, self.sup.last_t_s))
         return json.dumps(reply).encode()

@@ -180,9 +180,21 @@ class RoleChanged(_ServiceEvent):
     reason: str
 
 
+class StandbyUnsynced(_ServiceEvent):
+    """A pair's standby does not have what the primary wrote (service.standby): an accepted request
+    it did not acknowledge (logged by the primary), or a replica it refused (its own role log)."""
+
+    kind: Literal["standby_unsynced"] = "standby_unsynced"
+    level: Literal["WARN"] = "WARN"
+    instance: str = Field(description="the instance that reports it")
+    last_event_id: int = Field(description="the primary's last event id concerned")
+    reason: str
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
-    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged
+    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged \
+    | StandbyUnsynced
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

@@ -98,6 +98,10 @@ class Pair:
         self.buffer: deque[Measurement] = deque(maxlen=BUFFER_SAMPLES)
         self._cond = threading.Condition()  # guards what Zenoh's callbacks set
         self._others: set[str] = set()  # other instances holding the primary token
+        self._instances: set[str] = set()  # other live instances (their apc/<id>/instance/<name> tokens)
+        # The primary's view of its standby: whether the last accepted request was acknowledged (None: no
+        # request yet, or no standby).
+        self.standby_in_sync: bool | None = None
         self._replica: Replica | None = None  # the newest replica with a state, not yet followed
         self._replica_wall = 0.0  # when the followed state arrived (time.time())
         self._followed_wall: float | None = None
@@ -136,6 +140,7 @@ class Pair:
         bus.on_payload(keys.stale, self._on_stale)
         name_key = f"{keys.instance}/{self.policy.instance}"
         bus.on_liveliness(name_key, self._on_name_token)
+        bus.on_liveliness(f"{keys.instance}/*", self._on_instance_token)
         bus.on_liveliness(f"{keys.primary}/*", self._on_primary_token)
         with self._cond:
             self._cond.wait_for(lambda: bool(self._others) or self._name_taken, timeout=self.settings.startup_wait_s)
@@ -173,6 +178,13 @@ class Pair:
                 self._others.discard(instance)
                 self._quiet_since = None  # the primary this instance yielded to is gone: it may take over
             self._cond.notify_all()
+
+    def _on_instance_token(self, key: str, alive: bool) -> None:
+        instance = key.rsplit("/", 1)[-1]
+        if instance == self.policy.instance:
+            return
+        with self._cond:
+            (self._instances.add if alive else self._instances.discard)(instance)
 
     def _on_name_token(self, _key: str, alive: bool) -> None:
         with self._cond:
@@ -420,14 +432,19 @@ class Pair:
                       last_event_id=self.ctl.log.last_id, state=state, events=records)
         self.replica_pub.put(rep.model_dump_json().encode())
 
-    def confirm(self) -> bool:
-        """An accepted request (its replica sent): whether the standby acknowledged it (True also
-        when there is no standby to wait for; `sync_wait_s` at most)."""
-        if self.policy.role != "primary":
-            return True
+    def confirm(self) -> bool | None:
+        """An accepted request (its replica sent): whether the standby acknowledged it within
+        `sync_wait_s` (False: a standby is present — its instance token is alive — but did not, or
+        refuses the replicas), or None when there is no standby to wait for."""
+        with self._cond:
+            standby = bool(self._instances)
+        if self.policy.role != "primary" or not standby:
+            return None
         payload = json.dumps({"last_event_id": self.ctl.log.last_id}).encode()
         replies = self.bus.query(self.ctl.keys.standby_sync, payload, timeout=self.settings.sync_wait_s)
-        return all(json.loads(r).get("ok") for r in replies)
+        ok = bool(replies) and all(json.loads(r).get("ok") is True for r in replies)
+        self.standby_in_sync = ok
+        return ok
 
     def _on_sync(self, payload: bytes) -> bytes:
         try:
@@ -442,7 +459,7 @@ class Pair:
         return self.policy.as_status() | {
             "takeovers": self.takeovers, "step_downs": self.step_downs, "replicas": self.replicas,
             "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer), "retakes": self.retakes,
-            "events_refused": self.events_refused,
+            "events_refused": self.events_refused, "standby_in_sync": self.standby_in_sync,
             "seen_epoch": self.policy.seen}
 
 

@@ -110,11 +110,17 @@ OUTCOMES = [
     # A standby answering beside the primary: applied by one is applied.
     ([{"accepted": False, "reason": "standby", "durable": True},
       {"accepted": True, "reason": "setpoint level = 12.5", "durable": True}], True, ctl.EXIT_APPLIED, "applied"),
+    # A pair's primary whose standby did not acknowledge: in force, but not safe from its death.
+    ([{"accepted": True, "reason": "setpoint level = 12.5", "durable": True, "replicated": False}], True,
+     ctl.EXIT_NOT_DURABLE, "the standby did not acknowledge it"),
+    ([{"accepted": True, "reason": "setpoint level = 12.5", "durable": True, "replicated": True}], True,
+     ctl.EXIT_APPLIED, "applied"),
 ]
 
 
 @pytest.mark.parametrize(("replies", "alive", "code", "says"), OUTCOMES,
-                         ids=["applied", "not-durable", "rejected", "absent", "no-answer", "two-replies"])
+                         ids=["applied", "not-durable", "rejected", "absent", "no-answer", "two-replies",
+                              "not-replicated", "replicated"])
 def test_exit_code_and_message_of_each_outcome(replies, alive, code, says, capsys) -> None:
     link = FakeLink(replies, alive)
     assert ctl.execute(_args("set-setpoint", "level", "12.5", "--role", "engineer"), link, KEYS) == code

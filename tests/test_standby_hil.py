@@ -269,7 +269,8 @@ def test_kill_after_accepted_request_and_rejoin(tmp_path, free_port):
         replies = pair.watch.bus.query(KEYS.ops, b'{"op": "set_setpoint", "signal": "level", "value": 12.3}')
         assert len(replies) == 1 and len(pair.watch.bus.query(KEYS.status)) == 1
         reply = json.loads(replies[0])
-        assert reply["accepted"] and reply["durable"]
+        assert reply["accepted"] and reply["durable"] and reply["replicated"] is True
+        assert pair.primary()["redundancy"]["standby_in_sync"] is True
         pair.kill("a")
         status = pair.primary()
         assert status["redundancy"]["instance"] == "b" and status["redundancy"]["role"] == "primary"
