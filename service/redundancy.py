@@ -17,6 +17,8 @@ The daemon's side (Zenoh keys, scopes, the standby's scan) is `service.standby`.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import socket
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -74,6 +76,8 @@ class Replica(BaseModel):
     last_event_id: Epoch
     state: dict[str, Any] | None = None
     events: list[dict[str, Any]] = Field(default_factory=list)
+    # What the pair must share beyond the state's fingerprint (`pair_digest`); None: refused.
+    pair_digest: dict[str, str] | None = None
 
     @model_validator(mode="after")
     def _events_end_at_last_id(self) -> Replica:
@@ -179,6 +183,37 @@ class RolePolicy:
 
     def as_status(self) -> dict[str, Any]:
         return {"role": self.role, "epoch": self.epoch, "instance": self.instance}
+
+
+# Configuration sections that are the instance's own, not the pair's: where it keeps its state, how it
+# reaches the bus, its trace, its log's size, its name; and the model's path (its content is in the
+# state's fingerprint).
+PER_INSTANCE = frozenset({"state_dir", "zenoh", "rerun", "eventlog", "redundancy", "model"})
+
+
+def pair_digest(config: dict[str, Any]) -> dict[str, str]:
+    """Per section of the service configuration (`ServiceConfig.model_dump(mode="json")`), a digest:
+    what the two instances must share for the standby's command to be the primary's — the controller
+    tuning (weights, horizons, formulation), limits, setpoints, FTCS, fallback, alarms, period …
+    — beyond the retained state's fingerprint (which leaves tuning out: a restart may change it)."""
+    return {k: hashlib.sha256(json.dumps(v, sort_keys=True, default=str).encode()).hexdigest()[:16]
+            for k, v in sorted(config.items()) if k not in PER_INSTANCE}
+
+
+def replica_refusal(rep: Replica, digest: dict[str, str], fingerprint: dict[str, str]) -> str | None:
+    """Why a standby must not follow (nor acknowledge) this replica, or None: its configuration
+    sections or its state's fingerprint differ from this instance's."""
+    if rep.pair_digest is None:
+        return f"replica from {rep.instance} carries no pair digest"
+    differ = sorted(k for k in digest.keys() | rep.pair_digest.keys() if digest.get(k) != rep.pair_digest.get(k))
+    if differ:
+        return (f"{rep.instance}'s configuration differs in {', '.join(differ)}: the pair must share it "
+                "(docs/availability.md)")
+    kept = rep.state.get("fingerprint") if rep.state is not None else None
+    if isinstance(kept, dict) and kept != fingerprint:
+        changed = sorted(k for k in fingerprint if kept.get(k) != fingerprint[k])
+        return f"{rep.instance}'s state was written for another {', '.join(changed) or 'fingerprint'}"
+    return None
 
 
 def mirrorable(records: Iterable[Any], upto_id: int) -> tuple[list[dict[str, Any]], int]:

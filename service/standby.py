@@ -36,12 +36,13 @@ import time
 from collections import deque
 from typing import TYPE_CHECKING, Any, Protocol
 
+import numpy as np
 from pydantic import ValidationError
 
 from service.bus import BusError
 from service.config import ServiceConfig
-from service.events import RoleChanged, record
-from service.redundancy import Replica, RolePolicy, may_take_over, mirrorable
+from service.events import RoleChanged, StandbyUnsynced, record
+from service.redundancy import Replica, RolePolicy, may_take_over, mirrorable, pair_digest, replica_refusal
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
@@ -106,13 +107,21 @@ class Pair:
         self._replica_wall = 0.0  # when the followed state arrived (time.time())
         self._followed_wall: float | None = None
         self._primary_last_id = 0  # the primary's last event id, as its replicas say
+        # The standby's acknowledgement: the last event id of the newest replica it accepted, and
+        # whether it follows the primary (False after a refused replica: no acknowledgement).
+        self._synced_id = 0
+        self._in_sync = False
+        self.digest = pair_digest(ctl.config.model_dump(mode="json"))
         self._followed_epoch = 0  # the epoch of the primary whose replicas it follows
         self._step_down: str | None = None
         # Stepped down for a newer epoch: the last sign of that commander (the step-down, its command,
         # the plant applying its epoch at a later step), or None. No takeover while signs keep coming
         # (`redundancy.may_take_over`); none for `startup_wait_s` and no token: it re-takes.
         self._quiet_since: float | None = None
-        self._plant_epoch_step: tuple[int, int] | None = None  # (newest epoch, its last step) at the plant
+        self._plant_epoch_step: tuple[int, int] | None = None
+        # The newest epoch's last command seen on plant/<id>/cmd: what a takeover that restored no
+        # replica holds through fallback (the plant's inputs now), as a restart holds its retained one.
+        self._plant_command: tuple[int, dict[str, float]] | None = None  # (newest epoch, its last step) at the plant
         # During attach: whether another live instance holds this instance's name (None: checked).
         self._name_taken: bool | None = False
         self._closed = threading.Event()
@@ -226,18 +235,40 @@ class Pair:
             return
         if rep.instance == self.policy.instance:
             return
+        refusal = replica_refusal(rep, self.digest, self.ctl.sup.fingerprint)
         with self._cond:
             self._observe(rep.epoch, rep.instance, time.time())
             # A standby follows the newest primary: not one of an older epoch that has yet to step down.
             if self.policy.role != "standby" or rep.epoch < self._followed_epoch:
                 return
             self._followed_epoch = rep.epoch
-            self.replicas += 1
-            self._primary_last_id = max(self._primary_last_id, rep.last_event_id)
-            if rep.state is not None:
-                self._replica, self._replica_wall = rep, time.time()
+            self._primary_last_id = max(self._primary_last_id, rep.last_event_id)  # numbering, followed or not
+            if refusal is None:
+                self.replicas += 1
+                if rep.state is not None:  # a state it can follow (an events-only replica proves nothing)
+                    self._in_sync = True
+                    self._replica, self._replica_wall = rep, time.time()
+                if self._in_sync:
+                    self._synced_id = max(self._synced_id, rep.last_event_id)
+            else:
+                self.replicas_refused += 1
+                self._in_sync = False
             self._cond.notify_all()
+        if refusal is not None:
+            self._refused(refusal)
         self._mirror(rep.events)
+
+    def _refused(self, reason: str) -> None:
+        """A replica this standby cannot follow: no acknowledgement; said once per reason (stderr,
+        `standby_unsynced` in its role log), and in its status (`last_refusal`)."""
+        with self._cond:
+            new, self.last_refusal = reason != self.last_refusal, reason
+            last = self._primary_last_id
+        if new:
+            print(f"apc serve: standby: {reason}", file=sys.stderr, flush=True)
+            self.role_event(StandbyUnsynced(t_s=self.ctl.sup.last_t_s, scan=self.ctl.sup.counters.scans,
+                                            instance=self.policy.instance, last_event_id=last,
+                                            reason=f"replica refused: {reason}"))
 
     def _on_event(self, payload: bytes) -> None:
         if self.policy.role != "standby":
@@ -268,6 +299,8 @@ class Pair:
         if cmd.epoch is not None and cmd.instance != self.policy.instance:
             with self._cond:
                 self._observe(cmd.epoch, cmd.instance, time.time())
+                if self._plant_command is None or cmd.epoch >= self._plant_command[0]:
+                    self._plant_command = (cmd.epoch, dict(cmd.values))
 
     def _on_stale(self, payload: bytes) -> None:
         try:
@@ -328,10 +361,10 @@ class Pair:
         try:
             self.ctl.sup.restore_hot(rep.state, f"replica from {rep.instance}")
         except ValueError as err:
-            self.replicas_refused += 1
-            if self.last_refusal is None:
-                print(f"apc serve: standby: {err}", file=sys.stderr, flush=True)
-            self.last_refusal = str(err)
+            with self._cond:
+                self.replicas_refused += 1
+                self._in_sync = False
+            self._refused(str(err))
             return
         self._followed_wall = received
         self.ctl.writer.submit(rep.state, [])  # a restarted standby resumes from the newest state
@@ -354,13 +387,23 @@ class Pair:
         # Hot: a recent state, and every sample since it in hand (the first one follows it directly).
         hot = (self._followed_wall is not None and now - self._followed_wall <= self.settings.hot_state_periods * period
                and fresh[0].seq == ctl.sup.last_seq + 1)
+        with self._cond:
+            held = self._plant_command
+        if not hot and not ctl.sup.has_command and held is not None and set(held[1]) == set(ctl.sup.inputs):
+            # Never followed a state (refused, or joined late): hold the plant's inputs, not the model's u0.
+            ctl.sup.last_command = ctl.sup.core.clip_command(np.array([held[1][n] for n in ctl.sup.inputs]))
+            ctl.sup.has_command = True
         if not hot and ctl.sup.mode == "auto" and ctl.sup.has_command:
             ctl.sup.mode = "fallback"  # as after a restart: no command from a state this old
             ctl.sup.core.start_settling()
         with self._cond:
             last_id = self._primary_last_id
         ctl.writer.mirror([], last_id)  # numbering continues after the primary's last event
-        reason = (f"primary gone; {'hot' if hot else 'cold'} state, {len(fresh)} samples caught up")
+        # A cold takeover is a restart: the newest sample only (stepping the supervisor through every
+        # buffered one would count as good scans and leave fallback within this very scan).
+        samples = fresh if hot else fresh[-1:]
+        reason = (f"primary gone; hot state, {len(fresh)} samples caught up" if hot else
+                  f"primary gone; cold state (a restart: through fallback), {len(fresh)} samples buffered")
         if retaken:  # a commander it stepped down for, then never saw: alarm-worthy (role_changed, WARN)
             self.retakes += 1
             reason = (f"re-taken: no sign of the commander of epoch {self.policy.seen} for "
@@ -370,7 +413,7 @@ class Pair:
         # The samples since the state arrived after it: the window starts one period before it.
         ctl.previous_scan_wall = (self._followed_wall if hot else now) - period
         self.buffer.clear()
-        return fresh
+        return samples
 
     # -- roles ---------------------------------------------------------------------------------
 
@@ -429,7 +472,7 @@ class Pair:
         if self.policy.role != "primary":
             return
         rep = Replica(instance=self.policy.instance, epoch=self.policy.epoch,
-                      last_event_id=self.ctl.log.last_id, state=state, events=records)
+                      last_event_id=self.ctl.log.last_id, state=state, events=records, pair_digest=self.digest)
         self.replica_pub.put(rep.model_dump_json().encode())
 
     def confirm(self) -> bool | None:
@@ -451,15 +494,19 @@ class Pair:
             wanted = int(json.loads(payload)["last_event_id"])
         except (ValueError, KeyError, TypeError):
             return b'{"ok": false}'
+        # Acknowledged only once a replica carrying that last event id was accepted (never while the
+        # standby refuses the primary's replicas).
         with self._cond:
-            ok = self._cond.wait_for(lambda: self._primary_last_id >= wanted, timeout=self.settings.sync_wait_s)
-        return json.dumps({"ok": ok, "last_event_id": self._primary_last_id}).encode()
+            ok = self._cond.wait_for(lambda: self._in_sync and self._synced_id >= wanted,
+                                     timeout=self.settings.sync_wait_s)
+            return json.dumps({"ok": ok, "last_event_id": self._synced_id, "refusal": self.last_refusal}).encode()
 
     def status(self) -> dict[str, Any]:
         return self.policy.as_status() | {
             "takeovers": self.takeovers, "step_downs": self.step_downs, "replicas": self.replicas,
             "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer), "retakes": self.retakes,
             "events_refused": self.events_refused, "standby_in_sync": self.standby_in_sync,
+            "in_sync": self._in_sync, "last_refusal": self.last_refusal,
             "seen_epoch": self.policy.seen}
 
 

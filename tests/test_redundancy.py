@@ -4,6 +4,7 @@ and the writer's replication before an accepted request is answered."""
 
 import json
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,16 @@ from plant_emulator.csth import CsthConfig, CsthPlant
 from service import model as model_io
 from service.config import ServiceConfig
 from service.events import ModeChanged, record
-from service.redundancy import EpochFence, RedundancySettings, Replica, RolePolicy, may_take_over, mirrorable
+from service.redundancy import (
+    EpochFence,
+    RedundancySettings,
+    Replica,
+    RolePolicy,
+    may_take_over,
+    mirrorable,
+    pair_digest,
+    replica_refusal,
+)
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
@@ -241,3 +251,24 @@ def test_the_flags_set_the_redundancy_table_and_a_bad_name_is_named():
     assert config_from_args(parser.parse_args([])).redundancy.mode == "single"
     with pytest.raises(ConfigError, match=r"redundancy\.instance"):
         config_from_args(parser.parse_args(["--redundancy", "auto", "--instance", "a b"]))
+
+
+def test_a_standby_refuses_a_replica_of_another_tuning_or_fingerprint():
+    cfg = ServiceConfig()
+    mine = pair_digest(cfg.model_dump(mode="json"))
+    fp = {"model": "m", "plant_id": "csth", "controller": "c", "ftcs": "f"}
+    rep = Replica(instance="a", epoch=1, last_event_id=0, state={"fingerprint": fp}, pair_digest=mine)
+    assert replica_refusal(rep, mine, fp) is None
+    # Per-instance sections may differ: another state directory, another instance name.
+    other_host = cfg.model_copy(update={"state_dir": Path("/elsewhere"),
+                                        "redundancy": RedundancySettings(mode="auto", instance="b")})
+    assert pair_digest(other_host.model_dump(mode="json")) == mine
+    # Another controller tuning (a weight, the horizon) or other limits: refused, naming the section.
+    tuned = cfg.model_copy(update={"controller": cfg.controller.model_copy(
+        update={"prediction_horizon": cfg.controller.prediction_horizon + 1})})
+    theirs = pair_digest(tuned.model_dump(mode="json"))
+    why = replica_refusal(rep.model_copy(update={"pair_digest": theirs}), mine, fp)
+    assert why is not None and "differs in controller" in why
+    assert "no pair digest" in replica_refusal(rep.model_copy(update={"pair_digest": None}), mine, fp)
+    why = replica_refusal(rep, mine, fp | {"ftcs": "other window"})
+    assert why is not None and "ftcs" in why
