@@ -111,7 +111,13 @@ class Controller:
         if self.pair is None:
             self.declare_service_keys(self.bus)
         else:
-            self.pair.attach(bus)  # type: ignore[arg-type]  # a pair runs in its own `Daemon` (a Bus)
+            try:
+                self.pair.attach(bus)  # type: ignore[arg-type]  # a pair runs in its own `Daemon` (a Bus)
+            except BaseException:  # refused (another instance of this name): the writer must not keep it alive
+                self.writer.close()
+                self.pair.close()
+                self.bus.close()
+                raise
         self.bus.token(self.keys.apc_alive)
         hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
         self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)

@@ -78,6 +78,9 @@ class Replica(BaseModel):
     events: list[dict[str, Any]] = Field(default_factory=list)
     # What the pair must share beyond the state's fingerprint (`pair_digest`); None: refused.
     pair_digest: dict[str, str] | None = None
+    # The sender's Zenoh session id: two instances of one name (which the instance token refuses at
+    # start) still tell apart at run time.
+    session: str | None = None
 
     @model_validator(mode="after")
     def _events_end_at_last_id(self) -> Replica:

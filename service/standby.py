@@ -129,6 +129,7 @@ class Pair:
         self.retakes = 0  # takeovers after a step-down whose newer commander gave no sign of life
         self.replicas_refused = 0
         self.events_refused = 0  # records not mirrored: invalid, or an id the primary never announced
+        self.twins_seen = 0  # replicas of another session with this instance's name
         self.takeovers = 0
         self.step_downs = 0
         self.last_refusal: str | None = None
@@ -141,6 +142,7 @@ class Pair:
         if not hasattr(bus, "scope"):
             raise ValueError("[redundancy] mode = \"auto\": one controller per process (not in a fleet)")
         self.bus = bus
+        self._zid = bus.zid  # before the callbacks that compare with it
         keys = self.ctl.keys
         self.replica_pub = bus.publisher(keys.retained)
         bus.on_payload(keys.retained, self._on_replica)
@@ -234,6 +236,8 @@ class Pair:
                 self.replicas_refused += 1
             return
         if rep.instance == self.policy.instance:
+            if rep.session is not None and rep.session != self._zid:
+                self._twin(rep.session)
             return
         refusal = replica_refusal(rep, self.digest, self.ctl.sup.fingerprint)
         with self._cond:
@@ -257,6 +261,20 @@ class Pair:
         if refusal is not None:
             self._refused(refusal)
         self._mirror(rep.events)
+
+    def _twin(self, session: str) -> None:
+        """Another live instance of this name commands (its replica): an error. The one of the larger
+        Zenoh id steps down and stays down while the twin's replicas keep coming."""
+        with self._cond:
+            if self._zid < session:
+                return
+            reason = (f"error: another instance named {self.policy.instance!r} (Zenoh id {session}) is primary; "
+                      "each instance of a pair needs its own name (--instance; with systemd, a unique host name)")
+            if self.policy.role == "primary" and self._step_down is None:
+                self._step_down = reason
+            elif self._quiet_since is not None:
+                self._quiet_since = time.time()
+            self.twins_seen += 1
 
     def _refused(self, reason: str) -> None:
         """A replica this standby cannot follow: no acknowledgement; said once per reason (stderr,
@@ -472,7 +490,8 @@ class Pair:
         if self.policy.role != "primary":
             return
         rep = Replica(instance=self.policy.instance, epoch=self.policy.epoch,
-                      last_event_id=self.ctl.log.last_id, state=state, events=records, pair_digest=self.digest)
+                      last_event_id=self.ctl.log.last_id, state=state, events=records, pair_digest=self.digest,
+                      session=self._zid)
         self.replica_pub.put(rep.model_dump_json().encode())
 
     def confirm(self) -> bool | None:
@@ -507,6 +526,7 @@ class Pair:
             "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer), "retakes": self.retakes,
             "events_refused": self.events_refused, "standby_in_sync": self.standby_in_sync,
             "in_sync": self._in_sync, "last_refusal": self.last_refusal,
+            "twins_seen": self.twins_seen,
             "seen_epoch": self.policy.seen}
 
 

@@ -311,6 +311,22 @@ def test_kill_after_accepted_request_and_rejoin(tmp_path, free_port):
     assert "op_applied" in kinds and kinds[-1] != "restarted"
 
 
+def test_a_second_instance_of_the_same_name_refuses_to_start(tmp_path, free_port):
+    pair = Pair(tmp_path, f"tcp/127.0.0.1:{free_port()}")
+    try:
+        pair.start("a")
+        assert pair.primary()["redundancy"]["instance"] == "a"
+        clone = subprocess.run(
+            [*APC, "serve", "--config", str(pair.config), "--redundancy", "auto", "--instance", "a",
+             "--time-scale", str(SCALE), "--state-dir", str(tmp_path / "state-clone"),
+             "--connect", pair.endpoint, "--no-multicast"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        plant = pair.plant()
+    finally:
+        pair.close()
+    assert clone.returncode == 2 and "another instance named 'a' is running" in clone.stderr, clone.stderr
+    assert plant["steps_with_two_commanders"] == 0 and set(plant["applied_by_epoch"]) == {"1"}
+
+
 def test_split_resolved_without_two_commanders(tmp_path, free_port):
     """Each instance a client of its own router (A, B), the two routers linked through a third (L),
     the emulator a peer of both A and B (a peer forwards nothing between them). Killing L cuts the
