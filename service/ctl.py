@@ -422,7 +422,19 @@ def execute(args: argparse.Namespace, link: Link, keys: Keys) -> int:
             return EXIT_REJECTED
         print(json.dumps(status["alarms"]) if args.json else format_alarms(status["alarms"]))
         return EXIT_APPLIED
-    print(json.dumps(status) if args.json else format_status(status))
+    # One of a hot-standby pair: the standby answers its own key; both instances are shown (role, epoch).
+    standbys = []
+    if status.get("redundancy", {}).get("role") in ("primary", "standby"):
+        standbys = _replies(link.query(keys.standby_status, b"", min(args.timeout, 2.0)))
+    if args.json:
+        print(json.dumps(status | {"standby": standbys} if standbys else status))
+    else:
+        print(format_status(status))
+        for sb in standbys:
+            r = sb.get("redundancy", {})
+            print(f"standby {_num(r.get('instance'))}: {_num(r.get('role'))} (epoch {_num(r.get('epoch'))}), "
+                  f"in sync {_num(r.get('in_sync'))}, mode {_num(sb.get('mode'))}"
+                  + (f", refuses replicas: {safe(r['last_refusal'])}" if r.get("last_refusal") else ""))
     return EXIT_APPLIED
 
 

@@ -130,6 +130,30 @@ def test_exit_code_and_message_of_each_outcome(replies, alive, code, says, capsy
                           True)]
 
 
+class PairLink(FakeLink):
+    """A pair: the primary answers apc/<id>/status, the standby apc/<id>/standby/status."""
+
+    def __init__(self, primary: dict, standby: dict) -> None:
+        super().__init__([], alive=True)
+        self.by_key = {KEYS.status: [primary], KEYS.standby_status: [standby]}
+
+    def query(self, key: str, payload: bytes = b"", timeout: float = 2.0, *, identify: bool = False) -> list[bytes]:
+        self.sent.append((key, payload, identify))
+        return [json.dumps(r).encode() for r in self.by_key.get(key, [])]
+
+
+def test_status_of_a_pair_shows_both_instances(capsys) -> None:
+    primary = {"plant_id": "csth", "mode": "auto", "redundancy": {"role": "primary", "epoch": 3, "instance": "a"}}
+    standby = {"plant_id": "csth", "mode": "auto", "redundancy": {"role": "standby", "epoch": 2, "instance": "b",
+                                                                  "in_sync": False, "last_refusal": "ftcs differs"}}
+    assert ctl.execute(_args("status"), PairLink(primary, standby), KEYS) == ctl.EXIT_APPLIED
+    out = capsys.readouterr().out
+    assert "primary (epoch 3, a)" in out and "standby b: standby (epoch 2), in sync no" in out
+    assert "refuses replicas: ftcs differs" in out
+    assert ctl.execute(_args("status", "--json"), PairLink(primary, standby), KEYS) == ctl.EXIT_APPLIED
+    assert json.loads(capsys.readouterr().out) == primary | {"standby": [standby]}
+
+
 def test_the_role_picks_the_key_and_an_underprivileged_request_is_still_sent(capsys) -> None:
     link = FakeLink([{"accepted": False, "reason": "not permitted: set_ftcs needs the engineer role",
                       "durable": True}], alive=True)
