@@ -191,10 +191,21 @@ class StandbyUnsynced(_ServiceEvent):
     reason: str
 
 
+class ClockSkew(_ServiceEvent):
+    """A pair's standby finds the plant's samples outside its freshness window while it follows
+    (service.standby): its clock and the plant's disagree, and at a takeover it would refuse them."""
+
+    kind: Literal["clock_skew"] = "clock_skew"
+    level: Literal["WARN"] = "WARN"
+    instance: str
+    offset_s: float = Field(description="the newest sample's wall_time minus this host's clock")
+    allowance_s: float = Field(description="how far ahead (or, beyond a period, behind) a sample may be")
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
     | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged \
-    | StandbyUnsynced
+    | StandbyUnsynced | ClockSkew
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

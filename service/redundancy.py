@@ -240,6 +240,17 @@ def mirrorable(records: Iterable[Any], upto_id: int) -> tuple[list[dict[str, Any
     return accepted, refused
 
 
+def clock_offset(walls: Iterable[float | None], now: float, period_s: float, allowance_s: float) -> float | None:
+    """The newest sample's `wall_time` minus `now` when it is outside the window a scan accepts
+    (ahead by more than `allowance_s`, or older than a period plus it): the two clocks disagree
+    and a takeover would refuse every sample as stale or future. None: in the window, or no time."""
+    known = [w for w in walls if w is not None]
+    if not known:
+        return None
+    offset = max(known) - now
+    return offset if offset > allowance_s or offset < -(period_s + allowance_s) else None
+
+
 def may_take_over(others_alive: bool, quiet_since: float | None, now: float, wait_s: float) -> bool:
     """Whether a standby takes the primary role: no other primary token alive, and, if it stepped
     down for a newer epoch, nothing of that commander (its command on plant/<id>/cmd, the plant's

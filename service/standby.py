@@ -41,8 +41,16 @@ from pydantic import ValidationError
 
 from service.bus import BusError
 from service.config import ServiceConfig
-from service.events import RoleChanged, StandbyUnsynced, record
-from service.redundancy import Replica, RolePolicy, may_take_over, mirrorable, pair_digest, replica_refusal
+from service.events import ClockSkew, RoleChanged, StandbyUnsynced, record
+from service.redundancy import (
+    Replica,
+    RolePolicy,
+    clock_offset,
+    may_take_over,
+    mirrorable,
+    pair_digest,
+    replica_refusal,
+)
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
@@ -130,6 +138,7 @@ class Pair:
         self.replicas_refused = 0
         self.events_refused = 0  # records not mirrored: invalid, or an id the primary never announced
         self.twins_seen = 0  # replicas of another session with this instance's name
+        self.clock_offset_s: float | None = None  # the plant's samples off this clock's window (a standby)
         self.takeovers = 0
         self.step_downs = 0
         self.last_refusal: str | None = None
@@ -353,6 +362,7 @@ class Pair:
                 self._quiet_since = time.time()
             self._enter_standby("primary", reason)
         self.buffer.extend(samples)
+        self._check_clock(samples)
         self._follow()
         self._persist_seen()
         with self._cond:
@@ -389,6 +399,20 @@ class Pair:
         last = self.ctl.sup.last_seq
         while self.buffer and self.buffer[0].seq <= last:
             self.buffer.popleft()
+
+    def _check_clock(self, samples: list[Measurement]) -> None:
+        """While following: warn (once per episode, `clock_skew`) when the plant's samples fall outside
+        the freshness window of this host's clock, before a takeover would refuse them."""
+        ctl = self.ctl
+        offset = clock_offset((s.wall_time for s in samples), time.time(), ctl.period_wall, ctl.age_allowance_s)
+        if samples and (offset is None) != (self.clock_offset_s is None):
+            if offset is not None:
+                self.role_event(ClockSkew(t_s=ctl.sup.last_t_s, scan=ctl.sup.counters.scans,
+                                          instance=self.policy.instance, offset_s=offset,
+                                          allowance_s=ctl.age_allowance_s))
+                print(f"apc serve: standby: the plant's samples are {offset:+.3f} s off this host's clock "
+                      f"(allowed {ctl.age_allowance_s:g} s): a takeover would refuse them", file=sys.stderr, flush=True)
+            self.clock_offset_s = offset
 
     def _persist_seen(self) -> None:
         """Persist the highest epoch seen when it grew (before this instance could take over with it)."""
@@ -526,7 +550,7 @@ class Pair:
             "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer), "retakes": self.retakes,
             "events_refused": self.events_refused, "standby_in_sync": self.standby_in_sync,
             "in_sync": self._in_sync, "last_refusal": self.last_refusal,
-            "twins_seen": self.twins_seen,
+            "twins_seen": self.twins_seen, "clock_offset_s": self.clock_offset_s,
             "seen_epoch": self.policy.seen}
 
 

@@ -12,12 +12,13 @@ import pytest
 from plant_emulator.csth import CsthConfig, CsthPlant
 from service import model as model_io
 from service.config import ServiceConfig
-from service.events import ModeChanged, record
+from service.events import ClockSkew, ModeChanged, record
 from service.redundancy import (
     EpochFence,
     RedundancySettings,
     Replica,
     RolePolicy,
+    clock_offset,
     may_take_over,
     mirrorable,
     pair_digest,
@@ -272,3 +273,15 @@ def test_a_standby_refuses_a_replica_of_another_tuning_or_fingerprint():
     assert "no pair digest" in replica_refusal(rep.model_copy(update={"pair_digest": None}), mine, fp)
     why = replica_refusal(rep, mine, fp | {"ftcs": "other window"})
     assert why is not None and "ftcs" in why
+
+
+def test_a_standby_sees_a_clock_skew_before_a_takeover_needs_its_clock():
+    period, allowance = 1.0, 2.0
+    now = 1000.0
+    assert clock_offset([None], now, period, allowance) is None
+    # The newest sample counts (an older one only had a longer way). Window: [now - 3, now + 2].
+    for newest, outside in ((now, False), (now - 0.5, False), (now + 2.0, False), (now - 3.0, False),
+                            (now + 5.0, True), (now - 3.5, True)):
+        got = clock_offset([now - 20.0, newest, None], now, period, allowance)
+        assert (got is not None) == outside and (got is None or got == newest - now)
+    ClockSkew(t_s=0.0, scan=0, instance="b", offset_s=5.0, allowance_s=allowance)  # the event it raises
