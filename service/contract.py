@@ -36,6 +36,9 @@ class OpReply(BaseModel):
     reason: str = Field(description="what was done, or why it was refused")
     durable: bool = Field(description="the change (state and events) was on disk before the reply "
                           "(false: the disk did not confirm within 2 s; the change is in force)")
+    replicated: bool | None = Field(None, description="a hot-standby pair: the standby acknowledged the "
+                                    "change (false: a standby is present but did not within sync_wait_s, or "
+                                    "refuses the primary's replicas; absent: a single service, or no standby)")
 
 
 class RedundancyStatus(BaseModel):
@@ -133,8 +136,10 @@ KEYS: dict[str, tuple[str, str, str]] = {
     "apc/<id>/standby/sync": ("{last_event_id} → {ok, last_event_id}", "a pair's standby",
                               "queryable: the primary waits for it before answering an accepted request"),
     "plant/<id>/stale": ("StaleCommand", "plant (emulator, OPC UA bridge)", "put, per command of an older epoch"),
-    "plant/<id>/status": ("{applied, epoch, stale_commands, steps_with_two_epochs, handover_steps, …}", "emulator",
-                          "queryable: the command counters"),
+    "apc/<id>/instance/<instance>": ("—", "each instance of a pair", "liveliness token: one instance per name"),
+    "plant/<id>/status": ("{applied, epoch, stale_commands, steps_with_two_epochs, handover_steps, "
+                          "steps_with_two_commanders, steps_by_epoch, …}", "emulator",
+                          "queryable: the command counters (a pair's instances ask it the newest epoch)"),
 }
 
 MESSAGES: dict[str, TypeAdapter[Any]] = {

@@ -39,7 +39,7 @@ from service import model as model_io
 from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
 from service.errors import describe
-from service.events import Restarted, ScanError, WatchdogStall, clip
+from service.events import Restarted, ScanError, StandbyUnsynced, WatchdogStall, clip
 from service.intake import Freshness, MeasurementInbox
 from service.ops import ROLE_RANK, Role, parse_op
 from service.redundancy import RedundancySettings
@@ -111,7 +111,13 @@ class Controller:
         if self.pair is None:
             self.declare_service_keys(self.bus)
         else:
-            self.pair.attach(bus)  # type: ignore[arg-type]  # a pair runs in its own `Daemon` (a Bus)
+            try:
+                self.pair.attach(bus)  # type: ignore[arg-type]  # a pair runs in its own `Daemon` (a Bus)
+            except BaseException:  # refused (another instance of this name): the writer must not keep it alive
+                self.writer.close()
+                self.pair.close()
+                self.bus.close()
+                raise
         self.bus.token(self.keys.apc_alive)
         hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
         self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
@@ -184,7 +190,13 @@ class Controller:
         self.writer.submit(state, events, durable=True, done=done)
         reply["durable"] = done.wait(self.DURABLE_WAIT_S)
         if self.pair is not None and reply["accepted"]:
-            self.pair.confirm()  # the standby has it before the operator hears "accepted"
+            # The standby has it before the operator hears "accepted"; if it does not, the reply says so.
+            reply["replicated"] = self.pair.confirm()
+            if reply["replicated"] is False:
+                self._report(StandbyUnsynced(
+                    t_s=self.sup.last_t_s, scan=self.sup.counters.scans, instance=self.pair.policy.instance,
+                    last_event_id=self.log.last_id, reason="the standby did not acknowledge an accepted request "
+                    f"within {self.config.redundancy.sync_wait_s:g} s: lost if this primary dies before it has it"))
         for ev in events:
             self.sink.event(trace_event(ev, self.sup.counters.scans, self.sup.last_t_s))
         return json.dumps(reply).encode()
@@ -224,7 +236,8 @@ class Controller:
                     else (max(self.sup.last_seq, 0), self.sup.last_t_s)
                 self.cmd_pub.put(encode(Command(plant_id=self.config.plant_id, seq=seq, t_s=t_s,
                                                 values=out.command, source="apc",
-                                                epoch=command_epoch_of(self.pair))))
+                                                epoch=command_epoch_of(self.pair),
+                                                instance=None if self.pair is None else self.pair.policy.instance)))
             # The state goes out every scan (so a restart resumes from this scan's command, no
             # bump); fsynced when it changed or every `retain_every_scans`.
             durable = out.retain or self.sup.counters.scans % self.config.retain_every_scans == 0

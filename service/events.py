@@ -180,9 +180,32 @@ class RoleChanged(_ServiceEvent):
     reason: str
 
 
+class StandbyUnsynced(_ServiceEvent):
+    """A pair's standby does not have what the primary wrote (service.standby): an accepted request
+    it did not acknowledge (logged by the primary), or a replica it refused (its own role log)."""
+
+    kind: Literal["standby_unsynced"] = "standby_unsynced"
+    level: Literal["WARN"] = "WARN"
+    instance: str = Field(description="the instance that reports it")
+    last_event_id: int = Field(description="the primary's last event id concerned")
+    reason: str
+
+
+class ClockSkew(_ServiceEvent):
+    """A pair's standby finds the plant's samples outside its freshness window while it follows
+    (service.standby): its clock and the plant's disagree, and at a takeover it would refuse them."""
+
+    kind: Literal["clock_skew"] = "clock_skew"
+    level: Literal["WARN"] = "WARN"
+    instance: str
+    offset_s: float = Field(description="the newest sample's wall_time minus this host's clock")
+    allowance_s: float = Field(description="how far ahead (or, beyond a period, behind) a sample may be")
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
-    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged
+    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged \
+    | StandbyUnsynced | ClockSkew
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

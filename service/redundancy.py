@@ -17,15 +17,19 @@ The daemon's side (Zenoh keys, scopes, the standby's scan) is `service.standby`.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import socket
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from service.events import parse_record
+from service.wire import MAX_EPOCH, Epoch
 
 Role = Literal["single", "primary", "standby"]
-Epoch = Annotated[int, Field(strict=True, ge=0)]
 InstanceName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
 
 
@@ -72,6 +76,21 @@ class Replica(BaseModel):
     last_event_id: Epoch
     state: dict[str, Any] | None = None
     events: list[dict[str, Any]] = Field(default_factory=list)
+    # What the pair must share beyond the state's fingerprint (`pair_digest`); None: refused.
+    pair_digest: dict[str, str] | None = None
+    # The sender's Zenoh session id: two instances of one name (which the instance token refuses at
+    # start) still tell apart at run time.
+    session: str | None = None
+
+    @model_validator(mode="after")
+    def _events_end_at_last_id(self) -> Replica:
+        # The records just logged: consecutive ids ending at the log's last id (the primary's writer
+        # appends them in one group), so `last_event_id` cannot run ahead of what the replica shows.
+        ids = [rec.get("id") for rec in self.events]
+        if ids and ids != list(range(self.last_event_id - len(ids) + 1, self.last_event_id + 1)):
+            raise ValueError(f"events: ids {ids} are not the consecutive ids ending at last_event_id "
+                             f"{self.last_event_id}")
+        return self
 
 
 @dataclass
@@ -89,10 +108,16 @@ class EpochFence:
     stale: int = 0
     steps_with_two_epochs: int = 0
     handover_steps: int = 0
+    steps_with_two_commanders: int = 0
     applied_by_epoch: dict[int, int] = field(default_factory=dict)
+    # Per epoch: the plant steps of its first and last applied command (the takeover's figure).
+    steps_by_epoch: dict[int, list[int]] = field(default_factory=dict)
+    step: int = 0  # the plant step the commands taken now are applied at
+    _owner: dict[int, str] = field(default_factory=dict)  # epoch → the instance first seen with it
     _this_step: set[int] = field(default_factory=set)
+    _two_commanders: bool = False
 
-    def admit(self, epoch: int | None) -> bool:
+    def admit(self, epoch: int | None, instance: str | None = None) -> bool:
         e = command_epoch(epoch)
         if e < self.newest:
             self.stale += 1
@@ -100,17 +125,25 @@ class EpochFence:
         self.newest = e
         self._this_step.add(e)
         self.applied_by_epoch[e] = self.applied_by_epoch.get(e, 0) + 1
+        first_last = self.steps_by_epoch.setdefault(e, [self.step, self.step])
+        first_last[1] = self.step
+        if instance is not None and self._owner.setdefault(e, instance) != instance:
+            self._two_commanders = True  # an epoch belongs to one instance: two of them command
         return True
 
     def end_step(self, in_force: Iterable[int]) -> None:
         self.steps_with_two_epochs += len(set(in_force)) > 1
         self.handover_steps += len(self._this_step) > 1
-        self._this_step = set()
+        self.steps_with_two_commanders += self._two_commanders
+        self._this_step, self._two_commanders = set(), False
+        self.step += 1
 
     def as_dict(self) -> dict[str, Any]:
         return {"epoch": self.newest, "stale_commands": self.stale,
                 "steps_with_two_epochs": self.steps_with_two_epochs, "handover_steps": self.handover_steps,
-                "applied_by_epoch": {str(k): v for k, v in sorted(self.applied_by_epoch.items())}}
+                "steps_with_two_commanders": self.steps_with_two_commanders,
+                "applied_by_epoch": {str(k): v for k, v in sorted(self.applied_by_epoch.items())},
+                "steps_by_epoch": {str(k): v for k, v in sorted(self.steps_by_epoch.items())}}
 
 
 @dataclass
@@ -129,6 +162,9 @@ class RolePolicy:
 
     def become_primary(self) -> int:
         """Take the primary role with a new epoch (persist it before the first command)."""
+        if self.seen >= MAX_EPOCH:
+            raise ValueError(f"epoch {self.seen} seen: no new epoch ≤ {MAX_EPOCH} is left (a forged command? "
+                             "only the service identity may put plant/*/cmd)")
         self.epoch = self.seen + 1
         self.seen = self.epoch
         self.role = "primary"
@@ -150,3 +186,78 @@ class RolePolicy:
 
     def as_status(self) -> dict[str, Any]:
         return {"role": self.role, "epoch": self.epoch, "instance": self.instance}
+
+
+# Configuration sections that are the instance's own, not the pair's: where it keeps its state, how it
+# reaches the bus, its trace, its log's size, its name; and the model's path (its content is in the
+# state's fingerprint).
+PER_INSTANCE = frozenset({"state_dir", "zenoh", "rerun", "eventlog", "redundancy", "model"})
+
+
+def pair_digest(config: dict[str, Any]) -> dict[str, str]:
+    """Per section of the service configuration (`ServiceConfig.model_dump(mode="json")`), a digest:
+    what the two instances must share for the standby's command to be the primary's — the controller
+    tuning (weights, horizons, formulation), limits, setpoints, FTCS, fallback, alarms, period …
+    — beyond the retained state's fingerprint (which leaves tuning out: a restart may change it)."""
+    return {k: hashlib.sha256(json.dumps(v, sort_keys=True, default=str).encode()).hexdigest()[:16]
+            for k, v in sorted(config.items()) if k not in PER_INSTANCE}
+
+
+def replica_refusal(rep: Replica, digest: dict[str, str], fingerprint: dict[str, str]) -> str | None:
+    """Why a standby must not follow (nor acknowledge) this replica, or None: its configuration
+    sections or its state's fingerprint differ from this instance's."""
+    if rep.pair_digest is None:
+        return f"replica from {rep.instance} carries no pair digest"
+    differ = sorted(k for k in digest.keys() | rep.pair_digest.keys() if digest.get(k) != rep.pair_digest.get(k))
+    if differ:
+        return (f"{rep.instance}'s configuration differs in {', '.join(differ)}: the pair must share it "
+                "(docs/availability.md)")
+    kept = rep.state.get("fingerprint") if rep.state is not None else None
+    if isinstance(kept, dict) and kept != fingerprint:
+        changed = sorted(k for k in fingerprint if kept.get(k) != fingerprint[k])
+        return f"{rep.instance}'s state was written for another {', '.join(changed) or 'fingerprint'}"
+    return None
+
+
+def mirrorable(records: Iterable[Any], upto_id: int) -> tuple[list[dict[str, Any]], int]:
+    """(the records a standby mirrors into its log, how many it refused): each must be a valid event
+    record (`service.events.parse_record`) with an integer id from 1 to `upto_id`, the last event id
+    the current primary's replicas announced. A record the primary never announced (a forged
+    `{"id": 1000000000, ...}` on apc/<id>/events) would move the pair's numbering: refused."""
+    accepted, refused = [], 0
+    for rec in records:
+        rid = rec.get("id") if isinstance(rec, dict) else None
+        ok = type(rid) is int and 1 <= rid <= upto_id
+        if ok:
+            try:
+                parse_record(rec)
+            except ValidationError:
+                ok = False
+        if ok:
+            accepted.append(rec)
+        else:
+            refused += 1
+    return accepted, refused
+
+
+def clock_offset(walls: Iterable[float | None], now: float, period_s: float, allowance_s: float) -> float | None:
+    """The newest sample's `wall_time` minus `now` when it is outside the window a scan accepts
+    (ahead by more than `allowance_s`, or older than a period plus it): the two clocks disagree
+    and a takeover would refuse every sample as stale or future. None: in the window, or no time."""
+    known = [w for w in walls if w is not None]
+    if not known:
+        return None
+    offset = max(known) - now
+    return offset if offset > allowance_s or offset < -(period_s + allowance_s) else None
+
+
+def may_take_over(others_alive: bool, quiet_since: float | None, now: float, wait_s: float) -> bool:
+    """Whether a standby takes the primary role: no other primary token alive, and, if it stepped
+    down for a newer epoch, nothing of that commander (its command on plant/<id>/cmd, the plant's
+    newest epoch applied at a later step) for `wait_s` since `quiet_since` (the last such sign, or
+    the step-down). So a step-down never leaves the plant without a commander for good (a commander
+    that died before this instance saw its token, a forged command): the instance re-takes with a
+    new epoch. A live commander on the other side of a split is seen at the plant, not re-deposed."""
+    if others_alive:
+        return False
+    return quiet_since is None or now - quiet_since >= wait_s

@@ -110,11 +110,17 @@ OUTCOMES = [
     # A standby answering beside the primary: applied by one is applied.
     ([{"accepted": False, "reason": "standby", "durable": True},
       {"accepted": True, "reason": "setpoint level = 12.5", "durable": True}], True, ctl.EXIT_APPLIED, "applied"),
+    # A pair's primary whose standby did not acknowledge: in force, but not safe from its death.
+    ([{"accepted": True, "reason": "setpoint level = 12.5", "durable": True, "replicated": False}], True,
+     ctl.EXIT_NOT_DURABLE, "the standby did not acknowledge it"),
+    ([{"accepted": True, "reason": "setpoint level = 12.5", "durable": True, "replicated": True}], True,
+     ctl.EXIT_APPLIED, "applied"),
 ]
 
 
 @pytest.mark.parametrize(("replies", "alive", "code", "says"), OUTCOMES,
-                         ids=["applied", "not-durable", "rejected", "absent", "no-answer", "two-replies"])
+                         ids=["applied", "not-durable", "rejected", "absent", "no-answer", "two-replies",
+                              "not-replicated", "replicated"])
 def test_exit_code_and_message_of_each_outcome(replies, alive, code, says, capsys) -> None:
     link = FakeLink(replies, alive)
     assert ctl.execute(_args("set-setpoint", "level", "12.5", "--role", "engineer"), link, KEYS) == code
@@ -122,6 +128,30 @@ def test_exit_code_and_message_of_each_outcome(replies, alive, code, says, capsy
     assert says in out.out + out.err
     assert link.sent == [("apc/csth/ops/engineer", b'{"op": "set_setpoint", "signal": "level", "value": 12.5}',
                           True)]
+
+
+class PairLink(FakeLink):
+    """A pair: the primary answers apc/<id>/status, the standby apc/<id>/standby/status."""
+
+    def __init__(self, primary: dict, standby: dict) -> None:
+        super().__init__([], alive=True)
+        self.by_key = {KEYS.status: [primary], KEYS.standby_status: [standby]}
+
+    def query(self, key: str, payload: bytes = b"", timeout: float = 2.0, *, identify: bool = False) -> list[bytes]:
+        self.sent.append((key, payload, identify))
+        return [json.dumps(r).encode() for r in self.by_key.get(key, [])]
+
+
+def test_status_of_a_pair_shows_both_instances(capsys) -> None:
+    primary = {"plant_id": "csth", "mode": "auto", "redundancy": {"role": "primary", "epoch": 3, "instance": "a"}}
+    standby = {"plant_id": "csth", "mode": "auto", "redundancy": {"role": "standby", "epoch": 2, "instance": "b",
+                                                                  "in_sync": False, "last_refusal": "ftcs differs"}}
+    assert ctl.execute(_args("status"), PairLink(primary, standby), KEYS) == ctl.EXIT_APPLIED
+    out = capsys.readouterr().out
+    assert "primary (epoch 3, a)" in out and "standby b: standby (epoch 2), in sync no" in out
+    assert "refuses replicas: ftcs differs" in out
+    assert ctl.execute(_args("status", "--json"), PairLink(primary, standby), KEYS) == ctl.EXIT_APPLIED
+    assert json.loads(capsys.readouterr().out) == primary | {"standby": [standby]}
 
 
 def test_the_role_picks_the_key_and_an_underprivileged_request_is_still_sent(capsys) -> None:

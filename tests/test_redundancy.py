@@ -4,6 +4,7 @@ and the writer's replication before an accepted request is answered."""
 
 import json
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,12 +12,23 @@ import pytest
 from plant_emulator.csth import CsthConfig, CsthPlant
 from service import model as model_io
 from service.config import ServiceConfig
-from service.redundancy import EpochFence, RedundancySettings, Replica, RolePolicy
+from service.events import ClockSkew, ModeChanged, record
+from service.redundancy import (
+    EpochFence,
+    RedundancySettings,
+    Replica,
+    RolePolicy,
+    clock_offset,
+    may_take_over,
+    mirrorable,
+    pair_digest,
+    replica_refusal,
+)
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
 from service.supervisor import Supervisor
-from service.wire import Measurement
+from service.wire import MAX_EPOCH, Command, Measurement, WireError, decode
 
 
 def test_the_fence_applies_only_epochs_at_least_the_newest_applied():
@@ -41,6 +53,74 @@ def test_the_fence_applies_only_epochs_at_least_the_newest_applied():
     fence.end_step([3, 2])  # one input still set by epoch 2 while another is epoch 3's
     assert fence.steps_with_two_epochs == 1
     assert fence.as_dict()["applied_by_epoch"] == {"0": 1, "1": 2, "2": 2, "3": 1}
+
+
+def test_the_fence_counts_two_commanders_of_one_epoch_and_the_steps_of_each_epoch():
+    fence = EpochFence()
+    # (epoch, instance) per command, one list per plant step: a's epoch 1, then b's epoch 2, then a
+    # twin that also commands with epoch 2 (a second instance the pair did not refuse), then b alone.
+    steps = [[(1, "a")], [(1, "a")], [(1, "a"), (2, "b")], [(2, "b")], [(2, "c")], [(2, "b")], [(None, None)]]
+    for step in steps:
+        for epoch, instance in step:
+            fence.admit(epoch, instance)
+        fence.end_step([fence.newest])
+    # Brute force: an epoch's owner is the first instance seen with it; a step counts when a command
+    # of that epoch came from another instance.
+    owners: dict[int, str] = {}
+    expected = sum(any(i is not None and owners.setdefault(e, i) != i for e, i in step if e is not None)
+                   for step in steps)
+    assert fence.steps_with_two_commanders == expected == 1  # the step of c's command
+    # The hand-over step (a's last, b's first) is no two commanders: one replaced the other.
+    assert fence.handover_steps == 1
+    # First and last plant step of each epoch's applied commands (the old epoch-2 command after
+    # the None one is refused: it does not move epoch 2's last step).
+    assert fence.as_dict()["steps_by_epoch"] == {"1": [0, 2], "2": [2, 5]}
+    assert fence.stale == 1
+
+
+def test_epochs_are_bounded_on_the_wire_and_a_takeover_never_passes_the_bound():
+    ok = {"plant_id": "csth", "seq": 1, "t_s": 1.0, "values": {"u": 1.0}, "source": "apc", "instance": "a"}
+    assert decode(Command, json.dumps(ok | {"epoch": MAX_EPOCH}).encode()).epoch == MAX_EPOCH
+    with pytest.raises(WireError):
+        decode(Command, json.dumps(ok | {"epoch": MAX_EPOCH + 1}).encode())
+    with pytest.raises(WireError):
+        decode(Command, json.dumps(ok | {"epoch": 1e30}).encode())
+    p = RolePolicy("a", seen=MAX_EPOCH - 1)
+    assert p.become_primary() == MAX_EPOCH
+    p.step_down()
+    with pytest.raises(ValueError, match="no new epoch"):
+        p.become_primary()
+
+
+def test_a_standby_takes_over_when_no_commander_shows_itself():
+    wait = 2.0
+    # No token and never deposed: at once (the primary went).
+    assert may_take_over(False, None, now=100.0, wait_s=wait)
+    # A live other primary token: never, deposed or not.
+    assert not may_take_over(True, None, now=100.0, wait_s=wait)
+    assert not may_take_over(True, 0.0, now=100.0, wait_s=wait)
+    # Deposed by a newer epoch whose commander never shows (died before its token was seen, a
+    # forged command): it re-takes once `wait` passed since the last sign of it, never before.
+    for quiet_since in (90.0, 97.5, 98.0, 98.5, 99.9):
+        assert may_take_over(False, quiet_since, now=100.0, wait_s=wait) == (100.0 - quiet_since >= wait)
+
+
+def test_a_standby_mirrors_only_valid_records_the_primary_announced():
+    def ev(i: int) -> dict:
+        return {"id": i} | record(ModeChanged(t_s=float(i), scan=i, previous="auto", mode="manual"))
+
+    good = [ev(1), ev(2), ev(3)]
+    forged = [{"id": 1_000_000_000, "kind": "bogus"}, ev(1_000_000_000), {"id": "4"} | ev(4), ev(0), "x", None]
+    accepted, refused = mirrorable([*good, *forged], upto_id=3)
+    # Independently: only the records whose id is an int within 1..3 and that are events.
+    assert accepted == good and refused == len(forged) == 6
+    assert mirrorable([ev(4)], upto_id=3) == ([], 1)  # not (yet) announced by a replica
+    # A replica's last_event_id is the last of the consecutive ids of the events it carries.
+    Replica(instance="a", epoch=1, last_event_id=3, events=good)
+    Replica(instance="a", epoch=1, last_event_id=1_000, events=[])  # a state-only replica
+    for events, last in ((good, 1_000_000_000), ([ev(1), ev(3)], 3), ([ev(5)], 4)):
+        with pytest.raises(ValueError, match="consecutive"):
+            Replica(instance="a", epoch=1, last_event_id=last, events=events)
 
 
 def test_roles_and_epochs():
@@ -172,3 +252,36 @@ def test_the_flags_set_the_redundancy_table_and_a_bad_name_is_named():
     assert config_from_args(parser.parse_args([])).redundancy.mode == "single"
     with pytest.raises(ConfigError, match=r"redundancy\.instance"):
         config_from_args(parser.parse_args(["--redundancy", "auto", "--instance", "a b"]))
+
+
+def test_a_standby_refuses_a_replica_of_another_tuning_or_fingerprint():
+    cfg = ServiceConfig()
+    mine = pair_digest(cfg.model_dump(mode="json"))
+    fp = {"model": "m", "plant_id": "csth", "controller": "c", "ftcs": "f"}
+    rep = Replica(instance="a", epoch=1, last_event_id=0, state={"fingerprint": fp}, pair_digest=mine)
+    assert replica_refusal(rep, mine, fp) is None
+    # Per-instance sections may differ: another state directory, another instance name.
+    other_host = cfg.model_copy(update={"state_dir": Path("/elsewhere"),
+                                        "redundancy": RedundancySettings(mode="auto", instance="b")})
+    assert pair_digest(other_host.model_dump(mode="json")) == mine
+    # Another controller tuning (a weight, the horizon) or other limits: refused, naming the section.
+    tuned = cfg.model_copy(update={"controller": cfg.controller.model_copy(
+        update={"prediction_horizon": cfg.controller.prediction_horizon + 1})})
+    theirs = pair_digest(tuned.model_dump(mode="json"))
+    why = replica_refusal(rep.model_copy(update={"pair_digest": theirs}), mine, fp)
+    assert why is not None and "differs in controller" in why
+    assert "no pair digest" in replica_refusal(rep.model_copy(update={"pair_digest": None}), mine, fp)
+    why = replica_refusal(rep, mine, fp | {"ftcs": "other window"})
+    assert why is not None and "ftcs" in why
+
+
+def test_a_standby_sees_a_clock_skew_before_a_takeover_needs_its_clock():
+    period, allowance = 1.0, 2.0
+    now = 1000.0
+    assert clock_offset([None], now, period, allowance) is None
+    # The newest sample counts (an older one only had a longer way). Window: [now - 3, now + 2].
+    for newest, outside in ((now, False), (now - 0.5, False), (now + 2.0, False), (now - 3.0, False),
+                            (now + 5.0, True), (now - 3.5, True)):
+        got = clock_offset([now - 20.0, newest, None], now, period, allowance)
+        assert (got is not None) == outside and (got is None or got == newest - now)
+    ClockSkew(t_s=0.0, scan=0, instance="b", offset_s=5.0, allowance_s=allowance)  # the event it raises
