@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -44,6 +43,7 @@ from typing import Any, Protocol
 
 from pydantic import ValidationError
 
+from service.argtypes import finite_float, positive_float
 from service.bus import Bus, BusError, Inbox, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, load_config
 from service.events import event_text, parse_record
@@ -74,25 +74,6 @@ class Link(Protocol):
 
 # -- arguments ------------------------------------------------------------------------------------
 
-def finite_float(text: str) -> float:
-    """An argparse type: a finite number."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text}: must be finite")
-    return value
-
-
-def positive_seconds(text: str) -> float:
-    """An argparse type: a finite number of seconds above 0."""
-    value = finite_float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text}: must be above 0")
-    return value
-
-
 def name_value(text: str) -> tuple[str, float]:
     """An argparse type: NAME=VALUE with a finite number."""
     name, sep, value = text.partition("=")
@@ -108,7 +89,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--role", choices=tuple(ROLE_RANK), default="operator",
                    help="send requests on this role's key apc/<id>/ops/<role> (default operator); the router "
                         "decides whether this identity may send there, the service what the role may do")
-    p.add_argument("--timeout", type=positive_seconds, default=3.0, help="seconds to wait for a reply (default 3)")
+    p.add_argument("--timeout", type=positive_float, default=3.0, help="seconds to wait for a reply (default 3)")
     p.add_argument("--json", action="store_true", help="print the reply, the status or the events as JSON")
     add_zenoh_arguments(p)
 
@@ -125,7 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     action("status", "the service's status: a table (--json: the status JSON)")
     p = action("events", "events as the service publishes them (no history: the log is on the service host)")
     p.add_argument("--follow", action="store_true", help="until Ctrl-C")
-    p.add_argument("--for", dest="listen_s", type=positive_seconds, default=5.0,
+    p.add_argument("--for", dest="listen_s", type=positive_float, default=5.0,
                    help="without --follow: listen this many seconds (default 5)")
     p = action("set-setpoint", "set_setpoint: the setpoint of a controlled output")
     p.add_argument("name")

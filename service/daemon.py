@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import signal
 import sys
 import threading
@@ -36,6 +35,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from service import model as model_io
+from service.argtypes import positive_float
 from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, ServiceConfig, load_config
 from service.errors import describe
@@ -327,17 +327,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--check", action="store_true", help="build everything serve builds (model, controller "
                         "and its QP, FTCS, retained-state compatibility) without Zenoh; print the config, warnings "
                         "and what is in force (config or retained); exit 2 on any error")
-
-
-def positive_float(text: str) -> float:
-    """An argparse type: a finite number above 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text}: must be a finite number above 0")
-    return value
 
 
 class _ConfigFiles(argparse.Action):
