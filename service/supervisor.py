@@ -616,10 +616,11 @@ class Supervisor:
             last_seq=self.last_seq, last_t_s=self.last_t_s,
         ).model_dump()
 
-    def restore(self, state: dict[str, Any], source: str = "retained state", state_dir: str = "DIR") -> None:
+    def restore(self, state: dict[str, Any], source: str = "retained state",
+                state_dir: str = "DIR") -> RetainedSupervisor:
         """Restore after a restart. Raises ValueError, naming `source` (the file) and the fix, if the
         state does not fit this configuration: written for another model, plant id, estimator or
-        FTCS (`fingerprint`), or of the wrong shape."""
+        FTCS (`fingerprint`), or of the wrong shape. Returns the state as validated."""
         fix = (f"; `apc state show --state-dir {state_dir}` shows it, `apc state reset --state-dir {state_dir}` "
                "sets it aside so the service starts fresh")
         try:
@@ -664,14 +665,14 @@ class Supervisor:
         self.mode = mode
         self._restart_fallback_pending = mode == "fallback"
         self.core.start_settling()
+        return kept
 
     def restore_hot(self, state: dict[str, Any], source: str = "replica") -> None:
         """Follow a primary's state (a hot standby, service.standby): checked as `restore` checks a
         restart's, but the mode in force and the stream position are kept, since the standby holds
         every sample since that state and catches the core up on them (`scan`) before it commands.
         A state of the wrong shape or fingerprint raises ValueError and changes nothing."""
-        self.restore(state, source)  # raises ValueError (naming the field) before anything changes
-        kept = RetainedSupervisor.model_validate(state)
+        kept = self.restore(state, source)  # raises ValueError (naming the field)
         self.mode = kept.mode
         self.last_seq = -1 if kept.last_seq is None else kept.last_seq
         self.last_t_s = 0.0 if kept.last_t_s is None else kept.last_t_s
