@@ -390,9 +390,9 @@ class AlarmBook:
                           shelved_until_s=a.shelved_until_s, shelve_reason=a.shelve_reason, text=a.text,
                           clean_scans=a.clean_scans) for a in self._alarms.values()]).model_dump()
 
-    def restore(self, state: dict[str, Any], mode: str) -> None:
-        """The retained alarms (priorities come from the configuration in force); raises ValueError,
-        changing nothing, for a state of the wrong shape or an alarm id no source makes."""
+    @staticmethod
+    def check_retained(state: dict[str, Any]) -> RetainedAlarms:
+        """`state` validated; raises ValueError for the wrong shape or an alarm id no source makes."""
         try:
             kept = RetainedAlarms.model_validate(state)
         except ValidationError as err:
@@ -402,6 +402,12 @@ class AlarmBook:
                 source_of(r.alarm)
             except ValueError as err:
                 raise ValueError(f"alarms: {err}") from None
+        return kept
+
+    def restore(self, state: dict[str, Any], mode: str) -> None:
+        """The retained alarms (priorities come from the configuration in force); raises ValueError,
+        changing nothing, for a state of the wrong shape or an alarm id no source makes."""
+        kept = self.check_retained(state)
         self.clock_s, self.mode = kept.clock_s, mode
         for r in kept.alarms:
             a = self._alarms.get(r.alarm) or self._add(r.alarm)

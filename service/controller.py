@@ -204,13 +204,22 @@ class ControlCore:
             state["ftcs"] = self.ftcs.retained_state()
         return state
 
-    def restore(self, state: dict[str, Any]) -> None:
+    def check_retained(self, state: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """(x, u_prev) of `state`, with its FTCS part checked too; raises ValueError (or KeyError for
+        a missing part) naming what does not fit. Changes nothing."""
         x = np.asarray(state["x"], dtype=float)
         u_prev = np.asarray(state["u_prev"], dtype=float)
         if x.shape != self.predictor.x.shape or u_prev.shape != self.u_prev.shape or not (
             np.all(np.isfinite(x)) and np.all(np.isfinite(u_prev))
         ):
             raise ValueError("retained state does not fit this model (x / u_prev shape or values)")
+        if self.ftcs is not None and "ftcs" in state:
+            self.ftcs.check_retained(state["ftcs"])
+        return x, u_prev
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Restore from `retained_state()`; raises as `check_retained` does, changing nothing."""
+        x, u_prev = self.check_retained(state)
         self.predictor.x[:] = x
         self.u_prev = u_prev
         if self.ftcs is not None and "ftcs" in state:

@@ -219,16 +219,21 @@ class LimitBook:
         return {n: [float(self.low[j]), float(self.high[j]), float(self.target_low[j]), float(self.target_high[j])]
                 for j, n in enumerate(self.names) if self.settable[j]}
 
-    def restore(self, kept: dict[str, tuple[float, float, float, float]]) -> None:
-        """Limits from retained state, clipped into today's engineering bounds (the configuration wins: they
-        may have been narrowed since); variables no longer settable keep their configured limits. Raises
-        ValueError naming the field, changing nothing, for limits no run time could have made: low above
-        high in force, or a target without low < high (a damaged or edited file)."""
+    @staticmethod
+    def check_retained(kept: dict[str, tuple[float, float, float, float]]) -> None:
+        """Raises ValueError naming the field for limits no run time could have made (as `restore`)."""
         for name, (low, high, t_low, t_high) in kept.items():
             if low > high:
                 raise ValueError(f"limits.{name}: in force low {low:g} above high {high:g}")
             if not t_low < t_high:
                 raise ValueError(f"limits.{name}: target low {t_low:g} not below target high {t_high:g}")
+
+    def restore(self, kept: dict[str, tuple[float, float, float, float]]) -> None:
+        """Limits from retained state, clipped into today's engineering bounds (the configuration wins: they
+        may have been narrowed since); variables no longer settable keep their configured limits. Raises
+        ValueError naming the field, changing nothing, for limits no run time could have made: low above
+        high in force, or a target without low < high (a damaged or edited file)."""
+        self.check_retained(kept)
         for name, (low, high, t_low, t_high) in kept.items():
             if name not in self.names or not self.settable[j := self.names.index(name)]:
                 continue

@@ -271,8 +271,9 @@ NOTES = """## Differences that matter
   (1.54 at the 25 % tolerance): `PYTHONPATH=.:tests python tests/scp_noise_study.py --tau 40`
   (docs/emulator.md). The paper's own model or controller allocates the moves differently. With
   disturbances that dominate, the identified predictor tracks fast and absorbs a bias within a few
-  samples, which lowers the power of the χ² FCT (see the FTCS rules below). The PI above 1 in the disturbance-step rows comes from the false isolations of
-  the runs without the hypothesis: compensating a bias that is not there costs ISE.
+  samples, which lowers the power of the χ² FCT (see the FTCS rules below). The PI above 1 in the
+  disturbance-step rows comes from the false isolations of the runs without the hypothesis:
+  compensating a bias that is not there costs ISE.
 - **Sampling.** SCP at T = 4 min (Ls = 500 samples), CSTH at 1 s, as in the paper.
 - **CSTH units.** The CSTH runs in transmitter mA (the model's units); Table 10 converts maxima and ISE to
   cm and °C through the transmitter tables' local slope at the operating point (≈ 2.4 cm/mA, 6.4 °C/mA);

@@ -642,13 +642,17 @@ class Supervisor:
         for name, flags, size in (("cv_enabled", kept.cv_enabled, r), ("mv_in_service", kept.mv_in_service, m)):
             if flags is not None and len(flags) != size:
                 raise ValueError(f"{source}: {name}: {len(flags)} entries, the model has {size}{fix}")
-        try:
-            self.limits.restore(kept.limits or {})
+        try:  # every part checked before any is restored: a state that does not fit changes nothing
+            self.limits.check_retained(kept.limits or {})
             if kept.alarms is not None:
-                self.alarms.restore(kept.alarms, mode)
-            self.core.restore(kept.core)
+                self.alarms.check_retained(kept.alarms)
+            self.core.check_retained(kept.core)
         except (ValueError, KeyError) as err:
             raise ValueError(f"{source}: {err}{fix}") from None
+        self.limits.restore(kept.limits or {})
+        if kept.alarms is not None:
+            self.alarms.restore(kept.alarms, mode)
+        self.core.restore(kept.core)
         if kept.cv_enabled is not None:
             self.limits.cv_enabled[:] = kept.cv_enabled
         if kept.mv_in_service is not None:

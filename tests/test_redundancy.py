@@ -206,6 +206,29 @@ def test_a_replica_for_another_model_changes_nothing():
     assert standby.retained_state() == before
 
 
+def test_a_replica_whose_core_does_not_fit_changes_neither_alarms_nor_limits_nor_core():
+    """Every part of a replica is checked before any is restored: a replica whose limits and alarms
+    are fine but whose FTCS part does not fit (x of the wrong length) leaves the standby as it was,
+    the alarm it shelved, the limit it set and the estimator state included."""
+    cfg = ServiceConfig.model_validate(ServiceConfig.builtin_csth().model_dump()
+                                       | {"limits": {"variables": {"steam_valve": {}}}})
+    model = model_io.load(cfg.model)
+    primary, standby = Supervisor(cfg, model), Supervisor(cfg, model)
+    for s in _samples(20):
+        primary.scan([s])
+    for op in ({"op": "shelve_alarm", "alarm": "watchdog", "duration_s": 600.0, "reason": "maintenance"},
+               {"op": "set_limits", "variable": "steam_valve", "low": 6.0, "high": 18.0}):
+        reply, _, _ = primary.handle_op(json.dumps(op).encode(), role="engineer")
+        assert reply["accepted"], reply
+    state = json.loads(json.dumps(primary.retained_state()))
+    before = standby.retained_state()
+    assert state["alarms"] != before["alarms"] and state["limits"] != before["limits"]
+    state["core"]["ftcs"]["x"] = state["core"]["ftcs"]["x"][:-1]
+    with pytest.raises(ValueError, match="x/e"):
+        standby.restore_hot(state)
+    assert standby.retained_state() == before
+
+
 def test_the_mirrored_log_continues_the_primary_s_numbering(tmp_path):
     primary = EventLog(tmp_path / "a")
     records = primary.append([{"kind": "x", "n": i} for i in range(3)])

@@ -473,8 +473,9 @@ class FaultTolerance:
             x=self._x.tolist(), e=self._e.tolist(), primed=self._primed, scan=self._scan,
         ).model_dump(mode="json")
 
-    def restore(self, state: dict[str, Any]) -> None:
-        """Restore from `retained_state()`; detection restarts idle. Raises ValueError naming the field."""
+    def check_retained(self, state: dict[str, Any]) -> RetainedState:
+        """`state` validated against this FDI (model, locations, bounds); raises ValueError naming
+        the field. Changes nothing."""
         try:
             s = RetainedState.model_validate(state)
         except ValidationError as err:
@@ -493,6 +494,12 @@ class FaultTolerance:
                   if self._bounds.exceeded(parse_location(k), v) is not None}
         if beyond:  # a compensation the service would never have applied: the file is not this service's
             raise ValueError(f"compensation: {beyond} beyond the configured bounds")
+        return s
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Restore from `retained_state()`; detection restarts idle. Raises ValueError naming the
+        field, changing nothing."""
+        s = self.check_retained(state)
         self._y_comp[:] = [s.compensation[f"sensor:{n}"] for n in self._names["sensor"]]
         self._u_comp[:] = [s.compensation[f"actuator:{n}"] for n in self._names["actuator"]]
         self._offset[:] = [s.innovation_offset[f"disturbance:{n}"] for n in self._names["disturbance"]]
