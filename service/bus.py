@@ -29,16 +29,22 @@ class BusError(RuntimeError):
     """The session could not be opened (bad configuration, endpoint in use, ...)."""
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """The Zenoh flags every process of the product takes (`apc serve`, `apc emulate`)."""
-    parser.add_argument("--zenoh-config", type=Path, default=None,
+def add_zenoh_arguments(parser: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """The Zenoh flags every process of the product takes (`apc serve`, `apc emulate`). `defaults`
+    False: a flag not given sets nothing (a subcommand's copy of flags its parent parser also takes)."""
+
+    def default(value: Any) -> Any:
+        return value if defaults else argparse.SUPPRESS
+
+    parser.add_argument("--zenoh-config", type=Path, default=default(None),
                         help="Zenoh JSON5 config file (its values, then the flags below)")
-    parser.add_argument("--mode", choices=("peer", "client", "router"), default=None, help="Zenoh mode")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--mode", choices=("peer", "client", "router"), default=default(None), help="Zenoh mode")
+    parser.add_argument("--connect", action="append", default=default([]), metavar="ENDPOINT",
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--listen", action="append", default=default([]), metavar="ENDPOINT",
                         help="Zenoh endpoint to listen on (repeatable)")
-    parser.add_argument("--no-multicast", action="store_true", help="disable Zenoh multicast scouting")
+    parser.add_argument("--no-multicast", action="store_true", default=default(False),
+                        help="disable Zenoh multicast scouting")
 
 
 def zenoh_settings_from_args(args: argparse.Namespace, base: ZenohSettings | None = None) -> ZenohSettings:

@@ -82,25 +82,36 @@ def name_value(text: str) -> tuple[str, float]:
     return name, finite_float(value)
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, help="the service's TOML config: plant id, namespace and its [zenoh] "
-                   "endpoints (default: the built-in CSTH, plant id csth)")
-    p.add_argument("--id", dest="plant_id", help="plant id (overrides the config's)")
-    p.add_argument("--role", choices=tuple(ROLE_RANK), default="operator",
+def _common(p: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """The options every action takes; `defaults` False: one not given sets nothing (an action's copy,
+    so that the same option given before the action stands)."""
+
+    def default(value: Any) -> Any:
+        return value if defaults else argparse.SUPPRESS
+
+    p.add_argument("--config", type=Path, default=default(None), help="the service's TOML config: plant id, "
+                   "namespace and its [zenoh] endpoints (default: the built-in CSTH, plant id csth)")
+    p.add_argument("--id", dest="plant_id", default=default(None), help="plant id (overrides the config's)")
+    p.add_argument("--role", choices=tuple(ROLE_RANK), default=default("operator"),
                    help="send requests on this role's key apc/<id>/ops/<role> (default operator); the router "
                         "decides whether this identity may send there, the service what the role may do")
-    p.add_argument("--timeout", type=positive_float, default=3.0, help="seconds to wait for a reply (default 3)")
-    p.add_argument("--json", action="store_true", help="print the reply, the status or the events as JSON")
-    add_zenoh_arguments(p)
+    p.add_argument("--timeout", type=positive_float, default=default(3.0),
+                   help="seconds to wait for a reply (default 3)")
+    p.add_argument("--json", action="store_true", default=default(False),
+                   help="print the reply, the status or the events as JSON")
+    add_zenoh_arguments(p, defaults)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # The common options go before the ACTION or after it: `apc ctl --id p1 status` as `apc ctl status
+    # --id p1`. An action's own copies set only what they are given, so they override only that.
+    _common(parser)
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
 
     def action(name: str, help_text: str) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text, epilog=EXIT_CODES_HELP,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
-        _common(p)
+        _common(p, defaults=False)
         return p
 
     action("status", "the service's status: a table (--json: the status JSON)")

@@ -73,6 +73,20 @@ def test_arguments_that_do_not_parse_exit_2(argv: list[str]) -> None:
     assert exit_.value.code == ctl.EXIT_USAGE
 
 
+@pytest.mark.parametrize("before, after", [
+    (["--id", "p1", "--role", "engineer", "--json", "--connect", "tcp/127.0.0.1:1"], []),
+    ([], ["--id", "p1", "--role", "engineer", "--json", "--connect", "tcp/127.0.0.1:1"]),
+    (["--id", "p0", "--role", "operator"], ["--id", "p1", "--role", "engineer", "--json",
+                                            "--connect", "tcp/127.0.0.1:1"]),  # after the action wins
+])
+def test_common_options_go_before_or_after_the_action(before: list[str], after: list[str]) -> None:
+    args = _args(*before, "ftcs", "off", *after)
+    assert (args.plant_id, args.role, args.json, args.connect, args.timeout) == (
+        "p1", "engineer", True, ["tcp/127.0.0.1:1"], 3.0)
+    plain = _args("ftcs", "off")
+    assert (plain.plant_id, plain.role, plain.json, plain.connect) == (None, "operator", False, [])
+
+
 def test_an_unreadable_config_exits_2(tmp_path: Path, capsys) -> None:
     assert cli.main(["ctl", "status", "--config", str(tmp_path / "missing.toml")]) == ctl.EXIT_USAGE
     assert "missing.toml" in capsys.readouterr().err
