@@ -559,7 +559,9 @@ class Supervisor:
                 raise ValueError(f"mode: measurements are not healthy yet ({self.bad_scans} scans without a valid "
                                  f"sample); staying in {self.mode}")
             previous, self.mode = self.mode, req.mode
-            if req.mode == "auto" and previous != "auto":
+            if previous == req.mode:  # nothing changes mode (in manual, new outputs: the audit shows them)
+                return f"mode {req.mode} (already)", []
+            if req.mode == "auto":
                 self.core.start_settling()
             return f"mode {previous} -> {req.mode}", [ModeChanged(t_s=t_s, scan=scan, previous=previous,
                                                                   mode=req.mode)]

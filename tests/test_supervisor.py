@@ -188,6 +188,24 @@ def test_operator_recovery_policy_waits_for_the_operator():
                                                                        "returned_unacknowledged")
 
 
+def test_asking_for_the_mode_in_force_changes_nothing_and_says_so():
+    """set_mode auto in auto used to log a mode_changed auto → auto; it is applied (nothing to refuse)
+    but announces no change, and leaves the FDI's settling alone."""
+    sup = make_sup()
+    plant = CsthPlant(CsthConfig(noise="off"), rng=0)
+    closed_loop(sup, plant, 10)
+    assert sup.mode == "auto"
+    settling = sup.core.settling
+    reply, events, _ = sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')
+    assert reply["accepted"] and "already" in reply["reason"] and sup.core.settling == settling
+    assert [e.kind for e in events] == ["op_applied"]
+    reply, events, _ = sup.handle_op(b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 11.0}}')
+    assert [e.kind for e in events] == ["op_applied", "mode_changed"]
+    reply, events, _ = sup.handle_op(b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 11.5}}')
+    assert [e.kind for e in events] == ["op_applied"] and sup.manual_outputs[1] == 11.5
+    assert events[0].after == {"manual_outputs.steam_valve": 11.5}
+
+
 # -- strict, bounded operator requests ---------------------------------------------------------
 
 NOT_STRICT = [
