@@ -198,6 +198,12 @@ def test_refused_and_stale_writes_become_events_and_counts(tmp_path, free_port) 
         assert watch.query(BRIDGE_KEYS.status)["counts"]["writes_acknowledged"] == 2
         notice = decode(StaleCommand, stale.get(timeout=5))
         assert (notice.epoch, notice.newest_epoch) == (1, 2)
+        # plant/<id>/status as the emulator answers it: what a pair's standby reads (docs/availability.md).
+        plant = watch.query(KEYS.plant_status)
+        assert (plant["plant_id"], plant["epoch"], plant["stale_commands"]) == ("csth", 2, 1)
+        first, last = plant["steps_by_epoch"]["2"]
+        assert 0 < first <= last and plant["applied_by_epoch"]["2"] == 1
+        assert plant["steps_with_two_commanders"] == 0
     finally:
         bridge_rc, bridge_out = stop(bridge)
         _, emu_out = stop(emulator)

@@ -11,7 +11,10 @@ failing, a session timeout) closes it, and the bridge reconnects with exponentia
 A new session forgets every earlier sample, so no command computed before the loss is written.
 Commands of a hot-standby pair carry an epoch: one older than the newest written is never written
 (`service.redundancy.EpochFence`, the emulator's rule), counted as `cmd_stale_epoch` and reported
-on `plant/<id>/stale`, so the old commander steps down.
+on `plant/<id>/stale`, so the old commander steps down. Like the emulator it answers
+`plant/<id>/status` with the fence's counters (newest epoch, the published samples — the plant's
+steps — on which each epoch's commands were written): a pair's standby reads there whether the
+newest commander is alive (docs/availability.md).
 The bridge holds `bridge/<id>/alive` while it runs and answers `bridge/<id>/status`.
 SIGINT/SIGTERM stop it (exit 0); a bad bridge file or Zenoh setting exits 2.
 """
@@ -36,7 +39,7 @@ from service.bus import Bus
 from service.opcua.config import BridgeConfig
 from service.opcua.mapping import CommandGate, SampleAssembler, raw_writes
 from service.opcua.messages import BridgeEvent, BridgeKeys
-from service.redundancy import EpochFence
+from service.redundancy import EpochFence, command_epoch
 from service.wire import Command, Keys, StaleCommand, WireError, decode, encode
 
 SECURITY_POLICY = "Basic256Sha256"
@@ -59,6 +62,7 @@ class Bridge:
         self.assembler = SampleAssembler(config)
         self.gate = CommandGate(config.period_wall_s)
         self.fence = EpochFence()
+        self._epoch_of: dict[str, int] = {}  # input → epoch of the command last written to it
         self.counts: Counter[str] = Counter()
         self.connected = False
         self.last_error = ""
@@ -75,6 +79,7 @@ class Bridge:
         self.cmd_inbox = self.bus.subscribe(self.keys.cmd, maxlen=64)
         self.stale_pub = self.bus.publisher(self.keys.stale)
         self.bus.queryable(self.bridge_keys.status, lambda _p: json.dumps(self.status()).encode())
+        self.bus.queryable(self.keys.plant_status, lambda _p: json.dumps(self.plant_status()).encode())
         self.bus.token(self.bridge_keys.alive)
 
     def status(self) -> dict[str, Any]:
@@ -82,6 +87,11 @@ class Bridge:
             return {"connected": self.connected, "samples": self.assembler.seq, "counts": dict(self.counts),
                     "invalid": dict(self.assembler.invalid), "last_error": self.last_error,
                     "cmd_dropped": self.cmd_inbox.dropped}
+
+    def plant_status(self) -> dict[str, Any]:
+        """What `plant/<id>/status` answers: the epoch fence's counters, as the emulator's."""
+        with self._lock:
+            return {"plant_id": self.config.plant_id} | self.fence.as_dict()
 
     def _count(self, what: str, n: int = 1) -> None:
         with self._lock:
@@ -123,6 +133,8 @@ class Bridge:
             self._publish(msg)
 
     def _publish(self, msg: Any) -> None:
+        with self._lock:  # a published sample closes a plant step on the inputs written so far
+            self.fence.end_step(self._epoch_of.values())
         self.meas_pub.put(encode(msg))
         self.gate.published(msg.seq, time.time())
         self._count("samples_published")
@@ -199,7 +211,9 @@ class Bridge:
         if refusal is not None:
             self._count(f"cmd_{refusal}")  # never written: computed from data too old
             return
-        if not self.fence.admit(cmd.epoch):  # an older commander of a pair: never written
+        with self._lock:
+            admitted = self.fence.admit(cmd.epoch, cmd.instance)
+        if not admitted:  # an older commander of a pair: never written
             self._count("cmd_stale_epoch")
             self.stale_pub.put(encode(StaleCommand(plant_id=cmd.plant_id, seq=cmd.seq, epoch=cmd.epoch or 0,
                                                    newest_epoch=self.fence.newest)))
@@ -224,6 +238,8 @@ class Bridge:
                 self._event("write_refused", "ERROR", input=n, value=cmd.values[n], cmd_seq=cmd.seq,
                             status=res.name, detail=res.doc or "")
         self._count("writes_acknowledged", len(written))
+        with self._lock:
+            self._epoch_of.update(dict.fromkeys(written, command_epoch(cmd.epoch)))
         if written:
             await self._read_back(client, cmd, written, writes)
 
