@@ -38,7 +38,7 @@ from service.events import AlarmChanged, AlarmPriority, AlarmState, clip
 from service.ops import AckAlarm, AlarmOp, ShelveAlarm
 
 AlarmSource = Literal["fault_isolated", "compensation_beyond_bound", "fallback", "watchdog", "solver_fallback",
-                      "variable_taken_out", "scan_error"]
+                      "variable_taken_out", "scan_error", "estimator_diverged"]
 SOURCES: tuple[str, ...] = get_args(AlarmSource)
 # The sources with one alarm per location or variable; the others have one alarm each.
 PER_SUBJECT = ("fault_isolated", "compensation_beyond_bound", "variable_taken_out")
@@ -47,14 +47,17 @@ PER_SUBJECT = ("fault_isolated", "compensation_beyond_bound", "variable_taken_ou
 # that stopped controlling (fallback), a stuck scan or a scan that raised (no command goes out while
 # the mode may still say auto) need the operator now; an isolated fault is
 # compensated and a variable taken out leaves the controller running on the others (act soon); a
-# solver fallback is the previous plan's next move, still guarded, and clears itself (advisory).
+# solver fallback is the previous plan's next move, still guarded, and clears itself (advisory). A
+# diverged estimator (the divergence guard) replaced the controller or holds the command: act now.
 DEFAULT_PRIORITY: dict[str, int] = {
-    "compensation_beyond_bound": 1, "fallback": 1, "watchdog": 1, "scan_error": 1,
+    "compensation_beyond_bound": 1, "fallback": 1, "watchdog": 1, "scan_error": 1, "estimator_diverged": 1,
     "fault_isolated": 2, "variable_taken_out": 2, "solver_fallback": 3,
 }
 # Manual is operator control: the controller's own alarms are expected there. A stuck or failing scan
-# is not: it also stops the operator's outputs, so the watchdog and scan errors are annunciated in manual too.
-DEFAULT_SUPPRESS_IN_MANUAL: tuple[str, ...] = tuple(s for s in SOURCES if s not in ("watchdog", "scan_error"))
+# is not: it also stops the operator's outputs, so the watchdog and scan errors are annunciated in manual too;
+# so is a diverged estimator, whose hold is the service's own manual (the operator must see why).
+DEFAULT_SUPPRESS_IN_MANUAL: tuple[str, ...] = tuple(s for s in SOURCES
+                                                    if s not in ("watchdog", "scan_error", "estimator_diverged"))
 
 ACTIVE = ("active_unacknowledged", "active_acknowledged")
 
@@ -138,10 +141,11 @@ def source_of(alarm: str) -> str:
 
 def alarm_ids(fault_locations: Iterable[str], bounded_locations: Iterable[str], variables: Iterable[str]) -> list[str]:
     """Every alarm a service can raise: fault isolated per FTCS location, beyond the bound per bounded
-    location, taken out per variable (output or input), and fallback, watchdog, solver fallback, scan error."""
+    location, taken out per variable (output or input), and fallback, watchdog, solver fallback, scan error,
+    estimator diverged."""
     return ([alarm_id("fault_isolated", loc) for loc in fault_locations]
             + [alarm_id("compensation_beyond_bound", loc) for loc in bounded_locations]
-            + ["fallback", "watchdog", "solver_fallback", "scan_error"]
+            + ["fallback", "watchdog", "solver_fallback", "scan_error", "estimator_diverged"]
             + [alarm_id("variable_taken_out", name) for name in variables])
 
 
@@ -180,8 +184,14 @@ def condition_changes(ev: Any) -> list[tuple[str, bool, str]]:
         return [("solver_fallback", True, f"MPC solver fallback ({ev.solver_status}): the previous plan's next move")]
     if kind == "variable_taken_out":
         return [(alarm_id(kind, ev.variable), True, f"{ev.variable} taken out: {ev.reason}")]
+    if kind == "estimator_diverged":
+        what = "switched to cmpc" if ev.action == "switch_to_cmpc" else "command held (manual)"
+        return [(kind, True, f"estimator diverged ({ev.formulation}): window energy {ev.statistic:.4g} above "
+                 f"{ev.threshold:.4g} for {ev.windows} windows; {what}")]
     if kind == "op_applied":
         req = ev.request
+        if req.get("op") == "set_mode" and req.get("mode") == "auto":  # re-arms the guard (service.controller)
+            return [("estimator_diverged", False, "divergence guard re-armed by an operator (set_mode auto)")]
         back = (req.get("op") == "set_cv" and req.get("enabled") is True) or \
             (req.get("op") == "set_mv" and req.get("in_service") is True)
         if back and isinstance(req.get("signal"), str):
@@ -197,6 +207,7 @@ def _describe(alarm: str) -> str:
             "compensation_beyond_bound": f"compensation at {subject} beyond its bound",
             "fallback": "fallback: measurements missing or invalid", "watchdog": "watchdog: a scan stuck",
             "solver_fallback": "MPC solver fallback", "scan_error": "scan error: a scan raised, its command held",
+            "estimator_diverged": "divergence guard: the controller's innovations far above their covariance",
             "variable_taken_out": f"{subject} taken out automatically"}[source]
 
 

@@ -19,6 +19,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from service.alarms import AlarmStatus
+from service.divergence import GuardStatus
 from service.events import EVENT, Level
 from service.ops import OpRequest
 from service.redundancy import Replica
@@ -105,6 +106,8 @@ class StatusReply(BaseModel):
     cv_enabled: dict[str, bool] = Field(description="per controlled output: in the controller's cost and limits")
     mv_in_service: dict[str, bool] = Field(description="per manipulated input: in service (false: held)")
     redundancy: RedundancyStatus | None = Field(None, description="the pair role (absent from older services)")
+    guard: GuardStatus | None = Field(None, description="the divergence guard (docs/mpc.md); null: off (absent "
+                                      "from older services)")
 
 
 class EventRecord(BaseModel):

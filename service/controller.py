@@ -15,6 +15,12 @@ Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
  4. optimise: MPC (auto) or the operator's outputs (manual), always within limits.
  5. commit: x̂a(k+1|k) = z + Γa (u(k) + b̃u), so the estimator tracks the input
     actually applied in either mode (bumpless return to auto).
+ 6. guard (auto only, `MpcConfig.guard`, service.divergence): the watched innovation's windowed
+    energy. When it trips, a non-CMPC controller is replaced by a CMPC one on the same model
+    (its predictor has tracked every scan, so the switch is bumpless); a CMPC one (or the CMPC that
+    replaced one and diverged too) walks to the mean command of the last healthy window, within the
+    limits and at most du_max a scan, and holds it until `release_hold` or `rearm_guard` (the
+    supervisor: manual with that command; an operator's set_mode ends the hold, auto re-arms).
 """
 
 from __future__ import annotations
@@ -24,8 +30,18 @@ from typing import Any
 
 import numpy as np
 
-from service.estimator import Predictor, augment
-from service.ftcs import FaultTolerance, FtcsConfig, FtcsStep, signatures, state_correction
+from service.divergence import DivergenceGuard, GuardStatus
+from service.estimator import (
+    DEFAULT_Q_DISTURBANCE,
+    AugmentationError,
+    AugmentedModel,
+    Formulation,
+    Predictor,
+    augment,
+    innovations_predictor,
+)
+from service.events import EstimatorDiverged
+from service.ftcs import FaultTolerance, FtcsConfig, FtcsStep, StateCorrection, signatures, state_correction
 from service.model import InnovationsModel
 from service.mpc import Mpc, MpcConfig, MpcProblem, MpcResult, MpcStatus
 
@@ -41,6 +57,32 @@ class ScanResult:
     mpc: MpcResult | None  # None in manual mode
     ftcs: FtcsStep | None  # None when FTCS is off
     events: list[Any] = field(default_factory=list)
+    guard_score: float | None = None  # the guard's s(k) = eᵀ Ve⁻¹ e this scan (None: the guard did not look)
+
+
+class _Tracked:
+    """A predictor the core steps every scan, with its FTCS state-correction signatures (J)."""
+
+    def __init__(self, aug: AugmentedModel, ftcs: FaultTolerance | None) -> None:
+        self.aug = aug
+        self.predictor = Predictor(aug)
+        if ftcs is not None:
+            horizon = ftcs.signature_horizon
+            self.j_sensor = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, "sensor")[1]
+            self.j_actuator = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, "actuator")[1]
+
+    def correct(self, corrections: list[StateCorrection]) -> None:
+        self.predictor.correct(state_correction(corrections, self.j_sensor, self.j_actuator))
+
+
+def _monitor(model: InnovationsModel) -> AugmentedModel:
+    """What watches a CMPC controller (service.divergence): the model with an output bias (the SSMPC-A
+    form, Qη the default), whose innovation is white with a known Ve and absorbs a bias; a model whose
+    output bias cannot be told from its states (an integrator) gets its own predictor."""
+    try:
+        return augment(model, Formulation.SSMPC_A, DEFAULT_Q_DISTURBANCE)
+    except AugmentationError:
+        return innovations_predictor(model)
 
 
 class ControlCore:
@@ -52,17 +94,26 @@ class ControlCore:
     ) -> None:
         self.model = model
         self.mpc_config = mpc_config
-        self.aug = augment(model, mpc_config.formulation, mpc_config.q_disturbance)
         self.problem = MpcProblem.from_config(mpc_config, model, limitable_outputs)
-        self.predictor = Predictor(self.aug)
-        self.mpc = Mpc(self.aug, self.problem)
         self.ftcs = FaultTolerance(model, ftcs_config) if ftcs_config is not None else None
         self.ftcs_enabled = ftcs_enabled and self.ftcs is not None
-        if self.ftcs is not None:
-            horizon = self.ftcs.signature_horizon
-            a = self.aug
-            self._j_sensor = signatures(a.phi, a.gamma, a.c, a.k, horizon, "sensor")[1]
-            self._j_actuator = signatures(a.phi, a.gamma, a.c, a.k, horizon, "actuator")[1]
+        # The configured controller, and with the guard on the CMPC that replaces it and the monitor
+        # that watches a CMPC (`_monitor`): all set up once, all stepped every scan.
+        configured = _Tracked(augment(model, mpc_config.formulation, mpc_config.q_disturbance), self.ftcs)
+        self._controllers: list[tuple[_Tracked, Mpc]] = [(configured, Mpc(configured.aug, self.problem))]
+        guard = mpc_config.guard
+        self._active = 0  # index into _controllers: the one in control
+        self.guard: DivergenceGuard | None = None
+        self._monitor: _Tracked | None = None
+        if guard.enabled:
+            if mpc_config.formulation is not Formulation.CMPC:
+                cmpc = _Tracked(augment(model, Formulation.CMPC), self.ftcs)
+                self._controllers.append((cmpc, Mpc(cmpc.aug, self.problem)))
+            self._monitor = _Tracked(_monitor(model), self.ftcs)
+            self.guard = DivergenceGuard(guard, self._watched().aug.ve, model.m)
+        self.holding: np.ndarray | None = None  # the command held after a trip (deviation), until rearm_guard
+        self.trip: EstimatorDiverged | None = None  # the last trip since the last rearm_guard
+        self.scans = 0  # the core's own count (events carry it; the supervisor puts its scan count instead)
         self.u_prev = np.zeros(model.m)  # last applied command, deviation
         # The input bounds in force (deviation): the configured limits until `set_limits`.
         self._u_low, self._u_high = self.problem.u_low.copy(), self.problem.u_high.copy()
@@ -73,8 +124,103 @@ class ControlCore:
     def start_settling(self) -> None:
         """From now on the FDI predictor tracks the plant for `ftcs_settle_scans` scans before it
         tests anything (a start, a restart, a return to auto): its initial state, or the one the
-        manual or fallback period left, settles without raising an alarm."""
+        manual or fallback period left, settles without raising an alarm. The guard starts fresh
+        windows too (a manual or fallback period is no evidence either way)."""
         self.settling = self.ftcs_settle_scans
+        if self.guard is not None and not self.guard.tripped:
+            self.guard.restart()
+
+    # -- the controller in force and the divergence guard -------------------------------------
+
+    @property
+    def predictor(self) -> Predictor:
+        """The predictor of the controller in force."""
+        return self._controllers[self._active][0].predictor
+
+    @property
+    def aug(self) -> AugmentedModel:
+        return self._controllers[self._active][0].aug
+
+    @property
+    def mpc(self) -> Mpc:
+        return self._controllers[self._active][1]
+
+    @mpc.setter
+    def mpc(self, mpc: Mpc) -> None:
+        """Replace the MPC in control (on the same predictor), e.g. another solver for a test."""
+        self._controllers[self._active] = (self._controllers[self._active][0], mpc)
+
+    @property
+    def formulation(self) -> Formulation:
+        """The formulation in control: the configured one, or CMPC after the guard switched."""
+        return Formulation.CMPC if self.aug.formulation is None else self.aug.formulation
+
+    def _watched(self) -> _Tracked:
+        """The predictor the guard watches: the controller's own when it has a Kalman Ve, else the monitor."""
+        active = self._controllers[self._active][0]
+        return active if active.aug.ve is not None else self._monitor
+
+    @property
+    def held_command(self) -> np.ndarray | None:
+        """The command held since the guard tripped (absolute, within the limits in force), or None."""
+        return None if self.holding is None else self.clip_command(self.holding + self.model.u0)
+
+    def release_hold(self) -> None:
+        """An operator's outputs take over from the guard's hold (manual); the guard stays tripped."""
+        self.holding = None
+
+    def rearm_guard(self) -> None:
+        """An operator's return to auto: the hold ends and the guard watches again from a fresh window.
+        The controller in force stays (CMPC after a switch: the configured one returns with a restart)."""
+        self.holding, self.trip = None, None
+        if self.guard is not None:
+            self.guard.restart()
+
+    def switch_to_cmpc(self) -> bool:
+        """The guard's first action: the CMPC controller (tracking since the start) takes over from the next
+        scan and the guard watches it (through the monitor); False if CMPC is already in control."""
+        if self._active + 1 >= len(self._controllers):
+            return False
+        self._active += 1
+        self.guard.watch(self._watched().aug.ve)
+        return True
+
+    def _hold_move(self) -> np.ndarray:
+        """This scan's command while holding (absolute): toward the held command by at most du_max (a hold
+        is no reason to break the rate limit the MPC keeps), within the limits in force."""
+        step = np.clip(self.holding - self.u_prev, -self.problem.du_max, self.problem.du_max)
+        return self.clip_command(self.u_prev + step + self.model.u0)
+
+    def guard_status(self) -> dict[str, Any] | None:
+        """The guard for the service's status (service.divergence.GuardStatus); None: the guard is off."""
+        g = self.guard
+        if g is None:
+            return None
+        return GuardStatus(tripped=self.trip is not None, holding=self.holding is not None,
+                           formulation=self.formulation.value,
+                           configured_formulation=self.mpc_config.formulation.value, statistic=g.statistic,
+                           threshold=g.threshold, windows_above=g.above, window_energy=g.energy,
+                           scans_in_window=g.scans_in_window).model_dump()
+
+    def _guard(self, t_s: float) -> tuple[float, EstimatorDiverged | None]:
+        """The guard's scan, after the command: this scan's s(k), and the event when it trips (its action
+        takes effect from the next scan)."""
+        guard = self.guard
+        e = self._watched().predictor.last_innovation
+        score = guard.score(e)
+        trip = guard.update(e, self.u_prev)
+        if trip is None:
+            return score, None
+        diverged = self.formulation
+        if self.switch_to_cmpc():
+            action = "switch_to_cmpc"
+        else:
+            healthy = guard.healthy_command
+            self.holding = np.zeros(self.model.m) if healthy is None else healthy.copy()
+            action = "hold"
+        self.trip = EstimatorDiverged(t_s=t_s, scan=self.scans, formulation=diverged.value, statistic=trip.statistic,
+                                      threshold=trip.threshold, windows=trip.windows, action=action)
+        return score, self.trip
 
     # -- limits and compensation --------------------------------------------------------
 
@@ -94,8 +240,9 @@ class ControlCore:
     def set_limits(self, u_low: np.ndarray, u_high: np.ndarray, y_low: np.ndarray, y_high: np.ndarray) -> None:
         """The limits in force from this scan on (absolute; ±inf: none); an input with low = high is held."""
         model = self.model
-        self.mpc.set_limits(np.asarray(u_low) - model.u0, np.asarray(u_high) - model.u0,
-                            np.asarray(y_low) - model.y0, np.asarray(y_high) - model.y0)
+        for _, mpc in self._controllers:
+            mpc.set_limits(np.asarray(u_low) - model.u0, np.asarray(u_high) - model.u0,
+                           np.asarray(y_low) - model.y0, np.asarray(y_high) - model.y0)
         self._u_low, self._u_high = np.asarray(u_low) - model.u0, np.asarray(u_high) - model.u0
 
     def output_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +252,8 @@ class ControlCore:
 
     def set_outputs_enabled(self, enabled: np.ndarray) -> None:
         """Outputs in the controller's cost and limits (True) or left out (False; still predicted)."""
-        self.mpc.set_outputs_enabled(enabled)
+        for _, mpc in self._controllers:
+            mpc.set_outputs_enabled(enabled)
 
     def _actuator_compensation(self) -> np.ndarray:
         if not self.ftcs_enabled:
@@ -116,7 +264,8 @@ class ControlCore:
         bu = self._actuator_compensation()
         if not np.array_equal(bu, self._bu):
             self._bu = bu
-            self.mpc.set_input_offset(bu)
+            for _, mpc in self._controllers:
+                mpc.set_input_offset(bu)
 
     def set_ftcs(self, enabled: bool) -> None:
         """Switch FTCS on or off. Off: raw measurements and commands are used (no compensation in
@@ -141,11 +290,13 @@ class ControlCore:
     ) -> ScanResult:
         """One period: y measured outputs, setpoint, manual_u the operator's outputs (manual mode)."""
         model = self.model
+        self.scans += 1
         y = np.asarray(y, dtype=float)
         y_dev = y - model.y0
         r_dev = np.asarray(setpoint, dtype=float) - model.y0
         events: list[Any] = []
         step = None
+        tracked = self._tracked()
         if self.ftcs_enabled and self.settling > 0:
             self.settling -= 1
             self.ftcs.track(y_dev, self.u_prev)
@@ -154,17 +305,22 @@ class ControlCore:
             step = self.ftcs.update(y_dev, self.u_prev, t_s)
             events.extend(step.events)
             if step.corrections:
-                self.predictor.correct(state_correction(step.corrections, self._j_sensor, self._j_actuator))
+                for t in tracked:
+                    t.correct(step.corrections)
             self._sync_input_offset()
             yc = self.ftcs.compensate_measurement(y_dev)
         else:
             if self.ftcs is not None:
                 self.ftcs.track(y_dev, self.u_prev)
             yc = y_dev
-        e, z = self.predictor.innovate(yc)
+        zs = [t.predictor.innovate(yc)[1] for t in tracked]
+        e, z = self.predictor.last_innovation, zs[0]
         # The MPC and the predictor work with true inputs (command + actuator compensation);
         # without compensation in force the two are the same array and no adds are spent.
         bu = self._bu if self._bu.any() else None
+        guarded = manual_u is None and self.holding is None  # the guard judges the controller, in auto only
+        if self.holding is not None:
+            manual_u = self._hold_move()
         if manual_u is None:
             u_prev_true = self.u_prev if bu is None else self.u_prev + bu
             res = self.mpc.solve(z, yc, r_dev, u_prev_true, self.predictor.disturbance)
@@ -175,22 +331,37 @@ class ControlCore:
             u_dev = self.clip_command(np.asarray(manual_u, dtype=float)) - model.u0
             u_true_dev = u_dev if bu is None else u_dev + bu
             self.mpc.reset_plan()
-        self.predictor.commit(z, u_true_dev)
+        for t, z_t in zip(tracked, zs, strict=True):
+            t.predictor.commit(z_t, u_true_dev)
         self.u_prev = u_dev
+        score = None
+        if guarded and self.guard is not None:
+            score, diverged = self._guard(t_s)
+            if diverged is not None:
+                events.append(diverged)
         u = u_dev + model.u0
         return ScanResult(
             u=u, u_true=u if bu is None else u_true_dev + model.u0,
             y_compensated=y if yc is y_dev else yc + model.y0,
-            innovation=e.copy(), mpc=res, ftcs=step, events=events,
+            innovation=e.copy(), mpc=res, ftcs=step, events=events, guard_score=score,
         )
 
+    def _tracked(self) -> list[_Tracked]:
+        """Every predictor the core steps, the one in control first."""
+        active = self._controllers[self._active][0]
+        others = [t for t, _ in self._controllers if t is not active]
+        return [active, *others, *([self._monitor] if self._monitor is not None else [])]
+
     def hold(self, u: np.ndarray) -> None:
-        """A scan without a usable measurement: the command u was applied; the predictor runs open loop."""
+        """A scan without a usable measurement: the command u was applied; the predictors run open loop."""
         u_dev = np.asarray(u, dtype=float) - self.model.u0
-        z = self.aug.phi @ self.predictor.x
-        self.predictor.commit(z, u_dev + self._bu)
+        for t in self._tracked():
+            p = t.predictor
+            z = t.aug.phi @ p.x
+            p.commit(z, u_dev + self._bu)
         self.u_prev = u_dev
-        self.mpc.reset_plan()
+        for _, mpc in self._controllers:
+            mpc.reset_plan()
 
     def predicted_outputs(self) -> np.ndarray:
         """ŷ(k+j|k) of the last plan, absolute (p × r); for traces."""
@@ -199,7 +370,9 @@ class ControlCore:
     # -- restart survival -----------------------------------------------------------------
 
     def retained_state(self) -> dict[str, Any]:
-        state: dict[str, Any] = {"x": self.predictor.x.tolist(), "u_prev": self.u_prev.tolist()}
+        # The configured controller's predictor: a restart resumes with the configured formulation.
+        configured = self._controllers[0][0].predictor
+        state: dict[str, Any] = {"x": configured.x.tolist(), "u_prev": self.u_prev.tolist()}
         if self.ftcs is not None:
             state["ftcs"] = self.ftcs.retained_state()
         return state
@@ -207,11 +380,17 @@ class ControlCore:
     def restore(self, state: dict[str, Any]) -> None:
         x = np.asarray(state["x"], dtype=float)
         u_prev = np.asarray(state["u_prev"], dtype=float)
-        if x.shape != self.predictor.x.shape or u_prev.shape != self.u_prev.shape or not (
+        configured = self._controllers[0][0].predictor
+        if x.shape != configured.x.shape or u_prev.shape != self.u_prev.shape or not (
             np.all(np.isfinite(x)) and np.all(np.isfinite(u_prev))
         ):
             raise ValueError("retained state does not fit this model (x / u_prev shape or values)")
-        self.predictor.x[:] = x
+        configured.x[:] = x
+        # The other predictors share the model's states (their disturbance states start at 0).
+        for t in self._tracked():
+            if t.predictor is not configured:
+                t.predictor.x[:] = 0.0
+                t.predictor.x[: self.model.n] = x[: self.model.n]
         self.u_prev = u_prev
         if self.ftcs is not None and "ftcs" in state:
             self.ftcs.restore(state["ftcs"])

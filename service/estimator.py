@@ -72,6 +72,9 @@ class AugmentedModel:
     nd: int
     bd: np.ndarray
     cd: np.ndarray
+    # Steady-state covariance of the innovation e(k) = y − Ca x̂a(k|k−1) when the model fits the plant;
+    # None for CMPC, whose DMC gain is no Kalman gain (its innovation is not white).
+    ve: np.ndarray | None = None
 
     @property
     def na(self) -> int:
@@ -85,7 +88,8 @@ DEFAULT_Q_DISTURBANCE = 1e-4
 def innovations_predictor(model: InnovationsModel) -> AugmentedModel:
     """The innovations model's own Kalman predictor (no disturbance states): gain K."""
     empty = np.zeros((model.n, 0))
-    return AugmentedModel(None, model.phi, model.gamma, model.c, model.k, model.n, 0, empty, np.zeros((model.r, 0)))
+    return AugmentedModel(None, model.phi, model.gamma, model.c, model.k, model.n, 0, empty, np.zeros((model.r, 0)),
+                          model.ve)
 
 
 def augment(
@@ -122,6 +126,7 @@ def augment(
     phi_a = np.block([[phi, bd], [np.zeros((nd, n)), np.eye(nd)]])
     gamma_a = np.vstack([gamma, np.zeros((nd, m))])
     c_a = np.hstack([c, cd])
+    ve_a = None
     if formulation is Formulation.CMPC:
         k_a = np.vstack([np.zeros((n, r)), np.eye(r)])
     else:
@@ -132,13 +137,13 @@ def augment(
         r1a = sla.block_diag(k @ ve @ k.T, qd)
         r12a = np.vstack([k @ ve, np.zeros((nd, r))])
         try:
-            k_a, _, _ = kalman_gain(phi_a, c_a, r1a, ve, r12a)
+            k_a, _, ve_a = kalman_gain(phi_a, c_a, r1a, ve, r12a)
         except (np.linalg.LinAlgError, ValueError) as err:
             raise AugmentationError(f"{formulation.value}: augmented Riccati equation has no solution: {err}") from None
         rho = spectral_radius(phi_a - k_a @ c_a)
         if rho >= 1.0:
             raise AugmentationError(f"{formulation.value}: augmented predictor unstable (ρ = {rho:.6g})")
-    return AugmentedModel(formulation, phi_a, gamma_a, c_a, k_a, n, nd, bd, cd)
+    return AugmentedModel(formulation, phi_a, gamma_a, c_a, k_a, n, nd, bd, cd, ve_a)
 
 
 class Predictor:
@@ -160,6 +165,11 @@ class Predictor:
         np.dot(aug.k, self._e, out=self._tmp)
         self._z += self._tmp
         return self._e, self._z
+
+    @property
+    def last_innovation(self) -> np.ndarray:
+        """e(k) of the last `innovate` (the array is reused next scan)."""
+        return self._e
 
     def commit(self, z: np.ndarray, u: np.ndarray) -> None:
         """x̂a(k+1|k) = z + Γa u, with u the input the plant actually received."""

@@ -202,10 +202,25 @@ class ClockSkew(_ServiceEvent):
     allowance_s: float = Field(description="how far ahead (or, beyond a period, behind) a sample may be")
 
 
+class EstimatorDiverged(_ServiceEvent):
+    """The divergence guard (service.divergence, docs/mpc.md) tripped: `windows` windows in a row of the
+    watched innovation's energy above the threshold. The action takes effect from the next scan."""
+
+    kind: Literal["estimator_diverged"] = "estimator_diverged"
+    level: Literal["ERROR"] = "ERROR"
+    formulation: str = Field(description="the formulation in control that diverged (cmpc, ssmpc-a, -b, -c)")
+    statistic: float = Field(description="the energy Σ eᵀ Ve⁻¹ e of the last window")
+    threshold: float = Field(description="what a window's energy must exceed: margin × the χ²(r·W) quantile")
+    windows: int = Field(description="windows in a row above the threshold")
+    action: Literal["switch_to_cmpc", "hold"] = Field(
+        description="switch_to_cmpc: a CMPC controller on the same model takes over; hold: the mean command of "
+        "the last healthy window is held (the service: manual with that command, until an operator's auto)")
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
     | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged \
-    | StandbyUnsynced | ClockSkew
+    | StandbyUnsynced | ClockSkew | EstimatorDiverged
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.optimize import lsq_linear
 
+from service.divergence import GuardConfig
 from service.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation
 from service.model import InnovationsModel
 from service.qp import CondensedQp, QpInstance, QpProblem, Scaling, condense, condition
@@ -65,6 +66,7 @@ class MpcConfig(BaseModel):
     solver: QpSolverName = Field("daqp", description="daqp: exact dense active-set (default); osqp: ADMM")
     max_iter: int = Field(4000, ge=1, description="iteration limit of the solver")
     eps: float = Field(1e-5, gt=0, description="OSQP absolute and relative tolerance (daqp: exact, unused)")
+    guard: GuardConfig = Field(default_factory=GuardConfig, description="the divergence guard (service.divergence)")
 
     @model_validator(mode="after")
     def _check(self) -> MpcConfig:

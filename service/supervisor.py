@@ -360,6 +360,9 @@ class Supervisor:
                     events.append(ev.model_copy(update={"scan": scan_no}))
                     if ev.kind == "compensation_beyond_bound":
                         beyond.append(ev)
+                    if ev.kind == "estimator_diverged" and ev.action == "hold":
+                        events.append(self._guard_hold(sample.t_s, scan_no))
+                        retain = True
                 self.last_measured = result.y_compensated
             command = result.u
         elif self.mode == "fallback" and (self.has_command or msg is None):
@@ -404,6 +407,13 @@ class Supervisor:
         solved = result is not None and result.mpc is not None and result.mpc.status is not MpcStatus.FALLBACK
         changed = self.alarms.update([*reported, *events], self.mode, t_s, scan)
         return changed + self.alarms.end_scan(self.config.period_s, solved, t_s, scan)
+
+    def _guard_hold(self, t_s: float, scan: int) -> ModeChanged:
+        """The divergence guard holds (service.controller): manual with the held command as the operator's
+        outputs, so that only an operator's set_mode auto (which re-arms the guard) resumes control."""
+        previous, self.mode = self.mode, "manual"
+        self.manual_outputs = self.core.held_command
+        return ModeChanged(t_s=t_s, scan=scan, previous=previous, mode="manual")
 
     def report_watchdog(self, event: WatchdogStall) -> None:
         """The daemon's watchdog saw this controller's scan stuck: for the alarm book (safe from any
@@ -559,6 +569,11 @@ class Supervisor:
                 raise ValueError(f"mode: measurements are not healthy yet ({self.bad_scans} scans without a valid "
                                  f"sample); staying in {self.mode}")
             previous, self.mode = self.mode, req.mode
+            # An operator's mode ends the divergence guard's hold; auto also re-arms the guard.
+            if req.mode == "auto":
+                self.core.rearm_guard()
+            else:
+                self.core.release_hold()
             if req.mode == "auto" and previous != "auto":
                 self.core.start_settling()
             return f"mode {previous} -> {req.mode}", [ModeChanged(t_s=t_s, scan=scan, previous=previous,
@@ -602,6 +617,7 @@ class Supervisor:
             "limits": self.limits.status(),
             "cv_enabled": dict(zip(self.outputs, map(bool, self.limits.cv_enabled), strict=True)),
             "mv_in_service": dict(zip(self.inputs, map(bool, self.limits.mv_in_service), strict=True)),
+            "guard": self.core.guard_status(),
         }
 
     def retained_state(self) -> dict[str, Any]:

@@ -116,8 +116,8 @@ def test_the_rule_sees_a_violation(tmp_path: Path) -> None:
 def test_core_loads_no_adapter() -> None:
     """Importing the numeric core, the supervisor and the configuration in a fresh interpreter
     loads neither zenoh nor rerun nor dashboards nor identification."""
-    core = ["service.model", "service.estimator", "service.mpc", "service.ftcs", "service.controller",
-            "service.supervisor", "service.config", "service.scan_trace"]
+    core = ["service.model", "service.estimator", "service.divergence", "service.mpc", "service.ftcs",
+            "service.controller", "service.supervisor", "service.config", "service.scan_trace"]
     code = (f"import json, sys\nfor m in {core!r}:\n    __import__(m)\n"
             "print(json.dumps(sorted(sys.modules)))")
     loaded = json.loads(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,

@@ -7,6 +7,8 @@ function of its setup and seed.
   plant starts at its nominal inputs, as the core's u_prev does).
 - A scan in which a controlled output is absent (sensor dropout) holds the last command
   (`ControlCore.hold`); such scans are counted.
+- The divergence guard acts as in the service (`ControlCore`): a switch to CMPC, or a hold of the
+  last healthy window's mean command, which lasts to the end of the run (no operator re-arms it).
 """
 
 from __future__ import annotations
@@ -38,6 +40,12 @@ class ClosedLoopRun:
     compensation_final: dict[str, float] = field(default_factory=dict)  # in force at the end (FTCS on)
     traces: list[ScanTrace] = field(default_factory=list)
     trace_events: list[TraceEvent] = field(default_factory=list)
+    # The divergence guard (service.divergence), per scan: s(k) (NaN: it did not look) and the energy of
+    # the last completed window; its threshold; the formulation in control at the end.
+    guard_score: np.ndarray | None = None
+    guard_statistic: np.ndarray | None = None
+    guard_threshold: float | None = None
+    formulation_final: str | None = None
 
 
 def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) -> ClosedLoopRun:
@@ -58,6 +66,10 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
     n = sp.n_samples
     setpoint = model.y0 if setup.setpoint is None else setup.setpoint
     run = ClosedLoopRun(np.zeros(n), np.zeros((n, model.r)), np.tile(setpoint, (n, 1)), np.zeros((n, model.m)), [])
+    guard = core.guard
+    if guard is not None:
+        run.guard_score, run.guard_statistic = np.full(n, np.nan), np.zeros(n)
+        run.guard_threshold = guard.threshold
     u = model.u0.copy()
     s = sp.sample()
     for k in range(n):
@@ -65,6 +77,8 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
         if np.all(np.isfinite(y)):
             res = core.scan(y, setpoint, s.t_s)
             u = res.u
+            if guard is not None and res.guard_score is not None:
+                run.guard_score[k] = res.guard_score
             run.events.extend(e.model_dump(mode="json") for e in res.events)
             if record:
                 truth = np.array([s.true_outputs[name] for name in names])
@@ -74,6 +88,8 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
         else:
             core.hold(u)
             run.held_scans += 1
+        if guard is not None:
+            run.guard_statistic[k] = guard.statistic
         run.t_s[k] = s.t_s
         run.y_true[k] = [s.true_outputs[name] for name in names]
         run.u[k] = u
@@ -81,4 +97,5 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
             s = sp.apply(u)
     run.clipped = sp.clipped
     run.compensation_final = dict(core.ftcs.compensation) if core.ftcs_enabled else {}
+    run.formulation_final = core.formulation.value
     return run

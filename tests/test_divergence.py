@@ -1,0 +1,256 @@
+"""The divergence guard (service.divergence): its statistic against its χ² level by brute force, no trip
+on the shipped scenarios, a trip that ends a closed loop made unstable by model error, the bumpless
+switch to CMPC, and what the supervisor does when it holds."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from plant_emulator.scenario import ScenarioPlant, load_scenario
+from service import model as model_io
+from service.config import ServiceConfig
+from service.controller import ControlCore
+from service.divergence import DivergenceGuard, GuardConfig, window_threshold
+from service.estimator import Formulation
+from service.events import EVENT, EstimatorDiverged, parse_record, record
+from service.model_error import delay_error, gain_error
+from service.mpc import MpcConfig
+from service.simulate import ClosedLoopRun, SimulationSettings, setup_from_settings, simulate
+from service.supervisor import Supervisor
+from service.wire import Measurement
+
+SCENARIOS = sorted(Path(__file__).resolve().parents[1].glob("scenarios/*.toml"))
+FORMULATIONS = tuple(Formulation)
+
+
+def _random_covariance(rng: np.random.Generator, r: int) -> np.ndarray:
+    a = rng.normal(size=(r, r))
+    return a @ a.T + 0.5 * np.eye(r)
+
+
+def _trips(guard: DivergenceGuard, e: np.ndarray) -> int:
+    """Feed innovations (scans × r); each trip is counted and the guard restarted."""
+    u = np.zeros(1)
+    trips = 0
+    for ek in e:
+        if guard.update(ek, u) is not None:
+            trips += 1
+            guard.restart()
+    return trips
+
+
+def test_a_window_of_white_innovations_is_above_its_threshold_at_the_chi2_level():
+    rng = np.random.default_rng(20)
+    r, w, level, windows = 3, 20, 0.02, 5000
+    ve = _random_covariance(rng, r)
+    chol = np.linalg.cholesky(ve)
+    guard = DivergenceGuard(GuardConfig(window_scans=w, consecutive_windows=1, level=level, margin=1.0), ve, 1)
+    e = rng.standard_normal((windows * w, r)) @ chol.T
+    rate = _trips(guard, e) / windows
+    sd = math.sqrt(level * (1 - level) / windows)
+    assert abs(rate - level) < 4 * sd, (rate, level)
+    # The statistic is Σ eᵀ Ve⁻¹ e of the last window (an independent solve of the same window).
+    watching = DivergenceGuard(GuardConfig(window_scans=w), ve, 1)
+    assert _trips(watching, e[:w]) == 0
+    assert watching.statistic == pytest.approx(float(np.einsum("ki,ki->", e[:w], np.linalg.solve(ve, e[:w].T).T)))
+    # The same innovations 30 % larger than Ve says: the windows are above far more often (a wrong Ve shows).
+    assert _trips(guard, 1.3 * e) / windows > level + 20 * sd
+
+
+def test_consecutive_windows_trip_at_the_mean_time_of_a_run_of_k():
+    """With p the chance of one window above, a run of 2 in a row takes (1 + p)/p² windows on average."""
+    rng = np.random.default_rng(7)
+    r, w, level = 2, 5, 0.2
+    ve = _random_covariance(rng, r)
+    chol = np.linalg.cholesky(ve)
+    guard = DivergenceGuard(GuardConfig(window_scans=w, consecutive_windows=2, level=level, margin=1.0), ve, 1)
+    waits, count = [], 0
+    u = np.zeros(1)
+    while len(waits) < 400:
+        for ek in rng.standard_normal((w, r)) @ chol.T:
+            trip = guard.update(ek, u)
+        count += 1
+        if trip is not None:
+            assert trip.windows == 2 and trip.statistic > trip.threshold
+            waits.append(count)
+            count = 0
+            guard.restart()
+    expected = (1 + level) / level**2
+    assert abs(np.mean(waits) - expected) < 4 * np.std(waits) / math.sqrt(len(waits)), (np.mean(waits), expected)
+
+
+def test_a_non_finite_innovation_counts_above_and_the_healthy_command_is_the_last_good_window_s_mean():
+    ve = np.eye(2)
+    guard = DivergenceGuard(GuardConfig(window_scans=2, consecutive_windows=1), ve, 2)
+    small = np.zeros(2)
+    assert guard.update(small, np.array([1.0, 2.0])) is None
+    assert guard.update(small, np.array([3.0, 4.0])) is None
+    np.testing.assert_array_equal(guard.healthy_command, [2.0, 3.0])
+    assert guard.update(np.array([np.nan, 0.0]), np.array([9.0, 9.0])) is None
+    trip = guard.update(small, np.array([9.0, 9.0]))
+    assert trip is not None and math.isinf(trip.statistic) and guard.tripped
+    np.testing.assert_array_equal(guard.healthy_command, [2.0, 3.0])
+    assert guard.update(small, small) is None  # tripped: no second trip until restarted
+
+
+@pytest.mark.parametrize("bad", [{"window_scans": 1}, {"consecutive_windows": 0}, {"level": 0.0}, {"level": 0.5},
+                                 {"margin": 0.5}, {"margin": math.inf}, {"window_scans": 2.5}, {"windows": 3}])
+def test_the_config_rejects_bad_values(bad):
+    with pytest.raises(ValidationError):
+        GuardConfig(**bad)
+    with pytest.raises(ValidationError, match="guard"):
+        MpcConfig.csth(guard=bad)
+
+
+def test_the_threshold_is_the_margin_times_the_chi2_quantile():
+    cfg = GuardConfig(window_scans=50, level=1e-6, margin=3.0)
+    # Wilson–Hilferty: χ²(ν) quantile ≈ ν (1 − 2/(9ν) + z √(2/(9ν)))³, z the normal quantile (1e-6: 4.753).
+    nu = 150
+    approx = nu * (1 - 2 / (9 * nu) + 4.7534 * math.sqrt(2 / (9 * nu))) ** 3
+    assert window_threshold(3, cfg) == pytest.approx(3.0 * approx, rel=2e-3)
+
+
+def test_the_event_validates_through_the_union():
+    ev = EstimatorDiverged(t_s=600.0, scan=150, formulation="ssmpc-b", statistic=2500.0, threshold=750.0, windows=3,
+                           action="switch_to_cmpc")
+    assert parse_record(record(ev) | {"id": 4}) == ev
+    assert record(ev)["level"] == "ERROR"
+    with pytest.raises(ValidationError):
+        EVENT.validate_python(ev.model_dump() | {"action": "panic"})
+
+
+# -- closed loop ---------------------------------------------------------------------------------
+
+
+def _setup(scenario: Path, formulation: Formulation, model_error=None, guard: bool = True):
+    s = setup_from_settings(SimulationSettings(scenario=scenario, controller=formulation))
+    mpc = s.mpc.model_copy(update={"guard": s.mpc.guard.model_copy(update={"enabled": guard})})
+    return dataclasses.replace(s, model=s.model if model_error is None else model_error(s.model), mpc=mpc)
+
+
+def _trip_events(run: ClosedLoopRun) -> list[dict]:
+    return [e for e in run.events if e["kind"] == "estimator_diverged"]
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS, ids=lambda p: p.stem)
+def test_no_shipped_scenario_trips_the_guard(scenario):
+    """Every formulation; FTCS on with seed +1 (CMPC, SSMPC-B) and off with seed +2 (SSMPC-A, -C). The
+    docs' figures (docs/mpc.md) are over four seeds, FTCS on and off."""
+    for i, formulation in enumerate(FORMULATIONS):
+        s = _setup(scenario, formulation)
+        run = simulate(s, i % 2 == 0, s.base_seed + 1 + i % 2)
+        assert _trip_events(run) == [] and run.formulation_final == formulation.value
+        k, w = s.mpc.guard.consecutive_windows, s.mpc.guard.window_scans
+        windows = run.guard_statistic[w - 1::w] / run.guard_threshold  # each completed window's energy
+        in_a_row = max(windows[j:j + k].min() for j in range(len(windows) - k + 1))
+        # It watched (a disturbance step or a fault may put one window above), and K in a row stayed well below.
+        assert windows.max() > 0.02 and in_a_row < 0.5, (formulation, windows.max(), in_a_row)
+
+
+def _last_third(run: ClosedLoopRun) -> np.ndarray:
+    n = len(run.t_s)
+    return (run.y_true - run.setpoint)[2 * n // 3:]
+
+
+SENSOR_BIAS = next(p for p in SCENARIOS if p.stem == "scp-sensor1-bias")  # the nominal SCP plant, no steps
+
+
+def test_a_loop_made_unstable_by_a_plant_gain_three_times_the_model_s_is_held_bounded():
+    wrong = lambda model: gain_error(model, 3.0)  # noqa: E731
+    nominal = _last_third(simulate(s := _setup(SENSOR_BIAS, Formulation.CMPC), False, s.base_seed)).std(axis=0)
+    off = _last_third(simulate(_setup(SENSOR_BIAS, Formulation.CMPC, wrong, guard=False), False, s.base_seed))
+    assert np.all(off.std(axis=0) > 30 * nominal), off.std(axis=0) / nominal  # a limit cycle, ±2 at the worst
+    run = simulate(_setup(SENSOR_BIAS, Formulation.CMPC, wrong), False, s.base_seed)
+    (trip,) = _trip_events(run)
+    assert trip["action"] == "hold" and trip["formulation"] == "cmpc" and trip["scan"] <= 250
+    assert trip["statistic"] > 10 * trip["threshold"]
+    held = _last_third(run)
+    assert np.all(held.std(axis=0) < 2 * nominal) and np.abs(held).max() < 0.3, (held.std(axis=0), nominal)
+    # The walk to the held command keeps the rate limit (du_max 0.05) the MPC keeps.
+    assert np.abs(np.diff(run.u, axis=0)).max() <= 0.05 + 1e-12
+
+
+def test_an_ssmpc_b_loop_unstable_with_three_samples_of_delay_error_is_switched_to_cmpc():
+    def wrong(model):
+        for _ in range(3):
+            model = delay_error(model, 1)
+        return model
+
+    s = _setup(SENSOR_BIAS, Formulation.SSMPC_B, wrong, guard=False)
+    off = _last_third(simulate(s, False, s.base_seed)).std(axis=0)
+    run = simulate(_setup(SENSOR_BIAS, Formulation.SSMPC_B, wrong), False, s.base_seed)
+    first = _trip_events(run)[0]
+    assert first["action"] == "switch_to_cmpc" and first["formulation"] == "ssmpc-b" and first["scan"] <= 200
+    switched = _last_third(run).std(axis=0)
+    assert np.all(switched < 0.5 * off), (switched, off)
+
+
+def test_the_switch_to_cmpc_is_bumpless():
+    """CSTH (no rate limit), SSMPC-B, FTCS off, switched by hand at 700 s, after a 3 mA steam-valve bias
+    at 350 s (the command 3 mA off u0): the first CMPC move is within the moves of the 100 scans before
+    it. A CMPC core that had not tracked the plant (the same command before, its predictor from zero)
+    moves far more: the test can fail."""
+    scenario = next(p for p in SCENARIOS if p.stem == "csth-steam-valve-bias-3ma")
+    s = _setup(scenario, Formulation.SSMPC_B)
+    core = ControlCore(s.model, s.mpc, None)
+    plant = ScenarioPlant(load_scenario(scenario), seed=s.base_seed)
+    names = s.model.output_names
+    sample = plant.sample()
+    u = [s.model.u0.copy()]
+    for k in range(800):
+        y = np.array([sample.measured[n] for n in names])
+        if k == 700:
+            assert core.switch_to_cmpc() and core.formulation is Formulation.CMPC
+            fresh = ControlCore(s.model, s.mpc.model_copy(update={"formulation": Formulation.CMPC}), None)
+            fresh.u_prev = core.u_prev.copy()
+            untracked = fresh.scan(y, s.model.y0, sample.t_s).u
+        u.append(core.scan(y, s.model.y0, sample.t_s).u)
+        sample = plant.apply(u[-1])
+    moves = np.abs(np.diff(np.array(u), axis=0))  # moves[k]: the move of scan k
+    normal = moves[600:700].max(axis=0)
+    assert np.all(moves[700] <= normal), (moves[700], normal)
+    assert np.any(np.abs(untracked - u[700]) > 2 * normal), (np.abs(untracked - u[700]), normal)
+
+
+# -- the supervisor --------------------------------------------------------------------------------
+
+
+def test_the_supervisor_holds_in_manual_raises_the_alarm_and_an_operator_s_auto_re_arms():
+    cfg = ServiceConfig.builtin_csth()
+    guard = GuardConfig(window_scans=5, consecutive_windows=2, level=1e-3, margin=1.0)
+    cfg = cfg.model_copy(update={"controller": cfg.controller.model_copy(update={"guard": guard})})
+    sup = Supervisor(cfg, model_io.load(cfg.model))
+    assert sup.status()["guard"]["tripped"] is False and sup.status()["guard"]["formulation"] == "cmpc"
+    events, commands = [], []
+    for k in range(40):  # outputs jumping ±1.5 mA every scan: no predictor absorbs that
+        jump = 1.5 * (-1) ** k
+        out = sup.scan([Measurement(plant_id="csth", seq=k, t_s=float(k),
+                                    values={"level": 12.0 + jump, "temperature": 11.0 - jump})])
+        events += out.events
+        commands.append(np.array(list(out.command.values())))
+    kinds = [e.kind for e in events]
+    assert "estimator_diverged" in kinds
+    trip = next(e for e in events if e.kind == "estimator_diverged")
+    assert trip.action == "hold" and trip.formulation == "cmpc" and trip.windows == 2
+    assert kinds[kinds.index("estimator_diverged") + 1] == "mode_changed" and sup.mode == "manual"
+    status = sup.status()
+    assert status["guard"]["tripped"] and status["guard"]["holding"]
+    alarm = next(a for a in status["alarms"] if a["alarm"] == "estimator_diverged")
+    assert alarm["state"] == "active_unacknowledged" and alarm["priority"] == 1  # annunciated in manual
+    held = sup.core.held_command
+    np.testing.assert_allclose(list(status["manual_outputs"].values()), held)
+    np.testing.assert_allclose(commands[-1], held)  # no rate limit on the CSTH: held within a scan
+    assert np.all(held >= sup.core.u_low) and np.all(held <= sup.core.u_high)
+    reply, op_events, _ = sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')
+    assert reply["accepted"] and sup.mode == "auto"
+    assert any(e.kind == "alarm_changed" and e.alarm == "estimator_diverged" for e in op_events)
+    status = sup.status()
+    assert not status["guard"]["tripped"] and not status["guard"]["holding"]
+    alarm = next(a for a in status["alarms"] if a["alarm"] == "estimator_diverged")
+    assert alarm["state"] == "returned_unacknowledged"
