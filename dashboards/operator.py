@@ -10,6 +10,7 @@ the two parts "<type>/<signal>".
     predictions/<y>               p scalars per scan: ŷ(k+1|k) ... ŷ(k+p|k)
     innovations/<y>
     fdi/fdt/{stat,threshold}      fdi/fct/{sum,threshold}
+    fdi/guard/{energy,threshold}  the divergence guard: energy of the window being filled, a window's threshold
     fdi/glr/<type>/<signal>       GLR statistic T of each hypothesis (confirmation scans)
     fault/compensation/<type>/<signal>, and its /{low95,high95}: the estimate's 95 % interval
     events                        text log with levels
@@ -137,6 +138,7 @@ def operator_blueprint(
         plot("FCT sum vs threshold", "fdi/fct", ["fdi/fct/**"]),
         plot("GLR statistic per hypothesis", "fdi/glr", [glr_path(h) for h in hypotheses] or ["fdi/glr/**"]),
         plot("Innovations", "innovations", [innovation_path(y) for y in output_names]),
+        plot("Divergence guard: window energy vs threshold", "fdi/guard", ["fdi/guard/**"]),
     ]
     compensated = [path for h in hypotheses if not h.startswith("disturbance:")
                    for path in (compensation_path(h), *(compensation_interval_path(h, s) for s in INTERVAL_SIDES))]

@@ -60,6 +60,10 @@ class ScanTrace:
     alarms: tuple[AlarmRow, ...] = ()
     # [low, high] 95 % interval of each estimated compensation in force (FaultTolerance.compensation_interval_95).
     compensation_interval_95: dict[str, list[float]] | None = None
+    # The divergence guard (service.divergence): energy of the window being filled and the threshold a
+    # completed window must exceed; None: the guard is off.
+    guard_energy: float | None = None
+    guard_threshold: float | None = None
 
     def at_limit(self) -> dict[str, str | None]:
         """Per variable, "low" or "high" when it is at (or beyond) a limit in force, else None: an output's
@@ -135,6 +139,8 @@ def scan_trace(
         cv_enabled=tuple(map(bool, core.mpc.outputs_enabled)),
         mv_in_service=None if limits is None else tuple(map(bool, limits.mv_in_service)), alarms=tuple(alarms),
         compensation_interval_95=core.ftcs.compensation_interval_95 if core.ftcs is not None else None,
+        guard_energy=None if core.guard is None else core.guard.energy,
+        guard_threshold=None if core.guard is None else core.guard.threshold,
     )
 
 

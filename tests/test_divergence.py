@@ -21,6 +21,7 @@ from service.estimator import Formulation
 from service.events import EVENT, EstimatorDiverged, parse_record, record
 from service.model_error import delay_error, gain_error
 from service.mpc import MpcConfig
+from service.scan_trace import scan_trace
 from service.simulate import ClosedLoopRun, SimulationSettings, setup_from_settings, simulate
 from service.supervisor import Supervisor
 from service.wire import Measurement
@@ -210,12 +211,17 @@ def test_the_switch_to_cmpc_is_bumpless():
             fresh = ControlCore(s.model, s.mpc.model_copy(update={"formulation": Formulation.CMPC}), None)
             fresh.u_prev = core.u_prev.copy()
             untracked = fresh.scan(y, s.model.y0, sample.t_s).u
-        u.append(core.scan(y, s.model.y0, sample.t_s).u)
+        res = core.scan(y, s.model.y0, sample.t_s)
+        u.append(res.u)
         sample = plant.apply(u[-1])
     moves = np.abs(np.diff(np.array(u), axis=0))  # moves[k]: the move of scan k
     normal = moves[600:700].max(axis=0)
     assert np.all(moves[700] <= normal), (moves[700], normal)
     assert np.any(np.abs(untracked - u[700]) > 2 * normal), (np.abs(untracked - u[700]), normal)
+    # The operator's trace carries the guard (its window energy against the threshold).
+    trace = scan_trace(core, res, scan=800, t_s=sample.t_s, measured=y, truth=None, setpoint=s.model.y0,
+                       command=res.u, mode="auto")
+    assert trace.guard_threshold == core.guard.threshold > 0 and trace.guard_energy == core.guard.energy
 
 
 # -- the supervisor --------------------------------------------------------------------------------

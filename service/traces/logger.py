@@ -111,7 +111,7 @@ class TraceLogger:
                 for role in _LIMIT_ROLES:
                     rec.log(path_of(name, role), _series("line", _LIMIT_COLOR, f"{name} {role.replace('_', ' ')}"),
                             static=True)
-        for group, value in (("fdt", "stat"), ("fct", "sum")):
+        for group, value in (("fdt", "stat"), ("fct", "sum"), ("guard", "energy")):
             rec.log(f"fdi/{group}/{value}", rr.SeriesLines(colors=_STAT, names=[value]), static=True)
             rec.log(f"fdi/{group}/threshold", rr.SeriesLines(colors=_THRESHOLD, names=["threshold"]), static=True)
         for i, loc in enumerate(self.hypotheses):
@@ -189,6 +189,8 @@ class TraceLogger:
             ("fdi/fdt/threshold", tr.fdt_threshold),
             ("fdi/fct/sum", tr.fct_sum),
             ("fdi/fct/threshold", tr.fct_threshold),
+            ("fdi/guard/energy", tr.guard_energy),
+            ("fdi/guard/threshold", tr.guard_threshold),
         ):
             if value is not None:
                 rec.log(path, rr.Scalars(float(value)))
