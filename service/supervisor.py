@@ -373,7 +373,8 @@ class Supervisor:
             # No sample yet this scan (or none published yet): hold the command, or in manual publish the
             # operator's outputs (operator control needs no measurement). The core waits for the sample (a
             # late one is caught up next scan; a lost one is held for when the next sample shows the gap).
-            manual_now = self.mode == "manual" and self.has_command
+            # The divergence guard's hold walks at the rate limit inside the core: without a sample it holds.
+            manual_now = self.mode == "manual" and self.has_command and self.core.holding is None
             command = self.manual_outputs.copy() if manual_now else self.last_command.copy()
 
         # 5. guard: never publish NaN or a value outside the limits.

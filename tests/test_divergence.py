@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from plant_emulator.scenario import ScenarioPlant, load_scenario
 from service import model as model_io
-from service.config import ServiceConfig
+from service.config import ServiceConfig, load_config
 from service.controller import ControlCore
 from service.divergence import DivergenceGuard, GuardConfig, window_threshold
 from service.estimator import Formulation
@@ -107,6 +107,16 @@ def test_the_config_rejects_bad_values(bad):
         GuardConfig(**bad)
     with pytest.raises(ValidationError, match="guard"):
         MpcConfig.csth(guard=bad)
+
+
+def test_a_service_config_s_guard_table_is_checked_and_named(tmp_path):
+    example = Path(__file__).resolve().parents[1] / "examples" / "csth-service.toml"
+    path = tmp_path / "service.toml"
+    path.write_text(example.read_text(encoding="utf-8") + "\n[controller.guard]\nwindow_scans = 1\n", encoding="utf-8")
+    with pytest.raises(ValueError, match=r"controller\.guard\.window_scans"):
+        load_config(path)
+    path.write_text(example.read_text(encoding="utf-8") + "\n[controller.guard]\nmargin = 5.0\n", encoding="utf-8")
+    assert load_config(path).controller.guard == GuardConfig(margin=5.0)
 
 
 def test_the_threshold_is_the_margin_times_the_chi2_quantile():
