@@ -206,9 +206,8 @@ class ControlCore:
         """The guard's scan, after the command: this scan's s(k), and the event when it trips (its action
         takes effect from the next scan)."""
         guard = self.guard
-        e = self._watched().predictor.last_innovation
-        score = guard.score(e)
-        trip = guard.update(e, self.u_prev)
+        trip = guard.update(self._watched().predictor.last_innovation, self.u_prev)
+        score = guard.last_score
         if trip is None:
             return score, None
         diverged = self.formulation

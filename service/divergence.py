@@ -83,6 +83,7 @@ class DivergenceGuard:
         self._u_sum = np.zeros(m)
         self._w = np.zeros(self.r)
         self.healthy_command: np.ndarray | None = None  # mean command of the last window below the threshold
+        self.last_score = 0.0  # s(k) of the last update
         self.watch(ve)
 
     def watch(self, ve: np.ndarray) -> None:
@@ -113,7 +114,7 @@ class DivergenceGuard:
         A non-finite innovation counts as above the threshold (it is no evidence of health)."""
         if self.tripped:
             return None
-        s = self.score(e)
+        s = self.last_score = self.score(e)
         self.energy += s if np.isfinite(s) else np.inf
         self._u_sum += u
         self.scans_in_window += 1
