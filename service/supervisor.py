@@ -360,6 +360,9 @@ class Supervisor:
                     events.append(ev.model_copy(update={"scan": scan_no}))
                     if ev.kind == "compensation_beyond_bound":
                         beyond.append(ev)
+                    if ev.kind == "estimator_diverged" and ev.action == "hold":
+                        events.append(self._guard_hold(sample.t_s, scan_no))
+                        retain = True
                 self.last_measured = result.y_compensated
             command = result.u
         elif self.mode == "fallback" and (self.has_command or msg is None):
@@ -370,7 +373,8 @@ class Supervisor:
             # No sample yet this scan (or none published yet): hold the command, or in manual publish the
             # operator's outputs (operator control needs no measurement). The core waits for the sample (a
             # late one is caught up next scan; a lost one is held for when the next sample shows the gap).
-            manual_now = self.mode == "manual" and self.has_command
+            # The divergence guard's hold walks at the rate limit inside the core: without a sample it holds.
+            manual_now = self.mode == "manual" and self.has_command and self.core.holding is None
             command = self.manual_outputs.copy() if manual_now else self.last_command.copy()
 
         # 5. guard: never publish NaN or a value outside the limits.
@@ -404,6 +408,13 @@ class Supervisor:
         solved = result is not None and result.mpc is not None and result.mpc.status is not MpcStatus.FALLBACK
         changed = self.alarms.update([*reported, *events], self.mode, t_s, scan)
         return changed + self.alarms.end_scan(self.config.period_s, solved, t_s, scan)
+
+    def _guard_hold(self, t_s: float, scan: int) -> ModeChanged:
+        """The divergence guard holds (service.controller): manual with the held command as the operator's
+        outputs, so that only an operator's set_mode auto (which re-arms the guard) resumes control."""
+        previous, self.mode = self.mode, "manual"
+        self.manual_outputs = self.core.held_command
+        return ModeChanged(t_s=t_s, scan=scan, previous=previous, mode="manual")
 
     def report_watchdog(self, event: WatchdogStall) -> None:
         """The daemon's watchdog saw this controller's scan stuck: for the alarm book (safe from any
@@ -559,8 +570,14 @@ class Supervisor:
                 raise ValueError(f"mode: measurements are not healthy yet ({self.bad_scans} scans without a valid "
                                  f"sample); staying in {self.mode}")
             previous, self.mode = self.mode, req.mode
-            if previous == req.mode:  # nothing changes mode (in manual, new outputs: the audit shows them)
-                return f"mode {req.mode} (already)", []
+            # An operator's mode ends the divergence guard's hold; auto also re-arms the guard.
+            rearmed = req.mode == "auto" and self.core.trip is not None
+            if req.mode == "auto":
+                self.core.rearm_guard()
+            else:
+                self.core.release_hold()
+            if previous == req.mode:  # the mode does not change (in manual, new outputs: the audit shows them)
+                return f"mode {req.mode} ({'divergence guard re-armed' if rearmed else 'already'})", []
             if req.mode == "auto":
                 self.core.start_settling()
             return f"mode {previous} -> {req.mode}", [ModeChanged(t_s=t_s, scan=scan, previous=previous,
@@ -604,6 +621,7 @@ class Supervisor:
             "limits": self.limits.status(),
             "cv_enabled": dict(zip(self.outputs, map(bool, self.limits.cv_enabled), strict=True)),
             "mv_in_service": dict(zip(self.inputs, map(bool, self.limits.mv_in_service), strict=True)),
+            "guard": self.core.guard_status(),
         }
 
     def retained_state(self) -> dict[str, Any]:
