@@ -97,19 +97,21 @@ class ControlCore:
         self.problem = MpcProblem.from_config(mpc_config, model, limitable_outputs)
         self.ftcs = FaultTolerance(model, ftcs_config) if ftcs_config is not None else None
         self.ftcs_enabled = ftcs_enabled and self.ftcs is not None
-        # The configured controller, and with the guard on the CMPC that replaces it and the monitor
-        # that watches a CMPC (`_monitor`): all set up once, all stepped every scan.
+        # The configured controller, and with the guard on: the CMPC that replaces an SSMPC when the guard
+        # switches (on_trip), and the monitor that watches a CMPC (`_monitor`): set up once, stepped every scan.
         configured = _Tracked(augment(model, mpc_config.formulation, mpc_config.q_disturbance), self.ftcs)
         self._controllers: list[tuple[_Tracked, Mpc]] = [(configured, Mpc(configured.aug, self.problem))]
         guard = mpc_config.guard
         self._active = 0  # index into _controllers: the one in control
         self.guard: DivergenceGuard | None = None
         self._monitor: _Tracked | None = None
+        self._guarded_outputs = np.ones(model.r, dtype=bool)  # the CVs in the controller (set_outputs_enabled)
         if guard.enabled:
-            if mpc_config.formulation is not Formulation.CMPC:
+            if mpc_config.formulation is not Formulation.CMPC and guard.on_trip == "switch_to_cmpc":
                 cmpc = _Tracked(augment(model, Formulation.CMPC), self.ftcs)
                 self._controllers.append((cmpc, Mpc(cmpc.aug, self.problem)))
-            self._monitor = _Tracked(_monitor(model), self.ftcs)
+            if len(self._controllers) > 1 or mpc_config.formulation is Formulation.CMPC:
+                self._monitor = _Tracked(_monitor(model), self.ftcs)
             self.guard = DivergenceGuard(guard, self._watched().aug.ve, model.m)
         self.holding: np.ndarray | None = None  # the command held after a trip (deviation), until rearm_guard
         self.trip: EstimatorDiverged | None = None  # the last trip since the last rearm_guard
@@ -177,13 +179,20 @@ class ControlCore:
             self.guard.restart()
 
     def switch_to_cmpc(self) -> bool:
-        """The guard's first action: the CMPC controller (tracking since the start) takes over from the next
-        scan and the guard watches it (through the monitor); False if CMPC is already in control."""
+        """The guard's first action with on_trip = switch_to_cmpc: the CMPC controller (tracking since the
+        start) takes over from the next scan and the guard watches it (through the monitor); False if
+        there is none to switch to (CMPC in control already, or on_trip = hold)."""
         if self._active + 1 >= len(self._controllers):
             return False
         self._active += 1
-        self.guard.watch(self._watched().aug.ve)
+        self.guard.watch(self._watched().aug.ve, self._guarded_outputs)
         return True
+
+    def _reset_guard(self) -> None:
+        """The configured controller in control, no hold, no trip, fresh windows (a restore)."""
+        self._active, self.holding, self.trip = 0, None, None
+        if self.guard is not None:
+            self.guard.watch(self._watched().aug.ve, self._guarded_outputs)
 
     def _hold_move(self) -> np.ndarray:
         """This scan's command while holding (absolute): toward the held command by at most du_max (a hold
@@ -211,7 +220,7 @@ class ControlCore:
         if trip is None:
             return score, None
         diverged = self.formulation
-        if self.mpc_config.guard.on_trip == "switch_to_cmpc" and self.switch_to_cmpc():
+        if self.switch_to_cmpc():
             action = "switch_to_cmpc"
         else:
             healthy = guard.healthy_command
@@ -250,9 +259,15 @@ class ControlCore:
         return low + self.model.y0, high + self.model.y0
 
     def set_outputs_enabled(self, enabled: np.ndarray) -> None:
-        """Outputs in the controller's cost and limits (True) or left out (False; still predicted)."""
+        """Outputs in the controller's cost and limits (True) or left out (False; still predicted). The
+        guard watches the enabled ones only (fresh windows when that changes)."""
         for _, mpc in self._controllers:
             mpc.set_outputs_enabled(enabled)
+        enabled = np.asarray(enabled, dtype=bool)
+        if not np.array_equal(enabled, self._guarded_outputs):
+            self._guarded_outputs = enabled.copy()
+            if self.guard is not None:
+                self.guard.watch(self._watched().aug.ve, enabled)
 
     def _actuator_compensation(self) -> np.ndarray:
         if not self.ftcs_enabled:
@@ -393,6 +408,7 @@ class ControlCore:
     def restore(self, state: dict[str, Any]) -> None:
         """Restore from `retained_state()`; raises as `check_retained` does, changing nothing."""
         x, u_prev = self.check_retained(state)
+        self._reset_guard()  # the state is the configured controller's; a hold or a trip of before is not
         configured = self._controllers[0][0].predictor
         configured.x[:] = x
         # The other predictors share the model's states (their disturbance states start at 0).

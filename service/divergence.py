@@ -23,6 +23,7 @@ that the command of the last window below the threshold can be held when the gua
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -42,11 +43,11 @@ class GuardConfig(BaseModel):
     level: float = Field(1e-6, gt=0, lt=0.5, description="χ²(r·W) tail probability of one window's quantile")
     margin: float = Field(3.0, ge=1, le=1e6, description="the threshold: margin × the χ²(r·W) quantile "
                           "(room for the model error an identified model always has)")
-    on_trip: Literal["switch_to_cmpc", "hold"] = Field(
-        "switch_to_cmpc", description="what a trip of an SSMPC does first: switch to the CMPC that tracked "
-        "the plant (hold if that diverges too), or hold at once; a CMPC always holds. A loop that "
-        "oscillates but stays bounded under SSMPC can do worse under CMPC on the same wrong model "
-        "(docs/mpc.md)")
+    on_trip: Literal["hold", "switch_to_cmpc"] = Field(
+        "hold", description="what a trip of an SSMPC does: hold the last healthy window's mean command, or "
+        "switch to a CMPC that tracked the plant (and hold if that diverges too); a CMPC always holds. "
+        "The switch did better with disturbance steps, the hold without them and by far in the worst "
+        "cases (docs/mpc.md)")
 
 
 class GuardStatus(BaseModel):
@@ -82,23 +83,30 @@ class GuardTrip:
 class DivergenceGuard:
     """Windowed normalised innovation energy of one watched predictor; `update` once per scan in auto."""
 
-    def __init__(self, config: GuardConfig, ve: np.ndarray, m: int) -> None:
+    def __init__(self, config: GuardConfig, ve: np.ndarray, m: int, outputs: np.ndarray | None = None) -> None:
         self.config = config
-        self.r = ve.shape[0]
-        self.threshold = window_threshold(self.r, config)
+        self.n_outputs = ve.shape[0]
         self._u_sum = np.zeros(m)
-        self._w = np.zeros(self.r)
         self.healthy_command: np.ndarray | None = None  # mean command of the last window below the threshold
         self.last_score = 0.0  # s(k) of the last update
-        self.watch(ve)
+        self.watch(ve, outputs)
 
-    def watch(self, ve: np.ndarray) -> None:
-        """Watch a predictor with innovation covariance `ve` from now on (fresh windows, trip cleared)."""
+    def watch(self, ve: np.ndarray, outputs: np.ndarray | None = None) -> None:
+        """Watch a predictor with innovation covariance `ve` from now on, on the outputs flagged in
+        `outputs` (None: all; the CVs an operator took out of the controller are left out, so that a
+        failed transmitter there does not trip it); fresh windows, trip cleared."""
         ve = np.asarray(ve, dtype=float)
-        if ve.shape != (self.r, self.r):
-            raise ValueError(f"ve: shape {ve.shape}, the guard watches {self.r} outputs")
-        # s = |L⁻¹ e|² with Ve = L Lᵀ: the whitening matrix is built once.
-        self._whiten = np.linalg.inv(np.linalg.cholesky(ve))
+        n = self.n_outputs
+        watched = np.ones(n, dtype=bool) if outputs is None else np.asarray(outputs, dtype=bool)
+        if ve.shape != (n, n) or watched.shape != (n,):
+            raise ValueError(f"ve {ve.shape}, outputs {watched.shape}: the guard watches {n} outputs")
+        picked = np.flatnonzero(watched)
+        self.r = picked.size  # the χ² degrees of freedom per scan
+        self.threshold = window_threshold(self.r, self.config) if self.r else math.inf
+        # s = |L⁻¹ P e|², P picking the watched outputs and L Lᵀ their covariance: built once.
+        whiten = np.linalg.inv(np.linalg.cholesky(ve[np.ix_(picked, picked)])) if self.r else np.zeros((0, 0))
+        self._whiten = whiten @ np.eye(n)[picked]
+        self._w = np.zeros(self.r)
         self.restart()
 
     def restart(self) -> None:

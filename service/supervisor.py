@@ -373,8 +373,7 @@ class Supervisor:
             # No sample yet this scan (or none published yet): hold the command, or in manual publish the
             # operator's outputs (operator control needs no measurement). The core waits for the sample (a
             # late one is caught up next scan; a lost one is held for when the next sample shows the gap).
-            # The divergence guard's hold walks at the rate limit inside the core: without a sample it holds.
-            manual_now = self.mode == "manual" and self.has_command and self.core.holding is None
+            manual_now = self.mode == "manual" and self.has_command
             command = self.manual_outputs.copy() if manual_now else self.last_command.copy()
 
         # 5. guard: never publish NaN or a value outside the limits.
@@ -386,6 +385,8 @@ class Supervisor:
         if publish:
             self.last_command = command
             self.has_command = True
+            if self.core.holding is not None:  # the guard's walk: the manual outputs are where it has got to,
+                self.manual_outputs = command.copy()  # so a restart or a takeover resumes there, not at its end
             if result is None and self.mode != "fallback":  # the core did not step this scan
                 if self.bad_scans >= fb.after_scans:  # silent for a fallback's worth (manual): open loop
                     self._catch_up()
@@ -410,10 +411,10 @@ class Supervisor:
         return changed + self.alarms.end_scan(self.config.period_s, solved, t_s, scan)
 
     def _guard_hold(self, t_s: float, scan: int) -> ModeChanged:
-        """The divergence guard holds (service.controller): manual with the held command as the operator's
-        outputs, so that only an operator's set_mode auto (which re-arms the guard) resumes control."""
+        """The divergence guard holds (service.controller): manual, the core walking to the held command at
+        the rate limit (the manual outputs follow the walk), so that only an operator's set_mode (auto
+        re-arms the guard) ends it."""
         previous, self.mode = self.mode, "manual"
-        self.manual_outputs = self.core.held_command
         return ModeChanged(t_s=t_s, scan=scan, previous=previous, mode="manual")
 
     def report_watchdog(self, event: WatchdogStall) -> None:

@@ -139,9 +139,9 @@ def test_the_event_validates_through_the_union():
 # -- closed loop ---------------------------------------------------------------------------------
 
 
-def _setup(scenario: Path, formulation: Formulation, model_error=None, guard: bool = True):
+def _setup(scenario: Path, formulation: Formulation, model_error=None, guard: bool = True, on_trip: str = "hold"):
     s = setup_from_settings(SimulationSettings(scenario=scenario, controller=formulation))
-    mpc = s.mpc.model_copy(update={"guard": s.mpc.guard.model_copy(update={"enabled": guard})})
+    mpc = s.mpc.model_copy(update={"guard": s.mpc.guard.model_copy(update={"enabled": guard, "on_trip": on_trip})})
     return dataclasses.replace(s, model=s.model if model_error is None else model_error(s.model), mpc=mpc)
 
 
@@ -195,24 +195,25 @@ def test_an_ssmpc_b_loop_unstable_with_three_samples_of_delay_error_is_switched_
 
     s = _setup(SENSOR_BIAS, Formulation.SSMPC_B, wrong, guard=False)
     off = _last_third(simulate(s, False, s.base_seed)).std(axis=0)
-    run = simulate(_setup(SENSOR_BIAS, Formulation.SSMPC_B, wrong), False, s.base_seed)
+    run = simulate(_setup(SENSOR_BIAS, Formulation.SSMPC_B, wrong, on_trip="switch_to_cmpc"), False, s.base_seed)
     first = _trip_events(run)[0]
     assert first["action"] == "switch_to_cmpc" and first["formulation"] == "ssmpc-b" and first["scan"] <= 200
     switched = _last_third(run).std(axis=0)
     assert np.all(switched < 0.5 * off), (switched, off)
 
 
-def test_on_trip_hold_holds_an_ssmpc_at_once():
-    """The same unstable SSMPC-B loop with `on_trip = "hold"`: no switch, a hold of the last healthy
-    window's mean command from the first trip on, and the loop ends bounded."""
+def test_by_default_an_ssmpc_trip_holds_at_once():
+    """The same unstable SSMPC-B loop with the default `on_trip = "hold"`: no switch (and no CMPC built
+    to switch to), a hold of the last healthy window's mean command from the first trip on, and the loop
+    ends bounded."""
     def wrong(model):
         for _ in range(3):
             model = delay_error(model, 1)
         return model
 
     s = _setup(SENSOR_BIAS, Formulation.SSMPC_B, wrong)
-    s = dataclasses.replace(s, mpc=s.mpc.model_copy(update={"guard": s.mpc.guard.model_copy(
-        update={"on_trip": "hold"})}))
+    assert s.mpc.guard.on_trip == GuardConfig().on_trip == "hold"
+    assert not ControlCore(s.model, s.mpc, None).switch_to_cmpc()
     off = _last_third(simulate(_setup(SENSOR_BIAS, Formulation.SSMPC_B, wrong, guard=False), False,
                                s.base_seed)).std(axis=0)
     run = simulate(s, False, s.base_seed)
@@ -229,7 +230,7 @@ def test_the_switch_to_cmpc_is_bumpless():
     it. A CMPC core that had not tracked the plant (the same command before, its predictor from zero)
     moves far more: the test can fail."""
     scenario = next(p for p in SCENARIOS if p.stem == "csth-steam-valve-bias-3ma")
-    s = _setup(scenario, Formulation.SSMPC_B)
+    s = _setup(scenario, Formulation.SSMPC_B, on_trip="switch_to_cmpc")
     core = ControlCore(s.model, s.mpc, None)
     plant = ScenarioPlant(load_scenario(scenario), seed=s.base_seed)
     names = s.model.output_names
@@ -291,3 +292,99 @@ def test_the_supervisor_holds_in_manual_raises_the_alarm_and_an_operator_s_auto_
     assert not status["guard"]["tripped"] and not status["guard"]["holding"]
     alarm = next(a for a in status["alarms"] if a["alarm"] == "estimator_diverged")
     assert alarm["state"] == "returned_unacknowledged"
+
+
+def _tight(du_max: float | None = None, formulation: Formulation = Formulation.CMPC,
+           on_trip: str = "hold") -> ServiceConfig:
+    """The built-in CSTH service with a guard that trips within a few windows of jumping outputs."""
+    cfg = ServiceConfig.builtin_csth()
+    guard = GuardConfig(window_scans=5, consecutive_windows=2, level=1e-3, margin=1.0, on_trip=on_trip)
+    controller = cfg.controller.model_copy(update={"guard": guard, "formulation": formulation,
+                                                   "du_max": None if du_max is None else [du_max, du_max]})
+    return cfg.model_copy(update={"controller": controller})
+
+
+def _sample(k: int, wild: bool, temperature_only: bool = False) -> Measurement:
+    """Seq k: steady outputs, or outputs jumping ±1.5 mA every scan (no predictor absorbs that)."""
+    jump = 1.5 * (-1) ** k if wild else 0.0
+    level = 12.0 if temperature_only else 12.0 + jump
+    return Measurement(plant_id="csth", seq=k, t_s=float(k), values={"level": level, "temperature": 11.0 - jump})
+
+
+def _scan_until_trip(sup: Supervisor, start: int, scans: int) -> tuple[int | None, int]:
+    """Wild scans from seq `start`; (the seq whose scan tripped or None, the next seq)."""
+    for k in range(start, start + scans):
+        if any(e.kind == "estimator_diverged" for e in sup.scan([_sample(k, True)]).events):
+            return k, k + 1
+    return None, start + scans
+
+
+def test_the_guard_does_not_judge_an_operator_s_manual_outputs():
+    """In manual the controller is not in control: wild outputs there trip nothing; back in auto the same
+    outputs trip it (so the first part can fail)."""
+    sup = Supervisor(cfg := _tight(), model_io.load(cfg.model))
+    reply, _, _ = sup.handle_op(b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 11.5}}')
+    assert reply["accepted"]
+    tripped, k = _scan_until_trip(sup, 0, 60)
+    assert tripped is None and sup.mode == "manual" and sup.status()["guard"]["windows_above"] == 0
+    assert sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')[0]["accepted"]
+    tripped, _ = _scan_until_trip(sup, k, 60)
+    assert tripped is not None and sup.mode == "manual"
+
+
+def test_the_hold_walks_at_the_rate_limit_through_silence_and_a_restart():
+    """With du_max 0.05 the hold walks to the held command: never faster, also over scans without a
+    sample and across a restart in the middle of the walk (the manual outputs follow the walk)."""
+    cfg = _tight(du_max=0.05)
+    model = model_io.load(cfg.model)
+    sup = Supervisor(cfg, model)
+    for k in range(30):  # steady, then the operator moves the valve far from where the hold will go
+        sup.scan([_sample(k, False)])
+    sup.handle_op(b'{"op": "set_mode", "mode": "manual", "outputs": {"steam_valve": 14.0}}')
+    commands = [sup.scan([_sample(k, False)]).command for k in range(30, 40)]
+    sup.handle_op(b'{"op": "set_mode", "mode": "auto"}')
+    tripped, k = _scan_until_trip(sup, 40, 200)
+    assert tripped is not None and sup.core.holding is not None
+    target = sup.core.held_command
+    commands += [sup.scan([_sample(j, False)]).command for j in range(k, k + 3)]  # walking
+    commands += [sup.scan([]).command for _ in range(2)]  # no sample: the walk pauses, no jump
+    restarted = Supervisor(cfg, model)
+    restarted.restore(sup.retained_state())
+    assert restarted.mode == "manual" and restarted.core.holding is None  # resumes where the walk had got
+    commands += [restarted.scan([_sample(j, False)]).command for j in range(k + 3, k + 8)]
+    u = np.array([[c["level_setpoint"], c["steam_valve"]] for c in commands])
+    moves = np.abs(np.diff(u, axis=0))
+    assert moves.max() <= 0.05 + 1e-9, moves.max()
+    assert np.abs(u[-1] - target).max() > 0.1  # the walk had not reached the target: the test could jump
+
+
+def test_a_restore_ends_a_hold_and_a_switch_of_the_guard_before():
+    """A standby whose own guard tripped (held, or switched to CMPC) follows a primary in auto: after
+    restore_hot it is the primary's controller in auto, its MPC computing, not a frozen command."""
+    for formulation, on_trip in ((Formulation.CMPC, "hold"), (Formulation.SSMPC_B, "switch_to_cmpc")):
+        cfg = _tight(formulation=formulation, on_trip=on_trip)
+        model = model_io.load(cfg.model)
+        primary, standby = Supervisor(cfg, model), Supervisor(cfg, model)
+        tripped, k = _scan_until_trip(standby, 0, 200)
+        assert tripped is not None and standby.core.trip is not None
+        for j in range(k):
+            primary.scan([_sample(j, False)])
+        standby.restore_hot(primary.retained_state())
+        status = standby.status()["guard"]
+        assert standby.mode == "auto" and not status["tripped"] and not status["holding"]
+        assert status["formulation"] == formulation.value
+        out = standby.scan([_sample(k, False)])
+        assert out.result.mpc is not None  # the MPC computed this command
+
+
+def test_a_failed_transmitter_on_a_cv_taken_out_does_not_trip_the_guard():
+    """An operator takes the temperature CV out (its transmitter failed: it reads noise): the guard leaves
+    it out too. With the CV in, the same readings trip it (so the test can fail)."""
+    for enabled, trips in ((False, False), (True, True)):
+        sup = Supervisor(cfg := _tight(), model_io.load(cfg.model))
+        if not enabled:
+            reply, _, _ = sup.handle_op(b'{"op": "set_cv", "signal": "temperature", "enabled": false}')
+            assert reply["accepted"], reply
+        seen = [e.kind for k in range(120) for e in sup.scan([_sample(k, True, temperature_only=True)]).events]
+        assert ("estimator_diverged" in seen) is trips, (enabled, seen.count("estimator_diverged"))
+        assert sup.status()["guard"]["tripped"] is trips
