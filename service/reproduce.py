@@ -263,13 +263,15 @@ NOTES = """## Differences that matter
   are our design (plant_emulator/scp.py), so absolute J and ISE are not comparable, only rankings and ratios.
   They meet the open-loop output standard deviations of SCP.md (0.029, 0.042, 0.028) with a split
   dominated by the slow disturbances (docs/emulator.md); the closed-loop input standard deviations
-  (above) come out larger than the paper's, most for u1 (about 5×). No split of noise meets both
-  SCP.md figures with this controller: in the linear regime each input's closed-loop variance is a
-  sum over the noise sources, and every source we could add (white noise on an output, d1 or d2,
-  a disturbance on an output or at an input, first-order with time constants 10–160 min) moves u3
-  at most 0.76 times as much (in variance) as u1, while the paper's 0.012 against 0.0058 needs 4.3
-  (1.54 at the 25 % tolerance): `PYTHONPATH=.:tests python tests/scp_noise_study.py --tau 40`
-  (docs/emulator.md). The paper's own model or controller allocates the moves differently. With
+  (above) come out larger than the paper's, most for u1 (about 5×). No split into independent
+  sources of the usual kinds meets both SCP.md figures with this controller: in the linear regime
+  each input's closed-loop variance is then a sum over the sources, and each such source (white
+  noise on an output, d1 or d2, a disturbance on an output or at an input, first-order with time
+  constants 10–160 min) moves u3 at most 0.76 times as much (in variance) as u1, while the paper's
+  0.012 against 0.0058 needs 4.3 (1.54 at the 25 % tolerance):
+  `PYTHONPATH=.:tests python tests/scp_noise_study.py --tau 40` (docs/emulator.md). Noise correlated
+  between outputs is not covered by that sum (one white noise on y1 and y2 in the ratio 1 : 0.7 gave
+  1.13 in a review); we did not search that space. With
   disturbances that dominate, the identified predictor tracks fast and absorbs a bias within a few
   samples, which lowers the power of the χ² FCT (see the FTCS rules below). The PI above 1 in the
   disturbance-step rows comes from the false isolations of the runs without the hypothesis:

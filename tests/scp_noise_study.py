@@ -21,8 +21,9 @@ matrix (plant_emulator/scp.py), `--seeds` seeds of `--samples` samples, through 
 user-plant protocol (plant_emulator/user_plant.py); the open-loop output variance from the same
 source with the inputs at 0. It prints the table and the largest var(u3)/var(u1) of any source:
 the paper's figures need (0.012/0.0058)² = 4.3, so if every source's ratio is below 1, no
-non-negative mix of them comes near, and the closed-loop input stds cannot be matched by a noise
-split with this controller.
+non-negative mix of them comes near, and the closed-loop input stds cannot be matched by a split
+into independent sources of these kinds with this controller (noise correlated between outputs adds
+cross terms this sum does not cover).
 
     PYTHONPATH=.:tests python tests/scp_noise_study.py [--tau 40] [--scale 0.01] [--seeds 3] [--samples 6000]
 """
