@@ -43,6 +43,7 @@ TITLES = {
     "FCT sum vs threshold",
     "GLR statistic per hypothesis",
     "Innovations",
+    "Divergence guard: window energy vs threshold",
     "Alarms",
     "Variables",
     "Events",
