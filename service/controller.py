@@ -16,11 +16,11 @@ Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
  5. commit: x̂a(k+1|k) = z + Γa (u(k) + b̃u), so the estimator tracks the input
     actually applied in either mode (bumpless return to auto).
  6. guard (auto only, `MpcConfig.guard`, service.divergence): the watched innovation's windowed
-    energy. When it trips, a non-CMPC controller is replaced by a CMPC one on the same model
-    (its predictor has tracked every scan, so the switch is bumpless); a CMPC one (or the CMPC that
-    replaced one and diverged too) walks to the mean command of the last healthy window, within the
+    energy. When it trips, the core walks to the mean command of the last healthy window, within the
     limits and at most du_max a scan, and holds it until `release_hold` or `rearm_guard` (the
-    supervisor: manual with that command; an operator's set_mode ends the hold, auto re-arms).
+    supervisor: manual; an operator's set_mode ends the hold, auto re-arms). With on_trip =
+    switch_to_cmpc an SSMPC controller is first replaced by a CMPC one on the same model (its
+    predictor has tracked every scan, so the switch is bumpless), which holds if it diverges too.
 """
 
 from __future__ import annotations
