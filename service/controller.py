@@ -25,6 +25,7 @@ Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -205,10 +206,13 @@ class ControlCore:
         g = self.guard
         if g is None:
             return None
+        def finite(v: float) -> float | None:
+            return v if math.isfinite(v) else None
+
         return GuardStatus(tripped=self.trip is not None, holding=self.holding is not None,
                            formulation=self.formulation.value,
-                           configured_formulation=self.mpc_config.formulation.value, statistic=g.statistic,
-                           threshold=g.threshold, windows_above=g.above, window_energy=g.energy,
+                           configured_formulation=self.mpc_config.formulation.value, statistic=finite(g.statistic),
+                           threshold=finite(g.threshold), windows_above=g.above, window_energy=finite(g.energy),
                            scans_in_window=g.scans_in_window).model_dump()
 
     def _guard(self, t_s: float) -> tuple[float, EstimatorDiverged | None]:

@@ -59,10 +59,12 @@ class GuardStatus(BaseModel):
     holding: bool = Field(description="it holds the last healthy window's mean command (the service: manual)")
     formulation: str = Field(description="the formulation in control (cmpc after a switch)")
     configured_formulation: str
-    statistic: float = Field(description="energy Σ eᵀ Ve⁻¹ e of the last completed window")
-    threshold: float = Field(description="what a window's energy must exceed")
+    # null where the value is infinite (JSON has no infinity): a non-finite innovation's energy, or the
+    # threshold while every CV is out of the controller (nothing watched, nothing can trip).
+    statistic: float | None = Field(description="energy Σ eᵀ Ve⁻¹ e of the last completed window")
+    threshold: float | None = Field(description="what a window's energy must exceed")
     windows_above: int = Field(description="completed windows in a row above the threshold")
-    window_energy: float = Field(description="energy of the window being filled")
+    window_energy: float | None = Field(description="energy of the window being filled")
     scans_in_window: int
 
 

@@ -5,6 +5,7 @@ switch to CMPC, and what the supervisor does when it holds."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from pathlib import Path
 
@@ -388,3 +389,11 @@ def test_a_failed_transmitter_on_a_cv_taken_out_does_not_trip_the_guard():
         seen = [e.kind for k in range(120) for e in sup.scan([_sample(k, True, temperature_only=True)]).events]
         assert ("estimator_diverged" in seen) is trips, (enabled, seen.count("estimator_diverged"))
         assert sup.status()["guard"]["tripped"] is trips
+    # Every CV out: nothing watched, an infinite threshold, which the status (JSON) shows as null.
+    sup = Supervisor(cfg, model_io.load(cfg.model))
+    sup.handle_op(b'{"op": "set_cv", "signal": "temperature", "enabled": false}')
+    sup.handle_op(b'{"op": "set_cv", "signal": "level", "enabled": false}')
+    sup.scan([_sample(120, True)])
+    guard = sup.status()["guard"]
+    assert guard["threshold"] is None and not guard["tripped"]
+    json.dumps(sup.status(), allow_nan=False)
