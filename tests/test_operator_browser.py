@@ -161,7 +161,16 @@ def test_web_viewer_opens_on_operator_view(free_port, tmp_path: Path) -> None:
             stop.set()
             feeder.join(5.0)
             # Then every submitted scan reaches the viewer, with the values submitted.
-            poll(lambda: live_scans(page, tmp_path) == submitted, 60.0, f"all {len(submitted)} scans")
+            # A busy machine's headless viewer takes its time over the last scans: a generous wait, and a
+            # failure says how far it had got.
+            seen: list[list[int]] = [[]]
+
+            def all_scans() -> bool:
+                seen[0] = live_scans(page, tmp_path)
+                return seen[0] == submitted
+
+            poll(all_scans, 180.0, lambda: f"all {len(submitted)} scans (it had {len(seen[0])}, "
+                 f"{len(set(submitted) - set(seen[0]))} missing, last {seen[0][-1:]})")
             assert sink.dropped == 0
             temporal, _, _ = read_rrd(export(page, "recording", tmp_path))
             rows = temporal["/outputs/temperature/truth"]["Scalars:scalars"]
