@@ -114,6 +114,7 @@ class ControlCore:
             if len(self._controllers) > 1 or mpc_config.formulation is Formulation.CMPC:
                 self._monitor = _Tracked(_monitor(model), self.ftcs)
             self.guard = DivergenceGuard(guard, self._watched().aug.ve, model.m)
+        self._stepped = self._stepping_order()
         self.holding: np.ndarray | None = None  # the command held after a trip (deviation), until rearm_guard
         self.trip: EstimatorDiverged | None = None  # the last trip since the last rearm_guard
         self.scans = 0  # the core's own count (events carry it; the supervisor puts its scan count instead)
@@ -185,13 +186,23 @@ class ControlCore:
         there is none to switch to (CMPC in control already, or on_trip = hold)."""
         if self._active + 1 >= len(self._controllers):
             return False
-        self._active += 1
-        self.guard.watch(self._watched().aug.ve, self._guarded_outputs)
+        self._activate(self._active + 1)
         return True
 
     def _reset_guard(self) -> None:
         """The configured controller in control, no hold, no trip, fresh windows (a restore)."""
-        self._active, self.holding, self.trip = 0, None, None
+        self.holding, self.trip = None, None
+        self._activate(0)
+
+    def _activate(self, index: int) -> None:
+        """Controller `index` in control from now on: the predictors in stepping order, and the guard on
+        what then watches it, from a fresh window."""
+        self._active = index
+        self._stepped = self._stepping_order()
+        self._watch()
+
+    def _watch(self) -> None:
+        """The guard on the watched predictor and the CVs in the controller, from a fresh window."""
         if self.guard is not None:
             self.guard.watch(self._watched().aug.ve, self._guarded_outputs)
 
@@ -270,8 +281,7 @@ class ControlCore:
         enabled = np.asarray(enabled, dtype=bool)
         if not np.array_equal(enabled, self._guarded_outputs):
             self._guarded_outputs = enabled.copy()
-            if self.guard is not None:
-                self.guard.watch(self._watched().aug.ve, enabled)
+            self._watch()
 
     def _actuator_compensation(self) -> np.ndarray:
         if not self.ftcs_enabled:
@@ -314,7 +324,7 @@ class ControlCore:
         r_dev = np.asarray(setpoint, dtype=float) - model.y0
         events: list[Any] = []
         step = None
-        tracked = self._tracked()
+        tracked = self._stepped
         if self.ftcs_enabled and self.settling > 0:
             self.settling -= 1
             self.ftcs.track(y_dev, self.u_prev)
@@ -364,8 +374,9 @@ class ControlCore:
             innovation=e.copy(), mpc=res, ftcs=step, events=events, guard_score=score,
         )
 
-    def _tracked(self) -> list[_Tracked]:
-        """Every predictor the core steps, the one in control first."""
+    def _stepping_order(self) -> list[_Tracked]:
+        """Every predictor the core steps, the one in control first (kept in `_stepped`: it changes only
+        when another controller takes control)."""
         active = self._controllers[self._active][0]
         others = [t for t, _ in self._controllers if t is not active]
         return [active, *others, *([self._monitor] if self._monitor is not None else [])]
@@ -373,7 +384,7 @@ class ControlCore:
     def hold(self, u: np.ndarray) -> None:
         """A scan without a usable measurement: the command u was applied; the predictors run open loop."""
         u_dev = np.asarray(u, dtype=float) - self.model.u0
-        for t in self._tracked():
+        for t in self._stepped:
             p = t.predictor
             z = t.aug.phi @ p.x
             p.commit(z, u_dev + self._bu)
@@ -416,7 +427,7 @@ class ControlCore:
         configured = self._controllers[0][0].predictor
         configured.x[:] = x
         # The other predictors share the model's states (their disturbance states start at 0).
-        for t in self._tracked():
+        for t in self._stepped:
             if t.predictor is not configured:
                 t.predictor.x[:] = 0.0
                 t.predictor.x[: self.model.n] = x[: self.model.n]
