@@ -1,9 +1,11 @@
-"""Argparse types the commands share: a finite number, a finite number above 0. Plain (argparse, math)."""
+"""Argparse types the commands share: a finite number, a finite number above 0, and an option's default
+for a parser that also has a copy of it. Plain (argparse, math)."""
 
 from __future__ import annotations
 
 import argparse
 import math
+from typing import Any
 
 
 def finite_float(text: str) -> float:
@@ -26,3 +28,9 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"{text}: must be a finite number above 0")
     return value
+
+
+def option_default(value: Any, defaults: bool) -> Any:
+    """`value`, or with `defaults` False argparse's SUPPRESS: an option not given sets nothing (an action's
+    copy of an option its parent parser also takes, so that the parent's value stands)."""
+    return value if defaults else argparse.SUPPRESS

@@ -18,6 +18,7 @@ from typing import Any
 
 import zenoh
 
+from service.argtypes import option_default
 from service.runtime.dropqueue import DropOldestQueue
 from service.settings import ZenohSettings
 
@@ -33,17 +34,15 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, defaults: bool = True) 
     """The Zenoh flags every process of the product takes (`apc serve`, `apc emulate`). `defaults`
     False: a flag not given sets nothing (a subcommand's copy of flags its parent parser also takes)."""
 
-    def default(value: Any) -> Any:
-        return value if defaults else argparse.SUPPRESS
-
-    parser.add_argument("--zenoh-config", type=Path, default=default(None),
+    parser.add_argument("--zenoh-config", type=Path, default=option_default(None, defaults),
                         help="Zenoh JSON5 config file (its values, then the flags below)")
-    parser.add_argument("--mode", choices=("peer", "client", "router"), default=default(None), help="Zenoh mode")
-    parser.add_argument("--connect", action="append", default=default([]), metavar="ENDPOINT",
+    parser.add_argument("--mode", choices=("peer", "client", "router"), default=option_default(None, defaults),
+                        help="Zenoh mode")
+    parser.add_argument("--connect", action="append", default=option_default([], defaults), metavar="ENDPOINT",
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=default([]), metavar="ENDPOINT",
+    parser.add_argument("--listen", action="append", default=option_default([], defaults), metavar="ENDPOINT",
                         help="Zenoh endpoint to listen on (repeatable)")
-    parser.add_argument("--no-multicast", action="store_true", default=default(False),
+    parser.add_argument("--no-multicast", action="store_true", default=option_default(False, defaults),
                         help="disable Zenoh multicast scouting")
 
 

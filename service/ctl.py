@@ -43,7 +43,7 @@ from typing import Any, Protocol
 
 from pydantic import ValidationError
 
-from service.argtypes import finite_float, positive_float
+from service.argtypes import finite_float, option_default, positive_float
 from service.bus import Bus, BusError, Inbox, add_zenoh_arguments, zenoh_settings_from_args
 from service.config import ConfigError, load_config
 from service.events import event_text, parse_record
@@ -86,18 +86,17 @@ def _common(p: argparse.ArgumentParser, defaults: bool = True) -> None:
     """The options every action takes; `defaults` False: one not given sets nothing (an action's copy,
     so that the same option given before the action stands)."""
 
-    def default(value: Any) -> Any:
-        return value if defaults else argparse.SUPPRESS
-
-    p.add_argument("--config", type=Path, default=default(None), help="the service's TOML config: plant id, "
-                   "namespace and its [zenoh] endpoints (default: the built-in CSTH, plant id csth)")
-    p.add_argument("--id", dest="plant_id", default=default(None), help="plant id (overrides the config's)")
-    p.add_argument("--role", choices=tuple(ROLE_RANK), default=default("operator"),
+    p.add_argument("--config", type=Path, default=option_default(None, defaults),
+                   help="the service's TOML config: plant id, namespace and its [zenoh] endpoints (default: the "
+                        "built-in CSTH, plant id csth)")
+    p.add_argument("--id", dest="plant_id", default=option_default(None, defaults),
+                   help="plant id (overrides the config's)")
+    p.add_argument("--role", choices=tuple(ROLE_RANK), default=option_default("operator", defaults),
                    help="send requests on this role's key apc/<id>/ops/<role> (default operator); the router "
                         "decides whether this identity may send there, the service what the role may do")
-    p.add_argument("--timeout", type=positive_float, default=default(3.0),
+    p.add_argument("--timeout", type=positive_float, default=option_default(3.0, defaults),
                    help="seconds to wait for a reply (default 3)")
-    p.add_argument("--json", action="store_true", default=default(False),
+    p.add_argument("--json", action="store_true", default=option_default(False, defaults),
                    help="print the reply, the status or the events as JSON")
     add_zenoh_arguments(p, defaults)
 
