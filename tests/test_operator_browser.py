@@ -160,19 +160,31 @@ def test_web_viewer_opens_on_operator_view(free_port, tmp_path: Path) -> None:
             poll(lambda: max(live_scans(page, tmp_path) or [-1]) > max(first), 60.0, "new scans")
             stop.set()
             feeder.join(5.0)
-            # Then every submitted scan reaches the viewer, with the values submitted.
-            # A busy machine's headless viewer takes its time over the last scans: a generous wait, and a
-            # failure says how far it had got.
-            seen: list[list[int]] = [[]]
+            # Then every submitted scan reaches the viewer, with the values submitted. A busy machine's
+            # headless viewer takes its time over the last scans (a generous wait, and a failure says how
+            # far it had got), and loads each entity's rows on its own schedule (once, the limit's last two
+            # rows came after the truth's): the wait is for everything compared below, in one export.
+            compared = ("/outputs/temperature/truth", "/outputs/temperature/limit_high")
+            seen: list[dict] = [{}]
+
+            def scans_of(entity: str) -> list[int]:
+                rows = seen[0].get(entity, {}).get("Scalars:scalars", [])
+                return [s for s, _, _ in rows]
 
             def all_scans() -> bool:
-                seen[0] = live_scans(page, tmp_path)
-                return seen[0] == submitted
+                path = export(page, "recording", tmp_path)
+                seen[0] = read_rrd(path)[0] if path is not None and RrdReader(path).recordings() else {}
+                events = [(s, v[0]) for s, _, v in seen[0].get("/events", {}).get("TextLog:text", [])]
+                alarm_scans = {s for s, _, _ in seen[0].get("/alarms", {}).get("TextDocument:text", [])}
+                return (all(scans_of(entity) == submitted for entity in compared)
+                        and events == [(e.scan, e.text) for e in EVENTS if e.scan in submitted]
+                        and {0, CONFIRM_SCAN} <= alarm_scans)
 
-            poll(all_scans, 180.0, lambda: f"all {len(submitted)} scans (it had {len(seen[0])}, "
-                 f"{len(set(submitted) - set(seen[0]))} missing, last {seen[0][-1:]})")
+            poll(all_scans, 180.0, lambda: f"all {len(submitted)} scans of {compared} (it had "
+                 + ", ".join(f"{len(scans_of(e))} with last {scans_of(e)[-1:]}" for e in compared)
+                 + f"; {len(seen[0].get('/events', {}).get('TextLog:text', []))} events)")
             assert sink.dropped == 0
-            temporal, _, _ = read_rrd(export(page, "recording", tmp_path))
+            temporal = seen[0]
             rows = temporal["/outputs/temperature/truth"]["Scalars:scalars"]
             assert [v[0] for _, _, v in rows] == [float(traces[s].truth[0]) for s in submitted]
             events = temporal["/events"]["TextLog:text"]
