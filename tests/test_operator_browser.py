@@ -103,13 +103,21 @@ def accepts_connections(port: int) -> bool:
         return sock.connect_ex(("127.0.0.1", port)) == 0
 
 
-def live_scans(page, tmp_path: Path, entity: str = "/outputs/temperature/truth") -> list[int]:
-    """Scan numbers of `entity` in the recording the page holds now."""
+def held(page, tmp_path: Path) -> dict:
+    """The temporal data of the recording the page holds now (read_rrd's shape); {} before it has one."""
     path = export(page, "recording", tmp_path)
     if path is None or not RrdReader(path).recordings():
-        return []
-    temporal, _, _ = read_rrd(path)
-    return [s for s, _, _ in temporal[entity]["Scalars:scalars"]]
+        return {}
+    return read_rrd(path)[0]
+
+
+def rows_of(temporal: dict, entity: str, component: str = "Scalars:scalars") -> list:
+    return temporal.get(entity, {}).get(component, [])
+
+
+def live_scans(page, tmp_path: Path, entity: str = "/outputs/temperature/truth") -> list[int]:
+    """Scan numbers of `entity` in the recording the page holds now."""
+    return [s for s, _, _ in rows_of(held(page, tmp_path), entity)]
 
 
 def wait_for_blueprint(page, tmp_path: Path, titles: set[str]) -> None:
@@ -168,21 +176,19 @@ def test_web_viewer_opens_on_operator_view(free_port, tmp_path: Path) -> None:
             seen: list[dict] = [{}]
 
             def scans_of(entity: str) -> list[int]:
-                rows = seen[0].get(entity, {}).get("Scalars:scalars", [])
-                return [s for s, _, _ in rows]
+                return [s for s, _, _ in rows_of(seen[0], entity)]
 
             def all_scans() -> bool:
-                path = export(page, "recording", tmp_path)
-                seen[0] = read_rrd(path)[0] if path is not None and RrdReader(path).recordings() else {}
-                events = [(s, v[0]) for s, _, v in seen[0].get("/events", {}).get("TextLog:text", [])]
-                alarm_scans = {s for s, _, _ in seen[0].get("/alarms", {}).get("TextDocument:text", [])}
+                seen[0] = held(page, tmp_path)
+                events = [(s, v[0]) for s, _, v in rows_of(seen[0], "/events", "TextLog:text")]
+                alarm_scans = {s for s, _, _ in rows_of(seen[0], "/alarms", "TextDocument:text")}
                 return (all(scans_of(entity) == submitted for entity in compared)
                         and events == [(e.scan, e.text) for e in EVENTS if e.scan in submitted]
                         and {0, CONFIRM_SCAN} <= alarm_scans)
 
             poll(all_scans, 180.0, lambda: f"all {len(submitted)} scans of {compared} (it had "
                  + ", ".join(f"{len(scans_of(e))} with last {scans_of(e)[-1:]}" for e in compared)
-                 + f"; {len(seen[0].get('/events', {}).get('TextLog:text', []))} events)")
+                 + f"; {len(rows_of(seen[0], '/events', 'TextLog:text'))} events)")
             assert sink.dropped == 0
             temporal = seen[0]
             rows = temporal["/outputs/temperature/truth"]["Scalars:scalars"]
@@ -246,8 +252,14 @@ def test_running_service_serves_the_operator_view(free_port, tmp_path: Path) -> 
 
             first = poll(measured_scans, 60.0, "the service's measured temperature")
             poll(lambda: max(measured_scans() or [-1]) > max(first), 60.0, "new scans from the service")
-            # The service draws its MVs' limits in force (4–20 mA) and its variables' status.
-            temporal, _, _ = read_rrd(export(page, "recording", tmp_path))
+            # The service draws its MVs' limits in force (4–20 mA) and its variables' status. The viewer
+            # loads each entity on its own schedule: the wait is for both, in one export.
+            def limits_and_status() -> dict | None:
+                temporal = held(page, tmp_path)
+                return temporal if (rows_of(temporal, "/inputs/steam_valve/limit_high")
+                                    and rows_of(temporal, "/status/variables", "TextDocument:text")) else None
+
+            temporal = poll(limits_and_status, 60.0, "the steam valve's limits and the variables' status")
             assert {v[0] for _, _, v in temporal["/inputs/steam_valve/limit_high"]["Scalars:scalars"]} == {20.0}
             variables = temporal["/status/variables"]["TextDocument:text"][0][2][0]
             assert "| steam_valve | MV | in service | 4 … 20 |" in variables
