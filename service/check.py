@@ -21,6 +21,7 @@ import numpy as np
 from service import model as model_io
 from service.config import ConfigError, ServiceConfig
 from service.limits import LimitBook
+from service.model import InnovationsModel
 from service.mpc import MpcStatus
 from service.runtime.retain import RetainedStore
 from service.supervisor import Supervisor
@@ -53,19 +54,25 @@ def in_force(sup: Supervisor, cfg: ServiceConfig, retained: dict[str, Any] | Non
     return lines
 
 
+def check_first_move(cfg: ServiceConfig, model: InnovationsModel) -> None:
+    """One scan at the operating point, on a supervisor of its own (a scan moves the estimator):
+    ConfigError when the solver finds no solution there or the move is not finite. `apc serve`
+    runs it before it starts a controller, `--check` with the rest: a configuration whose solver
+    would fall back on every scan (docs/mpc.md: OSQP with CV limits) does not start."""
+    sup = Supervisor(cfg, model)
+    result = sup.core.scan(model.y0.copy(), sup.setpoints, 0.0)
+    if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
+        raise ConfigError(f"{cfg.source} [controller]: the solver found no solution at the operating point "
+                          f"({result.mpc.solver_status})")
+    if not np.all(np.isfinite(result.u)):
+        raise ConfigError(f"{cfg.source} [controller]: the first move is not finite")
+
+
 def check_service(cfg: ServiceConfig) -> int:
     """Build and report; 0 when serve would start, 2 with the error on stderr otherwise."""
     try:
         model = model_io.load(cfg.model)
-        sup = Supervisor(cfg, model)
-        # One solve at the operating point: the QP is assembled and the solver answers.
-        result = sup.core.scan(model.y0.copy(), sup.setpoints, 0.0)
-        if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
-            raise ConfigError(f"{cfg.source} [controller]: the solver found no solution at the operating point "
-                              f"({result.mpc.solver_status})")
-        if not np.all(np.isfinite(result.u)):
-            raise ConfigError(f"{cfg.source} [controller]: the first move is not finite")
-        # A fresh supervisor for the retained state (the solve above moved the estimator).
+        check_first_move(cfg, model)
         sup = Supervisor(cfg, model)
         path = Path(cfg.state_dir) / "retained.json"
         retained = RetainedStore.read(path)

@@ -37,6 +37,7 @@ from pydantic import ValidationError
 from service import model as model_io
 from service.argtypes import positive_float
 from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
+from service.check import check_first_move
 from service.config import ConfigError, ServiceConfig, load_config
 from service.errors import describe
 from service.events import Restarted, ScanError, StandbyUnsynced, WatchdogStall, clip
@@ -72,6 +73,7 @@ class Controller:
         self.time_scale = time_scale
         self.quiet = quiet
         self.model = model_io.load(config.model)
+        check_first_move(config, self.model)  # refuses, as --check does, a solver with no first move
         self.sup = Supervisor(config, self.model)
         self.keys = Keys(config.plant_id, config.namespace)
         self.period_wall = config.period_s / time_scale

@@ -113,6 +113,22 @@ def test_check_passes_a_good_config_and_prints_warnings_and_what_is_in_force(tmp
     assert not (tmp_path / "state").exists(), "--check must create nothing"
 
 
+def test_serve_refuses_a_solver_with_no_first_move_as_check_does(tmp_path, capsys):
+    """OSQP with CV limits falls back on every scan (docs/mpc.md): --check refuses it, and so does
+    serve, before it writes anything. The same limits with the default solver (DAQP) pass."""
+    limits = "y_low = [1.0, 1.0]\ny_high = [9.0, 9.0]"
+    path = write(tmp_path, controller=f'solver = "osqp"\n{limits}')
+    expected = f"{path} [controller]: the solver found no solution at the operating point (maximum iterations"
+    code, out, err = check(path, capsys)
+    assert code == 2 and out == "" and expected in err, err
+    state = tmp_path / "state"
+    assert main(["serve", "--config", str(path), "--state-dir", str(state)]) == 2
+    assert expected in capsys.readouterr().err
+    assert not state.exists(), "a refused start must write nothing"
+    path.write_text(path.read_text().replace('solver = "osqp"\n', ""))
+    assert check(path, capsys)[0] == 0
+
+
 def retained_after_a_scan(path: Path, model: InnovationsModel, setpoint: float) -> dict:
     sup = Supervisor(load_config(path, env={}), model)
     sup.scan([Measurement(plant_id="tanks", seq=0, t_s=0.0, values={"level_a": 5.0, "level_b": 5.0})])
