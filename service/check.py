@@ -62,8 +62,10 @@ def check_first_move(cfg: ServiceConfig, model: InnovationsModel) -> None:
     sup = Supervisor(cfg, model)
     result = sup.core.scan(model.y0.copy(), sup.setpoints, 0.0)
     if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
+        hint = ('; OSQP does that with CV limits (y_low/y_high, [limits.variables]) on some plants: the default '
+                'solver = "daqp" solves them (docs/mpc.md)' if cfg.controller.solver == "osqp" else "")
         raise ConfigError(f"{cfg.source} [controller]: the solver found no solution at the operating point "
-                          f"({result.mpc.solver_status})")
+                          f"({result.mpc.solver_status}), so every scan would fall back{hint}")
     if not np.all(np.isfinite(result.u)):
         raise ConfigError(f"{cfg.source} [controller]: the first move is not finite")
 

@@ -113,7 +113,7 @@ def test_check_passes_a_good_config_and_prints_warnings_and_what_is_in_force(tmp
     assert not (tmp_path / "state").exists(), "--check must create nothing"
 
 
-def test_serve_refuses_a_solver_with_no_first_move_as_check_does(tmp_path, capsys):
+def test_serve_refuses_a_solver_with_no_first_move_as_check_does(tmp_path, capsys, free_port):
     """OSQP with CV limits falls back on every scan (docs/mpc.md): --check refuses it, and so does
     serve, before it writes anything. The same limits with the default solver (DAQP) pass."""
     limits = "y_low = [1.0, 1.0]\ny_high = [9.0, 9.0]"
@@ -122,7 +122,9 @@ def test_serve_refuses_a_solver_with_no_first_move_as_check_does(tmp_path, capsy
     code, out, err = check(path, capsys)
     assert code == 2 and out == "" and expected in err, err
     state = tmp_path / "state"
-    assert main(["serve", "--config", str(path), "--state-dir", str(state)]) == 2
+    # Were it not refused, one scan on loopback and it would stop (and the assertions below fail).
+    assert main(["serve", "--config", str(path), "--state-dir", str(state), "--max-scans", "1", "--no-multicast",
+                 "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 2
     assert expected in capsys.readouterr().err
     assert not state.exists(), "a refused start must write nothing"
     path.write_text(path.read_text().replace('solver = "osqp"\n', ""))

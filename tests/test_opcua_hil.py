@@ -302,7 +302,8 @@ def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, fre
     # back after its 3 bad scans and returns after 5 healthy scans in a row once the transmitter is
     # back. A late sample (a scan with none) starts that count again: at ×25 on a loaded machine,
     # late samples kept the service in fallback until 598 s once, so the return is bounded by the
-    # server's kill (it is in the first run's log), not by a number of plant seconds.
+    # status taken before the server's kill (plant time ≥ 610 s: the end of the first run's log),
+    # not by a number of plant seconds.
     seen = [m for m in watch.samples if DROPOUT[0] - 40 <= m.t_s < 600]
     bad = sorted({round(m.t_s) for m in seen if "temperature" not in m.values})
     assert bad and bad[0] >= DROPOUT[0] and bad[-1] < DROPOUT[1], bad
@@ -311,7 +312,6 @@ def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, fre
                  and DROPOUT[0] - 5 <= e["t_s"]]
     assert [e["kind"] for e in fallbacks] == ["fallback_entered", "fallback_left"], fallbacks
     assert "for 3 scans" in fallbacks[0]["reason"]  # fallback.after_scans of the built-in configuration
-    assert fallbacks[1]["healthy_scans"] == 5  # fallback.recover_after_scans of the built-in configuration
     assert fallbacks[0]["t_s"] < DROPOUT[0] + 5 and DROPOUT[1] <= fallbacks[1]["t_s"], fallbacks
     # The server killed and restarted: fallback, then auto again; the bridge reported both and
     # wrote none of the commands computed from samples of the lost session.

@@ -178,13 +178,13 @@ def test_web_viewer_opens_on_operator_view(free_port, tmp_path: Path) -> None:
             def scans_of(entity: str) -> list[int]:
                 return [s for s, _, _ in rows_of(seen[0], entity)]
 
-            def all_scans() -> bool:
+            def all_scans() -> bool:  # how much has arrived; what arrived is compared below
                 seen[0] = held(page, tmp_path)
-                events = [(s, v[0]) for s, _, v in rows_of(seen[0], "/events", "TextLog:text")]
                 alarm_scans = {s for s, _, _ in rows_of(seen[0], "/alarms", "TextDocument:text")}
                 return (all(scans_of(entity) == submitted for entity in compared)
-                        and events == [(e.scan, e.text) for e in EVENTS if e.scan in submitted]
-                        and {0, CONFIRM_SCAN} <= alarm_scans)
+                        and len(rows_of(seen[0], "/events", "TextLog:text")) >= sum(e.scan in submitted for e in EVENTS)
+                        and {0, CONFIRM_SCAN} <= alarm_scans
+                        and bool(rows_of(seen[0], "/status/variables", "TextDocument:text")))
 
             poll(all_scans, 180.0, lambda: f"all {len(submitted)} scans of {compared} (it had "
                  + ", ".join(f"{len(scans_of(e))} with last {scans_of(e)[-1:]}" for e in compared)
