@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -70,17 +70,32 @@ def check_first_move(cfg: ServiceConfig, model: InnovationsModel) -> None:
         raise ConfigError(f"{cfg.source} [controller]: the first move is not finite")
 
 
+class WouldStart(NamedTuple):
+    model: InnovationsModel
+    sup: Supervisor  # with the retained state restored into it, if there is one
+    retained: dict[str, Any] | None
+    path: Path  # where the retained state is (or would be)
+
+
+def would_start(cfg: ServiceConfig) -> WouldStart:
+    """What `apc serve` builds for `cfg` before it opens anything — the model, the first move, the
+    supervisor, the retained state restored into it — with nothing opened or written. Raises
+    ConfigError or ValueError (a ModelFileError is one) with the reason it would not start."""
+    model = model_io.load(cfg.model)
+    check_first_move(cfg, model)
+    sup = Supervisor(cfg, model)
+    path = Path(cfg.state_dir) / "retained.json"
+    retained = RetainedStore.read(path)
+    if retained is not None:
+        sup.restore(retained, str(path), str(cfg.state_dir))
+    return WouldStart(model, sup, retained, path)
+
+
 def check_service(cfg: ServiceConfig) -> int:
     """Build and report; 0 when serve would start, 2 with the error on stderr otherwise."""
     try:
-        model = model_io.load(cfg.model)
-        check_first_move(cfg, model)
-        sup = Supervisor(cfg, model)
-        path = Path(cfg.state_dir) / "retained.json"
-        retained = RetainedStore.read(path)
-        if retained is not None:
-            sup.restore(retained, str(path), str(cfg.state_dir))
-    except (ConfigError, model_io.ModelFileError, ValueError) as err:
+        model, sup, retained, path = would_start(cfg)
+    except (ConfigError, ValueError) as err:
         print(f"apc serve --check: {err}", file=sys.stderr)
         return 2
     shown = json.loads(cfg.model_dump_json(exclude={"zenoh"})) | {"zenoh": cfg.zenoh.effective()}

@@ -49,9 +49,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from service import audit, daemon
-from service import model as model_io
 from service.bus import Bus, zenoh_settings_from_args
-from service.check import check_first_move, check_service
+from service.check import check_service, would_start
 from service.config import ConfigError, ServiceConfig, load_config
 from service.daemon import Controller, serve_until_stopped
 from service.errors import describe
@@ -265,8 +264,7 @@ class Fleet:
         if req.op == "stop":
             return self._stop(member)
         try:  # reload: a configuration that does not load, or would not start, leaves the running controller alone
-            cfg = member.load()
-            check_first_move(cfg, model_io.load(cfg.model))
+            would_start(member.load())  # the model, the first move, the retained state (read, not written)
         except (ConfigError, ValueError) as err:  # a ModelFileError is a ValueError
             return False, clip(f"reload: {err}")
         if member.controller is not None:

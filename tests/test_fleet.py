@@ -152,8 +152,9 @@ def test_emulator_ids_from_count_or_repeated_id() -> None:
 
 
 def test_a_reload_that_would_not_start_leaves_the_running_controller_alone(tmp_path: Path) -> None:
-    """A reloaded configuration that loads but whose solver finds no first move at the operating point
-    (OSQP with CV limits on the CSTH: docs/mpc.md) is refused before the running controller is stopped."""
+    """A reload is refused before the running controller is stopped when what it would start cannot
+    start: a retained state it cannot restore (here another plant's), or a configuration that loads
+    but whose solver finds no first move at the operating point (OSQP with CV limits on the CSTH)."""
     a = write_config(tmp_path / "a.toml", "csth-a")
     plan = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(write_config(tmp_path / "b.toml",
                                            "csth-b")), "--state-dir", str(tmp_path / "state")), env={})
@@ -162,10 +163,18 @@ def test_a_reload_that_would_not_start_leaves_the_running_controller_alone(tmp_p
     member = host.members["csth-a"]
     running = fleet.Controller(member.load())  # built, not attached: the reload must not get as far as stopping it
     member.controller, member.state, member.starts = running, "running", 1
+    reload = json.dumps({"op": "reload", "controller": "csth-a"}).encode()
+    retained = Path(member.load().state_dir) / "retained.json"
+    retained.parent.mkdir(parents=True, exist_ok=True)
+    retained.write_text(json.dumps(running.sup.retained_state() | {"plant_id": "other"}))
+    reply = json.loads(host._on_ops(reload, None))
+    assert reply["accepted"] is False and reply["reason"].startswith(f"reload: {retained}: written for"), reply
+    assert (member.controller, member.state, member.error) == (running, "running", None)
+    retained.unlink()
     a.write_text(a.read_text().replace("[controller]\n", '[controller]\nsolver = "osqp"\ny_low = [5.0, 5.0]\n'
                                        "y_high = [19.0, 19.0]\n", 1))
-    reply = json.loads(host._on_ops(json.dumps({"op": "reload", "controller": "csth-a"}).encode(), None))
+    reply = json.loads(host._on_ops(reload, None))
     assert reply["accepted"] is False
     assert reply["reason"].startswith(f"reload: {a} [controller]: the solver found no solution at the operating point")
     assert (member.controller, member.state, member.error) == (running, "running", None)
-    assert read_all(tmp_path / "state", name="fleet-fleet")[-1]["kind"] == "op_rejected"
+    assert [r["kind"] for r in read_all(tmp_path / "state", name="fleet-fleet")] == ["op_rejected"] * 2
