@@ -7,6 +7,9 @@ no Zenoh session is opened, no directory created and nothing written. Prints the
 (JSON), then the warnings, then what is in force on start: the configuration's values or the
 retained ones (on a restart retained setpoints, mode, manual outputs, FTCS switch and
 compensation, limits, CVs and MVs out win over the file; docs/your-plant.md, "Config and retained state").
+
+The same checks guard a start: every controller `apc serve` builds first passes `check_first_move`,
+and a fleet's `reload` builds `would_start` before it stops the running controller.
 """
 
 from __future__ import annotations
