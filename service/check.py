@@ -8,8 +8,9 @@ no Zenoh session is opened, no directory created and nothing written. Prints the
 retained ones (on a restart retained setpoints, mode, manual outputs, FTCS switch and
 compensation, limits, CVs and MVs out win over the file; docs/your-plant.md, "Config and retained state").
 
-The same checks guard a start: every controller `apc serve` builds first passes `check_first_move`,
-and a fleet's `reload` builds `would_start` before it stops the running controller.
+The same checks guard a start: every controller `apc serve` builds is built by `would_start`, and a
+fleet's `reload` runs it before it stops the running controller (and again after: the stopped one
+has retained its last state).
 """
 
 from __future__ import annotations
@@ -81,8 +82,9 @@ class WouldStart(NamedTuple):
 
 
 def would_start(cfg: ServiceConfig) -> WouldStart:
-    """What `apc serve` builds for `cfg` before it opens anything — the model, the first move, the
-    supervisor, the retained state restored into it — with nothing opened or written. Raises
+    """What `apc serve` builds for `cfg` before it opens anything (`daemon.Controller` starts from it)
+    — the model, the first move, the supervisor, the retained state restored into it — with nothing
+    opened or written. Raises
     ConfigError or ValueError (a ModelFileError is one) with the reason it would not start."""
     model = model_io.load(cfg.model)
     check_first_move(cfg, model)

@@ -37,7 +37,7 @@ from pydantic import ValidationError
 from service import model as model_io
 from service.argtypes import positive_float
 from service.bus import Bus, BusError, Inbox, Scope, add_zenoh_arguments, zenoh_settings_from_args
-from service.check import check_first_move
+from service.check import would_start
 from service.config import ConfigError, ServiceConfig, load_config
 from service.errors import describe
 from service.events import Restarted, ScanError, StandbyUnsynced, WatchdogStall, clip
@@ -52,7 +52,7 @@ from service.runtime.statewriter import StateWriter
 from service.scan_trace import ScanTrace, scan_trace, trace_event
 from service.settings import RerunSettings
 from service.standby import Pair, command_epoch_of
-from service.supervisor import ScanOutcome, Supervisor
+from service.supervisor import ScanOutcome
 from service.traces import make_sink
 from service.wire import Command, Keys, Truth, WireError, decode, encode
 
@@ -72,18 +72,15 @@ class Controller:
         self.name = config.plant_id
         self.time_scale = time_scale
         self.quiet = quiet
-        self.model = model_io.load(config.model)
-        check_first_move(config, self.model)  # refuses, as --check does, a solver with no first move
-        self.sup = Supervisor(config, self.model)
+        # What --check builds (the model, the first move at the operating point, the supervisor with the
+        # retained state restored), before anything is made: a controller that would not start makes nothing.
+        self.model, self.sup, retained, _ = would_start(config)
+        self.restored = retained is not None
         self.keys = Keys(config.plant_id, config.namespace)
         self.period_wall = config.period_s / time_scale
         self.age_allowance_s = config.max_sample_age_periods * self.period_wall
         self.watchdog_s = config.watchdog_periods * self.period_wall
         self.store = RetainedStore(config.state_dir)
-        retained = self.store.load()
-        self.restored = retained is not None
-        if retained is not None:
-            self.sup.restore(retained, str(self.store.path), str(config.state_dir))
         self.log = EventLog(config.state_dir, config.eventlog.max_bytes, config.eventlog.keep)
         self.lock = threading.Lock()
         self.clock = ScanClock(self.period_wall)
