@@ -9,6 +9,9 @@ Objects/<id>, string node ids:
     <id>.in.<name>        every input, writable; the value held is applied at the next sample
                           (zero-order hold); a value outside the input's range or not finite is
                           refused with BadOutOfRange and changes nothing
+    <id>.applied.<name>   every input's read-back: the value its output block applied over the
+                          step that ended at the sample (after the range clip and the scenario's
+                          rate limit), read only
     <id>.truth.<name>     noise- and fault-free measurements; <id>.truth_in.<name> the true
                           inputs, <id>.dist.<name> the disturbances (read only)
     <id>.seq, <id>.t_s    the sample's number and plant time
@@ -95,6 +98,7 @@ class OpcuaPlant:
         self.seq = await var("seq", "seq", s.seq, ua.VariantType.Int64)
         self.t_s = await var("t_s", "t_s", s.t_s)
         self.inputs = {n: await var(f"in.{n}", n, s.commands[n]) for n in spec.input_names}
+        self.applied = {n: await var(f"applied.{n}", f"applied_{n}", s.commands[n]) for n in spec.input_names}
         for sig in spec.inputs:
             node = self.inputs[sig.name]
             await node.set_writable()
@@ -130,6 +134,7 @@ class OpcuaPlant:
         writes = [(self.meas[n], dv(s.measured.get(n))) for n in self.meas]
         writes += [(self.truth[n], dv(s.true_outputs[n])) for n in self.truth]
         writes += [(self.truth_in[n], dv(s.inputs[n])) for n in self.truth_in]
+        writes += [(self.applied[n], dv(s.commands[n])) for n in self.applied]
         writes += [(self.dist[n], dv(s.disturbances[n])) for n in self.dist]
         writes += [(self.seq, dv(s.seq, ua.VariantType.Int64)), (self.t_s, dv(s.t_s))]
         for node, value in writes:

@@ -112,14 +112,16 @@ class CommandHold:
 
     def counters(self) -> dict[str, object]:
         return {"plant_id": self.keys.plant_id, "applied": self.applied, "clipped": self.clipped,
-                "other_plant": self.other_plant, "rejected": dict(self.rejected)} | self.fence.as_dict()
+                "rate_limited": self.plant.rate_limited, "other_plant": self.other_plant,
+                "rejected": dict(self.rejected)} | self.fence.as_dict()
 
 
 def _publish(meas_pub: Publisher, truth_pub: Publisher, keys: Keys, s: Sample) -> None:
     meas_pub.put(
         encode(
             Measurement(
-                plant_id=keys.plant_id, seq=s.seq, t_s=s.t_s, values=s.measured, wall_time=time.time()
+                plant_id=keys.plant_id, seq=s.seq, t_s=s.t_s, values=s.measured, wall_time=time.time(),
+                inputs=s.commands,  # the read-backs: what the output blocks held over the step just ended
             )
         )
     )
@@ -254,7 +256,8 @@ def run(args: argparse.Namespace) -> int:
     plants_part = f"plants={len(on_bus)} " if len(on_bus) > 1 else ""
     print(
         f"{plants_part}samples={published} commands applied={sum(h.applied for h in holds)} "
-        f"clipped={sum(h.clipped for h in holds)} rejected={sum(rejected_by.values())}"
+        f"clipped={sum(h.clipped for h in holds)} rate_limited={sum(h.plant.rate_limited for h in holds)} "
+        f"rejected={sum(rejected_by.values())}"
         f"{f' ({detail})' if detail else ''} other_plant={sum(h.other_plant for h in holds)} "
         f"dropped={sum(p.inbox.dropped for p in on_bus)} "
         f"stale_epoch={sum(h.fence.stale for h in holds)} "

@@ -29,6 +29,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from apc_common.output_block import rate_limited
 from plant_emulator.base import Plant, PlantSpec
 from plant_emulator.plants import build_plant
 from service.errors import describe
@@ -62,6 +63,9 @@ class PlantSection(BaseModel):
     model: str | None = None
     # python only: a user's plant class, "module:Class" or "file.py:Class" (plant_emulator/user_plant.py)
     plant_class: str | None = Field(None, alias="class")
+    # Any plant: the rate limit of each input's output block, its largest change per plant step (in the
+    # input's units); a command asking for more moves the input by this much a step (apc_common.output_block).
+    rate_limits: dict[str, Annotated[float, Field(gt=0, allow_inf_nan=False)]] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _kind_keys(self) -> PlantSection:
@@ -141,7 +145,12 @@ class Scenario(BaseModel):
 
     @model_validator(mode="after")
     def _signals(self) -> Scenario:
-        check_faults(self.faults, self.plant.build().spec, self.plant.duration_s)
+        spec = self.plant.build().spec
+        check_faults(self.faults, spec, self.plant.duration_s)
+        unknown = sorted(set(self.plant.rate_limits) - set(spec.input_names))
+        if unknown:
+            raise ValueError(f"plant.rate_limits: {unknown} are not inputs of the {spec.kind} plant "
+                             f"({', '.join(spec.input_names)})")
         return self
 
 
@@ -236,6 +245,8 @@ class ScenarioPlant:
         self.spec: PlantSpec = self.plant.spec
         self.seq = 0
         self.clipped = 0  # command entries clipped to a range, summed over samples
+        self.rate_limited = 0  # command entries the output blocks' rate limit held back, summed over samples
+        self._rate_limit = np.array([scenario.plant.rate_limits.get(n, math.inf) for n in self.spec.input_names])
         self._command = self.spec.nominal_inputs.astype(float)
         self._true_input = self._command.copy()
         self._last_measured: dict[str, float] = {}
@@ -265,10 +276,13 @@ class ScenarioPlant:
 
     def apply(self, u: np.ndarray | Mapping[str, float]) -> Sample:
         """Apply u(k) over one sample period (a mapping may name only some inputs: the others
-        keep their last command) and return sample k+1."""
+        keep their last command) and return sample k+1. The command is clipped to the input ranges
+        and moved by at most `plant.rate_limits` from the last one applied, as output blocks do."""
         command = self._command_vector(u)
         command, mask = clip_to_ranges(self.spec, command)
         self.clipped += int(mask.sum())
+        command, limited = rate_limited(command, self._command, self._rate_limit)
+        self.rate_limited += int(limited.sum())
         t = self.t_s
         bias = self._offsets(ActuatorBias, self.spec.input_names, t)
         d_offset = self._offsets(DisturbanceStep, self.spec.disturbance_names, t)

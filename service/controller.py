@@ -314,11 +314,23 @@ class ControlCore:
     # -- the scan -------------------------------------------------------------------------
 
     def scan(
-        self, y: np.ndarray, setpoint: np.ndarray, t_s: float, manual_u: np.ndarray | None = None
+        self, y: np.ndarray, setpoint: np.ndarray, t_s: float, manual_u: np.ndarray | None = None, *,
+        applied_u: np.ndarray | None = None, input_in_force: np.ndarray | None = None,
     ) -> ScanResult:
-        """One period: y measured outputs, setpoint, manual_u the operator's outputs (manual mode)."""
+        """One period: y measured outputs, setpoint, manual_u the operator's outputs (manual mode).
+
+        `applied_u`: the plant's read-back of the input it applied over the step that ended at y
+        (absolute; None: the command last returned is taken as applied). The predictors were committed
+        with that command; where the plant applied something else (a command that reached it late, its
+        own rate limit or range clip, a DCS output the operator holds) they are corrected to what it
+        applied, and this scan's rate limit starts from it.
+        `input_in_force`: a sample caught up behind a newer one in the same scan: the plant held this
+        input after it (the command published while the core waited), so the core steps with it, plans
+        nothing and does not guard; only the newest sample's move is published."""
         model = self.model
         self.scans += 1
+        if applied_u is not None:
+            self._take_applied(np.asarray(applied_u, dtype=float) - model.u0)
         y = np.asarray(y, dtype=float)
         y_dev = y - model.y0
         r_dev = np.asarray(setpoint, dtype=float) - model.y0
@@ -346,8 +358,11 @@ class ControlCore:
         # The MPC and the predictor work with true inputs (command + actuator compensation);
         # without compensation in force the two are the same array and no adds are spent.
         bu = self._bu if self._bu.any() else None
-        guarded = manual_u is None and self.holding is None  # the guard judges the controller, in auto only
-        if self.holding is not None:
+        # The guard judges the controller, in auto only, on the scans whose move goes out.
+        guarded = manual_u is None and self.holding is None and input_in_force is None
+        if input_in_force is not None:
+            manual_u = input_in_force
+        elif self.holding is not None:
             manual_u = self._hold_move()
         if manual_u is None:
             u_prev_true = self.u_prev if bu is None else self.u_prev + bu
@@ -373,6 +388,17 @@ class ControlCore:
             y_compensated=y if yc is y_dev else yc + model.y0,
             innovation=e.copy(), mpc=res, ftcs=step, events=events, guard_score=score,
         )
+
+    def _take_applied(self, u_dev: np.ndarray) -> None:
+        """The input the plant applied over the last step (deviation) in place of the command the
+        predictors were committed with: x̂a(k|k−1) moves by Γa (u_applied − u_committed); a vector update,
+        and none at all when the two agree (the usual case)."""
+        delta = u_dev - self.u_prev
+        if not delta.any():
+            return
+        for t in self._stepped:
+            t.predictor.correct(t.aug.gamma @ delta)
+        self.u_prev = u_dev
 
     def _stepping_order(self) -> list[_Tracked]:
         """Every predictor the core steps, the one in control first (kept in `_stepped`: it changes only

@@ -343,11 +343,17 @@ class Supervisor:
             # is caught up (not held for), a lost one is a step with the last command held.
             manual = self.manual_outputs if self.mode == "manual" else None
             waited, self._waited = self._waited, []
-            for sample, lost in accepted:
+            newest = len(accepted) - 1
+            for i, (sample, lost) in enumerate(accepted):
                 for _ in range(lost):  # each with the command published while the core waited for it
                     self.core.hold(waited.pop(0) if waited else self.last_command)
                 y = np.array([sample.values[n] for n in self.outputs])
-                result = self.core.scan(y, self.setpoints, sample.t_s, manual)
+                # Only the newest sample's move is published, so only it is planned: after an older one the
+                # plant held the command published while the core waited for it (or the last one), and a
+                # move planned on it would be a move the plant never saw (two rate limits at once).
+                in_force = None if i == newest else (waited.pop(0) if waited else self.last_command)
+                result = self.core.scan(y, self.setpoints, sample.t_s, manual, applied_u=self._read_back(sample),
+                                        input_in_force=in_force)
                 if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
                     c.solver_fallbacks += 1
                     events.append(SolverFallback(t_s=sample.t_s, scan=scan_no,
@@ -402,6 +408,21 @@ class Supervisor:
         alarm_events = self._alarm_scan(events, result, t_s, scan_no)
         events += alarm_events
         return ScanOutcome(cmd, events, result, msg, retain or bool(alarm_events))
+
+    def _read_back(self, sample: Measurement) -> np.ndarray | None:
+        """The inputs the plant says it applied over the step that ended at `sample` (Measurement.inputs),
+        when it names every MV and each lies within the MV's engineering bounds; else None (the core
+        takes the command it returned as applied). One outside its bounds is counted and not used: a
+        read-back moves the estimator's state, so it is checked as a measurement is."""
+        back = sample.inputs
+        if not back or any(n not in back for n in self.inputs):
+            return None
+        u = np.array([back[n] for n in self.inputs])
+        r = len(self.outputs)
+        if np.any(u < self.limits.eng_low[r:]) or np.any(u > self.limits.eng_high[r:]):
+            self.counters.rejected["readback_out_of_range"] += 1
+            return None
+        return u
 
     def _alarm_scan(self, events: list[Any], result: ScanResult | None, t_s: float, scan: int) -> list[Any]:
         """The scan's events (and the watchdog reports since the last scan) through the alarm book."""

@@ -38,10 +38,14 @@ class _Message(BaseModel):
 
 class Measurement(_Message):
     """Measured values of sample `seq` at plant time `t_s` (a dropped-out sensor is absent).
-    `wall_time` (Unix seconds at publication) lets a receiver check staleness."""
+    `wall_time` (Unix seconds at publication) lets a receiver check staleness. `inputs`, where the
+    plant side sends them, are the read-backs of the manipulated inputs: the values its output blocks
+    held over the plant step that ended at t_s (after their range clip and rate limit, before any
+    actuator fault), so a controller steps its estimator and its rate limit from what was applied."""
 
     values: Values
     wall_time: FiniteFloat | None = None
+    inputs: Values | None = None
 
 
 class Truth(_Message):

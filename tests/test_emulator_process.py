@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import signal
 import subprocess
 import sys
@@ -122,9 +123,55 @@ def test_emulator_publishes_applies_commands_survives_garbage_and_stops(emulator
     out, err = proc.communicate(timeout=15)
     assert proc.returncode == 0, err
     summary = out.strip().splitlines()[-1]
-    assert "commands applied=2 clipped=1 rejected=4" in summary, summary
+    assert "commands applied=2 clipped=1 rate_limited=0 rejected=4" in summary, summary
     assert "json=1" in summary and "non_finite=1" in summary and "schema=1" in summary
     assert "unknown_input=1" in summary and "other_plant=1" in summary
+
+
+def test_commands_overtaken_at_the_plant_never_move_an_input_beyond_its_rate_limit(
+        tmp_path: Path, free_port, zenoh_loopback) -> None:
+    """Commands that jump by 40 rate limits, sent faster than the plant steps, so that several arrive in
+    one step (a late command overtaken by the next): the input at the plant (the truth) moves by at most
+    the scenario's rate limit per step, the limited steps are counted in plant/<id>/status, and each
+    sample's read-back (`inputs`) is the value the plant applied over the step that ended at it."""
+    import json
+
+    scenario = tmp_path / "rate.toml"
+    scenario.write_text('[plant]\nkind = "csth"\nduration_s = 100000\nnoise = "off"\n'
+                        'rate_limits = { steam_valve = 0.05 }\n')
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "plant_emulator.process", "--scenario", str(scenario), "--id",
+                             "rl", "--time-scale", "50", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast",
+                             "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    bus = Bus(zenoh_loopback(connect=[port]))
+    keys = Keys("rl")
+    try:
+        assert bus.wait_for_token(keys.plant_alive, timeout=20)
+        meas, truth = bus.subscribe(keys.meas, maxlen=4096), bus.subscribe(keys.truth, maxlen=4096)
+        cmd_pub = bus.publisher(keys.cmd)
+        assert Bus.wait_for_subscriber(cmd_pub, timeout=10)
+        first = wait_for(meas, Measurement, lambda m: True)
+        start = first.inputs["steam_valve"]
+        for i in range(300):  # every 7 ms against a 20 ms plant step: 2–3 commands per step
+            target = start + (2.0 if (i // 20) % 2 == 0 else -2.0)
+            cmd_pub.put(encode(Command(plant_id="rl", seq=first.seq, t_s=first.t_s, values={"steam_valve": target},
+                                       source="test")))
+            time.sleep(0.007)
+        time.sleep(0.2)
+        truths = sorted((decode(Truth, p) for p in truth.drain()), key=lambda t: t.seq)
+        samples = {m.seq: m for m in (decode(Measurement, p) for p in meas.drain())}
+        status = json.loads(bus.query(keys.plant_status, timeout=5)[0])
+    finally:
+        bus.close()
+        proc.kill()
+        proc.wait(10)
+    applied = [t.inputs["steam_valve"] for t in truths]
+    steps = [abs(b - a) for a, b in itertools.pairwise(applied)]
+    assert len(steps) > 50 and max(steps) <= 0.05 + 1e-9, max(steps)
+    assert max(steps) > 0.049  # the commands did ask for more
+    assert status["rate_limited"] > 50
+    read_backs = [(samples[t.seq].inputs, t.inputs) for t in truths if t.seq in samples]
+    assert len(read_backs) > 50 and all(back == true for back, true in read_backs)
 
 
 def test_emulator_stops_at_duration_and_rejects_bad_scenario(tmp_path: Path, free_port) -> None:

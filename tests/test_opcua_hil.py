@@ -420,7 +420,10 @@ def test_per_item_refusal_and_readback_mismatch_against_a_dcs_like_server(tmp_pa
 
     endpoint = opcua_endpoint(free_port())
     zport = free_port()
-    cfg = load_bridge_config(bridge_file(tmp_path, endpoint, zport, 20.0))  # wall period 50 ms
+    # This DCS has no read-back tags and no output block of its own: the inputs as plain writes.
+    plain = [{k: v for k, v in m.items() if k not in ("readback", "rate_limit")}
+             for m in tomllib.loads(SHIPPED_BRIDGE.read_text())["inputs"]]
+    cfg = load_bridge_config(bridge_file(tmp_path, endpoint, zport, 20.0, inputs=plain))  # wall period 50 ms
 
     async def scenario() -> list[dict]:
         server = Server()

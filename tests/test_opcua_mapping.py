@@ -20,9 +20,12 @@ SHIPPED = ROOT / "docker" / "opcua" / "bridge.toml"
 GOOD, UNCERTAIN, BAD = (ua.StatusCodes.Good, ua.StatusCodes.UncertainLastUsableValue, ua.StatusCodes.BadSensorFailure)
 
 
-def config(**changes):
+def config(readbacks: bool = False, **changes):
+    """The shipped bridge file without security and, unless asked, without the inputs' read-backs."""
     data = tomllib.loads(SHIPPED.read_text()) | {"time_scale": 1.0}
     data["opcua"]["security"] = {"mode": "none"}
+    if not readbacks:
+        data["inputs"] = [{k: v for k, v in m.items() if k != "readback"} for m in data["inputs"]]
     data.update(changes)
     return parse_bridge_config(data)
 
@@ -84,6 +87,31 @@ def test_samples_assembled_per_scan_with_validity_scaling_and_source_time() -> N
     strict = SampleAssembler(config())
     strict.report("level", 5.0, UNCERTAIN, 1.0, 1.0)
     assert strict.report("temperature", 5.0, GOOD, 1.0, 1.0).values == {"temperature": 5.0}
+
+
+def test_read_backs_complete_a_sample_and_go_out_as_its_inputs_all_or_none() -> None:
+    asm = SampleAssembler(config(readbacks=True))
+    asm.report("level", 12.0, GOOD, 1.0, 1.0)
+    asm.report("temperature", 11.0, GOOD, 1.0, 1.0)
+    assert asm.report("readback:level_setpoint", 12.5, GOOD, 1.0, 1.0) is None  # steam_valve's not yet in
+    s = asm.report("readback:steam_valve", 11.25, GOOD, 1.0, 1.0)
+    assert s.values == {"level": 12.0, "temperature": 11.0}
+    assert s.inputs == {"level_setpoint": 12.5, "steam_valve": 11.25}
+    # One read-back bad: none is sent (a controller corrects its estimator from all of them or none).
+    for name, value, code in (("level", 12.0, GOOD), ("temperature", 11.0, GOOD),
+                              ("readback:level_setpoint", 12.5, BAD), ("readback:steam_valve", 11.0, GOOD)):
+        s = asm.report(name, value, code, 2.0, 2.0)
+    assert s.inputs is None and s.values == {"level": 12.0, "temperature": 11.0}
+
+
+def test_a_write_moves_an_input_by_at_most_its_rate_limit_from_the_value_in_force() -> None:
+    inputs = tomllib.loads(SHIPPED.read_text())["inputs"]
+    cfg = config(inputs=[inputs[0] | {"rate_limit": 0.1}, inputs[1] | {"rate_limit": 0.25}])
+    c = Command(plant_id="csth", seq=1, t_s=1.0, values={"level_setpoint": 13.0, "steam_valve": 10.9}, source="a")
+    writes, _ = raw_writes(c, cfg.inputs, {"level_setpoint": 12.0, "steam_valve": 11.0})
+    assert {n: raw for n, (_, raw) in writes.items()} == pytest.approx({"level_setpoint": 12.1, "steam_valve": 10.9})
+    writes, _ = raw_writes(c, cfg.inputs, None)  # nothing known in force: written as asked
+    assert writes["level_setpoint"][1] == 13.0
 
 
 def test_command_gate_refuses_commands_from_old_data_and_from_before_a_new_session() -> None:

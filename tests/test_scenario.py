@@ -130,6 +130,26 @@ def test_commands_clipped_and_counted_zoh_for_missing_inputs() -> None:
         sp.apply({"v": 1.0})
 
 
+def test_the_output_blocks_rate_limit_holds_whatever_is_asked_and_the_read_back_is_what_was_applied() -> None:
+    """Commands that jump (two bunched moves of a controller, an operator's step): the input applied
+    moves by at most the scenario's rate limit per step, each limited step is counted, and the next
+    sample's `commands` (the read-back) is the value applied."""
+    scenario = parse_scenario({"plant": {"kind": "csth", "duration_s": 100, "noise": "off",
+                                         "rate_limits": {"steam_valve": 0.05}}})
+    sp = ScenarioPlant(scenario)
+    start = sp.sample().commands
+    asked = [start["steam_valve"] + d for d in (0.04, 0.15, 0.15, -1.0, -1.0, -1.0)]
+    applied = [sp.apply({"steam_valve": a}).commands["steam_valve"] for a in asked]
+    steps = np.abs(np.diff([start["steam_valve"], *applied]))
+    np.testing.assert_allclose(steps, [0.04, 0.05, 0.05, 0.05, 0.05, 0.05], atol=1e-12)
+    assert sp.rate_limited == 5
+    assert sp.sample().commands["level_setpoint"] == start["level_setpoint"]  # no limit configured: untouched
+    with pytest.raises(ScenarioError, match=r"plant.rate_limits: \['steam'\] are not inputs"):
+        parse_scenario({"plant": {"kind": "csth", "duration_s": 100, "rate_limits": {"steam": 0.05}}})
+    with pytest.raises(ScenarioError, match="rate_limits"):
+        parse_scenario({"plant": {"kind": "csth", "duration_s": 100, "rate_limits": {"steam_valve": 0}}})
+
+
 def test_scp_sensor_bias_and_disturbance_step_on_the_real_plant() -> None:
     scenario = parse_scenario(
         {

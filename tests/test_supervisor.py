@@ -357,28 +357,70 @@ def test_every_event_kind_round_trips_through_its_record():
     assert event_text(EVENT.validate_python(examples[0])).startswith("fault_isolated: location=sensor:temperature")
 
 
-def test_a_late_sample_is_caught_up_so_the_run_equals_the_on_time_run():
-    """The core steps with the plant's samples, not the scans: a sample that misses its scan and
-    arrives with the next one gives the same commands as on time (before, the empty scan
-    stepped the predictor open loop and every later command differed); a lost sample is
-    a step with the command held, as an empty scan was."""
+def rate_limited_csth(du: float = 0.05, **setpoints: float) -> ServiceConfig:
+    """The built-in CSTH with a rate limit on both MVs and setpoints away from the samples' values, so
+    that every move is at the rate limit."""
     cfg = ServiceConfig.builtin_csth()
-    rng = np.random.default_rng(3)
-    samples = [meas(k, {"level": 12.0 + rng.normal(0, 0.05), "temperature": 11.0 + rng.normal(0, 0.05)})
-               for k in range(40)]
+    ctl = cfg.controller.model_copy(update={"du_max": [du, du]})
+    return cfg.model_copy(update={"controller": ctl, "setpoints": setpoints or {"temperature": 14.0}})
 
-    def run(batches):
-        s = Supervisor(cfg, model_io.load(cfg.model))
-        return [s.scan(batch).command for batch in batches][-1], s
 
-    on_time, _ = run([[p] for p in samples])
-    late = [[p] for p in samples[:20]] + [[], samples[20:22]] + [[p] for p in samples[22:]]
-    caught_up, s = run(late)
-    assert caught_up == on_time and s.counters.late_samples == 1
-    # Sample 20 lost: the same commands whether or not its scan happened (the gap is the step).
-    lost_in_its_scan, _ = run([[p] for p in samples[:20]] + [[]] + [[p] for p in samples[21:]])
-    lost_no_scan, _ = run([[p] for p in samples[:20]] + [[p] for p in samples[21:]])
-    assert lost_in_its_scan == lost_no_scan != on_time
+def published_steps(commands: list[dict[str, float]]) -> np.ndarray:
+    u = np.array([[c[n] for n in sorted(c)] for c in commands])
+    return np.abs(np.diff(u, axis=0))
+
+
+def test_late_samples_caught_up_together_never_move_the_command_beyond_the_rate_limit():
+    """Samples that arrive together: the older ones are stepped with the command the plant held after
+    them (published while the core waited), only the newest is planned, so the command published moves
+    by at most du_max from the one before (it moved by 3 du_max with three samples in one scan)."""
+    du = 0.05
+    cfg = rate_limited_csth(du)
+    samples = [meas(k, GOOD) for k in range(30)]
+    # Two gaps, shorter than a fallback (after_scans 3): one, then two scans without a sample.
+    batches = [[p] for p in samples[:10]] + [[], samples[10:13]] + [[p] for p in samples[13:20]] + [[], []] \
+        + [samples[20:24]] + [[p] for p in samples[24:]]
+    s = Supervisor(cfg, model_io.load(cfg.model))
+    commands = [s.scan(batch).command for batch in batches]
+    steps = published_steps(commands)
+    assert steps.max() == pytest.approx(du) and np.all(steps <= du + 1e-9), steps.max()
+    # The same core stepped by hand: planned on time, and with the command in force for the older samples.
+    ref = Supervisor(cfg, model_io.load(cfg.model)).core
+    sp = s.setpoints
+    y = np.array([GOOD["level"], GOOD["temperature"]])
+    u = None
+    for k in range(30):
+        older = 10 <= k < 12 or 20 <= k < 23
+        u = ref.scan(y, sp, float(k), input_in_force=u if older else None).u
+    assert commands[-1] == dict(zip(s.inputs, map(float, u), strict=True))
+    np.testing.assert_allclose(s.core.predictor.x, ref.predictor.x, rtol=0, atol=1e-12)
+
+
+def test_the_read_back_of_the_applied_input_is_what_the_move_and_the_estimator_start_from():
+    """A plant that sends read-backs (Measurement.inputs) and did not apply the commands (a DCS that
+    holds its output): each command is within du_max of what was applied, and the predictor is the one
+    stepped with the applied inputs (a bare Predictor on the same matrices)."""
+    from service.estimator import Predictor
+
+    du = 0.05
+    cfg = rate_limited_csth(du)
+    s = Supervisor(cfg, model_io.load(cfg.model))
+    applied = s.model.u0.copy()  # the DCS holds its outputs at the operating point
+    held = dict(zip(s.inputs, map(float, applied), strict=True))
+    ref = Predictor(s.core.aug)
+    y = np.array([GOOD["level"], GOOD["temperature"]])
+    for k in range(25):
+        sample = Measurement(plant_id="csth", seq=k, t_s=float(k), values=GOOD, inputs=held if k else None)
+        out = s.scan([encode(sample)])
+        u = np.array([out.command[n] for n in s.inputs])
+        assert np.all(np.abs(u - applied) <= du + 1e-9), (k, u)
+        _, z = ref.innovate(y - s.model.y0)
+        ref.commit(z.copy(), (u if k == 24 else applied) - s.model.u0)
+    np.testing.assert_allclose(s.core.predictor.x, ref.x, rtol=0, atol=1e-9)
+    # A read-back outside the MVs' engineering bounds is not used, and is counted.
+    far = {"level_setpoint": 1e6, "steam_valve": 11.0}
+    s.scan([encode(Measurement(plant_id="csth", seq=25, t_s=25.0, values=GOOD, inputs=far))])
+    assert s.counters.rejected["readback_out_of_range"] == 1
 
 
 def run_with_temperature_bias(sup, bias, scans=450, onset=150, seed=3):

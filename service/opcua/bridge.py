@@ -37,7 +37,7 @@ from asyncua.common.node import Node
 
 from service.bus import Bus
 from service.opcua.config import BridgeConfig
-from service.opcua.mapping import CommandGate, SampleAssembler, raw_writes
+from service.opcua.mapping import READBACK, CommandGate, SampleAssembler, raw_writes
 from service.opcua.messages import BridgeEvent, BridgeKeys
 from service.redundancy import EpochFence, command_epoch
 from service.wire import Command, Keys, StaleCommand, WireError, decode, encode
@@ -63,6 +63,10 @@ class Bridge:
         self.gate = CommandGate(config.period_wall_s)
         self.fence = EpochFence()
         self._epoch_of: dict[str, int] = {}  # input → epoch of the command last written to it
+        # Each input's value last written and acknowledged, and the values in force this plant step (the
+        # last sample's read-backs, else what was written by then): the base of an input's rate limit.
+        self._written: dict[str, float] = {}
+        self._in_force: dict[str, float] = {}
         self.counts: Counter[str] = Counter()
         self.connected = False
         self.last_error = ""
@@ -135,6 +139,7 @@ class Bridge:
     def _publish(self, msg: Any) -> None:
         with self._lock:  # a published sample closes a plant step on the inputs written so far
             self.fence.end_step(self._epoch_of.values())
+        self._in_force = dict(msg.inputs) if msg.inputs else dict(self._written)
         self.meas_pub.put(encode(msg))
         self.gate.published(msg.seq, time.time())
         self._count("samples_published")
@@ -148,8 +153,11 @@ class Bridge:
             lost.put_nowait(exc)
 
         client.connection_lost_callback = on_lost
-        nodes = [client.get_node(m.node) for m in self.config.outputs]
-        names = {n.nodeid.to_string(): m.name for n, m in zip(nodes, self.config.outputs, strict=True)}
+        # The outputs, and the read-backs of the inputs that have one (reported with the outputs).
+        watched = [(m.node, m.name) for m in self.config.outputs]
+        watched += [(m.readback, READBACK + m.name) for m in self.config.inputs if m.readback is not None]
+        nodes = [client.get_node(node) for node, _ in watched]
+        names = {n.nodeid.to_string(): name for n, (_, name) in zip(nodes, watched, strict=True)}
         bridge = self
 
         class Handler:
@@ -166,10 +174,11 @@ class Bridge:
             await client.connect()
             sub = await client.create_subscription(o.publishing_interval_ms, Handler())
             handles = await sub.subscribe_data_change(nodes, sampling_interval=o.sampling_interval_ms)
-            bad = [m.node for m, h in zip(self.config.outputs, handles, strict=True) if isinstance(h, ua.StatusCode)]
+            bad = [node for (node, _), h in zip(watched, handles, strict=True) if isinstance(h, ua.StatusCode)]
             if bad:
                 raise SessionLostError(f"cannot monitor {bad}")
             self._input_nodes = {m.name: client.get_node(m.node) for m in self.config.inputs}
+            await self._read_inputs_in_force(client)
             self.gate.new_session()
             self.assembler.reset()
             with self._lock:
@@ -218,10 +227,14 @@ class Bridge:
             self.stale_pub.put(encode(StaleCommand(plant_id=cmd.plant_id, seq=cmd.seq, epoch=cmd.epoch or 0,
                                                    newest_epoch=self.fence.newest)))
             return
-        writes, unknown = raw_writes(cmd, self.config.inputs)
+        writes, unknown = raw_writes(cmd, self.config.inputs, self._in_force)
         if unknown:
             self._count("cmd_unknown_input")
             return
+        written_values = {n: raw * m.scale + m.offset for n, (m, raw) in writes.items()}
+        limited = [n for n, v in written_values.items() if abs(v - cmd.values[n]) > 1e-12 * max(1.0, abs(v))]
+        if limited:  # the output blocks' rate limit held the change back (raw_writes)
+            self._count("cmd_rate_limited", len(limited))
         names = list(writes)
         try:
             results = await self._write(client, names, [raw for _, raw in writes.values()])
@@ -237,11 +250,27 @@ class Bridge:
             else:
                 self._event("write_refused", "ERROR", input=n, value=cmd.values[n], cmd_seq=cmd.seq,
                             status=res.name, detail=res.doc or "")
-        self._count("writes_acknowledged", len(written))
+        self._count("writes_acknowledged", len(written))  # node writes; commands_written counts commands
+        self._count("commands_written", int(bool(written)))
         with self._lock:
             self._epoch_of.update(dict.fromkeys(written, command_epoch(cmd.epoch)))
+        self._written |= {n: written_values[n] for n in written}
         if written:
             await self._read_back(client, cmd, written, writes)
+
+    async def _read_inputs_in_force(self, client: Client) -> None:
+        """A new session: the inputs' values as the server holds them, the base of their rate limit until
+        the first sample (a first write after a (re)connection is limited too)."""
+        maps = [m for m in self.config.inputs if m.rate_limit is not None]
+        if not maps:
+            return
+        dvs = await client.read_attributes([self._input_nodes[m.name] for m in maps])
+        held = {}
+        for m, dv in zip(maps, dvs, strict=True):
+            raw = dv.Value.Value if dv.Value is not None else None
+            if (dv.StatusCode is None or dv.StatusCode.is_good()) and isinstance(raw, int | float):
+                held[m.name] = raw * m.scale + m.offset
+        self._written, self._in_force = dict(held), dict(held)
 
     async def _write(self, client: Client, names: list[str], raws: list[float]) -> list[ua.StatusCode]:
         """One Write request for all inputs. Some servers refuse a whole request for one bad item
@@ -273,12 +302,13 @@ class Bridge:
                             detail=f"read-back failed: {type(err).__name__}: {err}")
             return
         for n, dv in zip(names, dvs, strict=True):
-            m, _raw = writes[n]
+            m, written = writes[n]
             raw = dv.Value.Value if dv.Value is not None else None
             good = dv.StatusCode is None or dv.StatusCode.is_good()
             back = raw * m.scale + m.offset if good and isinstance(raw, int | float) else None
-            if back is None or abs(back - cmd.values[n]) > m.readback_tolerance:
-                self._event("readback_mismatch", "WARNING", input=n, value=cmd.values[n], cmd_seq=cmd.seq,
+            value = written * m.scale + m.offset  # what was written (a rate-limited command: not the command)
+            if back is None or abs(back - value) > m.readback_tolerance:
+                self._event("readback_mismatch", "WARNING", input=n, value=value, cmd_seq=cmd.seq,
                             status=None if dv.StatusCode is None else dv.StatusCode.name,
                             detail=f"read back {back!r}")
 

@@ -54,6 +54,10 @@ class InputMap(_Strict):
     scale: FiniteFloat = 1.0
     offset: FiniteFloat = 0.0
     readback_tolerance: FiniteFloat = Field(1e-6, ge=0, description="|read back − written|, engineering units")
+    readback: str | None = Field(None, min_length=1, description="node of the value the DCS output block "
+                                 "applied (its read-back); sent in each sample's `inputs`")
+    rate_limit: FiniteFloat | None = Field(None, gt=0, description="largest change per plant step, engineering "
+                                           "units: a command asking for more is written moved by this much")
 
     @model_validator(mode="after")
     def _check(self) -> InputMap:

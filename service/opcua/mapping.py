@@ -9,7 +9,10 @@
   outside the output's range are left out.
 - `CommandGate`: whether a command may be written: it must answer a sample this bridge published
   in the current server session, newest or superseded less than one period ago.
-- `raw_writes`: a command's engineering values → raw node values.
+  An input with a `readback` node reports with the outputs; the sample carries the read-backs as
+  its `inputs` when every one is good.
+- `raw_writes`: a command's engineering values → raw node values, moved by at most an input's
+  `rate_limit` from the value in force this plant step.
 """
 
 from __future__ import annotations
@@ -19,8 +22,14 @@ from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from typing import Literal
 
-from service.opcua.config import BridgeConfig, InputMap
+import numpy as np
+
+from apc_common.output_block import rate_limited
+from service.opcua.config import BridgeConfig, InputMap, OutputMap
 from service.wire import Command, Measurement
+
+# A read-back's key among a sample's reports (no signal name contains ':').
+READBACK = "readback:"
 
 StatusClass = Literal["good", "uncertain", "bad"]
 
@@ -42,7 +51,9 @@ class SampleAssembler:
     _first_wall: float | None = None
 
     def __post_init__(self) -> None:
-        self._maps = {m.name: m for m in self.config.outputs}
+        # Outputs by name, and the inputs' read-backs (READBACK + name): both complete a sample.
+        self._maps: dict[str, OutputMap | InputMap] = {m.name: m for m in self.config.outputs}
+        self._maps |= {READBACK + m.name: m for m in self.config.inputs if m.readback is not None}
 
     def report(self, name: str, value: object, status_code: int, source_unix: float | None,
                received_wall: float) -> Measurement | None:
@@ -78,6 +89,9 @@ class SampleAssembler:
 
     def _engineering(self, name: str, value: object, status_code: int) -> float | None:
         m = self._maps[name]
+        if isinstance(m, InputMap):  # a read-back: used when good, never a range check (the DCS applied it)
+            good = classify(status_code) == "good" and isinstance(value, int | float) and not isinstance(value, bool)
+            return float(value) * m.scale + m.offset if good and math.isfinite(value) else None
         cls = classify(status_code)
         if cls == "bad" or (cls == "uncertain" and m.uncertain == "invalid"):
             self.invalid[cls] += 1
@@ -92,10 +106,14 @@ class SampleAssembler:
         return eng
 
     def _emit(self) -> Measurement:
-        values = {k: v for k, v in self._values.items() if v is not None}
+        values = {k: v for k, v in self._values.items() if v is not None and not k.startswith(READBACK)}
+        backs = {k.removeprefix(READBACK): v for k, v in self._values.items() if k.startswith(READBACK)}
+        # Read-backs only when every mapped one is good: a controller corrects its estimator from all or none.
+        n_backs = sum(isinstance(m, InputMap) for m in self._maps.values())
+        inputs = backs if n_backs and len(backs) == n_backs and None not in backs.values() else None
         assert self._first_wall is not None
         msg = Measurement(plant_id=self.config.plant_id, seq=self.seq, t_s=max(self._t_s, 0.0), values=values,
-                          wall_time=self._first_wall)
+                          wall_time=self._first_wall, inputs=inputs)
         self.seq += 1
         self.reset()
         return msg
@@ -133,9 +151,19 @@ class CommandGate:
         return None
 
 
-def raw_writes(cmd: Command, inputs: list[InputMap]) -> tuple[dict[str, tuple[InputMap, float]], list[str]]:
-    """Per input named by the command: (its map, the raw value to write); and unknown input names."""
+def raw_writes(cmd: Command, inputs: list[InputMap],
+               applied: dict[str, float] | None = None) -> tuple[dict[str, tuple[InputMap, float]], list[str]]:
+    """Per input named by the command: (its map, the raw value to write); and unknown input names.
+    An input with a `rate_limit` and a value in force this plant step (`applied`) is written moved by at
+    most its rate limit from that value (apc_common.output_block)."""
     maps = {m.name: m for m in inputs}
     unknown = sorted(set(cmd.values) - maps.keys())
-    writes = {n: (maps[n], (v - maps[n].offset) / maps[n].scale) for n, v in cmd.values.items() if n in maps}
+    writes = {}
+    for n, v in cmd.values.items():
+        if n not in maps:
+            continue
+        m = maps[n]
+        if m.rate_limit is not None and applied is not None and n in applied:
+            v = float(rate_limited(np.float64(v), np.float64(applied[n]), np.float64(m.rate_limit))[0])
+        writes[n] = (m, (v - m.offset) / m.scale)
     return writes, unknown
