@@ -5,7 +5,7 @@ whatever command it holds at its step: a command that reaches it after its step 
 next, and the plant then moves by both at once. The output block between the controller and the valve
 is where the rate limit is kept whatever arrives: it moves the applied value toward the requested one
 by at most the block's own limit per plant step, and counts each step it had to limit. The emulator
-(plant_emulator.scenario, at each plant step) and the OPC UA bridge (service.opcua, at each write)
+(plant_emulator.scenario, at each plant step) and the OPC UA bridge (service.edge.opcua, at each write)
 both apply it.
 """
 

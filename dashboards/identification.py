@@ -18,7 +18,7 @@ from dashboards.style import PALETTE
 
 
 class ValidationPlot(Protocol):
-    """What the recording draws; `service.identification.validation.ValidationCurves` is one.
+    """What the recording draws; `service.core.identification.validation.ValidationCurves` is one.
     Declared here, so that the identification code (whose `apc identify --rrd` calls this
     module) and the recording are tied one way only."""
 

@@ -1,7 +1,7 @@
 """The operator view: the entity layout the service logs to, and the Rerun blueprint over it.
 
 The layout (entity paths) lives here, beside the blueprint that shows it, so that the trace
-adapter (`service.traces`) and the panels cannot drift apart. Signal names are escaped, so
+adapter (`service.edge.traces`) and the panels cannot drift apart. Signal names are escaped, so
 any name the model carries is a single path part. A fault location "<type>:<signal>" becomes
 the two parts "<type>/<signal>".
 

@@ -15,8 +15,8 @@ import math
 
 import numpy as np
 
+from apc_common.model import InnovationsModel
 from plant_emulator.base import PlantSpec, Signal
-from service.model import InnovationsModel
 
 
 class ModelPlant:

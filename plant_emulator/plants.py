@@ -7,13 +7,13 @@ same plant everywhere.
 
 from __future__ import annotations
 
+from apc_common import model as model_io
 from plant_emulator.base import Plant
 from plant_emulator.csth.config import CsthConfig
 from plant_emulator.csth.plant import CsthPlant
 from plant_emulator.model_plant import ModelPlant
 from plant_emulator.scp import ScpConfig, ScpPlant
 from plant_emulator.user_plant import ClassPlant
-from service import model as model_io
 
 # The shipped plants, and a user's: an innovations model file ("model") or a Python class ("python",
 # plant_emulator/user_plant.py).

@@ -8,7 +8,7 @@ applies it at the next sample. Bad commands are counted and ignored, never fatal
 token `plant/<id>/alive` is held while it runs.
 
 Commands of a hot-standby pair carry an epoch: a command of an older epoch than the newest applied
-is refused (`service.redundancy.EpochFence`), counted, and reported on `plant/<id>/stale` (the
+is refused (`service.availability.redundancy.EpochFence`), counted, and reported on `plant/<id>/stale` (the
 commander that sent it steps down). `plant/<id>/status` answers the counters (JSON): commands
 applied, the fence's `epoch`, `stale_commands`, `steps_with_two_epochs` (steps run on inputs of two
 commanders), `handover_steps` (steps in which two commanders' commands were taken),
@@ -38,13 +38,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from apc_common.bus import Bus, BusError, Publisher, add_zenoh_arguments, zenoh_settings_from_args
+from apc_common.clock import ScanClock
+from apc_common.dropqueue import DropOldestQueue
+from apc_common.fence import EpochFence
+from apc_common.wire import Command, Keys, Measurement, StaleCommand, Truth, WireError, decode, encode
 from plant_emulator.opcua_server import add_opcua_arguments, run_opcua
 from plant_emulator.scenario import Sample, ScenarioError, ScenarioPlant, clip_to_ranges, load_scenario
-from service.bus import Bus, BusError, Publisher, add_zenoh_arguments, zenoh_settings_from_args
-from service.redundancy import EpochFence
-from service.runtime.clock import ScanClock
-from service.runtime.dropqueue import DropOldestQueue
-from service.wire import Command, Keys, Measurement, StaleCommand, Truth, WireError, decode, encode
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

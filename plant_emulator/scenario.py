@@ -29,10 +29,10 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from apc_common.errors import describe
 from apc_common.output_block import rate_limited
 from plant_emulator.base import Plant, PlantSpec
 from plant_emulator.plants import build_plant
-from service.errors import describe
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 # A sample is "at or after" an instant within this tolerance (k·T in floating point).

@@ -7,7 +7,7 @@ from collections.abc import Callable, Iterable
 
 import pytest
 
-from service.bus import ZenohSettings
+from apc_common.zenoh_settings import ZenohSettings
 
 
 def loopback_endpoint(port: int) -> str:

@@ -30,10 +30,10 @@ from typing import Any
 
 import numpy as np
 
+from apc_common import model as model_io
 from plant_emulator.scenario import load_scenario, parse_scenario
-from service import model as model_io
-from service import simulate as sim
-from service.ftcs import FtcsConfig
+from service.commands import simulate as sim
+from service.core.ftcs import FtcsConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"

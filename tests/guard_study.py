@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from service.estimator import Formulation
-from service.model_error import delay_error, gain_error
-from service.simulate import SimulationSettings, run_metrics, setup_from_settings, simulate
+from service.commands.simulate import SimulationSettings, run_metrics, setup_from_settings, simulate
+from service.core.estimator import Formulation
+from service.core.model_error import delay_error, gain_error
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 ERRORS = {"exact": lambda m: m, "gain x2.5": lambda m: gain_error(m, 2.5), "gain x3": lambda m: gain_error(m, 3.0),

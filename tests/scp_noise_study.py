@@ -37,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
+from apc_common import model as model_io
 from plant_emulator import scp
 from plant_emulator.scenario import parse_scenario
-from service import model as model_io
-from service import simulate as sim
-from service.ftcs import FtcsConfig
-from service.mpc import MpcConfig
+from service.commands import simulate as sim
+from service.core.ftcs import FtcsConfig
+from service.core.mpc import MpcConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_INPUT_STD = np.array([0.0058, 0.026, 0.012])

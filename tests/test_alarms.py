@@ -11,16 +11,18 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from apc_common import model as model_io
+from apc_common.wire import Measurement, encode
 from plant_emulator.csth import CsthConfig, CsthPlant
-from service import model as model_io
-from service.alarms import AlarmBook, AlarmRow, AlarmsConfig, alarm_ids, condition_changes
 from service.config import ServiceConfig
-from service.events import SolverFallback, WatchdogStall, parse_record, record
-from service.ftcs import Location
-from service.ftcs.events import CompensationReset, FaultIsolated, FctRejected, FdtAlarm
-from service.ops import AckAlarm, ShelveAlarm, UnshelveAlarm
-from service.supervisor import Supervisor
-from service.wire import Measurement, encode
+from service.config.sections import AlarmsConfig
+from service.core.ftcs import Location
+from service.core.ftcs.events import CompensationReset, FaultIsolated, FctRejected, FdtAlarm
+from service.scan.alarm_sources import alarm_ids, condition_changes
+from service.scan.alarms import AlarmBook, AlarmRow
+from service.scan.events import SolverFallback, WatchdogStall, parse_record, record
+from service.scan.requests import AckAlarm, ShelveAlarm, UnshelveAlarm
+from service.scan.supervisor import Supervisor
 
 TEMPERATURE = Location(type="sensor", signal="temperature")
 FAULT = "fault_isolated:sensor:temperature"
@@ -189,7 +191,7 @@ def test_a_shelve_expires_on_the_alarm_clock_and_annunciates_a_condition_still_a
 
 
 def test_watchdog_and_solver_fallback_return_after_good_scans():
-    book = AlarmBook(AlarmsConfig(watchdog_return_scans=2), alarm_ids([], [], []))
+    book = AlarmBook(AlarmsConfig(watchdog_return_scans=2), alarm_ids({}))
     stall = WatchdogStall(t_s=0.0, scan=1, reason="scan stuck for 3 s")
     fell_back = SolverFallback(t_s=0.0, scan=1, solver_status="max_iter")
     book.update([stall, fell_back], "auto", 0.0, 1)
@@ -206,7 +208,7 @@ def test_diagnostics_are_never_alarms_and_a_variable_taken_out_is():
     diagnostics = [FdtAlarm(t_s=0.0, scan=1, epsilon=30.0, threshold=9.0),
                    FctRejected(t_s=0.0, scan=1, candidate_s=0.0, fct_sum=1.0, threshold=2.0)]
     assert [condition_changes(ev) for ev in diagnostics] == [[], []]
-    book = AlarmBook(AlarmsConfig(priority={"variable_taken_out": 1}), alarm_ids([], [], ["level"]))
+    book = AlarmBook(AlarmsConfig(priority={"variable_taken_out": 1}), alarm_ids({"variable": ["level"]}))
     # The limits branch's event, matched by its kind only.
     out = SimpleNamespace(kind="variable_taken_out", variable="level", reason="sensor fault isolated")
     events = book.update([*diagnostics, out], "auto", 5.0, 3)
@@ -367,7 +369,7 @@ def test_a_scan_that_raises_is_an_alarm_in_manual_too_and_returns_after_clean_sc
         d.writer.close()
 
 def test_a_solver_fallback_is_an_alarm_until_the_mpc_solves_again():
-    from service.mpc import Mpc, MpcProblem
+    from service.core.mpc import Mpc, MpcProblem
 
     sup = make_sup()
     y0 = dict(zip(sup.outputs, map(float, sup.model.y0), strict=True))
@@ -470,9 +472,17 @@ def test_the_alarms_section_sets_priorities_and_its_errors_name_the_field(tmp_pa
     assert alarm(sup, FAULT)["priority"] == 2
     reply, _ = op(sup, {"op": "shelve_alarm", "alarm": "watchdog", "duration_s": 61, "reason": "r"})
     assert "max_shelve_s = 60 s" in reply["reason"]
+    # The schema's errors at load; a source the alarm table does not have when the controller is built
+    # (`apc serve` and `--check` build it before anything starts), naming the valid sources.
     for text, field in [("priority = { fallback = 4 }", "alarms.priority.fallback"),
-                        ("priority = { fire = 1 }", "alarms.priority"), ("max_shelve_s = 0", "alarms.max_shelve_s"),
-                        ('suppress_in_manual = ["fire"]', "alarms.suppress_in_manual")]:
+                        ("max_shelve_s = 0", "alarms.max_shelve_s")]:
         path.write_text(head + text + "\n")
         with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
             load_config(path, env={})
+    for text, field in [("priority = { fire = 1 }", r"\[alarms\] priority\.fire: 'fire' is not an alarm source"),
+                        ('suppress_in_manual = ["fire"]', r"\[alarms\] suppress_in_manual: 'fire' is not")]:
+        path.write_text(head + text + "\n")
+        cfg = load_config(path, env={})
+        with pytest.raises(ConfigError, match=field) as err:
+            Supervisor(cfg, model_io.load(cfg.model))
+        assert "fault_isolated, compensation_beyond_bound, fallback" in str(err.value)

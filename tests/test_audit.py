@@ -8,12 +8,12 @@ import json
 import pytest
 from test_contract import daemon_without_bus
 
-from service import audit
-from service import model as model_io
+from apc_common import model as model_io
 from service.config import ServiceConfig
-from service.events import OpApplied, OpRejected, parse_record, record
 from service.runtime.eventlog import read_all
-from service.supervisor import Supervisor
+from service.scan import audit
+from service.scan.events import OpApplied, OpRejected, parse_record, record
+from service.scan.supervisor import Supervisor
 
 
 @pytest.fixture(scope="module")

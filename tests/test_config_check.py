@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import model as model_io
+from apc_common import model as model_io
+from apc_common.model import InnovationsModel
+from apc_common.wire import Measurement
 from service.cli import main
 from service.config import ConfigError, ServiceConfig, load_config
-from service.model import InnovationsModel
-from service.supervisor import Supervisor
-from service.wire import Measurement
+from service.scan.supervisor import Supervisor
 
 MODEL_TEXT = """plant_id = "tanks"
 model = "tanks.json"

@@ -12,16 +12,17 @@ from pathlib import Path
 
 import pytest
 
-from service import cli, ctl
-from service.bus import Bus
-from service.ops import OpRequest, parse_op
-from service.wire import Keys
+from apc_common.bus import Bus
+from apc_common.wire import Keys
+from service import cli
+from service.commands import ctl
+from service.scan.requests import OpRequest, parse_op
 
 KEYS = Keys("csth")
 
 
 def _args(*argv: str):
-    return cli.build_parser().parse_args(["ctl", *argv])
+    return cli.build_parser("ctl").parse_args(["ctl", *argv])
 
 
 # The wire names of docs/messages.md and the brief's shared contract (limits, alarms branches).
@@ -256,7 +257,7 @@ def test_events_prints_what_was_published_while_it_listened(capsys) -> None:
 
 
 def test_the_console_uses_the_service_endpoints_but_not_its_identity(tmp_path: Path) -> None:
-    from service.settings import ZenohSettings
+    from apc_common.zenoh_settings import ZenohSettings
 
     service = ZenohSettings(mode="peer", listen=["tcp/0.0.0.0:7447", "tcp/[::]:7448"], connect=["tcp/10.0.0.5:7447"],
                             multicast_scouting=False, config_file=tmp_path / "zenoh-service.json5",

@@ -17,13 +17,14 @@ from pathlib import Path
 import pytest
 from test_zenoh_security import ZENOH_DIR, router  # noqa: F401 - `router` is the shipped secured router fixture
 
-from service import cli, ctl
-from service.bus import Bus
+from apc_common.bus import Bus
+from apc_common.wire import Keys
+from apc_common.zenoh_settings import ZenohSettings
+from service import cli
+from service.commands import ctl
 from service.config import ServiceConfig
-from service.daemon import Daemon
 from service.runtime.eventlog import read_all
-from service.settings import ZenohSettings
-from service.wire import Keys
+from service.runtime.host import Daemon
 
 pytestmark = pytest.mark.hil
 
@@ -61,7 +62,7 @@ def test_each_role_is_allowed_and_refused_where_it_must_be(
 
     # The operator: a setpoint on its key goes through, with its session id in the audit record.
     with Bus(ZenohSettings(config_file=ZENOH_DIR / "zenoh-operator.json5", connect=[router])) as operator:
-        args = cli.build_parser().parse_args(["ctl", "set-setpoint", "level", "12.5"])
+        args = cli.build_parser("ctl").parse_args(["ctl", "set-setpoint", "level", "12.5"])
         assert ctl.execute(args, operator, KEYS) == ctl.EXIT_APPLIED
         operator_zid = operator.zid
     # set_ftcs on the operator key: the router passes it, the service refuses it (engineer only).

@@ -9,22 +9,23 @@ import re
 from pathlib import Path
 from typing import get_args
 
-from service import contract
+from apc_common.wire import Measurement, encode
 from service.config import ServiceConfig
-from service.contract import OpReply, StatusReply
-from service.daemon import Daemon
-from service.events import EVENT, parse_record
-from service.intake import MeasurementInbox
+from service.edge import contract
+from service.edge.contract import OpReply
+from service.edge.traces import make_sink
+from service.runtime.host import Daemon
 from service.runtime.statewriter import StateWriter
-from service.traces import make_sink
-from service.wire import Measurement, encode
+from service.scan.events import EVENT, parse_record
+from service.scan.intake import MeasurementInbox
+from service.scan.status import StatusReply
 
 DOC = (Path(__file__).resolve().parents[1] / "docs" / "messages.md").read_text()
 
 
 def test_the_exported_schema_is_current():
     assert contract.SCHEMA_PATH.read_text() == contract.schema_text(), \
-        "run: python -m service.contract --write"
+        "run: python -m service.edge.contract --write"
 
 
 def daemon_without_bus(tmp_path: Path) -> Daemon:

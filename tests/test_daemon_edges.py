@@ -8,11 +8,11 @@ import threading
 import time
 from pathlib import Path
 
-from service import daemon
-from service.events import SolverFallback
+from service.commands import serve
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
+from service.scan.events import SolverFallback
 
 
 class StalledStore(RetainedStore):
@@ -57,19 +57,19 @@ def test_writer_submit_never_waits_on_a_stalled_disk(tmp_path: Path) -> None:
 
 def _serve_args(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
-    daemon.add_arguments(parser)
+    serve.add_controller_arguments(parser)
     return parser.parse_args(list(argv))
 
 
 def test_rrd_flag_adds_the_file_sink_and_keeps_the_configured_ones(tmp_path: Path) -> None:
     config = tmp_path / "service.toml"
-    example = Path(daemon.__file__).resolve().parents[1] / "examples" / "csth-service.toml"
+    example = Path(serve.__file__).resolve().parents[2] / "examples" / "csth-service.toml"
     config.write_text(example.read_text() + '[rerun]\nserve_web = true\nweb_port = 9091\nqueue_max = 50\n')
-    cfg = daemon.config_from_args(_serve_args("--config", str(config), "--rrd", str(tmp_path / "also.rrd")))
+    cfg = serve.config_from_args(_serve_args("--config", str(config), "--rrd", str(tmp_path / "also.rrd")))
     assert cfg.rerun.file == tmp_path / "also.rrd"
     assert (cfg.rerun.serve_web, cfg.rerun.web_port, cfg.rerun.queue_max) == (True, 9091, 50)
     # Without a [rerun] table the flag alone configures the file sink.
-    alone = daemon.config_from_args(_serve_args("--rrd", str(tmp_path / "only.rrd"))).rerun
+    alone = serve.config_from_args(_serve_args("--rrd", str(tmp_path / "only.rrd"))).rerun
     assert alone.file == tmp_path / "only.rrd" and not alone.serve_web and alone.connect_grpc is None
 
 

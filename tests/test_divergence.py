@@ -1,4 +1,4 @@
-"""The divergence guard (service.divergence): its statistic against its χ² level by brute force, no trip
+"""The divergence guard (service.core.divergence): its statistic against its χ² level by brute force, no trip
 on the shipped scenarios, a trip that ends a closed loop made unstable by model error, the bumpless
 switch to CMPC, and what the supervisor does when it holds."""
 
@@ -13,19 +13,19 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from apc_common import model as model_io
+from apc_common.wire import Measurement
 from plant_emulator.scenario import ScenarioPlant, load_scenario
-from service import model as model_io
+from service.commands.simulate import ClosedLoopRun, SimulationSettings, setup_from_settings, simulate
 from service.config import ServiceConfig, load_config
-from service.controller import ControlCore
-from service.divergence import DivergenceGuard, GuardConfig, window_threshold
-from service.estimator import Formulation
-from service.events import EVENT, EstimatorDiverged, parse_record, record
-from service.model_error import delay_error, gain_error
-from service.mpc import MpcConfig
-from service.scan_trace import scan_trace
-from service.simulate import ClosedLoopRun, SimulationSettings, setup_from_settings, simulate
-from service.supervisor import Supervisor
-from service.wire import Measurement
+from service.core.controller import ControlCore
+from service.core.divergence import DivergenceGuard, EstimatorDiverged, GuardConfig, window_threshold
+from service.core.estimator import Formulation
+from service.core.model_error import delay_error, gain_error
+from service.core.mpc import MpcConfig
+from service.scan.events import EVENT, parse_record, record
+from service.scan.supervisor import Supervisor
+from service.scan.trace import scan_trace
 
 SCENARIOS = sorted(Path(__file__).resolve().parents[1].glob("scenarios/*.toml"))
 FORMULATIONS = tuple(Formulation)

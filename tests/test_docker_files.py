@@ -25,7 +25,7 @@ import pytest
 import zenoh
 
 from plant_emulator.scenario import load_scenario
-from service.daemon import add_arguments, config_from_args
+from service.commands.serve import add_controller_arguments, config_from_args
 
 REPO = Path(__file__).resolve().parents[1]
 DOCKER = REPO / "docker"
@@ -277,7 +277,7 @@ def test_service_command_validates_and_is_a_router_client(compose: dict[str, Any
     done = subprocess.run([str(APC), "serve", *args, "--check"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     parser = argparse.ArgumentParser()
-    add_arguments(parser)
+    add_controller_arguments(parser)
     cfg = config_from_args(parser.parse_args(args))
     conf = cfg.zenoh.to_config()
     assert json.loads(conf.get_json("mode")) == "client"
@@ -302,7 +302,7 @@ def test_systemd_unit_runs_apc_serve_with_its_state_directory() -> None:
     exe, subcommand, *args = shlex.split(svc["ExecStart"])
     assert Path(exe).name == "apc" and subcommand == "serve"
     parser = argparse.ArgumentParser()
-    add_arguments(parser)
+    add_controller_arguments(parser)
     parsed = parser.parse_args(args)  # exits (fails the test) on an unknown or malformed option
     assert parsed.state_dir == Path("/var/lib") / svc["StateDirectory"]
     assert parsed.zenoh_config.name == "zenoh-service.json5" and parsed.config.name == "service.toml"

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from service.bus import Bus, Inbox
-from service.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
+from apc_common.bus import Bus, Inbox
+from apc_common.wire import Command, Keys, Measurement, Truth, WireError, decode, encode
 
 pytestmark = pytest.mark.hil
 

@@ -5,9 +5,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.estimator import AugmentationError, Formulation, Predictor, augment, kalman_gain
-from service.model import InnovationsModel
-from service.synthetic import random_stable_model
+from apc_common.model import InnovationsModel
+from service.core.estimator import AugmentationError, Formulation, Predictor, augment, kalman_gain
+from service.core.synthetic import random_stable_model
 
 
 @settings(max_examples=25, deadline=None)

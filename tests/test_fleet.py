@@ -10,15 +10,16 @@ from pathlib import Path
 import pytest
 
 from plant_emulator import process
-from service import fleet
+from service.availability import fleet
+from service.commands import serve
 from service.config import ConfigError
-from service.events import parse_record
 from service.runtime.eventlog import read_all
+from service.scan.events import parse_record
 
 
 def serve_args(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
-    fleet.add_arguments(parser)
+    serve.add_arguments(parser)
     return parser.parse_args(list(argv))
 
 
@@ -36,11 +37,11 @@ def test_config_given_once_is_one_controller_and_several_are_a_fleet(tmp_path: P
     one = serve_args("--config", str(a))
     assert one.config == a and one.configs == [a]  # the single-controller path reads args.config as before
     args = serve_args("--config", str(a), "--config", str(b), "--state-dir", str(tmp_path / "state"))
-    plan = fleet.plan_from_args(args, env={})
+    plan = serve.plan_from_args(args, env={})
     assert [m.name for m in plan.members] == ["csth-a", "csth-b"] and plan.name == "fleet"
     # --state-dir is the root: each controller gets its own directory under it.
     assert [m.load().state_dir for m in plan.members] == [tmp_path / "state" / "csth-a", tmp_path / "state" / "csth-b"]
-    env_plan = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(b)),
+    env_plan = serve.plan_from_args(serve_args("--config", str(a), "--config", str(b)),
                                     env={"APC_STATE_DIR": str(tmp_path / "env")})
     assert env_plan.members[1].load().state_dir == tmp_path / "env" / "csth-b"
 
@@ -52,17 +53,17 @@ def test_config_given_once_is_one_controller_and_several_are_a_fleet(tmp_path: P
 def test_per_controller_flags_are_refused_for_a_fleet(tmp_path: Path, extra: tuple[str, ...], message: str) -> None:
     a, b = write_config(tmp_path / "a.toml", "csth-a"), write_config(tmp_path / "b.toml", "csth-b")
     with pytest.raises(ConfigError, match=message):
-        fleet.plan_from_args(serve_args("--config", str(a), "--config", str(b), *extra), env={})
+        serve.plan_from_args(serve_args("--config", str(a), "--config", str(b), *extra), env={})
 
 
 def test_two_controllers_never_share_a_plant_id_or_a_state_dir(tmp_path: Path) -> None:
     a, b = write_config(tmp_path / "a.toml", "same"), write_config(tmp_path / "b.toml", "same")
     with pytest.raises(ConfigError, match="plant_id"):
-        fleet.plan_from_args(serve_args("--config", str(a), "--config", str(b)), env={})
+        serve.plan_from_args(serve_args("--config", str(a), "--config", str(b)), env={})
     c = write_config(tmp_path / "c.toml", "other", 'state_dir = "shared"\n')
     d = write_config(tmp_path / "d.toml", "another", 'state_dir = "shared"\n')
     with pytest.raises(ConfigError, match="state_dir"):
-        fleet.plan_from_args(serve_args("--config", str(c), "--config", str(d)), env={})
+        serve.plan_from_args(serve_args("--config", str(c), "--config", str(d)), env={})
 
 
 def test_fleet_file_names_members_resolves_paths_and_names_bad_fields(tmp_path: Path) -> None:
@@ -72,24 +73,24 @@ def test_fleet_file_names_members_resolves_paths_and_names_bad_fields(tmp_path: 
                     '[[controllers]]\nconfig = "one.toml"\nstate_dir = "state/one"\n'
                     '[[controllers]]\nplant_id = "builtin-2"\n'
                     '[[controllers]]\nconfig = "missing.toml"\nplant_id = "broken"\n')
-    plan = fleet.plan_from_args(serve_args("--fleet", str(spec)), env={})
+    plan = serve.plan_from_args(serve_args("--fleet", str(spec)), env={})
     assert (plan.name, plan.workers) == ("site-a", 3)
     assert [m.name for m in plan.members] == ["from-file", "builtin-2", "broken"]
     assert plan.members[0].load().state_dir == tmp_path / "state" / "one"
     with pytest.raises(ConfigError, match="cannot read"):  # reported as that controller's failure at start
         plan.members[2].load()
-    assert fleet.plan_from_args(serve_args("--fleet", str(spec), "--workers", "1", "--fleet-name", "b"),
+    assert serve.plan_from_args(serve_args("--fleet", str(spec), "--workers", "1", "--fleet-name", "b"),
                                 env={}).workers == 1
     spec.write_text('[fleet]\nworkerz = 3\n[[controllers]]\n')
     with pytest.raises(ConfigError, match="workerz"):
-        fleet.plan_from_args(serve_args("--fleet", str(spec)), env={})
+        serve.plan_from_args(serve_args("--fleet", str(spec)), env={})
     with pytest.raises(ConfigError, match="one or the other"):
-        fleet.plan_from_args(serve_args("--fleet", str(spec), "--config", str(tmp_path / "one.toml")), env={})
+        serve.plan_from_args(serve_args("--fleet", str(spec), "--config", str(tmp_path / "one.toml")), env={})
 
 
 def test_process_requests_are_refused_with_a_reason_before_touching_a_controller(tmp_path: Path) -> None:
     a = write_config(tmp_path / "a.toml", "csth-a")
-    plan = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(a.with_name("b.toml")),
+    plan = serve.plan_from_args(serve_args("--config", str(a), "--config", str(a.with_name("b.toml")),
                                            "--state-dir", str(tmp_path / "state")), env={})
     host = fleet.Fleet(plan)
     host.log = plan.ops_log()
@@ -126,12 +127,12 @@ def test_the_process_log_is_in_its_own_state_dir(tmp_path: Path) -> None:
     a = write_config(tmp_path / "a.toml", "csth-a")
     spec = tmp_path / "site.toml"
     spec.write_text('[fleet]\nname = "site-a"\nstate_dir = "fleet-state"\n[[controllers]]\nconfig = "a.toml"\n')
-    assert fleet.plan_from_args(serve_args("--fleet", str(spec)), env={}).state_dir == tmp_path / "fleet-state"
+    assert serve.plan_from_args(serve_args("--fleet", str(spec)), env={}).state_dir == tmp_path / "fleet-state"
     spec.write_text('[fleet]\nname = "site-a"\n[[controllers]]\nconfig = "a.toml"\n')
-    plan = fleet.plan_from_args(serve_args("--fleet", str(spec)), env={"APC_STATE_DIR": str(tmp_path / "root")})
+    plan = serve.plan_from_args(serve_args("--fleet", str(spec)), env={"APC_STATE_DIR": str(tmp_path / "root")})
     assert plan.state_dir == tmp_path / "root"
     assert plan.ops_log().path == tmp_path / "root" / "fleet-site-a.jsonl"
-    without_root = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(tmp_path / "b.toml")), env={})
+    without_root = serve.plan_from_args(serve_args("--config", str(a), "--config", str(tmp_path / "b.toml")), env={})
     assert without_root.state_dir == Path("state")  # as a controller's default state_dir
 
 
@@ -156,7 +157,7 @@ def test_a_reload_that_would_not_start_leaves_the_running_controller_alone(tmp_p
     start: a retained state it cannot restore (here another plant's), or a configuration that loads
     but whose solver finds no first move at the operating point (OSQP with CV limits on the CSTH)."""
     a = write_config(tmp_path / "a.toml", "csth-a")
-    plan = fleet.plan_from_args(serve_args("--config", str(a), "--config", str(write_config(tmp_path / "b.toml",
+    plan = serve.plan_from_args(serve_args("--config", str(a), "--config", str(write_config(tmp_path / "b.toml",
                                            "csth-b")), "--state-dir", str(tmp_path / "state")), env={})
     host = fleet.Fleet(plan)
     host.log = plan.ops_log()

@@ -21,15 +21,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import model as model_io
-from service.bus import Bus, ZenohSettings
+from apc_common import model as model_io
+from apc_common.bus import Bus
+from apc_common.wire import Command, FleetKeys, Keys, Measurement, decode
+from apc_common.zenoh_settings import ZenohSettings
+from service.availability.fleet import Fleet, FleetPlan, Member
 from service.config import ServiceConfig, load_config
-from service.contract import StatusReply
-from service.daemon import Controller
-from service.fleet import Fleet, FleetPlan, Member
 from service.runtime.eventlog import read_all
-from service.supervisor import Supervisor
-from service.wire import Command, FleetKeys, Keys, Measurement, decode
+from service.runtime.host import Controller
+from service.scan.status import StatusReply
+from service.scan.supervisor import Supervisor
 
 pytestmark = pytest.mark.hil
 
@@ -54,11 +55,11 @@ class StallingController(Controller):
         super().__init__(config, time_scale, quiet)
         real_scan, calls = self.sup.scan, []
 
-        def stalling(*args):
+        def stalling(*args, **kwargs):
             calls.append(1)
             if len(calls) == 3:
                 self.release.wait(60)
-            return real_scan(*args)
+            return real_scan(*args, **kwargs)
 
         self.sup.scan = stalling
 

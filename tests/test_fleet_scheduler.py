@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import pytest
 
-from service.runtime.clock import ScanClock
+from apc_common.clock import ScanClock
 from service.runtime.scheduler import Scheduler
 
 PERIOD_S = 0.02

@@ -18,8 +18,9 @@ import pytest
 import scipy.linalg as sla
 from scipy.stats import chi2
 
-from service import model as model_io
-from service.ftcs import (
+from apc_common import model as model_io
+from apc_common.model import InnovationsModel, spectral_radius
+from service.core.ftcs import (
     EVENT_ADAPTER,
     FaultTolerance,
     FtcsConfig,
@@ -29,8 +30,7 @@ from service.ftcs import (
     signatures,
     state_correction,
 )
-from service.ftcs.detector import Candidate
-from service.model import InnovationsModel, spectral_radius
+from service.core.ftcs.detector import Candidate
 
 WINDOW = 40
 

@@ -1,4 +1,4 @@
-"""Tests of service.identification: recovery of a known innovations model by both methods,
+"""Tests of service.core.identification: recovery of a known innovations model by both methods,
 the building blocks against closed forms, data checks, and the CSTH emulator."""
 
 from __future__ import annotations
@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 from scipy import linalg
 
+from apc_common import model as model_io
 from plant_emulator.csth.config import CsthConfig
 from plant_emulator.csth.plant import CsthPlant
-from service import model as model_io
-from service.identification import data as data_io
-from service.identification import gobf, reduction, run, subspace
-from service.identification.excitation import ExcitationSpec, design, gbn, mls, prbs
-from service.identification.validation import correlation, dc_gain, residual_tests, step_response
-from service.paths import models_dir
+from service.commands import identify as run
+from service.config.paths import models_dir
+from service.core.identification import data as data_io
+from service.core.identification import gobf, reduction, subspace
+from service.core.identification.excitation import ExcitationSpec, design, gbn, mls, prbs
+from service.core.identification.validation import correlation, dc_gain, residual_tests, step_response
 
 # A known 2 × 2 innovations model, n = 3: a complex pair 0.9 ± 0.2j and a real pole 0.6;
 # predictor poles −0.137, 0.563, 0.674.
@@ -201,7 +202,7 @@ def test_validation_recording_holds_the_held_out_data_and_the_tests(tmp_path, sy
     from rerun.chunk import RrdReader
 
     from dashboards.identification import write_identification_recording
-    from service.identification.validation import validation_curves
+    from service.core.identification.validation import validation_curves
 
     u, y = synthetic
     exact = model_io.InnovationsModel.from_arrays(PHI, GAMMA, C, K, VE, input_names=["a", "b"],

@@ -1,4 +1,4 @@
-"""Run-time limits and per-variable control (service.limits), against independent computations: the KKT
+"""Run-time limits and per-variable control (service.scan.limits), against independent computations: the KKT
 conditions of the QP built independently (tests/test_mpc.py) with the limits in force, an MPC configured
 without a CV, the limit trajectory, the CSTH emulator in closed loop."""
 
@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from test_mpc import closed_loop_problems, independent_qp, kkt_certificate
 
+from apc_common import model as model_io
+from apc_common.wire import Measurement, encode
 from plant_emulator.csth import CsthConfig, CsthPlant
-from service import model as model_io
 from service.config import BUILTIN_CSTH, ConfigError, ServiceConfig
-from service.estimator import augment
-from service.mpc import Mpc, MpcProblem, MpcStatus
-from service.synthetic import csth_like
-from service.wire import Measurement, encode
+from service.core.estimator import augment
+from service.core.mpc import Mpc, MpcProblem, MpcStatus
+from service.core.synthetic import csth_like
 
 # -- the MPC: limits and enabled outputs as vectors -------------------------------------------------
 
@@ -87,7 +87,7 @@ LEVEL_LIMITS = {"variables": {"level": {"engineering_low": 6.0, "engineering_hig
 
 
 def make_sup(limits=None, **extra):
-    from service.supervisor import Supervisor
+    from service.scan.supervisor import Supervisor
 
     cfg = ServiceConfig.model_validate(BUILTIN_CSTH | {"limits": LEVEL_LIMITS if limits is None else limits} | extra)
     return Supervisor(cfg, model_io.load(cfg.model))
@@ -247,7 +247,7 @@ def test_per_variable_control_and_limits_survive_a_restart_and_older_files_still
     assert status["limits"] == sup.status()["limits"]
     assert again.core.u_low[1] == again.core.u_high[1] == sup.last_command[1]
     assert list(again.core.mpc.outputs_enabled) == [True, False]
-    from service.check import in_force
+    from service.commands.check import in_force
 
     lines = in_force(again, again.config, state)
     assert "out of the controller: CV temperature, MV steam_valve (retained)" in lines
@@ -298,7 +298,7 @@ def test_a_compensation_beyond_its_bound_takes_the_cv_out_when_configured():
 
 
 def test_an_actuator_compensation_beyond_its_bound_takes_the_mv_out_held_at_its_command():
-    from service.events import EVENT
+    from service.scan.events import EVENT
 
     sup = make_sup(limits=LEVEL_LIMITS | {"auto_take_out": True})
     run(sup, CsthPlant(CsthConfig(noise="off"), rng=0), 10, 0)
@@ -326,7 +326,7 @@ def test_limits_config_errors_name_the_field():
 def test_apc_simulate_with_a_service_config_starts_with_the_services_limits(tmp_path):
     """`apc simulate --config` runs the service's [limits] as the service starts with them: level, settable
     through its engineering bounds, has them in force (soft rows in the QP), as in the service."""
-    from service import simulate as sim
+    from service.commands import simulate as sim
 
     scenario = tmp_path / "s.toml"
     scenario.write_text('[plant]\nkind = "csth"\nseed = 3\nduration_s = 5\n')
@@ -373,7 +373,7 @@ def test_the_steady_target_of_a_held_input_is_its_value_and_the_free_one_the_1d_
 def test_with_ws_an_mv_out_of_service_keeps_the_service_controlling():
     """`[controller] ws` set and steam_valve out of service: every scan solves (no solver fallback, no exception),
     steam_valve stays at its held value and level_setpoint still moves with a setpoint step."""
-    from service.mpc import MpcConfig
+    from service.core.mpc import MpcConfig
 
     sup = make_sup(controller=MpcConfig.csth().model_dump() | {"ws": [0.1, 0.1]})
     plant = CsthPlant(CsthConfig(noise="generated"), rng=2)
@@ -389,7 +389,7 @@ def test_an_mv_limit_never_ramps_faster_than_du_max_so_the_qp_stays_feasible(ram
     """du_max 0.1 mA/scan and level_setpoint's high limit cut far below its command with a ramp (the default
     0.16 mA/scan, 0.2, 0.5) above du_max: the limit in force moves by at most du_max per scan, every scan
     solves (no solver fallback) and no command moves by more than du_max; the limit reaches its target."""
-    from service.mpc import MpcConfig
+    from service.core.mpc import MpcConfig
 
     limits = {"variables": {} if ramp is None else {"level_setpoint": {"ramp_per_scan": ramp}}}
     sup = make_sup(limits, controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]})
@@ -462,7 +462,7 @@ def test_retained_inverted_limits_are_refused_naming_the_field_and_change_nothin
 
 
 def test_a_configured_mv_ramp_above_du_max_is_a_warning_naming_the_field():
-    from service.mpc import MpcConfig
+    from service.core.mpc import MpcConfig
 
     sup = make_sup({"variables": {"steam_valve": {"ramp_per_scan": 0.5}}},
                    controller=MpcConfig.csth().model_dump() | {"du_max": [0.1, 0.1]})
@@ -479,7 +479,7 @@ def test_a_cv_back_in_moves_the_command_as_a_setpoint_step_of_its_accrued_error(
     """level out, its setpoint moved 12 → 14 meanwhile, level back in 55 scans later: the largest move after the
     re-enable is that of the same setpoint step made with level in (within 2 %), with and without a setpoint
     filter (which softens both). The figures in docs/mpc.md are this test's, printed with -s."""
-    from service.mpc import MpcConfig
+    from service.core.mpc import MpcConfig
 
     ctrl = MpcConfig.csth().model_dump() | ({} if setpoint_filter is None else {"setpoint_filter": setpoint_filter})
 

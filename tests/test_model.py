@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from service.model import InnovationsModel, ModelFileError, load, save
-from service.synthetic import random_stable_model
+from apc_common.model import InnovationsModel, ModelFileError, load, save
+from service.core.synthetic import random_stable_model
 
 
 def _data(model: InnovationsModel) -> dict:
@@ -63,7 +63,7 @@ def test_unreadable_file_is_refused(tmp_path):
 
 
 def test_model_errors_shift_or_scale_the_markov_parameters():
-    from service.model_error import delay_error, gain_error
+    from service.core.model_error import delay_error, gain_error
 
     model = random_stable_model(np.random.default_rng(3), n=4, m=2, r=2)
 

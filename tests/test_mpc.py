@@ -7,9 +7,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import nnls
 
-from service.estimator import Predictor, augment
-from service.mpc import Mpc, MpcConfig, MpcProblem, MpcStatus
-from service.synthetic import csth_like, random_stable_model, scp_like
+from service.core.estimator import Predictor, augment
+from service.core.mpc import Mpc, MpcConfig, MpcProblem, MpcStatus
+from service.core.synthetic import csth_like, random_stable_model, scp_like
 
 
 def simulate_predictions(aug, z, moves, p):

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from service.controller import ControlCore
-from service.mpc import MpcConfig
-from service.synthetic import random_stable_model
+from service.core.controller import ControlCore
+from service.core.mpc import MpcConfig
+from service.core.synthetic import random_stable_model
 
 
 def closed_loop(formulation, gain_error=1.0, input_disturbance=0.0, steps=600):
@@ -39,8 +39,8 @@ def test_innovation_bias_formulation_is_offset_free_without_model_error():
 
 def test_without_disturbance_model_there_is_an_offset():
     """The check above can fail: a controller without integrating disturbance (plain predictor) is offset."""
-    from service.estimator import Predictor, innovations_predictor
-    from service.mpc import Mpc, MpcProblem
+    from service.core.estimator import Predictor, innovations_predictor
+    from service.core.mpc import Mpc, MpcProblem
 
     model = random_stable_model(np.random.default_rng(21), n=4, m=2, r=2, radius=0.8)
     cfg = MpcConfig(prediction_horizon=40, control_horizon=5, we=[1.0, 1.0], wu=[0.05, 0.05], eps=1e-8)

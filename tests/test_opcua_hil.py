@@ -19,13 +19,14 @@ from typing import Any
 
 import pytest
 
+from apc_common import model as model_io
+from apc_common.bus import Bus
+from apc_common.wire import Command, Keys, Measurement, StaleCommand, decode, encode
+from apc_common.zenoh_settings import ZenohSettings
 from plant_emulator.scenario import load_scenario
-from service import model as model_io
-from service.bus import Bus, ZenohSettings
-from service.opcua.messages import BridgeKeys
+from service.commands.simulate import default_model_path, make_setup, simulate
+from service.edge.opcua.messages import BridgeKeys
 from service.runtime.eventlog import read_all
-from service.simulate import default_model_path, make_setup, simulate
-from service.wire import Command, Keys, Measurement, StaleCommand, decode, encode
 
 pytestmark = pytest.mark.hil
 
@@ -81,7 +82,8 @@ def start_emulator(scenario: Path, endpoint: str, scale: float, *extra: str) -> 
 
 
 def start_bridge(config: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "service.opcua", "opcua", "--config", str(config), "--quiet"],
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "bridge", "opcua", "--config", str(config),
+                             "--quiet"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -327,8 +329,8 @@ def test_secured_endpoint_refuses_clients_without_the_right_certificate_or_passw
     """Basic256Sha256 only (Sign and SignAndEncrypt), trusted client certificates, user/password."""
     import asyncio
 
-    from service.opcua.bridge import Bridge
-    from service.opcua.certs import make_certificate
+    from service.edge.opcua.bridge import Bridge
+    from service.edge.opcua.certs import make_certificate
 
     server_cert = make_certificate(tmp_path / "server", "emulator", "urn:apc-ftcs:plant-emulator", server=True)
     trusted = make_certificate(tmp_path / "bridge", "bridge", "urn:apc-ftcs:opcua-bridge", server=False)
@@ -352,7 +354,7 @@ def test_secured_endpoint_refuses_clients_without_the_right_certificate_or_passw
     async def attempt(sec: dict) -> str:
         """'ok' with the level read over the session, else the error's class name."""
         cfg_path = bridge_file(tmp_path, endpoint, free_port(), 25.0, security=sec)
-        from service.opcua.config import load_bridge_config
+        from service.edge.opcua.config import load_bridge_config
 
         client = await Bridge(load_bridge_config(cfg_path)).new_client()
         try:
@@ -415,8 +417,8 @@ def test_per_item_refusal_and_readback_mismatch_against_a_dcs_like_server(tmp_pa
 
     from asyncua import Server, ua
 
-    from service.opcua.bridge import Bridge
-    from service.opcua.config import load_bridge_config
+    from service.edge.opcua.bridge import Bridge
+    from service.edge.opcua.config import load_bridge_config
 
     endpoint = opcua_endpoint(free_port())
     zport = free_port()

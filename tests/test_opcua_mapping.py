@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 from asyncua import ua
 
-from service.opcua.config import BridgeConfigError, load_bridge_config, parse_bridge_config
-from service.opcua.mapping import CommandGate, SampleAssembler, classify, raw_writes
-from service.wire import Command
+from apc_common.wire import Command
+from service.edge.opcua.config import BridgeConfigError, load_bridge_config, parse_bridge_config
+from service.edge.opcua.mapping import CommandGate, SampleAssembler, classify, raw_writes
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "docker" / "opcua" / "bridge.toml"
@@ -142,8 +142,8 @@ def test_raw_writes_invert_the_scaling() -> None:
 
 
 def test_the_core_product_does_not_import_asyncua() -> None:
-    code = ("import sys, service.cli, service.daemon, plant_emulator.process, service.opcua.cli; "
-            "service.cli.build_parser(); print('asyncua' in sys.modules)")
+    code = ("import sys, service.cli, service.runtime.host, plant_emulator.process, service.commands.bridge; "
+            "[service.cli.build_parser(c) for c in service.cli.SUBCOMMANDS]; print('asyncua' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
@@ -152,6 +152,6 @@ def test_the_core_product_does_not_import_asyncua() -> None:
 def test_bridge_with_a_bad_file_exits_2_naming_the_field(tmp_path) -> None:
     bad = tmp_path / "bridge.toml"
     bad.write_text(SHIPPED.read_text().replace('range = [0.0, 25.0]', 'range = [25.0, 0.0]', 1))
-    out = subprocess.run([sys.executable, "-m", "service.opcua", "opcua", "--config", str(bad)], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "service.cli", "bridge", "opcua", "--config", str(bad)], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "outputs[0]: range" in out.stderr, out.stderr

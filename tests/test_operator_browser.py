@@ -20,7 +20,7 @@ import pytest
 from rerun.chunk import RrdReader
 from test_traces import CONFIRM_SCAN, EVENTS, HYP, INP, OUT, read_rrd, synthetic
 
-from service.traces import RerunSettings, TraceSink, web_viewer_url
+from service.edge.traces import RerunSettings, TraceSink, web_viewer_url
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACT = Path(__file__).resolve().parents[1] / "test-artifacts" / "operator-view.png"

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 from test_docker_files import APC, DOCKER, _parse_yaml, _serve_args, _unit, _volumes
 
-from service.daemon import add_arguments, config_from_args
+from service.commands.serve import add_controller_arguments, config_from_args
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_the_override_makes_two_instances_of_the_service_image(base: dict[str, A
         done = subprocess.run([str(APC), "serve", *args, "--check"], capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stderr
         parser = argparse.ArgumentParser()
-        add_arguments(parser)
+        add_controller_arguments(parser)
         cfg = config_from_args(parser.parse_args(args))
         assert cfg.redundancy.mode == "auto"
         instances.append(cfg.redundancy.instance)
@@ -67,6 +67,6 @@ def test_the_systemd_drop_in_runs_the_unit_s_command_as_one_of_a_pair() -> None:
     unit_cmd = shlex.split(_unit()["Service"]["ExecStart"])
     assert pair_cmd[: len(unit_cmd)] == unit_cmd
     parser = argparse.ArgumentParser()
-    add_arguments(parser)
+    add_controller_arguments(parser)
     parsed = parser.parse_args([a.replace("%H", "host-1") for a in pair_cmd[2:]])
     assert parsed.redundancy == "auto" and parsed.instance == "host-1"

@@ -9,14 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apc_common import model as model_io
+from apc_common.fence import EpochFence
+from apc_common.wire import MAX_EPOCH, Command, Measurement, WireError, decode
 from plant_emulator.csth import CsthConfig, CsthPlant
-from service import model as model_io
-from service.config import ServiceConfig
-from service.events import ClockSkew, ModeChanged, record
-from service.redundancy import (
-    EpochFence,
-    RedundancySettings,
-    Replica,
+from service.availability.redundancy import (
     RolePolicy,
     clock_offset,
     may_take_over,
@@ -24,11 +21,14 @@ from service.redundancy import (
     pair_digest,
     replica_refusal,
 )
+from service.config import ServiceConfig
+from service.config.sections import RedundancySettings
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
 from service.runtime.statewriter import StateWriter
-from service.supervisor import Supervisor
-from service.wire import MAX_EPOCH, Command, Measurement, WireError, decode
+from service.scan.events import ClockSkew, ModeChanged, record
+from service.scan.retained import Replica
+from service.scan.supervisor import Supervisor
 
 
 def test_the_fence_applies_only_epochs_at_least_the_newest_applied():
@@ -165,7 +165,8 @@ def _samples(n: int) -> list[Measurement]:
 @pytest.mark.parametrize("mode", ["auto", "manual"])
 def test_a_standby_that_catches_up_commands_as_the_primary_would(mode):
     """The primary scans every sample; the standby follows its state at sample 30 (a JSON round trip,
-    as on the bus) and catches up on samples 31 … 35 in one scan: its command equals the primary's."""
+    as on the bus) and catches up on samples 31 … 35 in one scan: its command equals the primary's. (A
+    controller's own late samples are stepped with the command it held instead: tests/test_supervisor.py.)"""
     cfg = ServiceConfig.builtin_csth()
     model = model_io.load(cfg.model)
     primary, standby = Supervisor(cfg, model), Supervisor(cfg, model)
@@ -183,7 +184,8 @@ def test_a_standby_that_catches_up_commands_as_the_primary_would(mode):
     out = None
     for s in samples[31:]:
         out = primary.scan([s])
-    caught_up = standby.scan(samples[31:])
+    # As the pair's takeover hands them over: the primary answered all but the newest (Paired.answered).
+    caught_up = standby.scan(samples[31:], answered=len(samples[31:]) - 1)
     assert caught_up.measurement.seq == 35 and standby.counters.valid_samples == 5
     np.testing.assert_allclose(list(caught_up.command.values()), list(out.command.values()), rtol=1e-9, atol=1e-12)
     assert standby.setpoints.tolist() == primary.setpoints.tolist()
@@ -254,7 +256,7 @@ def test_the_writer_replicates_before_a_request_is_answered(tmp_path):
 
     writer = StateWriter(RetainedStore(tmp_path), EventLog(tmp_path), lambda rec: None, replicate=replicate)
     writer.start()
-    from service.events import ModeChanged
+    from service.scan.events import ModeChanged
 
     writer.submit({"s": 1}, [ModeChanged(t_s=0.0, scan=1, previous="auto", mode="manual")], durable=True, done=done)
     assert done.wait(5)
@@ -265,11 +267,11 @@ def test_the_writer_replicates_before_a_request_is_answered(tmp_path):
 def test_the_flags_set_the_redundancy_table_and_a_bad_name_is_named():
     import argparse
 
+    from service.commands.serve import add_controller_arguments, config_from_args
     from service.config import ConfigError
-    from service.daemon import add_arguments, config_from_args
 
     parser = argparse.ArgumentParser()
-    add_arguments(parser)
+    add_controller_arguments(parser)
     cfg = config_from_args(parser.parse_args(["--redundancy", "auto", "--instance", "host-2"]))
     assert (cfg.redundancy.mode, cfg.redundancy.instance) == ("auto", "host-2")
     assert config_from_args(parser.parse_args([])).redundancy.mode == "single"

@@ -15,9 +15,9 @@ import time
 import pytest
 from test_service_hil import KEYS, Watcher, start_emulator, start_service, stop, zenoh_args
 
-from service.bus import ZenohSettings
-from service.intake import MeasurementInbox
-from service.wire import Command, Measurement, decode, encode
+from apc_common.wire import Command, Measurement, decode, encode
+from apc_common.zenoh_settings import ZenohSettings
+from service.scan.intake import MeasurementInbox
 
 
 def test_a_junk_flood_never_evicts_the_valid_sample():
@@ -40,8 +40,8 @@ def test_oversized_and_malformed_requests_never_wait_for_the_scan_lock(tmp_path,
     import threading
 
     from service.config import ServiceConfig
-    from service.daemon import Daemon
     from service.runtime.eventlog import read_all
+    from service.runtime.host import Daemon
 
     cfg = ServiceConfig.builtin_csth().model_copy(update={
         "state_dir": tmp_path,

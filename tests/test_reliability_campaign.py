@@ -28,9 +28,9 @@ import numpy as np
 import pytest
 from test_service_hil import KEYS, Watcher, start_emulator, start_service, stop, zenoh_args
 
-from service.bus import ZenohSettings
+from apc_common.wire import Command, Measurement, decode
+from apc_common.zenoh_settings import ZenohSettings
 from service.runtime.eventlog import read_all
-from service.wire import Command, Measurement, decode
 
 pytestmark = [pytest.mark.slow, pytest.mark.hil]
 
@@ -371,10 +371,10 @@ def test_plant_and_router_loss(tmp_path, free_port):
 
 def test_retain_every_scan_cost(tmp_path):
     """What writing the retained state every scan costs (the writer thread does it, not the scan)."""
-    from service import model as model_io
+    from apc_common import model as model_io
     from service.config import ServiceConfig
     from service.runtime.retain import RetainedStore
-    from service.supervisor import Supervisor
+    from service.scan.supervisor import Supervisor
 
     cfg = ServiceConfig.builtin_csth()
     sup = Supervisor(cfg, model_io.load(cfg.model))

@@ -3,7 +3,7 @@ test_fleet_scheduler.py)."""
 
 import json
 
-from service.runtime.clock import ScanClock
+from apc_common.clock import ScanClock
 from service.runtime.eventlog import EventLog, read_all
 from service.runtime.retain import RetainedStore
 
@@ -77,9 +77,9 @@ def test_event_log_numbers_continue_after_restart_and_survive_rotation(tmp_path)
 def test_a_failing_scan_is_reported_and_the_loop_goes_on(tmp_path, free_port):
     """A defect inside one scan (here: the supervisor raises once) becomes a scan_error event;
     the daemon keeps its period and finishes its scans."""
-    from service.bus import ZenohSettings
+    from apc_common.zenoh_settings import ZenohSettings
     from service.config import ServiceConfig
-    from service.daemon import Daemon
+    from service.runtime.host import Daemon
 
     cfg = ServiceConfig.builtin_csth().model_copy(update={
         "state_dir": tmp_path,
@@ -88,11 +88,11 @@ def test_a_failing_scan_is_reported_and_the_loop_goes_on(tmp_path, free_port):
     daemon = Daemon(cfg, time_scale=100.0, quiet=True)
     real_scan, calls = daemon.sup.scan, []
 
-    def flaky(*args):
+    def flaky(*args, **kwargs):
         calls.append(1)
         if len(calls) == 5:
             raise ZeroDivisionError("injected")
-        return real_scan(*args)
+        return real_scan(*args, **kwargs)
 
     daemon.sup.scan = flaky
     daemon.run(max_scans=20)
@@ -105,7 +105,7 @@ def test_a_failing_scan_is_reported_and_the_loop_goes_on(tmp_path, free_port):
 def test_drop_oldest_queue_keeps_newest_counts_drops_and_wakes_on_close():
     import threading
 
-    from service.runtime.dropqueue import DropOldestQueue
+    from apc_common.dropqueue import DropOldestQueue
 
     q: DropOldestQueue[int] = DropOldestQueue(3)
     for i in range(5):

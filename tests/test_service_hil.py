@@ -34,12 +34,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apc_common import model as model_io
+from apc_common.bus import Bus
+from apc_common.wire import Keys, Measurement, Truth, decode
+from apc_common.zenoh_settings import ZenohSettings
 from plant_emulator.scenario import load_scenario
-from service import model as model_io
-from service.bus import Bus, ZenohSettings
+from service.commands.simulate import ClosedLoopRun, default_model_path, make_setup, simulate
 from service.runtime.eventlog import read_all
-from service.simulate import ClosedLoopRun, default_model_path, make_setup, simulate
-from service.wire import Keys, Measurement, Truth, decode
 
 pytestmark = pytest.mark.hil
 

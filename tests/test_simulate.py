@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apc_common import model as model_io
 from plant_emulator.scenario import parse_scenario
-from service import model as model_io
-from service import simulate as sim
-from service.estimator import Formulation
+from service.commands import simulate as sim
+from service.core.estimator import Formulation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -168,8 +168,8 @@ def test_recording_uses_the_service_levels_and_texts(tmp_path: Path) -> None:
     supervisor's (INFO | WARN | ERROR | DEBUG, not 'warning'/'info'), texts the event log's."""
     from test_traces import read_rrd
 
-    from service.events import FTCS_LEVELS
-    from service.simulate.recording import write_rrd
+    from service.commands.simulate.recording import write_rrd
+    from service.scan.events import FTCS_LEVELS
 
     setup = sim.make_setup(_csth_bias(650, seed=8), model_io.load(ROOT / "models" / "csth.json"))
     temporal, _, _ = read_rrd(write_rrd(setup, True, 8, tmp_path / "run.rrd"))

@@ -12,12 +12,12 @@ import time
 import numpy as np
 import pytest
 
-from service import model as model_io
-from service.bus import ZenohSettings
+from apc_common import model as model_io
+from apc_common.wire import Measurement, encode
+from apc_common.zenoh_settings import ZenohSettings
 from service.config import ServiceConfig
-from service.daemon import Daemon
-from service.traces import RerunSettings
-from service.wire import Measurement, encode
+from service.edge.traces import RerunSettings
+from service.runtime.host import Daemon
 
 SCANS = 100_000
 

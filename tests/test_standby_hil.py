@@ -43,13 +43,13 @@ import numpy as np
 import pytest
 from test_service_hil import APC, KEYS, ROOT, Watcher, stop
 
-from service import model as model_io
-from service.bus import ZenohSettings
+from apc_common import model as model_io
+from apc_common.wire import Command, Measurement, decode
+from apc_common.zenoh_settings import ZenohSettings
 from service.config import load_config
-from service.redundancy import Replica
 from service.runtime.eventlog import read_all
-from service.supervisor import Supervisor
-from service.wire import Command, Measurement, decode
+from service.scan.retained import Replica
+from service.scan.supervisor import Supervisor
 
 pytestmark = pytest.mark.hil
 

@@ -6,12 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apc_common import model as model_io
+from apc_common.wire import Measurement, encode
 from plant_emulator.csth import CsthConfig, CsthPlant
-from service import model as model_io
 from service.config import ServiceConfig
-from service.intake import Freshness
-from service.supervisor import Supervisor
-from service.wire import Measurement, encode
+from service.scan.intake import Freshness
+from service.scan.supervisor import Supervisor
 
 
 @pytest.fixture
@@ -233,8 +233,8 @@ def test_a_json_integer_is_still_a_number(sup):
 
 
 def test_huge_requests_are_refused_unparsed_and_echoed_text_is_clipped(sup):
-    from service.events import MAX_TEXT
-    from service.ops import MAX_REQUEST_BYTES
+    from apc_common.errors import MAX_TEXT
+    from service.scan.requests import MAX_REQUEST_BYTES
 
     huge = json.dumps({"op": "reset_compensation", "location": "x" * 10_000_000}).encode()
     reply, events, _ = sup.handle_op(huge)
@@ -317,7 +317,7 @@ def test_a_sample_published_since_the_previous_scan_is_fresh_at_any_phase():
 
 
 def test_admission_refuses_junk_and_other_plants_before_the_inbox():
-    from service.intake import admit
+    from service.scan.intake import admit
 
     good = meas(1, GOOD)
     assert isinstance(admit(good, "csth"), Measurement)
@@ -337,8 +337,8 @@ def test_retained_state_is_validated_and_errors_name_the_field(sup):
 
 
 def test_every_event_kind_round_trips_through_its_record():
-    from service.events import EVENT, event_text, parse_record, record
-    from service.ftcs import Location
+    from service.core.ftcs import Location
+    from service.scan.events import EVENT, event_text, parse_record, record
 
     loc = Location(type="sensor", signal="temperature")
     examples = [
@@ -400,7 +400,7 @@ def test_the_read_back_of_the_applied_input_is_what_the_move_and_the_estimator_s
     """A plant that sends read-backs (Measurement.inputs) and did not apply the commands (a DCS that
     holds its output): each command is within du_max of what was applied, and the predictor is the one
     stepped with the applied inputs (a bare Predictor on the same matrices)."""
-    from service.estimator import Predictor
+    from service.core.estimator import Predictor
 
     du = 0.05
     cfg = rate_limited_csth(du)
@@ -489,7 +489,7 @@ def test_forged_samples_that_follow_each_other_change_nothing_while_the_plant_st
 def test_the_inbox_admits_only_samples_that_could_be_used():
     """Review finding: well-formed samples without the controlled outputs filled the 16-deep inbox and
     evicted the plant's own; admission now also needs every controlled output, within its range."""
-    from service.intake import MeasurementInbox
+    from service.scan.intake import MeasurementInbox
 
     inbox = MeasurementInbox("csth", 16, ("level", "temperature"), {"level": (3.6, 21.0), "temperature": (3.6, 21.0)})
     inbox.push(meas(7, GOOD))

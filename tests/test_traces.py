@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from service.scan_trace import TRACE_LEVELS, AlarmRow
-from service.traces import (
+from service.edge.traces import (
     NullSink,
     RerunSettings,
     ScanTrace,
@@ -25,7 +24,8 @@ from service.traces import (
     web_viewer_url,
     write_recording,
 )
-from service.traces import sink as trace_sink
+from service.edge.traces import sink as trace_sink
+from service.scan.trace import TRACE_LEVELS, AlarmRow
 
 OUT = ("temperature", "level")
 INP = ("steam valve", "flow")  # a space: names are escaped into one path part

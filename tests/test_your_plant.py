@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apc_common import model as model_io
 from plant_emulator.scenario import ScenarioError, ScenarioPlant, load_scenario, parse_scenario
 from plant_emulator.user_plant import ClassPlant, UserPlantError
-from service import model as model_io
 from service.cli import main
+from service.commands.excite import ExperimentDesign, build_design
+from service.commands.simulate import simulate
+from service.commands.simulate.setup import SimulationSettings, setup_from_settings
 from service.config import load_config
-from service.excite import ExperimentDesign, build_design
-from service.identification.excitation import multisine
-from service.simulate import simulate
-from service.simulate.setup import SimulationSettings, setup_from_settings
+from service.core.identification.excitation import multisine
 
 REPO = Path(__file__).resolve().parents[1]
 WB = REPO / "examples" / "wood-berry"
@@ -165,8 +165,8 @@ def test_live_excitation_over_zenoh_records_what_lock_step_records(tmp_path, fre
     import subprocess
     import sys
 
-    from service.identification.data import load
-    from service.identification.excitation import run_experiment
+    from service.commands.experiment import run_experiment
+    from service.core.identification.data import load
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     common = ["--no-multicast"]

@@ -26,11 +26,12 @@ import pytest
 import zenoh
 from conftest import loopback_endpoint
 
-from service.bus import Bus, Inbox, ZenohSettings
+from apc_common.bus import Bus, Inbox
+from apc_common.wire import FleetKeys, Keys
+from apc_common.zenoh_settings import ZenohSettings
+from service.availability.fleet import Fleet, FleetPlan, Member
 from service.config import ServiceConfig
-from service.fleet import Fleet, FleetPlan, Member
 from service.runtime.eventlog import read_all
-from service.wire import FleetKeys, Keys
 
 pytestmark = pytest.mark.hil
 

@@ -67,7 +67,7 @@ class EventLog:
         return out
 
     def mirror(self, records: list[dict[str, Any]], last_id: int | None = None) -> None:
-        """Records another log numbered (a hot standby mirrors its primary's, service.standby): those
+        """Records another log numbered (a hot standby mirrors its primary's, service.availability.standby): those
         above this log's last id are written with their own ids and fsynced; `last_id` (the other
         log's last id) then moves the numbering past records this log never received, so the next
         record appended here repeats no id of the pair."""

@@ -27,7 +27,7 @@ from typing import Protocol
 
 import numpy as np
 
-from service.runtime.clock import ScanClock
+from apc_common.clock import ScanClock
 
 # Scan-start jitters kept per task for the percentiles in its figures.
 RECENT_SCANS = 1000

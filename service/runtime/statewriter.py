@@ -12,9 +12,9 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from service.events import record
 from service.runtime.eventlog import EventLog
 from service.runtime.retain import RetainedStore
+from service.scan.events import record
 
 
 class StateWriter:
@@ -34,7 +34,7 @@ class StateWriter:
 
     def __init__(self, store: RetainedStore, log: EventLog, publish_event: Callable[[dict[str, Any]], None],
                  replicate: Callable[[dict[str, Any] | None, list[dict[str, Any]]], None] | None = None) -> None:
-        """`replicate(state, records)` (a hot-standby primary, service.standby) is called after each
+        """`replicate(state, records)` (a hot-standby primary, service.availability.standby) is called after each
         write, before a waiting request is told it is done: an accepted request is on disk and sent."""
         self.store, self.log, self.publish_event, self.replicate = store, log, publish_event, replicate
         self._mirrored: list[tuple[list[dict[str, Any]], int | None]] = []

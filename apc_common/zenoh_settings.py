@@ -1,0 +1,65 @@
+"""The settings tables of the service configuration that describe an edge: [zenoh] and [rerun].
+
+They live here, beside `service.config`, so that reading or validating a configuration loads
+neither zenoh nor rerun: the numeric core and the supervisor import `service.config`, and
+must stay free of the adapters. `ZenohSettings.to_config` builds the session configuration
+for `apc_common.bus` and imports zenoh only when it is called (that is, when a session opens).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr
+
+if TYPE_CHECKING:
+    import zenoh
+
+# ZenohSettings field -> its path in a Zenoh configuration.
+_ZENOH_CONFIG_PATHS = {
+    "mode": "mode",
+    "connect": "connect/endpoints",
+    "listen": "listen/endpoints",
+    "multicast_scouting": "scouting/multicast/enabled",
+}
+
+
+class ZenohSettings(BaseModel):
+    """How to open a session. A `config_file` is loaded first; the fields set explicitly here
+    then override it (unset fields leave the file's values alone)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = True
+    config_file: Path | None = None
+    user: str | None = None
+    password: SecretStr | None = None
+
+    def effective(self) -> dict[str, Any]:
+        """Mode, endpoints and scouting as the session will use them (file values, then fields)."""
+        conf = self.to_config()
+        return {name: json.loads(conf.get_json(path)) for name, path in _ZENOH_CONFIG_PATHS.items()}
+
+    def to_config(self) -> zenoh.Config:
+        import zenoh  # the adapter's library, loaded only when a session is configured
+
+        conf = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
+        explicit = self.model_fields_set if self.config_file else set(type(self).model_fields)
+        for field, path in _ZENOH_CONFIG_PATHS.items():
+            value = getattr(self, field)
+            # An empty endpoint list leaves zenoh's default (a peer listens on a random port).
+            if field in explicit and value != []:
+                conf.insert_json5(path, json.dumps(value))
+        if self.user is not None and self.password is not None:
+            conf.insert_json5(
+                "transport/auth/usrpwd",
+                json.dumps({"user": self.user, "password": self.password.get_secret_value()}),
+            )
+        return conf
+
+

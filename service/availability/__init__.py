@@ -1,0 +1,1 @@
+"""Availability: the hot-standby pair, the fleet of controllers in one process."""

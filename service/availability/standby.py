@@ -1,0 +1,579 @@
+"""One controller's side of a hot-standby pair on the bus: roles, replication, takeover.
+
+`Pair` is what a `daemon.Controller` with `[redundancy] mode = "auto"` holds; the rules are
+`service.availability.redundancy` (pure). Keys (docs/availability.md):
+
+- the primary holds the liveliness token apc/<id>/primary/<instance>, answers apc/<id>/status and
+  the ops keys, commands with its epoch, and after each write of its state or events publishes a
+  `Replica` on apc/<id>/retained (from the writer thread: after the fsync, before an accepted
+  request is answered; the request then also waits for the standby's acknowledgement on
+  apc/<id>/standby/sync, at most `sync_wait_s`);
+- the standby answers apc/<id>/standby/status (never ops), publishes nothing to the plant, keeps
+  every admitted sample newer than the state it follows, restores each newer replica (the same
+  pydantic models and fingerprint check as a restart, `Supervisor.restore_hot`), and mirrors the
+  primary's events (from the replica and from apc/<id>/events) into its own log with their ids.
+
+Takeover, in the standby's scan after the last other primary token went: a new epoch (seen + 1,
+fsynced to `epoch.json` before the first command), the log's numbering moved past the primary's
+last id, the primary's keys declared, and the core caught up on the samples since the state
+(the supervisor steps once per sample) before the scan's command. From a replica received within
+`hot_state_periods` and with every sample since it in hand, the mode in force continues: the
+state is the primary's of a scan or two ago, so the command is what the primary would have sent;
+from an older one, after lost samples, or with none, the takeover is a restart (auto resumes
+through fallback).
+
+A primary steps down at once (the next command is not sent) when it sees a newer epoch: another
+instance's replica, a command on plant/<id>/cmd, or the plant's refusal on plant/<id>/stale.
+A standby's own role events go to `STATE_DIR/role.jsonl`, not to the pair's numbered log.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from collections import deque
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+from pydantic import ValidationError
+
+from apc_common.bus import BusError
+from apc_common.wire import Command, Keys, Measurement, StaleCommand, WireError, decode
+from service.availability.redundancy import (
+    RolePolicy,
+    clock_offset,
+    may_take_over,
+    mirrorable,
+    pair_digest,
+    replica_refusal,
+)
+from service.config import ServiceConfig
+from service.runtime.eventlog import EventLog
+from service.runtime.pairing import Paired
+from service.runtime.retain import RetainedStore
+from service.runtime.statewriter import StateWriter
+from service.scan.events import ClockSkew, RoleChanged, StandbyUnsynced, record
+from service.scan.retained import Replica
+from service.scan.supervisor import Supervisor
+
+if TYPE_CHECKING:
+    from apc_common.bus import Bus, Scope
+
+# A replica carries the retained state and the events just logged: a few kB; refused beyond this.
+MAX_REPLICA_BYTES = 1 << 20
+# Samples a standby keeps beyond the state it follows (more: the state is old, the takeover a restart).
+BUFFER_SAMPLES = 64
+# How often (wall s) an instance asks the plant (plant/<id>/status) for its newest epoch applied.
+PLANT_POLL_S = 0.5
+
+
+class DuplicateInstanceError(BusError):
+    """Another live instance of the pair has this instance's name (`apc serve` exits 2)."""
+
+
+class Host(Protocol):
+    """What a `Pair` uses of the controller that holds it (`service.runtime.host.Controller`)."""
+
+    config: ServiceConfig
+    keys: Keys
+    sup: Supervisor
+    writer: StateWriter
+    log: EventLog
+    period_wall: float
+    quiet: bool
+    previous_scan_wall: float | None
+
+    def declare_service_keys(self, scope: Scope) -> None: ...
+
+    def _on_status(self, payload: bytes) -> bytes: ...
+
+    def _report(self, ev: Any) -> None: ...
+
+
+class Pair:
+    """The redundancy edge of one controller (see the module docstring): its `Pairing`
+    (service.runtime.pairing) when `[redundancy] mode = "auto"`."""
+
+    def __init__(self, ctl: Host) -> None:
+        self.ctl = ctl
+        self.settings = ctl.config.redundancy
+        self.epoch_store = RetainedStore(ctl.config.state_dir, "epoch.json")
+        persisted = self.epoch_store.load() or {}
+        epoch = int(persisted.get("epoch", 0))
+        # The highest epoch seen anywhere (replicas, commands, the plant), persisted: a restart,
+        # whichever instance comes back first, never takes an epoch the pair used.
+        seen = max(epoch, int(persisted.get("seen", 0)))
+        self.policy = RolePolicy(self.settings.instance, role="standby", epoch=epoch, seen=seen)
+        self._persisted_seen = seen
+        self.role_log = EventLog(ctl.config.state_dir, name="role")
+        self.buffer: deque[Measurement] = deque(maxlen=BUFFER_SAMPLES)
+        self._cond = threading.Condition()  # guards what Zenoh's callbacks set
+        self._others: set[str] = set()  # other instances holding the primary token
+        self._instances: set[str] = set()  # other live instances (their apc/<id>/instance/<name> tokens)
+        # The primary's view of its standby: whether the last accepted request was acknowledged (None: no
+        # request yet, or no standby).
+        self.standby_in_sync: bool | None = None
+        self._replica: Replica | None = None  # the newest replica with a state, not yet followed
+        self._replica_wall = 0.0  # when the followed state arrived (time.time())
+        self._followed_wall: float | None = None
+        self._primary_last_id = 0  # the primary's last event id, as its replicas say
+        # The standby's acknowledgement: the last event id of the newest replica it accepted, and
+        # whether it follows the primary (False after a refused replica: no acknowledgement).
+        self._synced_id = 0
+        self._in_sync = False
+        self.digest = pair_digest(ctl.config.model_dump(mode="json"))
+        self._followed_epoch = 0  # the epoch of the primary whose replicas it follows
+        self._step_down: str | None = None
+        # Stepped down for a newer epoch: the last sign of that commander (the step-down, its command,
+        # the plant applying its epoch at a later step), or None. No takeover while signs keep coming
+        # (`redundancy.may_take_over`); none for `startup_wait_s` and no token: it re-takes.
+        self._quiet_since: float | None = None
+        self._plant_epoch_step: tuple[int, int] | None = None
+        # The newest epoch's last command seen on plant/<id>/cmd: what a takeover that restored no
+        # replica holds through fallback (the plant's inputs now), as a restart holds its retained one.
+        self._plant_command: tuple[int, dict[str, float]] | None = None  # (newest epoch, its last step) at the plant
+        # During attach: whether another live instance holds this instance's name (None: checked).
+        self._name_taken: bool | None = False
+        self._closed = threading.Event()
+        self.replicas = 0
+        self.retakes = 0  # takeovers after a step-down whose newer commander gave no sign of life
+        self.replicas_refused = 0
+        self.events_refused = 0  # records not mirrored: invalid, or an id the primary never announced
+        self.twins_seen = 0  # replicas of another session with this instance's name
+        self.clock_offset_s: float | None = None  # the plant's samples off this clock's window (a standby)
+        self.takeovers = 0
+        self.step_downs = 0
+        self.last_refusal: str | None = None
+        self._scope: Scope | None = None
+
+    # -- start ------------------------------------------------------------------------------
+
+    @property
+    def epoch(self) -> int:
+        return self.policy.epoch
+
+    @property
+    def instance(self) -> str:
+        return self.policy.instance
+
+    def attach(self, bus: Bus) -> None:
+        """Subscribe, listen for a primary (`startup_wait_s`), then take the role the pair leaves."""
+        if not hasattr(bus, "scope"):
+            raise ValueError("[redundancy] mode = \"auto\": one controller per process (not in a fleet)")
+        self.bus = bus
+        self._zid = bus.zid  # before the callbacks that compare with it
+        keys = self.ctl.keys
+        self.replica_pub = bus.publisher(keys.retained)
+        bus.on_payload(keys.retained, self._on_replica)
+        bus.on_payload(keys.events, self._on_event)
+        bus.on_payload(keys.cmd, self._on_command)
+        bus.on_payload(keys.stale, self._on_stale)
+        name_key = f"{keys.instance}/{self.policy.instance}"
+        bus.on_liveliness(name_key, self._on_name_token)
+        bus.on_liveliness(f"{keys.instance}/*", self._on_instance_token)
+        bus.on_liveliness(f"{keys.primary}/*", self._on_primary_token)
+        with self._cond:
+            self._cond.wait_for(lambda: bool(self._others) or self._name_taken, timeout=self.settings.startup_wait_s)
+            other = sorted(self._others)
+            taken, self._name_taken = self._name_taken, None
+        if taken:
+            raise DuplicateInstanceError(
+                f"another instance named {self.policy.instance!r} is running for {self.ctl.config.plant_id} "
+                f"({name_key} is alive): each instance of a pair needs its own [redundancy] instance / --instance "
+                "(with the systemd drop-in: %H, so each host must have a unique host name)")
+        bus.token(name_key)
+        self._poll_plant()  # the plant's newest epoch counts in a takeover's `seen + 1`
+        threading.Thread(target=self._watch_plant, name="apc-pair-plant", daemon=True).start()
+        if other:
+            self._enter_standby("single", f"primary {other[0]} is running")
+        else:
+            self._enter_primary("single", "no primary running", numbered=True)
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._scope is not None:
+            self._scope.close()
+        self.role_log.close()
+
+    # -- Zenoh's callbacks (quick, never block) ------------------------------------------------
+
+    def _on_primary_token(self, key: str, alive: bool) -> None:
+        instance = key.rsplit("/", 1)[-1]
+        if instance == self.policy.instance:
+            return
+        with self._cond:
+            if alive:
+                self._others.add(instance)
+            else:
+                self._others.discard(instance)
+                self._quiet_since = None  # the primary this instance yielded to is gone: it may take over
+            self._cond.notify_all()
+
+    def _on_instance_token(self, key: str, alive: bool) -> None:
+        instance = key.rsplit("/", 1)[-1]
+        if instance == self.policy.instance:
+            return
+        with self._cond:
+            (self._instances.add if alive else self._instances.discard)(instance)
+
+    def _on_name_token(self, _key: str, alive: bool) -> None:
+        with self._cond:
+            if alive and self._name_taken is False:  # only while attach checks (its own token comes later)
+                self._name_taken = True
+                self._cond.notify_all()
+
+    # -- the plant's view (a thread of its own: a query may wait) ----------------------------------
+
+    def _poll_plant(self) -> None:
+        """Ask the plant its newest epoch applied and that epoch's last step: the epoch counts as
+        seen, and a step that moved is a sign of a live commander (a deposed instance waits)."""
+        try:
+            replies = self.bus.query(self.ctl.keys.plant_status, timeout=PLANT_POLL_S)
+            counters = json.loads(replies[0]) if replies else None
+            newest = int(counters["epoch"])
+            last = int(counters.get("steps_by_epoch", {}).get(str(newest), [0, 0])[1])
+        except (BusError, ValueError, KeyError, TypeError, IndexError):
+            return  # a plant adapter without the queryable: the epochs of commands and notices still count
+        with self._cond:
+            self.policy.see(newest)
+            moved = self._plant_epoch_step is not None and self._plant_epoch_step != (newest, last)
+            self._plant_epoch_step = (newest, last)
+            if moved and newest > self.policy.epoch and self._quiet_since is not None:
+                self._quiet_since = time.time()
+
+    def _watch_plant(self) -> None:
+        while not self._closed.wait(PLANT_POLL_S):
+            self._poll_plant()
+
+    def _on_replica(self, payload: bytes) -> None:
+        if len(payload) > MAX_REPLICA_BYTES:
+            return
+        try:
+            rep = Replica.model_validate_json(payload)
+        except ValidationError:
+            with self._cond:
+                self.replicas_refused += 1
+            return
+        if rep.instance == self.policy.instance:
+            if rep.session is not None and rep.session != self._zid:
+                self._twin(rep.session)
+            return
+        refusal = replica_refusal(rep, self.digest, self.ctl.sup.fingerprint)
+        with self._cond:
+            self._observe(rep.epoch, rep.instance, time.time())
+            # A standby follows the newest primary: not one of an older epoch that has yet to step down.
+            if self.policy.role != "standby" or rep.epoch < self._followed_epoch:
+                return
+            self._followed_epoch = rep.epoch
+            self._primary_last_id = max(self._primary_last_id, rep.last_event_id)  # numbering, followed or not
+            if refusal is None:
+                self.replicas += 1
+                if rep.state is not None:  # a state it can follow (an events-only replica proves nothing)
+                    self._in_sync = True
+                    self._replica, self._replica_wall = rep, time.time()
+                if self._in_sync:
+                    self._synced_id = max(self._synced_id, rep.last_event_id)
+            else:
+                self.replicas_refused += 1
+                self._in_sync = False
+            self._cond.notify_all()
+        if refusal is not None:
+            self._refused(refusal)
+        self._mirror(rep.events)
+
+    def _twin(self, session: str) -> None:
+        """Another live instance of this name commands (its replica): an error. The one of the larger
+        Zenoh id steps down and stays down while the twin's replicas keep coming."""
+        with self._cond:
+            if self._zid < session:
+                return
+            reason = (f"error: another instance named {self.policy.instance!r} (Zenoh id {session}) is primary; "
+                      "each instance of a pair needs its own name (--instance; with systemd, a unique host name)")
+            if self.policy.role == "primary" and self._step_down is None:
+                self._step_down = reason
+            elif self._quiet_since is not None:
+                self._quiet_since = time.time()
+            self.twins_seen += 1
+
+    def _refused(self, reason: str) -> None:
+        """A replica this standby cannot follow: no acknowledgement; said once per reason (stderr,
+        `standby_unsynced` in its role log), and in its status (`last_refusal`)."""
+        with self._cond:
+            new, self.last_refusal = reason != self.last_refusal, reason
+            last = self._primary_last_id
+        if new:
+            print(f"apc serve: standby: {reason}", file=sys.stderr, flush=True)
+            self.role_event(StandbyUnsynced(t_s=self.ctl.sup.last_t_s, scan=self.ctl.sup.counters.scans,
+                                            instance=self.policy.instance, last_event_id=last,
+                                            reason=f"replica refused: {reason}"))
+
+    def _on_event(self, payload: bytes) -> None:
+        if self.policy.role != "standby":
+            return
+        try:
+            rec = json.loads(payload)
+        except ValueError:
+            rec = None
+        self._mirror([rec])
+
+    def _mirror(self, records: list[Any]) -> None:
+        """Mirror what `redundancy.mirrorable` admits; count the rest."""
+        if not records:
+            return
+        with self._cond:
+            upto = self._primary_last_id
+        accepted, refused = mirrorable(records, upto)
+        with self._cond:
+            self.events_refused += refused
+        if accepted:
+            self.ctl.writer.mirror(accepted)
+
+    def _on_command(self, payload: bytes) -> None:
+        try:
+            cmd = decode(Command, payload)
+        except WireError:
+            return
+        if cmd.epoch is not None and cmd.instance != self.policy.instance:
+            with self._cond:
+                self._observe(cmd.epoch, cmd.instance, time.time())
+                if self._plant_command is None or cmd.epoch >= self._plant_command[0]:
+                    self._plant_command = (cmd.epoch, dict(cmd.values))
+
+    def _on_stale(self, payload: bytes) -> None:
+        try:
+            notice = decode(StaleCommand, payload)
+        except WireError:
+            return
+        with self._cond:
+            self._observe(notice.newest_epoch, None, None)
+
+    def _observe(self, epoch: int, instance: str | None, sign_of_life: float | None) -> None:
+        """Another commander's epoch (under `_cond`): a primary steps down; a deposed standby notes
+        `sign_of_life` (when it saw the commander act) if the epoch is newer than its own."""
+        if self.policy.observe(epoch, instance) and self._step_down is None:
+            unknown = "" if self._others else ("; no primary token of it is alive: a commander this instance "
+                                               "does not know")
+            self._step_down = (f"epoch {epoch}{f' of {instance}' if instance else ''} is newer than "
+                               f"{self.policy.epoch} (or as new, of a smaller instance name){unknown}")
+        elif sign_of_life is not None and self._quiet_since is not None and epoch > self.policy.epoch:
+            self._quiet_since = max(self._quiet_since, sign_of_life)
+
+    # -- the scan (under the controller's lock) ---------------------------------------------------
+
+    def before_scan(self, samples: list[Measurement]) -> Paired | None:
+        """The samples this scan's supervisor runs on, or None: a standby's scan (nothing sent)."""
+        if self.policy.role == "primary":
+            with self._cond:
+                reason, self._step_down = self._step_down, None
+            if reason is None:
+                self._persist_seen()
+                return Paired(samples)
+            with self._cond:
+                self._quiet_since = time.time()
+            self._enter_standby("primary", reason)
+        self.buffer.extend(samples)
+        self._check_clock(samples)
+        self._follow()
+        self._persist_seen()
+        with self._cond:
+            waits = not may_take_over(bool(self._others), self._quiet_since, time.time(), self.settings.startup_wait_s)
+        fresh = [s for s in self.buffer if s.seq > self.ctl.sup.last_seq]
+        if waits or not fresh:  # a primary commands, or there is no plant data to command from
+            return None
+        with self._cond:
+            retaken, self._quiet_since = self._quiet_since is not None, None
+        return self._take_over(fresh, retaken)
+
+    def may_command(self) -> bool:
+        """Whether the scan's command goes out: a primary with no newer epoch seen (it steps down
+        at the next scan; a command computed meanwhile is not sent)."""
+        with self._cond:
+            return self.policy.role == "primary" and self._step_down is None
+
+    def _follow(self) -> None:
+        with self._cond:
+            rep, self._replica = self._replica, None
+            received = self._replica_wall
+        if rep is None or rep.state is None:
+            return
+        try:
+            self.ctl.sup.restore_hot(rep.state, f"replica from {rep.instance}")
+        except ValueError as err:
+            with self._cond:
+                self.replicas_refused += 1
+                self._in_sync = False
+            self._refused(str(err))
+            return
+        self._followed_wall = received
+        self.ctl.writer.submit(rep.state, [])  # a restarted standby resumes from the newest state
+        last = self.ctl.sup.last_seq
+        while self.buffer and self.buffer[0].seq <= last:
+            self.buffer.popleft()
+
+    def _check_clock(self, samples: list[Measurement]) -> None:
+        """While following: warn (once per episode, `clock_skew`) when the plant's samples fall outside
+        the freshness window of this host's clock, before a takeover would refuse them."""
+        ctl = self.ctl
+        offset = clock_offset((s.wall_time for s in samples), time.time(), ctl.period_wall, ctl.age_allowance_s)
+        if samples and (offset is None) != (self.clock_offset_s is None):
+            if offset is not None:
+                self.role_event(ClockSkew(t_s=ctl.sup.last_t_s, scan=ctl.sup.counters.scans,
+                                          instance=self.policy.instance, offset_s=offset,
+                                          allowance_s=ctl.age_allowance_s))
+                print(f"apc serve: standby: the plant's samples are {offset:+.3f} s off this host's clock "
+                      f"(allowed {ctl.age_allowance_s:g} s): a takeover would refuse them", file=sys.stderr, flush=True)
+            self.clock_offset_s = offset
+
+    def _persist_seen(self) -> None:
+        """Persist the highest epoch seen when it grew (before this instance could take over with it)."""
+        with self._cond:
+            seen = self.policy.seen
+        if seen > self._persisted_seen:
+            self.epoch_store.save({"epoch": self.policy.epoch, "seen": seen}, durable=True)
+            self._persisted_seen = seen
+
+    def _take_over(self, fresh: list[Measurement], retaken: bool) -> Paired:
+        ctl = self.ctl
+        period = ctl.period_wall
+        now = time.time()
+        # Hot: a recent state, and every sample since it in hand (the first one follows it directly).
+        hot = (self._followed_wall is not None and now - self._followed_wall <= self.settings.hot_state_periods * period
+               and fresh[0].seq == ctl.sup.last_seq + 1)
+        with self._cond:
+            last_id = self._primary_last_id
+        ctl.writer.mirror([], last_id)  # numbering continues after the primary's last event
+        reason = (f"primary gone; hot state, {len(fresh)} samples caught up" if hot else
+                  f"primary gone; cold state (a restart: through fallback), {len(fresh)} samples buffered")
+        if retaken:  # a commander it stepped down for, then never saw: alarm-worthy (role_changed, WARN)
+            self.retakes += 1
+            reason = (f"re-taken: no sign of the commander of epoch {self.policy.seen} for "
+                      f"{self.settings.startup_wait_s:g} s and no primary token; {reason}")
+        self._enter_primary("standby", reason, numbered=True)
+        if not hot:
+            with self._cond:
+                held = self._plant_command
+            # Never followed a state (refused, or joined late): hold the plant's inputs, not the model's u0.
+            plant = (np.array([held[1][n] for n in ctl.sup.inputs])
+                     if held is not None and set(held[1]) == set(ctl.sup.inputs) else None)
+            ctl.sup.take_over_cold(plant, f"a standby took over ({reason}): no command from a state this old")
+        self.takeovers += 1
+        # The samples since the state arrived after it: the window starts one period before it.
+        ctl.previous_scan_wall = (self._followed_wall if hot else now) - period
+        self.buffer.clear()
+        # Hot: every buffered sample, the primary having answered all but the newest. Cold, a restart: the
+        # newest only (stepping the supervisor through every buffered one would count as good scans and
+        # leave fallback within this very scan).
+        return Paired(fresh, len(fresh) - 1) if hot else Paired(fresh[-1:])
+
+    # -- roles ---------------------------------------------------------------------------------
+
+    def _enter_primary(self, previous: str, reason: str, numbered: bool) -> None:
+        epoch = self.policy.become_primary()
+        self.epoch_store.save({"epoch": epoch, "seen": epoch}, durable=True)
+        self._persisted_seen = epoch  # before the first command of this epoch
+        self._declare(primary=True)
+        self._announce(RoleChanged(t_s=self.ctl.sup.last_t_s, scan=self.ctl.sup.counters.scans, previous=previous,
+                                   role="primary", epoch=epoch, instance=self.policy.instance, reason=reason),
+                       numbered)
+
+    def _enter_standby(self, previous: str, reason: str) -> None:
+        if previous == "primary":
+            self.step_downs += 1
+        self.policy.step_down()
+        self._declare(primary=False)
+        self._announce(RoleChanged(t_s=self.ctl.sup.last_t_s, scan=self.ctl.sup.counters.scans, previous=previous,
+                                   role="standby", epoch=self.policy.epoch, instance=self.policy.instance,
+                                   reason=reason), numbered=False)
+
+    def _announce(self, ev: RoleChanged, numbered: bool) -> None:
+        if numbered:
+            self.ctl.writer.submit(None, [ev], durable=True)
+        else:
+            self.role_event(ev)
+        if not self.ctl.quiet:
+            print(f"apc serve: {ev.instance}: {ev.previous} -> {ev.role} (epoch {ev.epoch}): {ev.reason}", flush=True)
+
+    def role_event(self, ev: Any) -> None:
+        """An event of this instance while it is not the primary: its own log, not the pair's numbering."""
+        self.role_log.append([record(ev)])
+
+    @property
+    def numbered(self) -> bool:
+        """Whether this instance's events belong to the pair's numbered log (it is the primary)."""
+        return self.policy.role == "primary"
+
+    def _declare(self, primary: bool) -> None:
+        """The keys of the role: the primary's token, status and ops; or the standby's status and sync."""
+        if self._scope is not None:
+            self._scope.close()
+        scope = self._scope = self.bus.scope()
+        keys = self.ctl.keys
+        if primary:
+            self.ctl.declare_service_keys(scope)
+            scope.token(f"{keys.primary}/{self.policy.instance}")
+        else:
+            scope.queryable(keys.standby_status, self.ctl._on_status)
+            scope.queryable(keys.standby_sync, self._on_sync)
+
+    # -- replication ---------------------------------------------------------------------------
+
+    def replicate(self, state: dict[str, Any] | None, records: list[dict[str, Any]]) -> None:
+        """The writer's hook (its thread): a primary publishes what it just wrote."""
+        if self.policy.role != "primary":
+            return
+        rep = Replica(instance=self.policy.instance, epoch=self.policy.epoch,
+                      last_event_id=self.ctl.log.last_id, state=state, events=records, pair_digest=self.digest,
+                      session=self._zid)
+        self.replica_pub.put(rep.model_dump_json().encode())
+
+    def after_accepted(self) -> dict[str, Any]:
+        """An accepted request, on disk: `replicated` in the reply (`confirm`); a standby that did not
+        acknowledge it is reported (`standby_unsynced`): the request is lost if this primary dies first."""
+        replicated = self.confirm()
+        if replicated is False:
+            ctl = self.ctl
+            ctl._report(StandbyUnsynced(
+                t_s=ctl.sup.last_t_s, scan=ctl.sup.counters.scans, instance=self.policy.instance,
+                last_event_id=ctl.log.last_id, reason="the standby did not acknowledge an accepted request "
+                f"within {self.settings.sync_wait_s:g} s: lost if this primary dies before it has it"))
+        return {"replicated": replicated}
+
+    def confirm(self) -> bool | None:
+        """An accepted request (its replica sent): whether the standby acknowledged it within
+        `sync_wait_s` (False: a standby is present — its instance token is alive — but did not, or
+        refuses the replicas), or None when there is no standby to wait for."""
+        with self._cond:
+            standby = bool(self._instances)
+        if self.policy.role != "primary" or not standby:
+            return None
+        payload = json.dumps({"last_event_id": self.ctl.log.last_id}).encode()
+        replies = self.bus.query(self.ctl.keys.standby_sync, payload, timeout=self.settings.sync_wait_s)
+        ok = bool(replies) and all(json.loads(r).get("ok") is True for r in replies)
+        self.standby_in_sync = ok
+        return ok
+
+    def _on_sync(self, payload: bytes) -> bytes:
+        try:
+            wanted = int(json.loads(payload)["last_event_id"])
+        except (ValueError, KeyError, TypeError):
+            return b'{"ok": false}'
+        # Acknowledged only once a replica carrying that last event id was accepted (never while the
+        # standby refuses the primary's replicas).
+        with self._cond:
+            ok = self._cond.wait_for(lambda: self._in_sync and self._synced_id >= wanted,
+                                     timeout=self.settings.sync_wait_s)
+            return json.dumps({"ok": ok, "last_event_id": self._synced_id, "refusal": self.last_refusal}).encode()
+
+    def status(self) -> dict[str, Any]:
+        return self.policy.as_status() | {
+            "takeovers": self.takeovers, "step_downs": self.step_downs, "replicas": self.replicas,
+            "replicas_refused": self.replicas_refused, "buffered_samples": len(self.buffer), "retakes": self.retakes,
+            "events_refused": self.events_refused, "standby_in_sync": self.standby_in_sync,
+            "in_sync": self._in_sync, "last_refusal": self.last_refusal,
+            "twins_seen": self.twins_seen, "clock_offset_s": self.clock_offset_s,
+            "seen_epoch": self.policy.seen}
+
+
+__all__ = ["Host", "Pair"]

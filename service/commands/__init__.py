@@ -1,0 +1,1 @@
+"""The `apc` subcommands: each composes the layers below and may import anything."""

@@ -1,0 +1,148 @@
+"""The sections of the service configuration that the layers above the numeric core own: [fallback],
+[eventlog], [limits], [alarms], [redundancy], [rerun]. Plain data: each policy (service.scan.limits,
+service.scan.alarms, service.availability, service.edge.traces) imports its section from here, so the
+configuration never imports a policy. The controller's and the FTCS's sections are the core's own
+(service.core.mpc.MpcConfig, service.core.ftcs.FtcsConfig); [zenoh] is apc_common.zenoh_settings."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class FallbackPolicy(BaseModel):
+    """What to do when measurements are missing or invalid."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    after_scans: int = Field(3, ge=1, description="bad scans in a row before fallback")
+    action: Literal["hold", "ramp"] = "hold"
+    safe_outputs: dict[str, float] = Field(default_factory=dict, description="ramp targets per input")
+    ramp_per_scan: float = Field(0.1, gt=0, description="largest change per scan while ramping")
+    recover: Literal["auto", "operator"] = "auto"
+    recover_after_scans: int = Field(5, ge=1, description="healthy scans in a row before auto returns")
+
+
+class EventLogSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    max_bytes: int = Field(10_000_000, ge=1000)
+    keep: int = Field(10, ge=1)
+
+
+
+class VariableLimitsConfig(BaseModel):
+    """`[limits.variables.<name>]`: bounds on what may be set at run time for one CV or MV."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    engineering_low: float | None = Field(None, description="lowest limit an engineer may set (default: the "
+                                          "configured controller limit)")
+    engineering_high: float | None = None
+    operator_low: float | None = Field(None, description="lowest limit an operator may set (default: "
+                                       "engineering_low)")
+    operator_high: float | None = None
+    ramp_per_scan: float | None = Field(None, gt=0, description="largest move of a limit in force per scan, "
+                                        "in the variable's units (default: ramp_fraction_per_scan × span)")
+
+
+class LimitsSection(BaseModel):
+    """`[limits]`: run-time limits and per-variable control."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    variables: dict[str, VariableLimitsConfig] = Field(default_factory=dict)
+    ramp_fraction_per_scan: float = Field(0.01, gt=0, le=1, description="default ramp per scan: this fraction "
+                                          "of the variable's engineering span (0.01: a full-span change in 100 "
+                                          "scans)")
+    auto_take_out: bool = Field(False, description="a compensation beyond its bound on sensor:<cv> takes that "
+                                "CV out of the controller, on actuator:<mv> that MV out of service")
+
+
+
+AlarmPriority = Literal[1, 2, 3]
+
+
+class AlarmsConfig(BaseModel):
+    """The `[alarms]` section. Its sources are those of the alarm table (service.scan.alarms.SOURCES),
+    which checks the names when the controller is built."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    priority: dict[str, AlarmPriority] = Field(
+        default_factory=dict, description="priority per source (1 highest), over the source's default")
+    max_shelve_s: float = Field(8 * 3600.0, gt=0, description="longest shelve an operator may ask for (a shift)")
+    watchdog_return_scans: int = Field(3, ge=1, description="scans done without a stall before the watchdog "
+                                       "alarm returns")
+    scan_error_return_scans: int = Field(3, ge=1, description="scans done without an error before the scan "
+                                         "error alarm returns")
+    suppress_in_manual: list[str] | None = Field(
+        None, description="sources not annunciated while the controller is in manual (default: each source's own)")
+
+
+InstanceName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+
+
+class RedundancySettings(BaseModel):
+    """The [redundancy] table of the service configuration (`--redundancy auto` sets `mode`)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    mode: Literal["single", "auto"] = Field("single", description="single: no pair (as before); auto: one of "
+                                            "a hot-standby pair, primary or standby as the other allows")
+    instance: InstanceName = Field(default_factory=lambda: _host_name(),
+                                   description="this instance's name (default: the host name); the two must differ")
+    startup_wait_s: float = Field(2.0, gt=0, description="how long (wall-clock s) a starting instance listens "
+                                  "for a primary before it takes the role itself")
+    hot_state_periods: float = Field(10.0, gt=0, description="a takeover continues the mode in force (no "
+                                     "fallback) only from a replica received within this many periods (and "
+                                     "with every sample since it in hand)")
+    sync_wait_s: float = Field(0.5, gt=0, description="how long an accepted operator request waits for the "
+                               "standby's acknowledgement before it is answered")
+
+
+def _host_name() -> str:
+    name = "".join(c if c.isalnum() or c in "_.-" else "-" for c in socket.gethostname())[:64]
+    return name or "apc"
+
+
+
+class RerunSettings(BaseModel):
+    """The [rerun] table of the service configuration. Any combination of sinks may be on.
+    With `file_max_bytes` the file is written as numbered parts `<stem>.<n>.rrd` next to `file`,
+    a new part begun once the current one reaches that size, and only the newest `keep_files`
+    parts kept; without it `file` itself is written."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    application_id: str = Field("apc", min_length=1)
+    recording_id: str | None = None
+    file: Path | None = None
+    file_max_bytes: int | None = Field(None, gt=0)
+    keep_files: int = Field(5, ge=1)
+    # Scans per flush to the file: each flush writes one chunk per entity, so batching many
+    # scans keeps the file small (about 30 kB per flush); it is also what a crash can lose.
+    file_flush_scans: int = Field(30, ge=1)
+    connect_grpc: str | None = None
+    serve_web: bool = False
+    web_port: int = Field(9090, ge=1, le=65535)
+    grpc_port: int = Field(9876, ge=1, le=65535)
+    # What the served gRPC server buffers for late viewers; the oldest data goes first.
+    server_memory_limit: str = "512MiB"
+    queue_max: int = Field(1000, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> RerunSettings:
+        if self.file_max_bytes is not None and self.file is None:
+            raise ValueError("file_max_bytes: set only together with file")
+        if self.serve_web and self.web_port == self.grpc_port:
+            raise ValueError("web_port: must differ from grpc_port")
+        return self
+
+    def with_file(self, file: Path) -> RerunSettings:
+        """These settings with the file sink (also) writing `file`; the other sinks unchanged."""
+        return RerunSettings.model_validate(self.model_dump(exclude_unset=True) | {"file": file})
+

@@ -1,0 +1,465 @@
+"""One scan of the numeric core: compensate → estimate → optimise (pure, no I/O).
+
+`ControlCore` composes the FTCS layer (service.core.ftcs), the controller's predictor
+(service.core.estimator) and the MPC (service.core.mpc). It takes absolute engineering
+values, works in deviation variables inside, and returns the absolute command.
+The daemon, the lock-step simulator and the tests all drive this same object.
+
+Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
+
+ 1. FDI: `ftcs.update(y(k), u(k−1))` — may confirm and isolate a fault, change the
+    cumulative compensation and ask for state corrections; the controller's
+    predictor is corrected with its own signatures J (Φa, Γa, Ca, Ka).
+ 2. compensate: yc = y − b̃y;  the MPC plans in true-input space u + b̃u.
+ 3. estimate: e(k) = yc − Ca x̂a(k|k−1), z = Φa x̂a + Ka e.
+ 4. optimise: MPC (auto) or the operator's outputs (manual), always within limits.
+ 5. commit: x̂a(k+1|k) = z + Γa (u(k) + b̃u), so the estimator tracks the input
+    actually applied in either mode (bumpless return to auto).
+ 6. guard (auto only, `MpcConfig.guard`, service.core.divergence): the watched innovation's windowed
+    energy. When it trips, the core walks to the mean command of the last healthy window, within the
+    limits and at most du_max a scan, and holds it until `release_hold` or `rearm_guard` (the
+    supervisor: manual; an operator's set_mode ends the hold, auto re-arms). With on_trip =
+    switch_to_cmpc an SSMPC controller is first replaced by a CMPC one on the same model (its
+    predictor has tracked every scan, so the switch is bumpless), which holds if it diverges too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from apc_common.model import InnovationsModel
+from service.core.divergence import DivergenceGuard, EstimatorDiverged, GuardStatus
+from service.core.estimator import (
+    DEFAULT_Q_DISTURBANCE,
+    AugmentationError,
+    AugmentedModel,
+    Formulation,
+    Predictor,
+    augment,
+    innovations_predictor,
+)
+from service.core.ftcs import FaultTolerance, FtcsConfig, FtcsStep, StateCorrection, signatures, state_correction
+from service.core.mpc import Mpc, MpcConfig, MpcProblem, MpcResult, MpcStatus
+
+
+@dataclass
+class ScanResult:
+    """What one scan decided; absolute engineering units unless named *_dev."""
+
+    u: np.ndarray  # command to publish
+    u_true: np.ndarray  # input the plant is believed to receive (command + actuator compensation)
+    y_compensated: np.ndarray
+    innovation: np.ndarray  # controller predictor's e(k)
+    mpc: MpcResult | None  # None in manual mode
+    ftcs: FtcsStep | None  # None when FTCS is off
+    events: list[Any] = field(default_factory=list)
+    guard_score: float | None = None  # the guard's s(k) = eᵀ Ve⁻¹ e this scan (None: the guard did not look)
+
+
+class _Tracked:
+    """A predictor the core steps every scan, with its FTCS state-correction signatures (J)."""
+
+    def __init__(self, aug: AugmentedModel, ftcs: FaultTolerance | None) -> None:
+        self.aug = aug
+        self.predictor = Predictor(aug)
+        if ftcs is not None:
+            horizon = ftcs.signature_horizon
+            self.j_sensor = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, "sensor")[1]
+            self.j_actuator = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, "actuator")[1]
+
+    def correct(self, corrections: list[StateCorrection]) -> None:
+        self.predictor.correct(state_correction(corrections, self.j_sensor, self.j_actuator))
+
+
+def _monitor(model: InnovationsModel) -> AugmentedModel:
+    """What watches a CMPC controller (service.core.divergence): the model with an output bias (the SSMPC-A
+    form, Qη the default), whose innovation is white with a known Ve and absorbs a bias; a model whose
+    output bias cannot be told from its states (an integrator) gets its own predictor."""
+    try:
+        return augment(model, Formulation.SSMPC_A, DEFAULT_Q_DISTURBANCE)
+    except AugmentationError:
+        return innovations_predictor(model)
+
+
+class ControlCore:
+    """Set up once from a model and tunings; `scan` once per period."""
+
+    def __init__(
+        self, model: InnovationsModel, mpc_config: MpcConfig, ftcs_config: FtcsConfig | None = None,
+        ftcs_enabled: bool = True, ftcs_settle_scans: int = 0, limitable_outputs: np.ndarray | None = None,
+    ) -> None:
+        self.model = model
+        self.mpc_config = mpc_config
+        self.problem = MpcProblem.from_config(mpc_config, model, limitable_outputs)
+        self.ftcs = FaultTolerance(model, ftcs_config) if ftcs_config is not None else None
+        self.ftcs_enabled = ftcs_enabled and self.ftcs is not None
+        # The configured controller, and with the guard on: the CMPC that replaces an SSMPC when the guard
+        # switches (on_trip), and the monitor that watches a CMPC (`_monitor`): set up once, stepped every scan.
+        configured = _Tracked(augment(model, mpc_config.formulation, mpc_config.q_disturbance), self.ftcs)
+        self._controllers: list[tuple[_Tracked, Mpc]] = [(configured, Mpc(configured.aug, self.problem))]
+        guard = mpc_config.guard
+        self._active = 0  # index into _controllers: the one in control
+        self.guard: DivergenceGuard | None = None
+        self._monitor: _Tracked | None = None
+        self._guarded_outputs = np.ones(model.r, dtype=bool)  # the CVs in the controller (set_outputs_enabled)
+        if guard.enabled:
+            if mpc_config.formulation is not Formulation.CMPC and guard.on_trip == "switch_to_cmpc":
+                cmpc = _Tracked(augment(model, Formulation.CMPC), self.ftcs)
+                self._controllers.append((cmpc, Mpc(cmpc.aug, self.problem)))
+            if len(self._controllers) > 1 or mpc_config.formulation is Formulation.CMPC:
+                self._monitor = _Tracked(_monitor(model), self.ftcs)
+            self.guard = DivergenceGuard(guard, self._watched().aug.ve, model.m)
+        self._stepped = self._stepping_order()
+        self.holding: np.ndarray | None = None  # the command held after a trip (deviation), until rearm_guard
+        self.trip: EstimatorDiverged | None = None  # the last trip since the last rearm_guard
+        self.scans = 0  # the core's own count (events carry it; the supervisor puts its scan count instead)
+        self.u_prev = np.zeros(model.m)  # last applied command, deviation
+        # The input bounds in force (deviation): the configured limits until `set_limits`.
+        self._u_low, self._u_high = self.problem.u_low.copy(), self.problem.u_high.copy()
+        self._bu = np.zeros(model.m)  # actuator compensation in force in the MPC
+        self.ftcs_settle_scans = ftcs_settle_scans
+        self.settling = ftcs_settle_scans  # scans left in which the FDI predictor only tracks
+
+    def start_settling(self) -> None:
+        """From now on the FDI predictor tracks the plant for `ftcs_settle_scans` scans before it
+        tests anything (a start, a restart, a return to auto): its initial state, or the one the
+        manual or fallback period left, settles without raising an alarm. The guard starts fresh
+        windows too (a manual or fallback period is no evidence either way)."""
+        self.settling = self.ftcs_settle_scans
+        if self.guard is not None and not self.guard.tripped:
+            self.guard.restart()
+
+    # -- the controller in force and the divergence guard -------------------------------------
+
+    @property
+    def predictor(self) -> Predictor:
+        """The predictor of the controller in force."""
+        return self._controllers[self._active][0].predictor
+
+    @property
+    def aug(self) -> AugmentedModel:
+        return self._controllers[self._active][0].aug
+
+    @property
+    def mpc(self) -> Mpc:
+        return self._controllers[self._active][1]
+
+    @mpc.setter
+    def mpc(self, mpc: Mpc) -> None:
+        """Replace the MPC in control (on the same predictor), e.g. another solver for a test."""
+        self._controllers[self._active] = (self._controllers[self._active][0], mpc)
+
+    @property
+    def formulation(self) -> Formulation:
+        """The formulation in control: the configured one, or CMPC after the guard switched."""
+        return Formulation.CMPC if self.aug.formulation is None else self.aug.formulation
+
+    def _watched(self) -> _Tracked:
+        """The predictor the guard watches: the controller's own when it has a Kalman Ve, else the monitor."""
+        active = self._controllers[self._active][0]
+        return active if active.aug.ve is not None else self._monitor
+
+    @property
+    def held_command(self) -> np.ndarray | None:
+        """The command held since the guard tripped (absolute, within the limits in force), or None."""
+        return None if self.holding is None else self.clip_command(self.holding + self.model.u0)
+
+    def release_hold(self) -> None:
+        """An operator's outputs take over from the guard's hold (manual); the guard stays tripped."""
+        self.holding = None
+
+    def rearm_guard(self) -> None:
+        """An operator's return to auto: the hold ends and the guard watches again from a fresh window.
+        The controller in force stays (CMPC after a switch: the configured one returns with a restart)."""
+        self.holding, self.trip = None, None
+        if self.guard is not None:
+            self.guard.restart()
+
+    def switch_to_cmpc(self) -> bool:
+        """The guard's first action with on_trip = switch_to_cmpc: the CMPC controller (tracking since the
+        start) takes over from the next scan and the guard watches it (through the monitor); False if
+        there is none to switch to (CMPC in control already, or on_trip = hold)."""
+        if self._active + 1 >= len(self._controllers):
+            return False
+        self._activate(self._active + 1)
+        return True
+
+    def _reset_guard(self) -> None:
+        """The configured controller in control, no hold, no trip, fresh windows (a restore)."""
+        self.holding, self.trip = None, None
+        self._activate(0)
+
+    def _activate(self, index: int) -> None:
+        """Controller `index` in control from now on: the predictors in stepping order, and the guard on
+        what then watches it, from a fresh window."""
+        self._active = index
+        self._stepped = self._stepping_order()
+        self._watch()
+
+    def _watch(self) -> None:
+        """The guard on the watched predictor and the CVs in the controller, from a fresh window."""
+        if self.guard is not None:
+            self.guard.watch(self._watched().aug.ve, self._guarded_outputs)
+
+    def _hold_move(self) -> np.ndarray:
+        """This scan's command while holding (absolute): toward the held command by at most du_max (a hold
+        is no reason to break the rate limit the MPC keeps), within the limits in force."""
+        step = np.clip(self.holding - self.u_prev, -self.problem.du_max, self.problem.du_max)
+        return self.clip_command(self.u_prev + step + self.model.u0)
+
+    def guard_status(self) -> dict[str, Any] | None:
+        """The guard for the service's status (service.core.divergence.GuardStatus); None: the guard is off."""
+        g = self.guard
+        if g is None:
+            return None
+        def finite(v: float) -> float | None:
+            return v if math.isfinite(v) else None
+
+        return GuardStatus(tripped=self.trip is not None, holding=self.holding is not None,
+                           formulation=self.formulation.value,
+                           configured_formulation=self.mpc_config.formulation.value, statistic=finite(g.statistic),
+                           threshold=finite(g.threshold), windows_above=g.above, window_energy=finite(g.energy),
+                           scans_in_window=g.scans_in_window).model_dump()
+
+    def _guard(self, t_s: float) -> tuple[float, EstimatorDiverged | None]:
+        """The guard's scan, after the command: this scan's s(k), and the event when it trips (its action
+        takes effect from the next scan)."""
+        guard = self.guard
+        trip = guard.update(self._watched().predictor.last_innovation, self.u_prev)
+        score = guard.last_score
+        if trip is None:
+            return score, None
+        diverged = self.formulation
+        if self.switch_to_cmpc():
+            action = "switch_to_cmpc"
+        else:
+            healthy = guard.healthy_command
+            self.holding = np.zeros(self.model.m) if healthy is None else healthy.copy()
+            action = "hold"
+        self.trip = EstimatorDiverged(t_s=t_s, scan=self.scans, formulation=diverged.value, statistic=trip.statistic,
+                                      threshold=trip.threshold, windows=trip.windows, action=action)
+        return score, self.trip
+
+    # -- limits and compensation --------------------------------------------------------
+
+    @property
+    def u_low(self) -> np.ndarray:
+        """The input bounds in force (absolute): the configured limits, or those of `set_limits`."""
+        return self._u_low + self.model.u0
+
+    @property
+    def u_high(self) -> np.ndarray:
+        return self._u_high + self.model.u0
+
+    def clip_command(self, u: np.ndarray) -> np.ndarray:
+        """Absolute command clipped to the hard input limits in force."""
+        return np.clip(u, self.u_low, self.u_high)
+
+    def set_limits(self, u_low: np.ndarray, u_high: np.ndarray, y_low: np.ndarray, y_high: np.ndarray) -> None:
+        """The limits in force from this scan on (absolute; ±inf: none); an input with low = high is held."""
+        model = self.model
+        for _, mpc in self._controllers:
+            mpc.set_limits(np.asarray(u_low) - model.u0, np.asarray(u_high) - model.u0,
+                           np.asarray(y_low) - model.y0, np.asarray(y_high) - model.y0)
+        self._u_low, self._u_high = np.asarray(u_low) - model.u0, np.asarray(u_high) - model.u0
+
+    def output_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The output limits in force (absolute; ±inf: none)."""
+        low, high = self.mpc.output_limits()
+        return low + self.model.y0, high + self.model.y0
+
+    def set_outputs_enabled(self, enabled: np.ndarray) -> None:
+        """Outputs in the controller's cost and limits (True) or left out (False; still predicted). The
+        guard watches the enabled ones only (fresh windows when that changes)."""
+        for _, mpc in self._controllers:
+            mpc.set_outputs_enabled(enabled)
+        enabled = np.asarray(enabled, dtype=bool)
+        if not np.array_equal(enabled, self._guarded_outputs):
+            self._guarded_outputs = enabled.copy()
+            self._watch()
+
+    def _actuator_compensation(self) -> np.ndarray:
+        if not self.ftcs_enabled:
+            return np.zeros(self.model.m)
+        return self.ftcs.compensate_input(np.zeros(self.model.m))
+
+    def _sync_input_offset(self) -> None:
+        bu = self._actuator_compensation()
+        if not np.array_equal(bu, self._bu):
+            self._bu = bu
+            for _, mpc in self._controllers:
+                mpc.set_input_offset(bu)
+
+    def set_ftcs(self, enabled: bool) -> None:
+        """Switch FTCS on or off. Off: raw measurements and commands are used (no compensation in
+        force, none forgotten); the FDI predictor keeps tracking so that switching on is bumpless."""
+        if enabled and self.ftcs is None:
+            raise ValueError("ftcs: not configured")
+        self.ftcs_enabled = enabled
+        self._sync_input_offset()
+
+    def reset_compensation(self, location: str, t_s: float) -> list[Any]:
+        """Operator reset of one location's cumulative compensation (raises ValueError if unknown)."""
+        if self.ftcs is None:
+            raise ValueError("ftcs: not configured")
+        events = self.ftcs.reset(location, t_s)
+        self._sync_input_offset()
+        return events
+
+    # -- the scan -------------------------------------------------------------------------
+
+    def scan(
+        self, y: np.ndarray, setpoint: np.ndarray, t_s: float, manual_u: np.ndarray | None = None, *,
+        applied_u: np.ndarray | None = None, input_in_force: np.ndarray | None = None,
+    ) -> ScanResult:
+        """One period: y measured outputs, setpoint, manual_u the operator's outputs (manual mode).
+
+        `applied_u`: the plant's read-back of the input it applied over the step that ended at y
+        (absolute; None: the command last returned is taken as applied). The predictors were committed
+        with that command; where the plant applied something else (a command that reached it late, its
+        own rate limit or range clip, a DCS output the operator holds) they are corrected to what it
+        applied, and this scan's rate limit starts from it.
+        `input_in_force`: a sample caught up behind a newer one in the same scan: the plant held this
+        input after it (the command published while the core waited), so the core steps with it, plans
+        nothing and does not guard; only the newest sample's move is published."""
+        model = self.model
+        self.scans += 1
+        if applied_u is not None:
+            self._take_applied(np.asarray(applied_u, dtype=float) - model.u0)
+        y = np.asarray(y, dtype=float)
+        y_dev = y - model.y0
+        r_dev = np.asarray(setpoint, dtype=float) - model.y0
+        events: list[Any] = []
+        step = None
+        tracked = self._stepped
+        if self.ftcs_enabled and self.settling > 0:
+            self.settling -= 1
+            self.ftcs.track(y_dev, self.u_prev)
+            yc = self.ftcs.compensate_measurement(y_dev)
+        elif self.ftcs_enabled:
+            step = self.ftcs.update(y_dev, self.u_prev, t_s)
+            events.extend(step.events)
+            if step.corrections:
+                for t in tracked:
+                    t.correct(step.corrections)
+            self._sync_input_offset()
+            yc = self.ftcs.compensate_measurement(y_dev)
+        else:
+            if self.ftcs is not None:
+                self.ftcs.track(y_dev, self.u_prev)
+            yc = y_dev
+        zs = [t.predictor.innovate(yc)[1] for t in tracked]
+        e, z = self.predictor.last_innovation, zs[0]
+        # The MPC and the predictor work with true inputs (command + actuator compensation);
+        # without compensation in force the two are the same array and no adds are spent.
+        bu = self._bu if self._bu.any() else None
+        # The guard judges the controller, in auto only, on the scans whose move goes out.
+        guarded = manual_u is None and self.holding is None and input_in_force is None
+        if input_in_force is not None:
+            manual_u = input_in_force
+        elif self.holding is not None:
+            manual_u = self._hold_move()
+        if manual_u is None:
+            u_prev_true = self.u_prev if bu is None else self.u_prev + bu
+            res = self.mpc.solve(z, yc, r_dev, u_prev_true, self.predictor.disturbance)
+            u_true_dev = res.u
+            u_dev = u_true_dev if bu is None else u_true_dev - bu
+        else:
+            res = None
+            u_dev = self.clip_command(np.asarray(manual_u, dtype=float)) - model.u0
+            u_true_dev = u_dev if bu is None else u_dev + bu
+            self.mpc.reset_plan()
+        for t, z_t in zip(tracked, zs, strict=True):
+            t.predictor.commit(z_t, u_true_dev)
+        self.u_prev = u_dev
+        score = None
+        if guarded and self.guard is not None:
+            score, diverged = self._guard(t_s)
+            if diverged is not None:
+                events.append(diverged)
+        u = u_dev + model.u0
+        return ScanResult(
+            u=u, u_true=u if bu is None else u_true_dev + model.u0,
+            y_compensated=y if yc is y_dev else yc + model.y0,
+            innovation=e.copy(), mpc=res, ftcs=step, events=events, guard_score=score,
+        )
+
+    def _take_applied(self, u_dev: np.ndarray) -> None:
+        """The input the plant applied over the last step (deviation) in place of the command the
+        predictors were committed with: x̂a(k|k−1) moves by Γa (u_applied − u_committed); a vector update,
+        and none at all when the two agree (the usual case)."""
+        delta = u_dev - self.u_prev
+        if not delta.any():
+            return
+        for t in self._stepped:
+            t.predictor.correct(t.aug.gamma @ delta)
+        self.u_prev = u_dev
+
+    def _stepping_order(self) -> list[_Tracked]:
+        """Every predictor the core steps, the one in control first (kept in `_stepped`: it changes only
+        when another controller takes control)."""
+        active = self._controllers[self._active][0]
+        others = [t for t, _ in self._controllers if t is not active]
+        return [active, *others, *([self._monitor] if self._monitor is not None else [])]
+
+    def hold(self, u: np.ndarray) -> None:
+        """A scan without a usable measurement: the command u was applied; the predictors run open loop."""
+        u_dev = np.asarray(u, dtype=float) - self.model.u0
+        for t in self._stepped:
+            p = t.predictor
+            z = t.aug.phi @ p.x
+            p.commit(z, u_dev + self._bu)
+        self.u_prev = u_dev
+        for _, mpc in self._controllers:
+            mpc.reset_plan()
+
+    def predicted_outputs(self) -> np.ndarray:
+        """ŷ(k+j|k) of the last plan, absolute (p × r); for traces."""
+        return self.mpc.predicted_outputs(self.predictor.x - self.aug.gamma @ (self.u_prev + self._bu)) + self.model.y0
+
+    # -- restart survival -----------------------------------------------------------------
+
+    def retained_state(self) -> dict[str, Any]:
+        # The configured controller's predictor: a restart resumes with the configured formulation.
+        configured = self._controllers[0][0].predictor
+        state: dict[str, Any] = {"x": configured.x.tolist(), "u_prev": self.u_prev.tolist()}
+        if self.ftcs is not None:
+            state["ftcs"] = self.ftcs.retained_state()
+        return state
+
+    def check_retained(self, state: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """(x, u_prev) of `state`, with its FTCS part checked too; raises ValueError (or KeyError for
+        a missing part) naming what does not fit. Changes nothing."""
+        x = np.asarray(state["x"], dtype=float)
+        u_prev = np.asarray(state["u_prev"], dtype=float)
+        configured = self._controllers[0][0].predictor
+        if x.shape != configured.x.shape or u_prev.shape != self.u_prev.shape or not (
+            np.all(np.isfinite(x)) and np.all(np.isfinite(u_prev))
+        ):
+            raise ValueError("retained state does not fit this model (x / u_prev shape or values)")
+        if self.ftcs is not None and "ftcs" in state:
+            self.ftcs.check_retained(state["ftcs"])
+        return x, u_prev
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Restore from `retained_state()`; raises as `check_retained` does, changing nothing."""
+        x, u_prev = self.check_retained(state)
+        self._reset_guard()  # the state is the configured controller's; a hold or a trip of before is not
+        configured = self._controllers[0][0].predictor
+        configured.x[:] = x
+        # The other predictors share the model's states (their disturbance states start at 0).
+        for t in self._stepped:
+            if t.predictor is not configured:
+                t.predictor.x[:] = 0.0
+                t.predictor.x[: self.model.n] = x[: self.model.n]
+        self.u_prev = u_prev
+        if self.ftcs is not None and "ftcs" in state:
+            self.ftcs.restore(state["ftcs"])
+        self._sync_input_offset()
+
+
+__all__ = ["ControlCore", "MpcStatus", "ScanResult"]

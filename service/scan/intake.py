@@ -1,0 +1,98 @@
+"""What a measurement must be to be used: admission on arrival (and the inbox that holds only
+admitted samples), freshness. (Each output's range is `config.measurement_ranges`.)
+
+Pure functions of a sample and the configuration; `Supervisor` checks sequence and plant time on
+top (it holds the stream's state), the daemon admits on Zenoh's callback thread with `admit`.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+from apc_common.dropqueue import DropOldestQueue
+from apc_common.wire import Measurement, WireError, decode
+
+
+def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]]) -> str | None:
+    """Why a sample cannot be used ("missing_signal", "out_of_range"), or None: every controlled
+    output present and within its transmitter range."""
+    values = msg.values
+    if any(n not in values for n in outputs):
+        return "missing_signal"
+    for n in outputs:
+        lo, hi = ranges.get(n, (-math.inf, math.inf))
+        if not lo <= values[n] <= hi:
+            return "out_of_range"
+    return None
+
+
+def admit(payload: bytes, plant_id: str, outputs: Sequence[str] = (),
+          ranges: Mapping[str, tuple[float, float]] | None = None) -> Measurement | str:
+    """What may enter the measurement inbox (checked on Zenoh's callback thread, before any
+    queue): a payload of bounded size that is a well-formed `Measurement` of this plant, with
+    every one of `outputs` present and within `ranges`. A sample that could never be used must
+    not take a place a usable one needs. Returns the sample or the reason it was refused (a
+    `WireError` reason, "plant_id", "missing_signal" or "out_of_range")."""
+    try:
+        msg = decode(Measurement, payload)
+    except WireError as err:
+        return err.reason
+    if msg.plant_id != plant_id:
+        return "plant_id"
+    return signal_problem(msg, outputs, ranges or {}) or msg
+
+
+@dataclass(frozen=True)
+class Freshness:
+    """The wall-time window a sample's `wall_time` must fall in.
+
+    A sample published since the previous scan is fresh: a periodic plant and a scan of the
+    same period, at any phase, deliver every sample between two scans. `allowance_s` (the
+    config's `max_sample_age_periods` periods) is added on both sides: a sample up to that
+    much older than the previous scan, or that much ahead of now (clock offset), still counts.
+    """
+
+    not_before: float
+    not_after: float
+
+    @classmethod
+    def since_previous_scan(cls, previous_scan_wall: float, now_wall: float, allowance_s: float) -> Freshness:
+        return cls(previous_scan_wall - allowance_s, now_wall + allowance_s)
+
+
+class MeasurementInbox:
+    """The newest admitted samples of this plant. Zenoh's callback thread admits each payload
+    (size, schema, plant id, every controlled output present and in range: `intake.admit`)
+    before it may take a place, so junk, however much of it, never evicts a usable sample;
+    refusals are counted by reason. (Forged samples that look usable are kept out by the secured
+    profile's access control, docs/security.md.)"""
+
+    def __init__(self, plant_id: str, maxlen: int, outputs: Sequence[str] = (),
+                 ranges: Mapping[str, tuple[float, float]] | None = None) -> None:
+        self.plant_id, self.outputs, self.ranges = plant_id, tuple(outputs), dict(ranges or {})
+        self._queue: DropOldestQueue[Measurement] = DropOldestQueue(maxlen)
+        self._lock = threading.Lock()
+        self._refused: Counter[str] = Counter()
+
+    def push(self, payload: bytes) -> None:
+        admitted = admit(payload, self.plant_id, self.outputs, self.ranges)
+        if isinstance(admitted, str):
+            with self._lock:
+                self._refused[admitted] += 1
+        else:
+            self._queue.push(admitted)
+
+    def drain(self) -> list[Measurement]:
+        return self._queue.drain()
+
+    @property
+    def dropped(self) -> int:
+        return self._queue.dropped
+
+    def refused(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._refused)

@@ -1,0 +1,138 @@
+"""The mode arbiter: the one writer of a controller's mode, and what each mode commands without a plan.
+
+Modes: "auto" (the MPC), "manual" (the operator's outputs, published with or without a sample; the
+estimator keeps tracking the applied input so that the return to auto is bumpless) and "fallback"
+(measurements missing or invalid for `[fallback] after_scans` scans: hold the last command or, while
+they stay missing, ramp to the safe outputs). Every change goes through one request, with its
+preconditions:
+
+| who | request | precondition | event |
+|---|---|---|---|
+| data health (each scan) | auto → fallback | a command was published, `after_scans` bad scans | fallback_entered |
+| data health | fallback → auto | `recover = "auto"`, `recover_after_scans` good scans | fallback_left (or mode_changed if the fallback was never announced) |
+| an operator | → manual; → auto | auto: data healthy (no fallback's worth of bad scans, none since a fallback) | mode_changed |
+| the divergence guard | → manual (its hold) | — | mode_changed |
+| a restart | → manual or fallback | — | none now: `restarted`; the fallback is announced if it lasts (silence for `after_scans`, or `recover = "operator"`) |
+| a standby's cold takeover | auto → fallback | — | fallback_entered (as a restart: no command from a state this old) |
+| a standby following its primary | → the primary's mode | — | none (the primary's log has them) |
+
+A fallback_left therefore always follows its fallback_entered: a fallback that was never announced
+(a restart's) ends with mode_changed.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+
+from service.config.sections import FallbackPolicy
+from service.scan.events import FallbackEntered, FallbackLeft, ModeChanged
+
+Mode = Literal["auto", "manual", "fallback"]
+
+
+class Transition(NamedTuple):
+    """What a scan's data health did to the mode: its events, and whether the controller just entered a
+    fallback (the caller holds the core for the scans it waited through) or left one (it settles)."""
+
+    events: list[Any]
+    entered: bool = False
+    left: bool = False
+
+
+class ModeArbiter:
+    """The mode and the counts of bad and good scans in a row it decides on (no I/O, times passed in)."""
+
+    def __init__(self, policy: FallbackPolicy) -> None:
+        self.policy = policy
+        self._mode: Mode = "auto"
+        self.bad_scans = 0  # scans in a row without a valid sample
+        self.good_scans = 0  # scans in a row with one
+        self._announced = False  # the fallback in force was announced (fallback_entered)
+        # Restored in fallback (a restart) and not yet announced: announced when the silence after the restart
+        # reaches after_scans, or at once when only an operator ends it.
+        self._restart_pending = False
+
+    @property
+    def mode(self) -> Mode:
+        return self._mode
+
+    @property
+    def silent(self) -> bool:
+        """No valid sample for a fallback's worth of scans."""
+        return self.bad_scans >= self.policy.after_scans
+
+    # -- data health, each scan --------------------------------------------------------------------
+
+    def observe(self, sample: bool, has_command: bool, t_s: float, scan: int) -> Transition:
+        """A scan had a valid sample or not: the transitions data health makes."""
+        if sample:
+            self.bad_scans, self.good_scans = 0, self.good_scans + 1
+        else:
+            self.bad_scans, self.good_scans = self.bad_scans + 1, 0
+        fb = self.policy
+        self._restart_pending &= self._mode == "fallback"  # left since the restart: nothing to announce
+        if self._mode == "auto" and has_command and self.silent:
+            return Transition([self._enter(f"measurements missing or invalid for {self.bad_scans} scans", t_s, scan)],
+                              entered=True)
+        if self._mode == "fallback" and self._restart_pending and (fb.recover == "operator" or self.silent):
+            why = ("only an operator's set_mode returns it to auto (fallback.recover = operator)"
+                   if fb.recover == "operator" else f"measurements missing or invalid for {self.bad_scans} scans")
+            self._restart_pending = False
+            return Transition([self._enter(f"after a restart: {why}", t_s, scan)])
+        if self._mode == "fallback" and fb.recover == "auto" and self.good_scans >= fb.recover_after_scans:
+            ev: Any = (FallbackLeft(t_s=t_s, scan=scan, healthy_scans=self.good_scans) if self._announced
+                       else ModeChanged(t_s=t_s, scan=scan, previous="fallback", mode="auto"))
+            self._mode, self._announced = "auto", False
+            return Transition([ev], left=True)
+        return Transition([])
+
+    def _enter(self, reason: str, t_s: float, scan: int) -> FallbackEntered:
+        self._mode, self._announced = "fallback", True
+        return FallbackEntered(t_s=t_s, scan=scan, reason=reason, action=self.policy.action)
+
+    # -- requests ----------------------------------------------------------------------------------
+
+    def operator(self, target: Mode, t_s: float, scan: int) -> list[ModeChanged]:
+        """An operator's set_mode (auto or manual). Auto is refused (ValueError, nothing changed) while the
+        data are not healthy, in any mode (it would only fall back again on the next silent scan); manual,
+        operator control, needs no measurement."""
+        if target == "auto" and (self.silent or (self._mode == "fallback" and self.bad_scans > 0)):
+            raise ValueError(f"mode: measurements are not healthy yet ({self.bad_scans} scans without a valid "
+                             f"sample); staying in {self._mode}")
+        previous, self._mode = self._mode, target
+        self._restart_pending = self._announced = False
+        return [] if previous == target else [ModeChanged(t_s=t_s, scan=scan, previous=previous, mode=target)]
+
+    def guard_hold(self, t_s: float, scan: int) -> ModeChanged:
+        """The divergence guard holds the command: manual, until an operator's set_mode ends it."""
+        previous, self._mode = self._mode, "manual"
+        return ModeChanged(t_s=t_s, scan=scan, previous=previous, mode="manual")
+
+    def restored(self, mode: Mode) -> None:
+        """A restart: manual stays manual; anything else resumes in fallback (no fresh data yet)."""
+        self._mode = "manual" if mode == "manual" else "fallback"
+        self._restart_pending, self._announced = self._mode == "fallback", False
+
+    def followed(self, mode: Mode) -> None:
+        """A standby took its primary's state: the primary's mode, counts afresh (its own events were the
+        primary's to log)."""
+        self._mode, self._restart_pending, self._announced = mode, False, mode == "fallback"
+        self.bad_scans = self.good_scans = 0
+
+    def take_over_cold(self, reason: str, t_s: float, scan: int) -> list[FallbackEntered]:
+        """A standby takes over from a state too old to command from: auto resumes through fallback, as
+        after a restart, and says so (the fallback alarm)."""
+        return [self._enter(reason, t_s, scan)] if self._mode == "auto" else []
+
+    # -- what fallback commands --------------------------------------------------------------------
+
+    def fallback_command(self, last_command: np.ndarray, inputs: tuple[str, ...]) -> np.ndarray:
+        """Hold, or ramp to the safe outputs, only while measurements are missing for after_scans (what
+        causes a fallback): a fallback with healthy data (recovering, or after a restart) holds."""
+        fb = self.policy
+        if fb.action == "hold" or not fb.safe_outputs or not self.silent:
+            return last_command.copy()
+        target = np.array([fb.safe_outputs.get(n, u) for n, u in zip(inputs, last_command, strict=True)])
+        return last_command + np.clip(target - last_command, -fb.ramp_per_scan, fb.ramp_per_scan)

@@ -1,0 +1,133 @@
+"""What a controller keeps across a restart and hands to its standby: the retained state's schema
+(`RetainedSupervisor`), what it was computed for (`fingerprint`: a state of another model, plant,
+estimator or FTCS is refused), and the pair's message that carries it (`Replica`)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from apc_common.errors import describe
+from apc_common.model import InnovationsModel
+from apc_common.wire import Epoch
+from service.config import ServiceConfig
+from service.config.sections import InstanceName
+from service.scan.modes import Mode
+
+if TYPE_CHECKING:
+    from service.scan.supervisor import Supervisor
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class RetainedSupervisor(BaseModel):
+    """The supervisor's retained state (the core's own part is checked by the core)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    format: Literal["apc-retained/1"]
+    plant_id: str
+    mode: Mode
+    setpoints: list[Annotated[float, Field(allow_inf_nan=False)]]
+    manual_outputs: list[Annotated[float, Field(allow_inf_nan=False)]]
+    last_command: list[Annotated[float, Field(allow_inf_nan=False)]]
+    has_command: bool = False
+    ftcs_enabled: bool | None = None
+    fingerprint: dict[str, str] | None = None  # what the state was computed for (`fingerprint`); None: older file
+    # Run-time limits ([low, high, target_low, target_high] per settable variable) and per-variable control;
+    # None: an older file (the configured limits, every CV enabled, every MV in service).
+    limits: dict[str, tuple[Finite, Finite, Finite, Finite]] | None = None
+    cv_enabled: list[bool] | None = None
+    mv_in_service: list[bool] | None = None
+    core: dict[str, Any]
+    alarms: dict[str, Any] | None = None  # the alarm book's (service/alarms.py); None: a file from before alarms
+    # The stream position the state was computed at (a standby catches up from it; a restart ignores it).
+    last_seq: int | None = None
+    last_t_s: Annotated[float, Field(allow_inf_nan=False)] | None = None
+
+
+def _digest(data: Any) -> str:
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def fingerprint(config: ServiceConfig, model: InnovationsModel) -> dict[str, str]:
+    """What retained state is valid for, part by part: the model (its arrays, operating point,
+    signal names and sample time), the plant id, the controller's estimator (formulation: the
+    augmented state) and the FTCS's detection settings (window, hypotheses, bounds). Tuning that
+    the state does not depend on (weights, limits, horizons) is not in it."""
+    m = model.to_file().model_dump(exclude={"provenance", "input_units", "output_units"})
+    ftcs = None if config.ftcs is None else config.ftcs.model_dump(mode="json", exclude={"active", "settle_scans"})
+    return {"model": _digest(m), "plant_id": config.plant_id,
+            "controller": _digest({"formulation": str(config.controller.formulation),
+                                   "q_disturbance": config.controller.q_disturbance}),
+            "ftcs": _digest(ftcs)}
+
+
+
+class Replica(BaseModel):
+    """What the primary publishes on apc/<id>/retained after each write of its state or events.
+
+    `state` is the retained state (service.scan.supervisor.RetainedSupervisor, checked with its
+    fingerprint as a restart checks it) or None when only events were written; `events` are the
+    records just logged (with their ids); `last_event_id` is the log's last id after them."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    format: Literal["apc-replica/1"] = "apc-replica/1"
+    instance: InstanceName
+    epoch: Epoch
+    last_event_id: Epoch
+    state: dict[str, Any] | None = None
+    events: list[dict[str, Any]] = Field(default_factory=list)
+    # What the pair must share beyond the state's fingerprint (`pair_digest`); None: refused.
+    pair_digest: dict[str, str] | None = None
+    # The sender's Zenoh session id: two instances of one name (which the instance token refuses at
+    # start) still tell apart at run time.
+    session: str | None = None
+
+    @model_validator(mode="after")
+    def _events_end_at_last_id(self) -> Replica:
+        # The records just logged: consecutive ids ending at the log's last id (the primary's writer
+        # appends them in one group), so `last_event_id` cannot run ahead of what the replica shows.
+        ids = [rec.get("id") for rec in self.events]
+        if ids and ids != list(range(self.last_event_id - len(ids) + 1, self.last_event_id + 1)):
+            raise ValueError(f"events: ids {ids} are not the consecutive ids ending at last_event_id "
+                             f"{self.last_event_id}")
+        return self
+
+
+
+def check_retained(state: dict[str, Any], sup: Supervisor, source: str, state_dir: str) -> RetainedSupervisor:
+    """`state` validated against the supervisor it would be restored into: the schema, the plant id, the
+    fingerprint (another model, plant, estimator or FTCS), the sizes, and every part (limits, alarms, core,
+    FTCS) checked before any is restored. Raises ValueError naming `source` and the fix; changes nothing."""
+    fix = (f"; `apc state show --state-dir {state_dir}` shows it, `apc state reset --state-dir {state_dir}` "
+           "sets it aside so the service starts fresh")
+    try:
+        kept = RetainedSupervisor.model_validate(state)
+    except ValidationError as err:
+        raise ValueError(f"{source}: {describe(err)}{fix}") from None
+    if kept.plant_id != sup.config.plant_id:
+        raise ValueError(f"{source}: written for plant_id {kept.plant_id!r}, this service controls "
+                         f"{sup.config.plant_id!r}{fix}")
+    if kept.fingerprint is not None and kept.fingerprint != sup.fingerprint:
+        changed = [k for k in sup.fingerprint if kept.fingerprint.get(k) != sup.fingerprint[k]]
+        raise ValueError(f"{source}: written for another {', '.join(changed)} (fingerprint "
+                         f"{kept.fingerprint} against {sup.fingerprint}){fix}")
+    r, m = len(sup.outputs), len(sup.inputs)
+    if (len(kept.setpoints), len(kept.manual_outputs), len(kept.last_command)) != (r, m, m):
+        raise ValueError(f"{source}: setpoints/outputs do not fit the model{fix}")
+    for name, flags, size in (("cv_enabled", kept.cv_enabled, r), ("mv_in_service", kept.mv_in_service, m)):
+        if flags is not None and len(flags) != size:
+            raise ValueError(f"{source}: {name}: {len(flags)} entries, the model has {size}{fix}")
+    try:
+        sup.limits.check_retained(kept.limits or {})
+        if kept.alarms is not None:
+            sup.alarms.check_retained(kept.alarms)
+        sup.core.check_retained(kept.core)
+    except (ValueError, KeyError) as err:
+        raise ValueError(f"{source}: {err}{fix}") from None
+    return kept
