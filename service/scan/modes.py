@@ -6,15 +6,17 @@ estimator keeps tracking the applied input so that the return to auto is bumples
 they stay missing, ramp to the safe outputs). Every change goes through one request, with its
 preconditions:
 
-| who | request | precondition | event |
-|---|---|---|---|
-| data health (each scan) | auto → fallback | a command was published, `after_scans` bad scans | fallback_entered |
-| data health | fallback → auto | `recover = "auto"`, `recover_after_scans` good scans | fallback_left (or mode_changed if the fallback was never announced) |
-| an operator | → manual; → auto | auto: data healthy (no fallback's worth of bad scans, none since a fallback) | mode_changed |
-| the divergence guard | → manual (its hold) | — | mode_changed |
-| a restart | → manual or fallback | — | none now: `restarted`; the fallback is announced if it lasts (silence for `after_scans`, or `recover = "operator"`) |
-| a standby's cold takeover | auto → fallback | — | fallback_entered (as a restart: no command from a state this old) |
-| a standby following its primary | → the primary's mode | — | none (the primary's log has them) |
+- data health, each scan: auto → fallback once a command was published and `after_scans` scans had no
+  valid sample (fallback_entered); fallback → auto with `recover = "auto"` after `recover_after_scans`
+  good scans (fallback_left, or mode_changed if that fallback was never announced);
+- an operator: → manual at any time; → auto only while the data are healthy (no fallback's worth of
+  bad scans, none since a fallback) (mode_changed);
+- the divergence guard: → manual, its hold (mode_changed);
+- a restart: → manual or fallback, no event now (`restarted` says it); the fallback is announced if it
+  lasts: silence for `after_scans`, or `recover = "operator"` (fallback_entered);
+- a standby's cold takeover: auto → fallback, as a restart: no command from a state this old
+  (fallback_entered);
+- a standby following its primary: the primary's mode, no event (the primary's log has them).
 
 A fallback_left therefore always follows its fallback_entered: a fallback that was never announced
 (a restart's) ends with mode_changed.
