@@ -154,17 +154,39 @@ def _stages() -> dict[str, str]:
     return {name: image for image, name in (arg.split(" AS ") for op, arg in _dockerfile() if op == "FROM")}
 
 
+# Made on the host before a build (`pip wheel . -w wheels/`), not kept in the repository.
+WHEELHOUSE = "wheels"
+
+
 def test_dockerfile_copies_files_that_exist() -> None:
     copies = [shlex.split(arg) for op, arg in _dockerfile() if op == "COPY"]
     assert copies
     for *sources, _dest in copies:
+        if sources[0].startswith("--from="):
+            continue  # from an earlier stage, not the context
         for src in sources:
+            if src == WHEELHOUSE:
+                continue
             assert (REPO / src).exists(), f"COPY {src}: no such file in the build context"
+
+
+def test_the_wheelhouse_is_the_only_install_source_and_is_not_committed() -> None:
+    instructions = _dockerfile()
+    assert ("COPY", f"{WHEELHOUSE} /tmp/wheels") in instructions
+    pip_runs = [arg for op, arg in instructions if op == "RUN" and "pip install" in arg]
+    assert len(pip_runs) == 1 and "--no-index --find-links /tmp/wheels" in pip_runs[0]
+    # A wheel made there, or a base tarball, must not be committed: git says which it would ignore.
+    paths = [f"{WHEELHOUSE}/x-1.0-py3-none-any.whl", "base.tar", "out/deploy-test/base.tar"]
+    done = subprocess.run(["git", "check-ignore", *paths], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert done.stdout.split() == paths, "wheels/ and base tarballs must be git-ignored"
 
 
 def test_dockerfile_base_user_and_entrypoint() -> None:
     instructions = _dockerfile()
-    assert _stages() == {"base": "python:3.11-slim", "emulator": "base", "service": "base", "viewer": "base"}
+    assert _stages() == {"install": "${BASE_IMAGE}", "base": "${BASE_IMAGE}", "emulator": "base",
+                         "service": "base", "viewer": "base"}
+    # The base image is a build argument, python:3.11-slim unless a site says otherwise.
+    assert instructions[0] == ("ARG", "BASE_IMAGE=python:3.11-slim")
     users = [arg for op, arg in instructions if op == "USER"]
     assert users == ["apc"]
     entrypoints = [json.loads(arg) for op, arg in instructions if op == "ENTRYPOINT"]
