@@ -176,6 +176,8 @@ def test_the_wheelhouse_is_the_only_install_source_and_is_not_committed() -> Non
     pip_runs = [arg for op, arg in instructions if op == "RUN" and "pip install" in arg]
     assert len(pip_runs) == 1 and "--no-index --find-links /tmp/wheels" in pip_runs[0]
     # A wheel made there, or a base tarball, must not be committed: git says which it would ignore.
+    if subprocess.run(["git", "rev-parse"], cwd=REPO, capture_output=True, timeout=30).returncode != 0:
+        pytest.skip("not a git work tree (an export of the sources): nothing to ask git")
     paths = [f"{WHEELHOUSE}/x-1.0-py3-none-any.whl", "base.tar", "out/deploy-test/base.tar"]
     done = subprocess.run(["git", "check-ignore", *paths], cwd=REPO, capture_output=True, text=True, timeout=30)
     assert done.stdout.split() == paths, "wheels/ and base tarballs must be git-ignored"
@@ -197,6 +199,12 @@ def test_dockerfile_base_user_and_entrypoint() -> None:
 
 
 # ---- compose ----
+
+def _command(service: dict[str, Any]) -> list[str]:
+    """A service's command as arguments: compose takes a list or a string split as a shell would."""
+    command = service["command"]
+    return shlex.split(command) if isinstance(command, str) else list(command)
+
 
 def _volumes(service: dict[str, Any]) -> dict[str, str]:
     """Container path → host source of each mount (a path relative to docker/, or a volume name)."""
@@ -249,7 +257,7 @@ def test_router_reads_the_mounted_config_and_credentials(compose: dict[str, Any]
 
 @pytest.mark.parametrize("name", ["emulator", "service"])
 def test_compose_commands_exist_and_answer_help(compose: dict[str, Any], name: str) -> None:
-    subcommand = compose["services"][name]["command"][0]
+    subcommand = _command(compose["services"][name])[0]
     done = subprocess.run([str(APC), subcommand, "--help"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert f"usage: apc {subcommand}" in done.stdout
@@ -272,7 +280,7 @@ def test_viewer_command_uses_options_rerun_has(compose: dict[str, Any]) -> None:
 
 def test_emulator_command_scenario_and_zenoh_config_resolve(compose: dict[str, Any]) -> None:
     emulator = compose["services"]["emulator"]
-    args = emulator["command"]
+    args = _command(emulator)
     assert args[0] == "emulate"
     scenario = _host_path(emulator, args[args.index("--scenario") + 1])
     assert scenario == REPO / "scenarios" / "csth-sequential.toml"
@@ -282,7 +290,7 @@ def test_emulator_command_scenario_and_zenoh_config_resolve(compose: dict[str, A
 
 def _serve_args(service: dict[str, Any], state_dir: Path) -> list[str]:
     """The compose service's `apc serve` arguments with container paths replaced by repo files."""
-    args = list(service["command"][1:])
+    args = _command(service)[1:]
     for flag in ("--config", "--zenoh-config"):
         i = args.index(flag) + 1
         args[i] = str(_host_path(service, args[i]))
@@ -292,8 +300,9 @@ def _serve_args(service: dict[str, Any], state_dir: Path) -> list[str]:
 
 def test_service_command_validates_and_is_a_router_client(compose: dict[str, Any], tmp_path: Path) -> None:
     service = compose["services"]["service"]
-    assert service["command"][0] == "serve"
-    state_dir = service["command"][service["command"].index("--state-dir") + 1]
+    command = _command(service)
+    assert command[0] == "serve"
+    state_dir = command[command.index("--state-dir") + 1]
     assert _volumes(service)[state_dir] in compose["volumes"], "state directory must be a named volume"
     args = _serve_args(service, tmp_path / "state")
     done = subprocess.run([str(APC), "serve", *args, "--check"], capture_output=True, text=True, timeout=60)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_docker_files import APC, DOCKER, _parse_yaml, _serve_args, _unit, _volumes
+from test_docker_files import APC, DOCKER, _command, _parse_yaml, _serve_args, _unit, _volumes
 
 from service.daemon import add_arguments, config_from_args
 
@@ -40,7 +40,8 @@ def test_the_override_makes_two_instances_of_the_service_image(base: dict[str, A
     for name in pair["services"]:
         service = _merged(base, pair, name)
         assert service["image"] == base["services"]["service"]["image"]
-        assert service["command"][0] == "serve"
+        command = _command(service)
+        assert command[0] == "serve"
         args = _serve_args(service, tmp_path / name)
         done = subprocess.run([str(APC), "serve", *args, "--check"], capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stderr
@@ -49,13 +50,22 @@ def test_the_override_makes_two_instances_of_the_service_image(base: dict[str, A
         cfg = config_from_args(parser.parse_args(args))
         assert cfg.redundancy.mode == "auto"
         instances.append(cfg.redundancy.instance)
-        state = _volumes(service)[service["command"][service["command"].index("--state-dir") + 1]]
+        state = _volumes(service)[command[command.index("--state-dir") + 1]]
         assert state in volumes
         states.append(state)
         for src in _volumes(service).values():
             assert src in volumes or (DOCKER / src).is_file(), f"{name}: {src}"
     assert len(set(instances)) == 2 and len(set(states)) == 2, "each instance its own name and state"
     assert "zenoh-router" in pair["services"]["service-b"]["depends_on"]
+
+
+def test_the_override_s_commands_are_strings_as_the_base_s(base: dict[str, Any], pair: dict[str, Any]) -> None:
+    # podman-compose 1.0.3 (Debian 12's) appends an override's list to the base's list instead of
+    # replacing it, which made instance a run `serve ... serve ... --redundancy auto`; a string
+    # replaces a string there as in docker compose. make deploy-test runs the pair with it.
+    assert isinstance(base["services"]["service"]["command"], str)
+    for name in pair["services"]:
+        assert isinstance(pair["services"][name]["command"], str), name
 
 
 def test_the_systemd_drop_in_runs_the_unit_s_command_as_one_of_a_pair() -> None:
