@@ -1,6 +1,8 @@
 """Checks of the deployment files in docker/ that need no Docker engine: Zenoh configs load,
 the compose file's structure and cross-references hold, every command it (and the systemd
-unit) runs exists and accepts its arguments, the Dockerfile copies files that exist.
+unit) runs exists and accepts its arguments, the Dockerfile copies files that exist, and the
+router stand-in (zenoh_router.py) serves the secured profile. Building the images and running
+the stack is `make deploy-test` (docker/deploy_test.py), with podman.
 
 compose.yaml is read by `_parse_yaml`, a parser of the small YAML subset the file uses (block
 mappings, block lists of scalars, JSON-style flow lists and quoted strings); anything else in
@@ -15,6 +17,7 @@ import json
 import re
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 from importlib.metadata import version
@@ -253,6 +256,75 @@ def test_router_reads_the_mounted_config_and_credentials(compose: dict[str, Any]
     conf = zenoh.Config.from_file(str(ZENOH_DIR / "zenoh-router.json5"))
     dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
     assert _host_path(router, dictionary) == ZENOH_DIR / "credentials.txt"
+
+
+# ---- the router stand-in (compose.python-router.yaml, zenoh_router.py) ----
+
+@pytest.fixture(scope="module")
+def python_router() -> dict[str, Any]:
+    return _parse_yaml((DOCKER / "compose.python-router.yaml").read_text())
+
+
+def test_the_python_router_override_runs_the_stand_in_with_the_router_s_command(
+        compose: dict[str, Any], python_router: dict[str, Any]) -> None:
+    assert set(python_router["services"]) == {"zenoh-router"}
+    override = python_router["services"]["zenoh-router"]
+    assert "command" not in override, "compose.yaml's command (zenohd's --config FILE) is the script's"
+    # The service image holds the Zenoh Python library and is built by the stack itself.
+    assert override["image"] == compose["services"]["service"]["image"]
+    exe, script = override["entrypoint"]
+    assert exe == "python"
+    assert (DOCKER / _volumes(override)[script]).resolve() == DOCKER / "zenoh_router.py"
+    assert script.rsplit("/", 1)[0] == "/etc/zenoh"  # beside the mounted config, not in the image's /app
+
+
+def _router_config_on(tmp_path: Path, endpoint: str) -> Path:
+    """The shipped router config with only its listen endpoint and dictionary path moved here."""
+    text = (ZENOH_DIR / "zenoh-router.json5").read_text()
+    assert text.count("tcp/[::]:7447") == 1 and text.count("/etc/zenoh/credentials.txt") == 1
+    text = text.replace("tcp/[::]:7447", endpoint).replace("/etc/zenoh/credentials.txt",
+                                                            str(ZENOH_DIR / "credentials.txt"))
+    path = tmp_path / "zenoh-router.json5"
+    path.write_text(text)
+    return path
+
+
+def _client(endpoint: str, password: str | None = None) -> zenoh.Session:
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / "zenoh-operator.json5"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    if password is not None:
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    return zenoh.open(conf)
+
+
+def test_the_router_stand_in_serves_the_secured_profile_and_stops_on_sigterm(tmp_path: Path, free_port) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = _router_config_on(tmp_path, endpoint)
+    router = subprocess.Popen([sys.executable, str(DOCKER / "zenoh_router.py"), "--config", str(config)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "up, config" in router.stdout.readline()
+        session = _client(endpoint)  # the operator's shipped credentials: in the dictionary
+        assert len(list(session.info.routers_zid())) == 1
+        session.close()
+        with pytest.raises(zenoh.ZError):  # authentication is on: a wrong password is refused
+            _client(endpoint, password="wrong")
+        router.send_signal(signal.SIGTERM)
+        assert router.wait(timeout=10) == 0
+    finally:
+        if router.poll() is None:
+            router.kill()
+            router.wait()
+
+
+def test_the_router_stand_in_exits_2_on_a_config_it_cannot_load(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    for path in (bad, tmp_path / "missing.json5"):
+        done = subprocess.run([sys.executable, str(DOCKER / "zenoh_router.py"), "--config", str(path)],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2, done.stderr
+        assert str(path) in done.stderr
 
 
 @pytest.mark.parametrize("name", ["emulator", "service"])
