@@ -33,6 +33,7 @@ Zenoh and read JSON, and it runs in the project's venv beside `apc ctl`.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -263,8 +264,9 @@ def prepare(run: Run) -> None:
     """The work directory and the test's own podman configuration; a previous run's stack removed."""
     run.work.mkdir(parents=True, exist_ok=True)
     run.logs.mkdir(exist_ok=True)
-    # The run root and podman's tmp hold unix sockets, whose paths must stay under 108 bytes.
-    short = Path("/run/apc-deploy-test")
+    # The run root and podman's tmp hold unix sockets, whose paths must stay under 108 bytes: a
+    # short directory under /run, one per work directory (two clones' runs never share one).
+    short = run_dir(run)
     paths = {"graph": run.work / "storage", "run": short / "run", "tmp": short / "tmp",
              "networks": run.work / "networks"}
     (run.work / "containers.conf").write_text(CONTAINERS_CONF.format(**paths))
@@ -287,6 +289,10 @@ def save_logs(run: Run) -> None:
         (run.logs / f"{run.downs}-{name}.log").write_text(done.stdout + done.stderr)
 
 
+def run_dir(run: Run) -> Path:
+    return Path("/run") / f"apc-deploy-test-{hashlib.sha256(str(run.work).encode()).hexdigest()[:8]}"
+
+
 def remove_stack(run: Run) -> None:
     for files in (PAIR, SINGLE):
         run.sh(["podman-compose", "-p", PROJECT, *[a for f in files for a in ("-f", f)], "down", "-v"], "compose",
@@ -295,7 +301,7 @@ def remove_stack(run: Run) -> None:
 
 def reset_storage(run: Run) -> None:
     run.podman("system", "reset", "--force", check=False)
-    for path in (run.work / "storage", run.work / "networks", Path("/run/apc-deploy-test")):
+    for path in (run.work / "storage", run.work / "networks", run_dir(run)):
         shutil.rmtree(path, ignore_errors=True)
 
 
