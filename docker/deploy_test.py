@@ -42,6 +42,7 @@ import socket
 import subprocess
 import sys
 import time
+import traceback
 import urllib.request
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -559,8 +560,10 @@ def check_down_v(run: Run) -> None:
     up(run, SINGLE, ("zenoh-router", "emulator", "service", "viewer"))
     with operator() as op:
         status = wait_for("the service's status", lambda: service_status(op), timeout=30)
-    records = events(run)
-    if status["restored"] or status["setpoints"]["temperature"] == 11.25 or records[0]["id"] != 1 \
+    # A new log: it may still be empty (a fresh start need not have logged anything yet).
+    records = events(run) if (volume_dir(run, "apc-state") / "events.jsonl").exists() else []
+    if status["restored"] or status["setpoints"]["temperature"] == 11.25 \
+            or [e["id"] for e in records] != list(range(1, len(records) + 1)) \
             or any(e["kind"] == "op_applied" for e in records):
         raise CheckError(f"after down -v: restored {status['restored']}, "
                          f"setpoint {status['setpoints']['temperature']}, "
@@ -591,9 +594,13 @@ def main(argv: list[str] | None = None) -> int:
     except UnfitError as err:
         print(f"deploy-test: cannot run here: {err}", file=sys.stderr)
         return 2
-    except (CheckError, subprocess.TimeoutExpired, OSError, KeyError, ValueError, zenoh.ZError) as err:
+    except Exception as err:  # any error is a failed run: say it, clean up, print the figures
         failure = err
-        print(f"deploy-test: FAIL  {err}", flush=True)
+        run.logs.mkdir(parents=True, exist_ok=True)
+        with (run.logs / "driver.log").open("a") as log:
+            traceback.print_exc(file=log)
+        print(f"deploy-test: FAIL  {type(err).__name__}: {err}" if not isinstance(err, CheckError)
+              else f"deploy-test: FAIL  {err}", flush=True)
     finally:
         if run.env:
             save_logs(run)
