@@ -420,3 +420,14 @@ def test_systemd_analyze_finds_nothing_but_the_absent_install(tmp_path: Path) ->
                           capture_output=True, text=True, timeout=60)
     complaints = [ln for ln in (done.stdout + done.stderr).splitlines() if ln.strip()]
     assert all("/opt/apc/venv/bin/apc" in ln for ln in complaints), complaints
+
+
+# ---- make deploy-test in CI ----
+
+def test_ci_runs_the_deploy_test_after_the_test_suite() -> None:
+    # .ci/run's first job stays `make test`; the deployment test follows it (docs/deploy.md).
+    lines = [ln.strip() for ln in (REPO / ".ci" / "run").read_text().splitlines()]
+    assert "make test" in lines and "make deploy-test" in lines
+    assert lines.index("make test") < lines.index("make deploy-test")
+    make = (REPO / "Makefile").read_text()
+    assert "\ndeploy-test: $(STAMP)\n\t$(BIN)/python docker/deploy_test.py\n" in make
