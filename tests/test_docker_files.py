@@ -1,6 +1,8 @@
 """Checks of the deployment files in docker/ that need no Docker engine: Zenoh configs load,
 the compose file's structure and cross-references hold, every command it (and the systemd
-unit) runs exists and accepts its arguments, the Dockerfile copies files that exist.
+unit) runs exists and accepts its arguments, the Dockerfile copies files that exist, and the
+router stand-in (zenoh_router.py) serves the secured profile. Building the images and running
+the stack is `make deploy-test` (docker/deploy_test.py), with podman.
 
 compose.yaml is read by `_parse_yaml`, a parser of the small YAML subset the file uses (block
 mappings, block lists of scalars, JSON-style flow lists and quoted strings); anything else in
@@ -15,6 +17,7 @@ import json
 import re
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 from importlib.metadata import version
@@ -154,17 +157,41 @@ def _stages() -> dict[str, str]:
     return {name: image for image, name in (arg.split(" AS ") for op, arg in _dockerfile() if op == "FROM")}
 
 
+# Made on the host before a build (`pip wheel . -w wheels/`), not kept in the repository.
+WHEELHOUSE = "wheels"
+
+
 def test_dockerfile_copies_files_that_exist() -> None:
     copies = [shlex.split(arg) for op, arg in _dockerfile() if op == "COPY"]
     assert copies
     for *sources, _dest in copies:
+        if sources[0].startswith("--from="):
+            continue  # from an earlier stage, not the context
         for src in sources:
+            if src == WHEELHOUSE:
+                continue
             assert (REPO / src).exists(), f"COPY {src}: no such file in the build context"
+
+
+def test_the_wheelhouse_is_the_only_install_source_and_is_not_committed() -> None:
+    instructions = _dockerfile()
+    assert ("COPY", f"{WHEELHOUSE} /tmp/wheels") in instructions
+    pip_runs = [arg for op, arg in instructions if op == "RUN" and "pip install" in arg]
+    assert len(pip_runs) == 1 and "--no-index --find-links /tmp/wheels" in pip_runs[0]
+    # A wheel made there, or a base tarball, must not be committed: git says which it would ignore.
+    if subprocess.run(["git", "rev-parse"], cwd=REPO, capture_output=True, timeout=30).returncode != 0:
+        pytest.skip("not a git work tree (an export of the sources): nothing to ask git")
+    paths = [f"{WHEELHOUSE}/x-1.0-py3-none-any.whl", "base.tar", "out/deploy-test/base.tar"]
+    done = subprocess.run(["git", "check-ignore", *paths], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert done.stdout.split() == paths, "wheels/ and base tarballs must be git-ignored"
 
 
 def test_dockerfile_base_user_and_entrypoint() -> None:
     instructions = _dockerfile()
-    assert _stages() == {"base": "python:3.11-slim", "emulator": "base", "service": "base", "viewer": "base"}
+    assert _stages() == {"install": "${BASE_IMAGE}", "base": "${BASE_IMAGE}", "emulator": "base",
+                         "service": "base", "viewer": "base"}
+    # The base image is a build argument, python:3.11-slim unless a site says otherwise.
+    assert instructions[0] == ("ARG", "BASE_IMAGE=python:3.11-slim")
     users = [arg for op, arg in instructions if op == "USER"]
     assert users == ["apc"]
     entrypoints = [json.loads(arg) for op, arg in instructions if op == "ENTRYPOINT"]
@@ -175,6 +202,12 @@ def test_dockerfile_base_user_and_entrypoint() -> None:
 
 
 # ---- compose ----
+
+def _command(service: dict[str, Any]) -> list[str]:
+    """A service's command as arguments: compose takes a list or a string split as a shell would."""
+    command = service["command"]
+    return shlex.split(command) if isinstance(command, str) else list(command)
+
 
 def _volumes(service: dict[str, Any]) -> dict[str, str]:
     """Container path → host source of each mount (a path relative to docker/, or a volume name)."""
@@ -225,9 +258,78 @@ def test_router_reads_the_mounted_config_and_credentials(compose: dict[str, Any]
     assert _host_path(router, dictionary) == ZENOH_DIR / "credentials.txt"
 
 
+# ---- the router stand-in (compose.python-router.yaml, zenoh_router.py) ----
+
+@pytest.fixture(scope="module")
+def python_router() -> dict[str, Any]:
+    return _parse_yaml((DOCKER / "compose.python-router.yaml").read_text())
+
+
+def test_the_python_router_override_runs_the_stand_in_with_the_router_s_command(
+        compose: dict[str, Any], python_router: dict[str, Any]) -> None:
+    assert set(python_router["services"]) == {"zenoh-router"}
+    override = python_router["services"]["zenoh-router"]
+    assert "command" not in override, "compose.yaml's command (zenohd's --config FILE) is the script's"
+    # The service image holds the Zenoh Python library and is built by the stack itself.
+    assert override["image"] == compose["services"]["service"]["image"]
+    exe, script = override["entrypoint"]
+    assert exe == "python"
+    assert (DOCKER / _volumes(override)[script]).resolve() == DOCKER / "zenoh_router.py"
+    assert script.rsplit("/", 1)[0] == "/etc/zenoh"  # beside the mounted config, not in the image's /app
+
+
+def _router_config_on(tmp_path: Path, endpoint: str) -> Path:
+    """The shipped router config with only its listen endpoint and dictionary path moved here."""
+    text = (ZENOH_DIR / "zenoh-router.json5").read_text()
+    assert text.count("tcp/[::]:7447") == 1 and text.count("/etc/zenoh/credentials.txt") == 1
+    text = text.replace("tcp/[::]:7447", endpoint).replace("/etc/zenoh/credentials.txt",
+                                                            str(ZENOH_DIR / "credentials.txt"))
+    path = tmp_path / "zenoh-router.json5"
+    path.write_text(text)
+    return path
+
+
+def _client(endpoint: str, password: str | None = None) -> zenoh.Session:
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / "zenoh-operator.json5"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    if password is not None:
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    return zenoh.open(conf)
+
+
+def test_the_router_stand_in_serves_the_secured_profile_and_stops_on_sigterm(tmp_path: Path, free_port) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = _router_config_on(tmp_path, endpoint)
+    router = subprocess.Popen([sys.executable, str(DOCKER / "zenoh_router.py"), "--config", str(config)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "up, config" in router.stdout.readline()
+        session = _client(endpoint)  # the operator's shipped credentials: in the dictionary
+        assert len(list(session.info.routers_zid())) == 1
+        session.close()
+        with pytest.raises(zenoh.ZError):  # authentication is on: a wrong password is refused
+            _client(endpoint, password="wrong")
+        router.send_signal(signal.SIGTERM)
+        assert router.wait(timeout=10) == 0
+    finally:
+        if router.poll() is None:
+            router.kill()
+            router.wait()
+
+
+def test_the_router_stand_in_exits_2_on_a_config_it_cannot_load(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    for path in (bad, tmp_path / "missing.json5"):
+        done = subprocess.run([sys.executable, str(DOCKER / "zenoh_router.py"), "--config", str(path)],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2, done.stderr
+        assert str(path) in done.stderr
+
+
 @pytest.mark.parametrize("name", ["emulator", "service"])
 def test_compose_commands_exist_and_answer_help(compose: dict[str, Any], name: str) -> None:
-    subcommand = compose["services"][name]["command"][0]
+    subcommand = _command(compose["services"][name])[0]
     done = subprocess.run([str(APC), subcommand, "--help"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert f"usage: apc {subcommand}" in done.stdout
@@ -250,7 +352,7 @@ def test_viewer_command_uses_options_rerun_has(compose: dict[str, Any]) -> None:
 
 def test_emulator_command_scenario_and_zenoh_config_resolve(compose: dict[str, Any]) -> None:
     emulator = compose["services"]["emulator"]
-    args = emulator["command"]
+    args = _command(emulator)
     assert args[0] == "emulate"
     scenario = _host_path(emulator, args[args.index("--scenario") + 1])
     assert scenario == REPO / "scenarios" / "csth-sequential.toml"
@@ -260,7 +362,7 @@ def test_emulator_command_scenario_and_zenoh_config_resolve(compose: dict[str, A
 
 def _serve_args(service: dict[str, Any], state_dir: Path) -> list[str]:
     """The compose service's `apc serve` arguments with container paths replaced by repo files."""
-    args = list(service["command"][1:])
+    args = _command(service)[1:]
     for flag in ("--config", "--zenoh-config"):
         i = args.index(flag) + 1
         args[i] = str(_host_path(service, args[i]))
@@ -270,8 +372,9 @@ def _serve_args(service: dict[str, Any], state_dir: Path) -> list[str]:
 
 def test_service_command_validates_and_is_a_router_client(compose: dict[str, Any], tmp_path: Path) -> None:
     service = compose["services"]["service"]
-    assert service["command"][0] == "serve"
-    state_dir = service["command"][service["command"].index("--state-dir") + 1]
+    command = _command(service)
+    assert command[0] == "serve"
+    state_dir = command[command.index("--state-dir") + 1]
     assert _volumes(service)[state_dir] in compose["volumes"], "state directory must be a named volume"
     args = _serve_args(service, tmp_path / "state")
     done = subprocess.run([str(APC), "serve", *args, "--check"], capture_output=True, text=True, timeout=60)
@@ -317,3 +420,14 @@ def test_systemd_analyze_finds_nothing_but_the_absent_install(tmp_path: Path) ->
                           capture_output=True, text=True, timeout=60)
     complaints = [ln for ln in (done.stdout + done.stderr).splitlines() if ln.strip()]
     assert all("/opt/apc/venv/bin/apc" in ln for ln in complaints), complaints
+
+
+# ---- make deploy-test in CI ----
+
+def test_ci_runs_the_deploy_test_after_the_test_suite() -> None:
+    # .ci/run's first job stays `make test`; the deployment test follows it (docs/deploy.md).
+    lines = [ln.strip() for ln in (REPO / ".ci" / "run").read_text().splitlines()]
+    assert "make test" in lines and "make deploy-test" in lines
+    assert lines.index("make test") < lines.index("make deploy-test")
+    make = (REPO / "Makefile").read_text()
+    assert "\ndeploy-test: $(STAMP)\n\t$(BIN)/python docker/deploy_test.py\n" in make
