@@ -34,17 +34,16 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from apc_common.bus import Bus, BusError, Publisher, add_zenoh_arguments, zenoh_settings_from_args
 from apc_common.clock import ScanClock
 from apc_common.dropqueue import DropOldestQueue
-from apc_common.fence import EpochFence
-from apc_common.wire import Command, Keys, Measurement, StaleCommand, Truth, WireError, decode, encode
+from apc_common.gateway import PlantGateway
+from apc_common.wire import Command, Keys, Measurement, Truth, encode
 from plant_emulator.opcua_server import add_opcua_arguments, run_opcua
-from plant_emulator.scenario import Sample, ScenarioError, ScenarioPlant, clip_to_ranges, load_scenario
+from plant_emulator.scenario import Sample, Scenario, ScenarioError, ScenarioPlant, clip_to_ranges, load_scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,44 +65,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass
 class CommandHold:
-    """The latest valid command (zero-order hold) and the counts of what arrived."""
+    """The plant half of the contract (apc_common.gateway) and the latest valid command (zero-order hold)."""
 
     keys: Keys
     plant: ScenarioPlant
+    gateway: PlantGateway
     values: dict[str, float] = field(default_factory=dict)
-    applied: int = 0
     clipped: int = 0
-    other_plant: int = 0
-    rejected: Counter[str] = field(default_factory=Counter)
-    fence: EpochFence = field(default_factory=EpochFence)
-    on_stale: Callable[[StaleCommand], None] | None = None
-    epoch_of: dict[str, int] = field(default_factory=dict)  # input → epoch of the command that set it
 
     def take(self, payload: bytes) -> Command | None:
-        """Hold the command if it is valid for this plant; returns it (None: counted and ignored)."""
-        try:
-            cmd = decode(Command, payload)
-        except WireError as err:
-            self.rejected[err.reason] += 1
-            return None
-        if cmd.plant_id != self.keys.plant_id:
-            self.other_plant += 1
+        """Hold the command if the gateway admits it; returns it (None: counted and ignored)."""
+        cmd = self.gateway.admit(payload)
+        if cmd is None:
             return None
         spec = self.plant.spec
-        unknown = set(cmd.values) - set(spec.input_names)
-        if unknown:
-            self.rejected["unknown_input"] += 1
-            return None
-        if not self.fence.admit(cmd.epoch, cmd.instance):  # an older commander of a pair: never applied
-            if self.on_stale is not None:
-                self.on_stale(StaleCommand(plant_id=cmd.plant_id, seq=cmd.seq, epoch=cmd.epoch or 0,
-                                           newest_epoch=self.fence.newest))
-            return None
         merged = {**self._current(), **cmd.values}
         vec, mask = clip_to_ranges(spec, [merged[n] for n in spec.input_names])
         self.clipped += int(mask.any())
-        self.applied += 1
-        self.epoch_of |= dict.fromkeys(cmd.values, self.fence.newest)
+        self.gateway.applied(cmd.values, cmd)
         self.values = dict(zip(spec.input_names, map(float, vec), strict=True))
         return cmd
 
@@ -111,32 +90,8 @@ class CommandHold:
         return self.values or self.plant.sample().commands
 
     def counters(self) -> dict[str, object]:
-        return {"plant_id": self.keys.plant_id, "applied": self.applied, "clipped": self.clipped,
-                "rate_limited": self.plant.rate_limited, "other_plant": self.other_plant,
-                "rejected": dict(self.rejected)} | self.fence.as_dict()
-
-
-def _publish(meas_pub: Publisher, truth_pub: Publisher, keys: Keys, s: Sample) -> None:
-    meas_pub.put(
-        encode(
-            Measurement(
-                plant_id=keys.plant_id, seq=s.seq, t_s=s.t_s, values=s.measured, wall_time=time.time(),
-                inputs=s.commands,  # the read-backs: what the output blocks held over the step just ended
-            )
-        )
-    )
-    truth_pub.put(
-        encode(
-            Truth(
-                plant_id=keys.plant_id,
-                seq=s.seq,
-                t_s=s.t_s,
-                outputs=s.true_outputs,
-                inputs=s.inputs,
-                disturbances=s.disturbances,
-            )
-        )
-    )
+        # The emulated plant's own output blocks keep the scenario's rate limits (ScenarioPlant.apply).
+        return self.gateway.counters() | {"clipped": self.clipped, "rate_limited": self.plant.rate_limited}
 
 
 @dataclass
@@ -151,12 +106,21 @@ class PlantOnBus:
     inbox: DropOldestQueue[tuple[float, bytes]]
     receipts: list[tuple[int, float]] = field(default_factory=list)
 
+    def publish(self, s: Sample) -> None:
+        k = self.keys
+        # The read-backs: what the output blocks held over the step just ended.
+        self.meas_pub.put(encode(Measurement(plant_id=k.plant_id, seq=s.seq, t_s=s.t_s, values=s.measured,
+                                             wall_time=time.time(), inputs=s.commands)))
+        self.truth_pub.put(encode(Truth(plant_id=k.plant_id, seq=s.seq, t_s=s.t_s, outputs=s.true_outputs,
+                                        inputs=s.inputs, disturbances=s.disturbances)))
+
     def take_commands(self, log: bool) -> None:
         for received_s, payload in self.inbox.drain():
             cmd = self.hold.take(payload)
             if log and cmd is not None:
                 self.receipts.append((cmd.seq, received_s))
-        self.hold.fence.end_step(self.hold.epoch_of.values())  # what is held now is applied at this step
+        # What is held now is applied at this step: the step closes on it.
+        self.hold.gateway.step_done(None, self.hold.values)
 
 
 def plant_ids(args: argparse.Namespace, kind: str) -> list[str]:
@@ -171,23 +135,85 @@ def plant_ids(args: argparse.Namespace, kind: str) -> list[str]:
     return [f"{stem}-{i}" for i in range(args.count)]
 
 
+def _plants(args: argparse.Namespace) -> tuple[Scenario, list[ScenarioPlant], list[Keys]]:
+    """The scenario and its plants with their keys; raises ScenarioError or ValueError naming the flag."""
+    scenario = load_scenario(args.scenario)
+    if args.duration_s is not None:
+        if args.duration_s <= 0:
+            raise ScenarioError("--duration-s: must be > 0")
+        scenario = scenario.model_copy(update={"plant": scenario.plant.model_copy(
+            update={"duration_s": args.duration_s})})
+    ids = plant_ids(args, scenario.plant.kind)
+    base_seed = scenario.plant.seed if args.seed is None else args.seed
+    plants = [ScenarioPlant(scenario, seed=base_seed + i if len(ids) > 1 else args.seed) for i in range(len(ids))]
+    return scenario, plants, [Keys(plant_id, args.prefix) for plant_id in ids]
+
+
+def _on_bus(bus: Bus, keys: list[Keys], plants: list[ScenarioPlant]) -> list[PlantOnBus]:
+    """Each plant's publishers, command inbox, gateway, status queryable and liveliness token."""
+    on_bus = []
+    for k, plant in zip(keys, plants, strict=True):
+        inbox: DropOldestQueue[tuple[float, bytes]] = DropOldestQueue(256)
+        bus.on_payload(k.cmd, lambda payload, inbox=inbox: inbox.push((time.monotonic(), payload)))
+        stale_pub = bus.publisher(k.stale)
+        gateway = PlantGateway(k.plant_id, plant.spec.input_names,
+                               on_stale=lambda notice, pub=stale_pub: pub.put(encode(notice)))
+        hold = CommandHold(k, plant, gateway)
+        on_bus.append(PlantOnBus(k, plant, hold, bus.publisher(k.meas), bus.publisher(k.truth), inbox))
+        bus.queryable(k.plant_status, lambda _payload, hold=hold: json.dumps(hold.counters()).encode())
+        bus.token(k.plant_alive)
+    return on_bus
+
+
+def _pace(on_bus: list[PlantOnBus], clock: ScanClock, stop: threading.Event, log: bool) -> int:
+    """Publish every plant's samples at the clock's deadlines, applying the commands held, until the
+    scenario ends or `stop`; the number of samples published per plant."""
+    n_samples = on_bus[0].plant.n_samples
+    clock.wait_next()  # starts the clock: sample 0 is due now
+    samples = [p.plant.sample() for p in on_bus]
+    published = 0
+    while True:
+        for p, sample in zip(on_bus, samples, strict=True):
+            p.publish(sample)
+        published += 1
+        if samples[0].seq + 1 >= n_samples:
+            return published
+        # Sample k is due at the clock's k-th deadline: a late sample does not shift the next
+        # ones, and none is skipped (a plant catches up), hence no scan_done, which skips.
+        clock.k = samples[0].seq + 1
+        clock.wait_next()
+        if stop.is_set():
+            return published
+        for p in on_bus:
+            p.take_commands(log)
+        samples = [p.plant.apply(p.hold.values) for p in on_bus]
+
+
+def _summary(on_bus: list[PlantOnBus], published: int) -> str:
+    """The exit line: what was published, applied, clipped, limited, refused and fenced."""
+    counts = [p.hold.counters() for p in on_bus]
+    rejected_by = sum((Counter(c["rejected"]) for c in counts), Counter())
+    detail = ", ".join(f"{k}={v}" for k, v in sorted(rejected_by.items()))
+
+    def total(key: str) -> int:
+        return sum(int(c[key]) for c in counts)
+
+    plants_part = f"plants={len(on_bus)} " if len(on_bus) > 1 else ""
+    return (f"{plants_part}samples={published} commands applied={total('applied')} clipped={total('clipped')} "
+            f"rate_limited={total('rate_limited')} rejected={sum(rejected_by.values())}"
+            f"{f' ({detail})' if detail else ''} other_plant={total('other_plant')} "
+            f"dropped={sum(p.inbox.dropped for p in on_bus)} stale_epoch={total('stale_commands')} "
+            f"steps_with_two_epochs={total('steps_with_two_epochs')} "
+            f"steps_with_two_commanders={total('steps_with_two_commanders')}")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the emulator until the scenario ends or a signal arrives; 0 on a clean stop."""
     if args.time_scale <= 0:
         print("--time-scale: must be > 0", file=sys.stderr)
         return 2
     try:
-        scenario = load_scenario(args.scenario)
-        if args.duration_s is not None:
-            if args.duration_s <= 0:
-                raise ScenarioError("--duration-s: must be > 0")
-            plant_section = scenario.plant.model_copy(update={"duration_s": args.duration_s})
-            scenario = scenario.model_copy(update={"plant": plant_section})
-        ids = plant_ids(args, scenario.plant.kind)
-        base_seed = scenario.plant.seed if args.seed is None else args.seed
-        plants = [ScenarioPlant(scenario, seed=base_seed + i if len(ids) > 1 else args.seed)
-                  for i in range(len(ids))]
-        keys = [Keys(plant_id, args.prefix) for plant_id in ids]
+        scenario, plants, keys = _plants(args)
     except (ScenarioError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -196,7 +222,6 @@ def run(args: argparse.Namespace) -> int:
             print("--opcua: one plant only (no --count, one --id)", file=sys.stderr)
             return 2
         return run_opcua(args, plants[0], keys[0].plant_id)
-
     try:
         bus = Bus(zenoh_settings_from_args(args))
     except BusError as err:
@@ -208,40 +233,14 @@ def run(args: argparse.Namespace) -> int:
     published = 0
     log = args.command_log is not None
     try:
-        for k, plant in zip(keys, plants, strict=True):
-            inbox: DropOldestQueue[tuple[float, bytes]] = DropOldestQueue(256)
-            bus.on_payload(k.cmd, lambda payload, inbox=inbox: inbox.push((time.monotonic(), payload)))
-            stale_pub = bus.publisher(k.stale)
-            hold = CommandHold(k, plant, on_stale=lambda notice, pub=stale_pub: pub.put(encode(notice)))
-            on_bus.append(PlantOnBus(k, plant, hold, bus.publisher(k.meas), bus.publisher(k.truth), inbox))
-            bus.queryable(k.plant_status, lambda _payload, hold=hold: json.dumps(hold.counters()).encode())
-            bus.token(k.plant_alive)
+        on_bus = _on_bus(bus, keys, plants)
         first = plants[0]
         if not args.quiet:
-            names = repr(ids[0]) if len(ids) == 1 else f"{len(ids)} plants {ids[0]!r} … {ids[-1]!r}"
-            print(
-                f"emulating {scenario.plant.kind} as {names}: {first.n_samples} samples, "
-                f"T = {first.sample_time_s} s, time scale {args.time_scale}",
-                flush=True,
-            )
-        clock = ScanClock(first.sample_time_s / args.time_scale, sleep=stop.wait)  # a signal ends the wait
-        clock.wait_next()  # starts the clock: sample 0 is due now
-        samples = [p.plant.sample() for p in on_bus]
-        while True:
-            for p, sample in zip(on_bus, samples, strict=True):
-                _publish(p.meas_pub, p.truth_pub, p.keys, sample)
-            published += 1
-            if samples[0].seq + 1 >= first.n_samples:
-                break
-            # Sample k is due at the clock's k-th deadline: a late sample does not shift the next
-            # ones, and none is skipped (a plant catches up), hence no scan_done, which skips.
-            clock.k = samples[0].seq + 1
-            clock.wait_next()
-            if stop.is_set():
-                break
-            for p in on_bus:
-                p.take_commands(log)
-            samples = [p.plant.apply(p.hold.values) for p in on_bus]
+            names = repr(keys[0].plant_id) if len(keys) == 1 else \
+                f"{len(keys)} plants {keys[0].plant_id!r} … {keys[-1].plant_id!r}"
+            print(f"emulating {scenario.plant.kind} as {names}: {first.n_samples} samples, "
+                  f"T = {first.sample_time_s} s, time scale {args.time_scale}", flush=True)
+        published = _pace(on_bus, ScanClock(first.sample_time_s / args.time_scale, sleep=stop.wait), stop, log)
     finally:
         bus.close()
         for sig, handler in previous.items():
@@ -250,21 +249,7 @@ def run(args: argparse.Namespace) -> int:
         p.take_commands(log)
     if log:
         args.command_log.write_text(json.dumps({p.keys.plant_id: p.receipts for p in on_bus}))
-    holds = [p.hold for p in on_bus]
-    rejected_by = sum((h.rejected for h in holds), Counter())
-    detail = ", ".join(f"{k}={v}" for k, v in sorted(rejected_by.items()))
-    plants_part = f"plants={len(on_bus)} " if len(on_bus) > 1 else ""
-    print(
-        f"{plants_part}samples={published} commands applied={sum(h.applied for h in holds)} "
-        f"clipped={sum(h.clipped for h in holds)} rate_limited={sum(h.plant.rate_limited for h in holds)} "
-        f"rejected={sum(rejected_by.values())}"
-        f"{f' ({detail})' if detail else ''} other_plant={sum(h.other_plant for h in holds)} "
-        f"dropped={sum(p.inbox.dropped for p in on_bus)} "
-        f"stale_epoch={sum(h.fence.stale for h in holds)} "
-        f"steps_with_two_epochs={sum(h.fence.steps_with_two_epochs for h in holds)} "
-        f"steps_with_two_commanders={sum(h.fence.steps_with_two_commanders for h in holds)}",
-        flush=True,
-    )
+    print(_summary(on_bus, published), flush=True)
     return 0
 
 

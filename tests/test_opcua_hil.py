@@ -157,7 +157,8 @@ def test_refused_and_stale_writes_become_events_and_counts(tmp_path, free_port) 
     puts every write outside the emulator's 4–20 mA input range: refused (BadOutOfRange) → event."""
     opc, zport = free_port(), free_port()
     data = tomllib.loads(SHIPPED_BRIDGE.read_text())
-    inputs = data["inputs"]
+    # Plain writes (no read-back, no rate limit: the scaling below would scale those too).
+    inputs = [{k: v for k, v in m.items() if k not in ("readback", "rate_limit")} for m in data["inputs"]]
     inputs[1]["scale"] = 0.1  # raw = command / 0.1: 11 mA → 110 mA
     # ×5: a period of 200 ms, so that the test's own command is surely younger than one period.
     cfg = bridge_file(tmp_path, opcua_endpoint(opc), zport, 5.0, inputs=inputs)

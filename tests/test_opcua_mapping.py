@@ -13,7 +13,7 @@ from asyncua import ua
 
 from apc_common.wire import Command
 from service.edge.opcua.config import BridgeConfigError, load_bridge_config, parse_bridge_config
-from service.edge.opcua.mapping import CommandGate, SampleAssembler, classify, raw_writes
+from service.edge.opcua.mapping import SampleAssembler, classify, raw_writes
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "docker" / "opcua" / "bridge.toml"
@@ -102,33 +102,6 @@ def test_read_backs_complete_a_sample_and_go_out_as_its_inputs_all_or_none() -> 
                               ("readback:level_setpoint", 12.5, BAD), ("readback:steam_valve", 11.0, GOOD)):
         s = asm.report(name, value, code, 2.0, 2.0)
     assert s.inputs is None and s.values == {"level": 12.0, "temperature": 11.0}
-
-
-def test_a_write_moves_an_input_by_at_most_its_rate_limit_from_the_value_in_force() -> None:
-    inputs = tomllib.loads(SHIPPED.read_text())["inputs"]
-    cfg = config(inputs=[inputs[0] | {"rate_limit": 0.1}, inputs[1] | {"rate_limit": 0.25}])
-    c = Command(plant_id="csth", seq=1, t_s=1.0, values={"level_setpoint": 13.0, "steam_valve": 10.9}, source="a")
-    writes, _ = raw_writes(c, cfg.inputs, {"level_setpoint": 12.0, "steam_valve": 11.0})
-    assert {n: raw for n, (_, raw) in writes.items()} == pytest.approx({"level_setpoint": 12.1, "steam_valve": 10.9})
-    writes, _ = raw_writes(c, cfg.inputs, None)  # nothing known in force: written as asked
-    assert writes["level_setpoint"][1] == 13.0
-
-
-def test_command_gate_refuses_commands_from_old_data_and_from_before_a_new_session() -> None:
-    gate = CommandGate(period_wall_s=1.0)
-
-    def cmd(seq: int) -> Command:
-        return Command(plant_id="csth", seq=seq, t_s=float(seq), values={"steam_valve": 11.0}, source="apc")
-
-    for k in range(5):
-        gate.published(k, 10.0 + k)  # sample k published at 10 + k, superseded at 11 + k
-    now = 14.5
-    assert gate.refusal(cmd(4), now) is None  # the newest
-    assert gate.refusal(cmd(3), now) is None  # superseded 0.5 s ago (< one period)
-    assert gate.refusal(cmd(2), now) == "stale"  # superseded 1.5 s ago
-    assert gate.refusal(cmd(9), now) == "unknown_sample"
-    gate.new_session()
-    assert gate.refusal(cmd(4), now) == "unknown_sample"  # computed before the server was lost
 
 
 def test_raw_writes_invert_the_scaling() -> None:

@@ -175,7 +175,9 @@ def test_recording_uses_the_service_levels_and_texts(tmp_path: Path) -> None:
     temporal, _, _ = read_rrd(write_rrd(setup, True, 8, tmp_path / "run.rrd"))
     events = sim.simulate(setup, True, 8).events
     log = temporal["/events"]
-    assert [v[0] for _, _, v in log["TextLog:level"]] == [FTCS_LEVELS[e["kind"]] for e in events]
+    # The scan's events: the FTCS's (their level follows the kind) and the service's (alarms, with theirs).
+    assert [v[0] for _, _, v in log["TextLog:level"]] == [e.get("level") or FTCS_LEVELS[e["kind"]] for e in events]
+    assert {"fault_isolated", "alarm_changed"} <= {e["kind"] for e in events}
     assert {v[0] for _, _, v in log["TextLog:level"]} == {"DEBUG", "WARN", "INFO"}
     assert [v[0].split(":")[0] for _, _, v in log["TextLog:text"]] == [e["kind"] for e in events]
     # The reference and the predictions, as in the service's recording.

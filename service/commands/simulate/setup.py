@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from apc_common import model as model_io
 from apc_common.model import InnovationsModel
 from plant_emulator.scenario import Scenario, ScenarioPlant, load_scenario
-from service.config import ServiceConfig, load_config
+from service.config import FtcsSection, ServiceConfig, load_config
 from service.config.paths import shipped_model_path
 from service.config.sections import LimitsSection
 from service.core.estimator import Formulation
@@ -54,6 +54,7 @@ class Setup:
     setpoint: np.ndarray | None = None  # None: the model's y0
     settle_scans: int = 0  # FTCS tracking-only scans at the start (the service config's ftcs.settle_scans)
     limits: LimitsSection | None = None  # the service config's [limits]: the limits in force at its start
+    service: ServiceConfig | None = None  # the service TOML it came from (None: the paper tuning)
 
     @property
     def window(self) -> int:
@@ -81,7 +82,21 @@ def setup_from_config(scenario: Scenario, cfg: ServiceConfig, model: Innovations
     setpoint = np.array([cfg.setpoints.get(n, y0) for n, y0 in zip(model.output_names, model.y0, strict=True)])
     return Setup(scenario, model, cfg.controller, ftcs, scenario.plant.seed if seed is None else seed,
                  setpoint=setpoint, settle_scans=cfg.ftcs.settling if cfg.ftcs is not None else 0,
-                 limits=cfg.limits)
+                 limits=cfg.limits, service=cfg)
+
+
+def service_config(setup: Setup, ftcs_enabled: bool) -> ServiceConfig:
+    """The service configuration a lock-step run scans with: the setup's service TOML (else the service's
+    defaults around the paper tuning), with the setup's controller, FTCS (on or off), settling, setpoints
+    and limits, sampled at the model's period."""
+    base = setup.service or ServiceConfig(plant_id=setup.scenario.plant.kind)
+    ftcs = FtcsSection.model_validate(setup.ftcs.model_dump() | {"active": ftcs_enabled,
+                                                                 "settle_scans": setup.settle_scans})
+    setpoints = {} if setup.setpoint is None else dict(zip(setup.model.output_names, map(float, setup.setpoint),
+                                                            strict=True))
+    return base.model_copy(update={"controller": setup.mpc, "ftcs": ftcs, "setpoints": setpoints,
+                                   "period_s": setup.model.sample_time_s,
+                                   "limits": setup.limits or LimitsSection()})
 
 
 def model_path(settings: SimulationSettings, scenario: Scenario, cfg: ServiceConfig | None) -> Path:

@@ -36,10 +36,10 @@ from asyncua import Client, ua
 from asyncua.common.node import Node
 
 from apc_common.bus import Bus
-from apc_common.fence import EpochFence, command_epoch
-from apc_common.wire import Command, Keys, StaleCommand, WireError, decode, encode
+from apc_common.gateway import PlantGateway, SampleGate
+from apc_common.wire import Command, Keys, StaleCommand, encode
 from service.edge.opcua.config import BridgeConfig
-from service.edge.opcua.mapping import READBACK, CommandGate, SampleAssembler, raw_writes
+from service.edge.opcua.mapping import READBACK, SampleAssembler, raw_writes
 from service.edge.opcua.messages import BridgeEvent, BridgeKeys
 
 SECURITY_POLICY = "Basic256Sha256"
@@ -60,13 +60,12 @@ class Bridge:
         self.keys = Keys(config.plant_id, config.namespace)
         self.bridge_keys = BridgeKeys(config.plant_id, config.namespace)
         self.assembler = SampleAssembler(config)
-        self.gate = CommandGate(config.period_wall_s)
-        self.fence = EpochFence()
-        self._epoch_of: dict[str, int] = {}  # input → epoch of the command last written to it
-        # Each input's value last written and acknowledged, and the values in force this plant step (the
-        # last sample's read-backs, else what was written by then): the base of an input's rate limit.
-        self._written: dict[str, float] = {}
-        self._in_force: dict[str, float] = {}
+        # The plant half of the contract (apc_common.gateway): the sample gate, the epoch fence, the inputs'
+        # rate limits; its stale notices go out on plant/<id>/stale (`_open_bus`).
+        self.gateway = PlantGateway(config.plant_id, [m.name for m in config.inputs],
+                                    {m.name: m.rate_limit for m in config.inputs if m.rate_limit is not None},
+                                    SampleGate(config.period_wall_s), on_stale=self._stale)
+        self._written: dict[str, float] = {}  # each input's value last written and acknowledged
         self.counts: Counter[str] = Counter()
         self.connected = False
         self.last_error = ""
@@ -87,15 +86,21 @@ class Bridge:
         self.bus.token(self.bridge_keys.alive)
 
     def status(self) -> dict[str, Any]:
+        g = self.gateway.counters()
+        refused = {f"cmd_{reason}": n for reason, n in g["rejected"].items()}
+        refused |= {k: v for k, v in (("cmd_other_plant", g["other_plant"]), ("cmd_stale_epoch", g["stale_commands"]),
+                                      ("cmd_rate_limited", g["rate_limited"])) if v}
         with self._lock:
-            return {"connected": self.connected, "samples": self.assembler.seq, "counts": dict(self.counts),
+            return {"connected": self.connected, "samples": self.assembler.seq, "counts": dict(self.counts) | refused,
                     "invalid": dict(self.assembler.invalid), "last_error": self.last_error,
                     "cmd_dropped": self.cmd_inbox.dropped}
 
     def plant_status(self) -> dict[str, Any]:
-        """What `plant/<id>/status` answers: the epoch fence's counters, as the emulator's."""
-        with self._lock:
-            return {"plant_id": self.config.plant_id} | self.fence.as_dict()
+        """What `plant/<id>/status` answers: the gateway's counters, as the emulator's."""
+        return self.gateway.counters()
+
+    def _stale(self, notice: StaleCommand) -> None:
+        self.stale_pub.put(encode(notice))
 
     def _count(self, what: str, n: int = 1) -> None:
         with self._lock:
@@ -137,11 +142,9 @@ class Bridge:
             self._publish(msg)
 
     def _publish(self, msg: Any) -> None:
-        with self._lock:  # a published sample closes a plant step on the inputs written so far
-            self.fence.end_step(self._epoch_of.values())
-        self._in_force = dict(msg.inputs) if msg.inputs else dict(self._written)
         self.meas_pub.put(encode(msg))
-        self.gate.published(msg.seq, time.time())
+        # A published sample closes a plant step on the inputs written so far.
+        self.gateway.step_done(msg, self._written, time.time())
         self._count("samples_published")
 
     async def _session(self, stop: asyncio.Event, commands: asyncio.Queue[bytes]) -> None:
@@ -179,7 +182,7 @@ class Bridge:
                 raise SessionLostError(f"cannot monitor {bad}")
             self._input_nodes = {m.name: client.get_node(m.node) for m in self.config.inputs}
             await self._read_inputs_in_force(client)
-            self.gate.new_session()
+            self.gateway.new_session()
             self.assembler.reset()
             with self._lock:
                 self.connected, self.last_error = True, ""
@@ -201,40 +204,20 @@ class Bridge:
         finally:
             with self._lock:
                 self.connected = False
-            self.gate.new_session()
+            self.gateway.new_session()
             self.assembler.reset()
             # When the server is gone already there is nothing to close politely.
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(client.disconnect(), timeout=self.config.opcua.request_timeout_s)
 
     async def _command(self, client: Client, payload: bytes) -> None:
-        try:
-            cmd = decode(Command, payload)
-        except WireError as err:
-            self._count(f"cmd_{err.reason}")
+        # Decoding, the sample gate (never written: computed from data too old), the epoch fence (an older
+        # commander of a pair: never written) and the rate limits are the gateway's; it counts what it refused.
+        cmd = self.gateway.admit(payload, time.time())
+        if cmd is None:
             return
-        if cmd.plant_id != self.config.plant_id:
-            self._count("cmd_other_plant")
-            return
-        refusal = self.gate.refusal(cmd, time.time())
-        if refusal is not None:
-            self._count(f"cmd_{refusal}")  # never written: computed from data too old
-            return
-        with self._lock:
-            admitted = self.fence.admit(cmd.epoch, cmd.instance)
-        if not admitted:  # an older commander of a pair: never written
-            self._count("cmd_stale_epoch")
-            self.stale_pub.put(encode(StaleCommand(plant_id=cmd.plant_id, seq=cmd.seq, epoch=cmd.epoch or 0,
-                                                   newest_epoch=self.fence.newest)))
-            return
-        writes, unknown = raw_writes(cmd, self.config.inputs, self._in_force)
-        if unknown:
-            self._count("cmd_unknown_input")
-            return
+        writes, _ = raw_writes(cmd, self.config.inputs)
         written_values = {n: raw * m.scale + m.offset for n, (m, raw) in writes.items()}
-        limited = [n for n, v in written_values.items() if abs(v - cmd.values[n]) > 1e-12 * max(1.0, abs(v))]
-        if limited:  # the output blocks' rate limit held the change back (raw_writes)
-            self._count("cmd_rate_limited", len(limited))
         names = list(writes)
         try:
             results = await self._write(client, names, [raw for _, raw in writes.values()])
@@ -252,8 +235,7 @@ class Bridge:
                             status=res.name, detail=res.doc or "")
         self._count("writes_acknowledged", len(written))  # node writes; commands_written counts commands
         self._count("commands_written", int(bool(written)))
-        with self._lock:
-            self._epoch_of.update(dict.fromkeys(written, command_epoch(cmd.epoch)))
+        self.gateway.applied(written, cmd)
         self._written |= {n: written_values[n] for n in written}
         if written:
             await self._read_back(client, cmd, written, writes)
@@ -270,7 +252,8 @@ class Bridge:
             raw = dv.Value.Value if dv.Value is not None else None
             if (dv.StatusCode is None or dv.StatusCode.is_good()) and isinstance(raw, int | float):
                 held[m.name] = raw * m.scale + m.offset
-        self._written, self._in_force = dict(held), dict(held)
+        self._written = dict(held)
+        self.gateway.hold(held)
 
     async def _write(self, client: Client, names: list[str], raws: list[float]) -> list[ua.StatusCode]:
         """One Write request for all inputs. Some servers refuse a whole request for one bad item

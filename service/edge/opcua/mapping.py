@@ -7,24 +7,19 @@
   invalid) when an output reports a second time, or one period after its first report. Bad
   values, Uncertain ones (unless the output says `uncertain = "valid"`), non-numbers and values
   outside the output's range are left out.
-- `CommandGate`: whether a command may be written: it must answer a sample this bridge published
-  in the current server session, newest or superseded less than one period ago.
   An input with a `readback` node reports with the outputs; the sample carries the read-backs as
   its `inputs` when every one is good.
-- `raw_writes`: a command's engineering values → raw node values, moved by at most an input's
-  `rate_limit` from the value in force this plant step.
+- `raw_writes`: a command's engineering values → raw node values. (Which commands may be written, and
+  each input's rate limit, are the gateway's: apc_common.gateway.)
 """
 
 from __future__ import annotations
 
 import math
-from collections import Counter, OrderedDict
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Literal
 
-import numpy as np
-
-from apc_common.output_block import rate_limited
 from apc_common.wire import Command, Measurement
 from service.edge.opcua.config import BridgeConfig, InputMap, OutputMap
 
@@ -119,51 +114,9 @@ class SampleAssembler:
         return msg
 
 
-@dataclass
-class CommandGate:
-    """Remembers when each recent sample was published and superseded (wall time)."""
-
-    period_wall_s: float
-    keep: int = 64
-    _published: OrderedDict[int, float | None] = field(default_factory=OrderedDict)  # seq → superseded at
-    _newest: int | None = None
-
-    def published(self, seq: int, wall: float) -> None:
-        if self._newest is not None:
-            self._published[self._newest] = wall
-        self._published[seq] = None
-        self._newest = seq
-        while len(self._published) > self.keep:
-            self._published.popitem(last=False)
-
-    def new_session(self) -> None:
-        """A (re)opened server session: no command computed from earlier samples is written."""
-        self._published.clear()
-        self._newest = None
-
-    def refusal(self, cmd: Command, now_wall: float) -> str | None:
-        """None when `cmd` may be written, else the reason it may not."""
-        if cmd.seq not in self._published:
-            return "unknown_sample"
-        superseded = self._published[cmd.seq]
-        if superseded is not None and now_wall - superseded > self.period_wall_s:
-            return "stale"
-        return None
-
-
-def raw_writes(cmd: Command, inputs: list[InputMap],
-               applied: dict[str, float] | None = None) -> tuple[dict[str, tuple[InputMap, float]], list[str]]:
-    """Per input named by the command: (its map, the raw value to write); and unknown input names.
-    An input with a `rate_limit` and a value in force this plant step (`applied`) is written moved by at
-    most its rate limit from that value (apc_common.output_block)."""
+def raw_writes(cmd: Command, inputs: list[InputMap]) -> tuple[dict[str, tuple[InputMap, float]], list[str]]:
+    """Per input named by the command: (its map, the raw value to write); and unknown input names."""
     maps = {m.name: m for m in inputs}
     unknown = sorted(set(cmd.values) - maps.keys())
-    writes = {}
-    for n, v in cmd.values.items():
-        if n not in maps:
-            continue
-        m = maps[n]
-        if m.rate_limit is not None and applied is not None and n in applied:
-            v = float(rate_limited(np.float64(v), np.float64(applied[n]), np.float64(m.rate_limit))[0])
-        writes[n] = (m, (v - m.offset) / m.scale)
+    writes = {n: (maps[n], (v - maps[n].offset) / maps[n].scale) for n, v in cmd.values.items() if n in maps}
     return writes, unknown
