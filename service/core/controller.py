@@ -25,25 +25,15 @@ Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from apc_common.model import InnovationsModel
-from service.core.divergence import DivergenceGuard, EstimatorDiverged, GuardStatus
-from service.core.estimator import (
-    DEFAULT_Q_DISTURBANCE,
-    AugmentationError,
-    AugmentedModel,
-    Formulation,
-    Predictor,
-    augment,
-    innovations_predictor,
-)
-from service.core.ftcs import FaultTolerance, FtcsConfig, FtcsStep, StateCorrection, signatures, state_correction
-from service.core.mpc import Mpc, MpcConfig, MpcProblem, MpcResult, MpcStatus
+from service.core.ftcs import FaultTolerance, FtcsConfig, FtcsStep
+from service.core.guarding import Guarding
+from service.core.mpc import MpcConfig, MpcProblem, MpcResult, MpcStatus
 
 
 @dataclass
@@ -60,32 +50,7 @@ class ScanResult:
     guard_score: float | None = None  # the guard's s(k) = eᵀ Ve⁻¹ e this scan (None: the guard did not look)
 
 
-class _Tracked:
-    """A predictor the core steps every scan, with its FTCS state-correction signatures (J)."""
-
-    def __init__(self, aug: AugmentedModel, ftcs: FaultTolerance | None) -> None:
-        self.aug = aug
-        self.predictor = Predictor(aug)
-        if ftcs is not None:
-            horizon = ftcs.signature_horizon
-            self.j_sensor = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, "sensor")[1]
-            self.j_actuator = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, "actuator")[1]
-
-    def correct(self, corrections: list[StateCorrection]) -> None:
-        self.predictor.correct(state_correction(corrections, self.j_sensor, self.j_actuator))
-
-
-def _monitor(model: InnovationsModel) -> AugmentedModel:
-    """What watches a CMPC controller (service.core.divergence): the model with an output bias (the SSMPC-A
-    form, Qη the default), whose innovation is white with a known Ve and absorbs a bias; a model whose
-    output bias cannot be told from its states (an integrator) gets its own predictor."""
-    try:
-        return augment(model, Formulation.SSMPC_A, DEFAULT_Q_DISTURBANCE)
-    except AugmentationError:
-        return innovations_predictor(model)
-
-
-class ControlCore:
+class ControlCore(Guarding):
     """Set up once from a model and tunings; `scan` once per period."""
 
     def __init__(
@@ -97,25 +62,7 @@ class ControlCore:
         self.problem = MpcProblem.from_config(mpc_config, model, limitable_outputs)
         self.ftcs = FaultTolerance(model, ftcs_config) if ftcs_config is not None else None
         self.ftcs_enabled = ftcs_enabled and self.ftcs is not None
-        # The configured controller, and with the guard on: the CMPC that replaces an SSMPC when the guard
-        # switches (on_trip), and the monitor that watches a CMPC (`_monitor`): set up once, stepped every scan.
-        configured = _Tracked(augment(model, mpc_config.formulation, mpc_config.q_disturbance), self.ftcs)
-        self._controllers: list[tuple[_Tracked, Mpc]] = [(configured, Mpc(configured.aug, self.problem))]
-        guard = mpc_config.guard
-        self._active = 0  # index into _controllers: the one in control
-        self.guard: DivergenceGuard | None = None
-        self._monitor: _Tracked | None = None
-        self._guarded_outputs = np.ones(model.r, dtype=bool)  # the CVs in the controller (set_outputs_enabled)
-        if guard.enabled:
-            if mpc_config.formulation is not Formulation.CMPC and guard.on_trip == "switch_to_cmpc":
-                cmpc = _Tracked(augment(model, Formulation.CMPC), self.ftcs)
-                self._controllers.append((cmpc, Mpc(cmpc.aug, self.problem)))
-            if len(self._controllers) > 1 or mpc_config.formulation is Formulation.CMPC:
-                self._monitor = _Tracked(_monitor(model), self.ftcs)
-            self.guard = DivergenceGuard(guard, self._watched().aug.ve, model.m)
-        self._stepped = self._stepping_order()
-        self.holding: np.ndarray | None = None  # the command held after a trip (deviation), until rearm_guard
-        self.trip: EstimatorDiverged | None = None  # the last trip since the last rearm_guard
+        self._set_up_controllers()
         self.scans = 0  # the core's own count (events carry it; the supervisor puts its scan count instead)
         self.u_prev = np.zeros(model.m)  # last applied command, deviation
         # The input bounds in force (deviation): the configured limits until `set_limits`.
@@ -132,117 +79,6 @@ class ControlCore:
         self.settling = self.ftcs_settle_scans
         if self.guard is not None and not self.guard.tripped:
             self.guard.restart()
-
-    # -- the controller in force and the divergence guard -------------------------------------
-
-    @property
-    def predictor(self) -> Predictor:
-        """The predictor of the controller in force."""
-        return self._controllers[self._active][0].predictor
-
-    @property
-    def aug(self) -> AugmentedModel:
-        return self._controllers[self._active][0].aug
-
-    @property
-    def mpc(self) -> Mpc:
-        return self._controllers[self._active][1]
-
-    @mpc.setter
-    def mpc(self, mpc: Mpc) -> None:
-        """Replace the MPC in control (on the same predictor), e.g. another solver for a test."""
-        self._controllers[self._active] = (self._controllers[self._active][0], mpc)
-
-    @property
-    def formulation(self) -> Formulation:
-        """The formulation in control: the configured one, or CMPC after the guard switched."""
-        return Formulation.CMPC if self.aug.formulation is None else self.aug.formulation
-
-    def _watched(self) -> _Tracked:
-        """The predictor the guard watches: the controller's own when it has a Kalman Ve, else the monitor."""
-        active = self._controllers[self._active][0]
-        return active if active.aug.ve is not None else self._monitor
-
-    @property
-    def held_command(self) -> np.ndarray | None:
-        """The command held since the guard tripped (absolute, within the limits in force), or None."""
-        return None if self.holding is None else self.clip_command(self.holding + self.model.u0)
-
-    def release_hold(self) -> None:
-        """An operator's outputs take over from the guard's hold (manual); the guard stays tripped."""
-        self.holding = None
-
-    def rearm_guard(self) -> None:
-        """An operator's return to auto: the hold ends and the guard watches again from a fresh window.
-        The controller in force stays (CMPC after a switch: the configured one returns with a restart)."""
-        self.holding, self.trip = None, None
-        if self.guard is not None:
-            self.guard.restart()
-
-    def switch_to_cmpc(self) -> bool:
-        """The guard's first action with on_trip = switch_to_cmpc: the CMPC controller (tracking since the
-        start) takes over from the next scan and the guard watches it (through the monitor); False if
-        there is none to switch to (CMPC in control already, or on_trip = hold)."""
-        if self._active + 1 >= len(self._controllers):
-            return False
-        self._activate(self._active + 1)
-        return True
-
-    def _reset_guard(self) -> None:
-        """The configured controller in control, no hold, no trip, fresh windows (a restore)."""
-        self.holding, self.trip = None, None
-        self._activate(0)
-
-    def _activate(self, index: int) -> None:
-        """Controller `index` in control from now on: the predictors in stepping order, and the guard on
-        what then watches it, from a fresh window."""
-        self._active = index
-        self._stepped = self._stepping_order()
-        self._watch()
-
-    def _watch(self) -> None:
-        """The guard on the watched predictor and the CVs in the controller, from a fresh window."""
-        if self.guard is not None:
-            self.guard.watch(self._watched().aug.ve, self._guarded_outputs)
-
-    def _hold_move(self) -> np.ndarray:
-        """This scan's command while holding (absolute): toward the held command by at most du_max (a hold
-        is no reason to break the rate limit the MPC keeps), within the limits in force."""
-        step = np.clip(self.holding - self.u_prev, -self.problem.du_max, self.problem.du_max)
-        return self.clip_command(self.u_prev + step + self.model.u0)
-
-    def guard_status(self) -> dict[str, Any] | None:
-        """The guard for the service's status (service.core.divergence.GuardStatus); None: the guard is off."""
-        g = self.guard
-        if g is None:
-            return None
-        def finite(v: float) -> float | None:
-            return v if math.isfinite(v) else None
-
-        return GuardStatus(tripped=self.trip is not None, holding=self.holding is not None,
-                           formulation=self.formulation.value,
-                           configured_formulation=self.mpc_config.formulation.value, statistic=finite(g.statistic),
-                           threshold=finite(g.threshold), windows_above=g.above, window_energy=finite(g.energy),
-                           scans_in_window=g.scans_in_window).model_dump()
-
-    def _guard(self, t_s: float) -> tuple[float, EstimatorDiverged | None]:
-        """The guard's scan, after the command: this scan's s(k), and the event when it trips (its action
-        takes effect from the next scan)."""
-        guard = self.guard
-        trip = guard.update(self._watched().predictor.last_innovation, self.u_prev)
-        score = guard.last_score
-        if trip is None:
-            return score, None
-        diverged = self.formulation
-        if self.switch_to_cmpc():
-            action = "switch_to_cmpc"
-        else:
-            healthy = guard.healthy_command
-            self.holding = np.zeros(self.model.m) if healthy is None else healthy.copy()
-            action = "hold"
-        self.trip = EstimatorDiverged(t_s=t_s, scan=self.scans, formulation=diverged.value, statistic=trip.statistic,
-                                      threshold=trip.threshold, windows=trip.windows, action=action)
-        return score, self.trip
 
     # -- limits and compensation --------------------------------------------------------
 
@@ -332,28 +168,11 @@ class ControlCore:
             self._take_applied(np.asarray(applied_u, dtype=float) - model.u0)
         y = np.asarray(y, dtype=float)
         y_dev = y - model.y0
-        r_dev = np.asarray(setpoint, dtype=float) - model.y0
         events: list[Any] = []
-        step = None
+        step, yc = self._compensate(y_dev, t_s, events)  # 1–2. FDI and compensation
         tracked = self._stepped
-        if self.ftcs_enabled and self.settling > 0:
-            self.settling -= 1
-            self.ftcs.track(y_dev, self.u_prev)
-            yc = self.ftcs.compensate_measurement(y_dev)
-        elif self.ftcs_enabled:
-            step = self.ftcs.update(y_dev, self.u_prev, t_s)
-            events.extend(step.events)
-            if step.corrections:
-                for t in tracked:
-                    t.correct(step.corrections)
-            self._sync_input_offset()
-            yc = self.ftcs.compensate_measurement(y_dev)
-        else:
-            if self.ftcs is not None:
-                self.ftcs.track(y_dev, self.u_prev)
-            yc = y_dev
-        zs = [t.predictor.innovate(yc)[1] for t in tracked]
-        e, z = self.predictor.last_innovation, zs[0]
+        zs = [t.predictor.innovate(yc)[1] for t in tracked]  # 3. estimate
+        e = self.predictor.last_innovation
         # The MPC and the predictor work with true inputs (command + actuator compensation);
         # without compensation in force the two are the same array and no adds are spent.
         bu = self._bu if self._bu.any() else None
@@ -363,21 +182,12 @@ class ControlCore:
             manual_u = input_in_force
         elif self.holding is not None:
             manual_u = self._hold_move()
-        if manual_u is None:
-            u_prev_true = self.u_prev if bu is None else self.u_prev + bu
-            res = self.mpc.solve(z, yc, r_dev, u_prev_true, self.predictor.disturbance)
-            u_true_dev = res.u
-            u_dev = u_true_dev if bu is None else u_true_dev - bu
-        else:
-            res = None
-            u_dev = self.clip_command(np.asarray(manual_u, dtype=float)) - model.u0
-            u_true_dev = u_dev if bu is None else u_dev + bu
-            self.mpc.reset_plan()
-        for t, z_t in zip(tracked, zs, strict=True):
+        res, u_dev, u_true_dev = self._move(zs[0], yc, np.asarray(setpoint, dtype=float) - model.y0, manual_u, bu)
+        for t, z_t in zip(tracked, zs, strict=True):  # 5. commit the input the plant receives
             t.predictor.commit(z_t, u_true_dev)
         self.u_prev = u_dev
         score = None
-        if guarded and self.guard is not None:
+        if guarded and self.guard is not None:  # 6. guard
             score, diverged = self._guard(t_s)
             if diverged is not None:
                 events.append(diverged)
@@ -387,6 +197,37 @@ class ControlCore:
             y_compensated=y if yc is y_dev else yc + model.y0,
             innovation=e.copy(), mpc=res, ftcs=step, events=events, guard_score=score,
         )
+
+    def _compensate(self, y_dev: np.ndarray, t_s: float, events: list[Any]) -> tuple[FtcsStep | None, np.ndarray]:
+        """The FDI step on y(k) with u(k−1) (settling: tracking only), its state corrections to every
+        predictor, and the compensated measurement (FTCS off: the raw one, the FDI predictor still tracking)."""
+        if self.ftcs_enabled and self.settling > 0:
+            self.settling -= 1
+            self.ftcs.track(y_dev, self.u_prev)
+            return None, self.ftcs.compensate_measurement(y_dev)
+        if self.ftcs_enabled:
+            step = self.ftcs.update(y_dev, self.u_prev, t_s)
+            events.extend(step.events)
+            if step.corrections:
+                for t in self._stepped:
+                    t.correct(step.corrections)
+            self._sync_input_offset()
+            return step, self.ftcs.compensate_measurement(y_dev)
+        if self.ftcs is not None:
+            self.ftcs.track(y_dev, self.u_prev)
+        return None, y_dev
+
+    def _move(self, z: np.ndarray, yc: np.ndarray, r_dev: np.ndarray, manual_u: np.ndarray | None,
+              bu: np.ndarray | None) -> tuple[MpcResult | None, np.ndarray, np.ndarray]:
+        """4. optimise: the MPC's move (auto), or the given input (manual, a hold, an input in force), within
+        the limits in force; (the MPC's result or None, command, true input), deviations."""
+        if manual_u is None:
+            u_prev_true = self.u_prev if bu is None else self.u_prev + bu
+            res = self.mpc.solve(z, yc, r_dev, u_prev_true, self.predictor.disturbance)
+            return res, (res.u if bu is None else res.u - bu), res.u
+        u_dev = self.clip_command(np.asarray(manual_u, dtype=float)) - self.model.u0
+        self.mpc.reset_plan()
+        return None, u_dev, (u_dev if bu is None else u_dev + bu)
 
     def _take_applied(self, u_dev: np.ndarray) -> None:
         """The input the plant applied over the last step (deviation) in place of the command the
@@ -398,13 +239,6 @@ class ControlCore:
         for t in self._stepped:
             t.predictor.correct(t.aug.gamma @ delta)
         self.u_prev = u_dev
-
-    def _stepping_order(self) -> list[_Tracked]:
-        """Every predictor the core steps, the one in control first (kept in `_stepped`: it changes only
-        when another controller takes control)."""
-        active = self._controllers[self._active][0]
-        others = [t for t, _ in self._controllers if t is not active]
-        return [active, *others, *([self._monitor] if self._monitor is not None else [])]
 
     def hold(self, u: np.ndarray) -> None:
         """A scan without a usable measurement: the command u was applied; the predictors run open loop."""
