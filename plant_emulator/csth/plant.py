@@ -75,6 +75,31 @@ class _PI:
         return u
 
 
+def _tank_step(v: float, h: float, z: float, u_del: float, w: float, f_hw: float, ed0: float, ed1: float,
+               ed_now: float, d_cw: float, lag_h: float, lag_f: float, dt: float,
+               drain_scale: float) -> tuple[float, float, float]:
+    """One internal step of the tank: RK4 on V and H with the cold-water valve's lag exact (toward the
+    command issued 1 s ago) and the outlet energy density delayed half a step (ed0 → ed1); overflow and
+    the volume floor. Returns (V, H, valve position)."""
+    half, cwf_tab, rhs = 0.5 * dt, CW_FLOW_TABLE, tank_rhs
+    z_h = u_del + (z - u_del) * lag_h
+    z_f = u_del + (z - u_del) * lag_f
+    fc0, fch, fc1 = cwf_tab(z + d_cw), cwf_tab(z_h + d_cw), cwf_tab(z_f + d_cw)
+    edh = 0.5 * (ed0 + ed1)
+    k1v, k1h = rhs(v, fc0, f_hw, w, ed0, drain_scale)
+    k2v, k2h = rhs(v + half * k1v, fch, f_hw, w, edh, drain_scale)
+    k3v, k3h = rhs(v + half * k2v, fch, f_hw, w, edh, drain_scale)
+    k4v, k4h = rhs(v + dt * k3v, fc1, f_hw, w, ed1, drain_scale)
+    v += dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    h += dt / 6.0 * (k1h + 2.0 * k2h + 2.0 * k3h + k4h)
+    if v > V_MAX_M3:  # overflow: the surplus leaves at the tank's energy density
+        h *= V_MAX_M3 / v
+        v = V_MAX_M3
+    elif v < V_MIN_M3:  # guard: keep the last energy density, floor the volume
+        h, v = V_MIN_M3 * ed_now, V_MIN_M3
+    return v, h, z_f
+
+
 class CsthPlant:
     """The CSTH: one call of `step` advances one 1 s sample. Implements plant_emulator.base.Plant."""
 
@@ -215,7 +240,7 @@ class CsthPlant:
         k = self.constants
 
         # Locals for the inner loop (it runs `substeps` times per sample: the plant's whole cost).
-        dt, half = self._dt, 0.5 * self._dt
+        dt = self._dt
         drain_scale = k.drain_scale
         dv_noise = LEVEL_NOISE_M3_PER_MA * self._noise.level
         d_cw, n_t = self._noise.cold_water, self._noise.temperature
@@ -223,8 +248,8 @@ class CsthPlant:
         cwb, ncw = self._cwb, self._n_cw
         lag_h, lag_f = self._lag_half, self._lag_full
         level_pi, cw_pi, t_pi, hw_pi = self._level_pi, self._cw_pi, self._t_pi, self._hw_pi
-        lvl_tab, meter_tab, cwf_tab, hwf_tab = VOLUME_TO_LEVEL_MA, CW_METER_TABLE, CW_FLOW_TABLE, HW_FLOW_TABLE
-        steam_tab, e2c, c2ma, rhs = STEAM_TABLE, ENERGY_TO_C, C_TO_TEMPERATURE_MA, tank_rhs
+        lvl_tab, meter_tab, hwf_tab = VOLUME_TO_LEVEL_MA, CW_METER_TABLE, HW_FLOW_TABLE
+        steam_tab, e2c, c2ma = STEAM_TABLE, ENERGY_TO_C, C_TO_TEMPERATURE_MA
         hw_loop, t_loop = k.hot_water_loop, k.temperature_loop
         v, h, z, p, q = self._v, self._h, self._z, self._p, self._q
         f_hw, hw_valve = self._f_hw, self._hw_valve
@@ -247,25 +272,8 @@ class CsthPlant:
                 t_meas = c2ma(e2c(eb[(p - n_meas) % ne])) + n_t
                 steam = t_pi(sp_temp - t_meas)
                 w = steam_tab(steam)
-            # --- tank: RK4 on V, H; valve lag exact; outlet energy density delayed 0.5 s ---
-            z_h = u_del + (z - u_del) * lag_h
-            z_f = u_del + (z - u_del) * lag_f
-            fc0, fch, fc1 = cwf_tab(z + d_cw), cwf_tab(z_h + d_cw), cwf_tab(z_f + d_cw)
-            ed0 = eb[(p - n_out) % ne]
-            ed1 = eb[(p - n_out + 1) % ne]
-            edh = 0.5 * (ed0 + ed1)
-            k1v, k1h = rhs(v, fc0, f_hw, w, ed0, drain_scale)
-            k2v, k2h = rhs(v + half * k1v, fch, f_hw, w, edh, drain_scale)
-            k3v, k3h = rhs(v + half * k2v, fch, f_hw, w, edh, drain_scale)
-            k4v, k4h = rhs(v + dt * k3v, fc1, f_hw, w, ed1, drain_scale)
-            v += dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-            h += dt / 6.0 * (k1h + 2.0 * k2h + 2.0 * k3h + k4h)
-            z = z_f
-            if v > V_MAX_M3:  # overflow: the surplus leaves at the tank's energy density
-                h *= V_MAX_M3 / v
-                v = V_MAX_M3
-            elif v < V_MIN_M3:  # guard: keep the last energy density, floor the volume
-                h, v = V_MIN_M3 * eb[p], V_MIN_M3
+            v, h, z = _tank_step(v, h, z, u_del, w, f_hw, eb[(p - n_out) % ne], eb[(p - n_out + 1) % ne], eb[p], d_cw,
+                                 lag_h, lag_f, dt, drain_scale)
             p += 1
             if p == ne:
                 p = 0

@@ -112,6 +112,25 @@ class CondensedQp:
         return self.psi_low.shape[0]
 
 
+def _cost_map(prob: QpProblem, psi: np.ndarray, theta: np.ndarray, we: np.ndarray, wu: np.ndarray, d: np.ndarray,
+              e_first: np.ndarray, r: int) -> np.ndarray:
+    """The linear cost's map from the scan's vectors (z, y, r, u_prev, us) to f. The reference trajectory is
+    Yr = A_y y + A_r r (a first-order filter per output)."""
+    p, q = prob.p, prob.q
+    j = np.arange(1, p + 1)[:, None]
+    phi_r = (1.0 - prob.alpha[None, :] ** j).reshape(-1)
+    a_r = np.tile(np.eye(r), (p, 1)) * phi_r[:, None]
+    a_y = np.tile(np.eye(r), (p, 1)) - a_r
+    g_r = -2.0 * theta.T * we[None, :]
+    return np.hstack([
+        -g_r @ psi,  # z
+        g_r @ a_y,  # y
+        g_r @ a_r,  # r
+        -2.0 * (d.T @ (wu[:, None] * e_first)),  # u_prev
+        -2.0 * np.tile(np.diag(prob.ws), (q, 1)),  # us
+    ])
+
+
 def condense(aug: AugmentedModel, prob: QpProblem) -> CondensedQp:
     """Assemble the QP of `prob` on `aug`."""
     p, q = prob.p, prob.q
@@ -124,20 +143,7 @@ def condense(aug: AugmentedModel, prob: QpProblem) -> CondensedQp:
     e_first = np.zeros((qm, m))
     e_first[:m] = np.eye(m)
     h_u = 2.0 * (theta.T @ (we[:, None] * theta) + d.T @ (wu[:, None] * d) + np.diag(np.tile(prob.ws, q)))
-
-    # Reference trajectory Yr = A_y y + A_r r (first-order filter per output).
-    j = np.arange(1, p + 1)[:, None]
-    phi_r = (1.0 - prob.alpha[None, :] ** j).reshape(-1)
-    a_r = np.tile(np.eye(r), (p, 1)) * phi_r[:, None]
-    a_y = np.tile(np.eye(r), (p, 1)) - a_r
-    g_r = -2.0 * theta.T * we[None, :]
-    cost_map = np.hstack([
-        -g_r @ psi,  # z
-        g_r @ a_y,  # y
-        g_r @ a_r,  # r
-        -2.0 * (d.T @ (wu[:, None] * e_first)),  # u_prev
-        -2.0 * np.tile(np.diag(prob.ws), (q, 1)),  # us
-    ])
+    cost_map = _cost_map(prob, psi, theta, we, wu, d, e_first, r)
 
     # Soft output limits: one slack per output that has any finite limit.
     limitable = np.zeros(r, dtype=bool) if prob.limitable is None else np.asarray(prob.limitable, dtype=bool)

@@ -8,6 +8,7 @@ import hashlib
 import json
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from apc_common.errors import describe
@@ -130,4 +131,44 @@ def check_retained(state: dict[str, Any], sup: Supervisor, source: str, state_di
         sup.core.check_retained(kept.core)
     except (ValueError, KeyError) as err:
         raise ValueError(f"{source}: {err}{fix}") from None
+    return kept
+
+
+def retained_state(sup: Supervisor) -> dict[str, Any]:
+    """What `sup` retains (written every scan, fsynced when it changed)."""
+    return RetainedSupervisor(
+        format="apc-retained/1", plant_id=sup.config.plant_id, mode=sup.mode,
+        setpoints=sup.setpoints.tolist(), manual_outputs=sup.manual_outputs.tolist(),
+        last_command=sup.last_command.tolist(), has_command=sup.has_command,
+        ftcs_enabled=sup.core.ftcs_enabled, fingerprint=sup.fingerprint, core=sup.core.retained_state(),
+        alarms=sup.alarms.retained_state(), limits=sup.limits.retained(), cv_enabled=sup.limits.cv_enabled.tolist(),
+        mv_in_service=sup.limits.mv_in_service.tolist(), last_seq=sup.last_seq, last_t_s=sup.last_t_s,
+    ).model_dump()
+
+
+def restore(sup: Supervisor, state: dict[str, Any], source: str, state_dir: str) -> RetainedSupervisor:
+    """Restore after a restart. Raises ValueError, naming `source` (the file) and the fix, if the
+    state does not fit this configuration (service.scan.retained.check_retained), changing nothing.
+    Returns the state as validated; the controller resumes in manual, or in fallback (no fresh data)."""
+    kept = check_retained(state, sup, source, state_dir)
+    sup.limits.restore(kept.limits or {})
+    if kept.alarms is not None:
+        sup.alarms.restore(kept.alarms, "manual" if kept.mode == "manual" else "fallback")
+    sup.core.restore(kept.core)
+    if kept.cv_enabled is not None:
+        sup.limits.cv_enabled[:] = kept.cv_enabled
+    if kept.mv_in_service is not None:
+        sup.limits.mv_in_service[:] = kept.mv_in_service
+    last = np.asarray(kept.last_command, dtype=float)
+    sup.limits.mv_held[:] = last  # an MV out of service was held at its last command
+    sup.push_limits()
+    sup.setpoints = np.asarray(kept.setpoints, dtype=float)
+    sup.manual_outputs = sup.core.clip_command(np.asarray(kept.manual_outputs, dtype=float))
+    sup.last_command = sup.core.clip_command(last)
+    out = ~sup.limits.mv_in_service  # an MV out of service: its manual output is its held value
+    sup.manual_outputs[out] = sup.last_command[out]
+    sup.has_command = kept.has_command
+    sup.core.set_ftcs(sup.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
+    sup.modes.restored(kept.mode)
+    sup.core.start_settling()
     return kept

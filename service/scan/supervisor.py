@@ -34,7 +34,7 @@ from service.scan.limits import LimitBook
 from service.scan.modes import Mode, ModeArbiter
 from service.scan.operations import Operations, Reply
 from service.scan.requests import Role, parse_op
-from service.scan.retained import RetainedSupervisor, check_retained, fingerprint
+from service.scan.retained import RetainedSupervisor, fingerprint, restore, retained_state
 from service.scan.status import ScanStatus
 from service.scan.stream import Accepted, SampleStream
 
@@ -359,50 +359,18 @@ class Supervisor:
         ).model_dump()
 
     def retained_state(self) -> dict[str, Any]:
-        return RetainedSupervisor(
-            format="apc-retained/1", plant_id=self.config.plant_id, mode=self.mode,
-            setpoints=self.setpoints.tolist(), manual_outputs=self.manual_outputs.tolist(),
-            last_command=self.last_command.tolist(), has_command=self.has_command,
-            ftcs_enabled=self.core.ftcs_enabled, fingerprint=self.fingerprint, core=self.core.retained_state(),
-            alarms=self.alarms.retained_state(),
-            limits=self.limits.retained(), cv_enabled=self.limits.cv_enabled.tolist(),
-            mv_in_service=self.limits.mv_in_service.tolist(),
-            last_seq=self.last_seq, last_t_s=self.last_t_s,
-        ).model_dump()
+        return retained_state(self)
 
     def restore(self, state: dict[str, Any], source: str = "retained state",
                 state_dir: str = "DIR") -> RetainedSupervisor:
-        """Restore after a restart. Raises ValueError, naming `source` (the file) and the fix, if the
-        state does not fit this configuration (service.scan.retained.check_retained), changing nothing.
-        Returns the state as validated; the controller resumes in manual, or in fallback (no fresh data)."""
-        kept = check_retained(state, self, source, state_dir)
-        self.limits.restore(kept.limits or {})
-        if kept.alarms is not None:
-            self.alarms.restore(kept.alarms, "manual" if kept.mode == "manual" else "fallback")
-        self.core.restore(kept.core)
-        if kept.cv_enabled is not None:
-            self.limits.cv_enabled[:] = kept.cv_enabled
-        if kept.mv_in_service is not None:
-            self.limits.mv_in_service[:] = kept.mv_in_service
-        last = np.asarray(kept.last_command, dtype=float)
-        self.limits.mv_held[:] = last  # an MV out of service was held at its last command
-        self.push_limits()
-        self.setpoints = np.asarray(kept.setpoints, dtype=float)
-        self.manual_outputs = self.core.clip_command(np.asarray(kept.manual_outputs, dtype=float))
-        self.last_command = self.core.clip_command(last)
-        out = ~self.limits.mv_in_service  # an MV out of service: its manual output is its held value
-        self.manual_outputs[out] = self.last_command[out]
-        self.has_command = kept.has_command
-        self.core.set_ftcs(self.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
-        self.modes.restored(kept.mode)
-        self.core.start_settling()
-        return kept
+        """Restore after a restart (service.scan.retained.restore); raises ValueError naming `source` (the file)
+        and the fix, changing nothing, if the state does not fit this configuration."""
+        return restore(self, state, source, state_dir)
 
     def restore_hot(self, state: dict[str, Any], source: str = "replica") -> None:
-        """Follow a primary's state (a hot standby, service.availability.standby): checked as `restore` checks a
-        restart's, but the mode in force and the stream position are kept, since the standby holds
-        every sample since that state and catches the core up on them (`scan`) before it commands.
-        A state of the wrong shape or fingerprint raises ValueError and changes nothing."""
+        """Follow a primary's state (a hot standby): checked as `restore` checks a restart's, but the mode in
+        force and the stream position are kept, since the standby holds every sample since that state and
+        catches the core up on them (`scan`) before it commands. Raises ValueError, changing nothing."""
         kept = self.restore(state, source)  # raises ValueError (naming the field)
         self.modes.followed(kept.mode)
         self.stream.restart_at(-1 if kept.last_seq is None else kept.last_seq,
