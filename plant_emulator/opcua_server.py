@@ -141,8 +141,8 @@ class OpcuaPlant:
             await self.server.write_attribute_value(node.nodeid, value)
 
 
-async def serve(args: argparse.Namespace, plant: ScenarioPlant, plant_id: str) -> tuple[int, OpcuaPlant]:
-    """Run the scenario on an OPC UA server until it ends or a signal arrives."""
+async def _server(args: argparse.Namespace, plant_id: str) -> Any:
+    """The OPC UA server the flags ask for: endpoint, security policies, users, certificate, trust list."""
     from asyncua import Server, ua
     from asyncua.crypto.permission_rules import User, UserRole
     from asyncua.crypto.truststore import TrustStore
@@ -175,6 +175,12 @@ async def serve(args: argparse.Namespace, plant: ScenarioPlant, plant_id: str) -
         await store.load()
         options = CertificateValidatorOptions.TRUSTED | CertificateValidatorOptions.TIME_RANGE
         server.set_certificate_validator(CertificateValidator(options, store))
+    return server
+
+
+async def serve(args: argparse.Namespace, plant: ScenarioPlant, plant_id: str) -> tuple[int, OpcuaPlant]:
+    """Run the scenario on an OPC UA server until it ends or a signal arrives."""
+    server = await _server(args, plant_id)
     space = OpcuaPlant(server, plant, plant_id)
     await space.build()
     stop = asyncio.Event()

@@ -25,6 +25,7 @@ import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -105,6 +106,21 @@ def _stats(ms: np.ndarray) -> dict[str, float]:
             "max_ms": round(float(ms.max()), 2)}
 
 
+def _latencies(up_ms: list[float], puts: list[float], writes: np.ndarray, tags: int,
+               burst_ms: list[float]) -> dict[str, Any]:
+    """Each way's latency: a sample's arrival after its DCS time stamp, a command's last write acknowledged
+    after its put (each command's writes come between its put and the next: commands are a second apart)."""
+    down_ms = []
+    for k, t_put in enumerate(puts):
+        t_next = puts[k + 1] if k + 1 < len(puts) else np.inf
+        mine = writes[(writes >= t_put) & (writes < t_next)]
+        if mine.size == tags:
+            down_ms.append((mine.max() - t_put) * 1e3)
+    warm = slice(2, None)  # the first samples include the bridge's and the session's start
+    return {"dcs_to_zenoh": _stats(np.array(up_ms[warm])), "zenoh_to_dcs_write": _stats(np.array(down_ms[warm])),
+            "dcs_own_writes": _stats(np.array(burst_ms[warm]))}
+
+
 def run_bench(tags: int, samples: int, as_json: bool) -> int:
     endpoint, zport = f"opc.tcp://127.0.0.1:{_free_port()}/bench/", _free_port()
     dcs = Dcs(endpoint, tags)
@@ -140,18 +156,8 @@ def run_bench(tags: int, samples: int, as_json: bool) -> int:
             bridge.terminate()
             bridge.wait(10)
             dcs.stop.set()
-    writes = np.array(dcs.write_times)
-    # Each command's writes come between its put and the next (commands are a second apart).
-    down_ms = []
-    for k, t_put in enumerate(puts):
-        t_next = puts[k + 1] if k + 1 < len(puts) else np.inf
-        mine = writes[(writes >= t_put) & (writes < t_next)]
-        if mine.size == tags:
-            down_ms.append((mine.max() - t_put) * 1e3)
-    warm = slice(2, None)  # the first samples include the bridge's and the session's start
-    result = {"tags": tags, "samples": len(up_ms), "dcs_to_zenoh": _stats(np.array(up_ms[warm])),
-              "zenoh_to_dcs_write": _stats(np.array(down_ms[warm])),
-              "dcs_own_writes": _stats(np.array(dcs.burst_ms[warm]))}
+    result = {"tags": tags, "samples": len(up_ms)} | _latencies(up_ms, puts, np.array(dcs.write_times), tags,
+                                                             dcs.burst_ms)
     if as_json:
         print(json.dumps(result))
         return 0

@@ -202,6 +202,17 @@ def identify(u: np.ndarray, y: np.ndarray, poles: list[list[complex]], noise_pol
             f"{np.max(np.abs(np.linalg.eigvals(phi_n))):.4g}); use fewer or different noise poles"
         )
 
+    best = _reduce(phi, gamma, c, k, u, y, order, report)
+    n, pr, gr, cr, kr, ve = best
+    report["order"] = n
+    return Estimate(pr, gr, cr, kr, ve, report)
+
+
+def _reduce(phi: np.ndarray, gamma: np.ndarray, c: np.ndarray, k: np.ndarray, u: np.ndarray, y: np.ndarray,
+            order: int | None, report: dict) -> tuple:
+    """Balanced truncation to `order`, else to the AIC minimiser among the reductions whose Φ and Φ − KC
+    are stable; (n, Φ, Γ, C, K, Ve). The Hankel singular values and the table go in `report`."""
+    m = u.shape[1]
     (_, _, _, _), hsv = truncate(phi, gamma, c, k)
     report["hankel_singular_values"] = [float(f"{s:.6g}") for s in hsv[:30]]
     candidates = [order] if order is not None else list(range(1, hsv.size + 1))
@@ -219,6 +230,4 @@ def identify(u: np.ndarray, y: np.ndarray, poles: list[list[complex]], noise_pol
     report["orders"] = table
     if best is None:
         raise ValueError(f"gobf: no reduction with a stable Φ among orders {candidates}")
-    _, n, pr, gr, cr, kr, ve = best
-    report["order"] = n
-    return Estimate(pr, gr, cr, kr, ve, report)
+    return best[1:]

@@ -188,19 +188,7 @@ class Bridge:
                 self.connected, self.last_error = True, ""
             self._opened = True
             self._event("server_connected", "INFO", detail=o.endpoint)
-            tick = self.config.period_wall_s / 4
-            while not stop.is_set():
-                if not lost.empty():
-                    raise SessionLostError(repr(lost.get_nowait()))
-                try:
-                    payload = await asyncio.wait_for(commands.get(), timeout=tick)
-                except TimeoutError:
-                    payload = None
-                if payload is not None:
-                    await self._command(client, payload)
-                expired = self.assembler.expire(time.time())
-                if expired is not None:
-                    self._publish(expired)
+            await self._serve(client, stop, commands, lost)
         finally:
             with self._lock:
                 self.connected = False
@@ -209,6 +197,24 @@ class Bridge:
             # When the server is gone already there is nothing to close politely.
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(client.disconnect(), timeout=self.config.opcua.request_timeout_s)
+
+    async def _serve(self, client: Client, stop: asyncio.Event, commands: asyncio.Queue[bytes],
+                     lost: asyncio.Queue[Exception]) -> None:
+        """The open session: write each command as it arrives, send out a sample its silent outputs left
+        incomplete once a period has passed; raises SessionLostError when the session ends."""
+        tick = self.config.period_wall_s / 4
+        while not stop.is_set():
+            if not lost.empty():
+                raise SessionLostError(repr(lost.get_nowait()))
+            try:
+                payload = await asyncio.wait_for(commands.get(), timeout=tick)
+            except TimeoutError:
+                payload = None
+            if payload is not None:
+                await self._command(client, payload)
+            expired = self.assembler.expire(time.time())
+            if expired is not None:
+                self._publish(expired)
 
     async def _command(self, client: Client, payload: bytes) -> None:
         # Decoding, the sample gate (never written: computed from data too old), the epoch fence (an older
