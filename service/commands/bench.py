@@ -27,7 +27,7 @@ from apc_common.model import InnovationsModel
 from service.commands.fleet_bench import run_fleet_bench
 from service.core.controller import ControlCore
 from service.core.mpc import Mpc, MpcConfig, MpcStatus
-from service.core.qpsolvers import PRIMAL_TOL
+from service.core.qpsolvers import PRIMAL_TOL, SOLVERS
 from service.core.synthetic import csth_like, scp_like
 
 
@@ -99,7 +99,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     parser.add_argument("--scans", type=int, default=None, help="core: scans per size (default 3000; at least "
                         "2000); fleet: scans per controller (default 60)")
-    parser.add_argument("--solver", choices=["daqp", "osqp"], default="daqp",
+    parser.add_argument("--solver", choices=list(SOLVERS), default="daqp",
                         help="the QP solver to measure (default daqp, the product's default)")
     parser.add_argument("--controllers", type=int, default=10, help="fleet: controllers and plants (default 10)")
     parser.add_argument("--workers", type=int, default=2, help="fleet: the scheduler's scan workers (default 2)")

@@ -25,7 +25,7 @@ from apc_common.model import InnovationsModel
 from service.core.divergence import GuardConfig
 from service.core.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation
 from service.core.qp import CondensedQp, QpInstance, QpProblem, Scaling, condense, condition
-from service.core.qpsolvers import DaqpSolver, OsqpSolver, QpSolver, QpSolverName
+from service.core.qpsolvers import SOLVERS, QpSolver, QpSolverName
 
 
 class MpcStatus(StrEnum):
@@ -220,11 +220,11 @@ class Mpc:
             prob = self.prob if all(key) else replace(self.prob, we=self.prob.we * self._enabled)
             qp = condense(self.aug, prob)
             scale, h, a = condition(qp)
-            solver: QpSolver = (DaqpSolver(h, a, prob.max_iter) if prob.solver == "daqp"
-                                else OsqpSolver(h, a, prob.max_iter, prob.eps))
+            solver = SOLVERS[prob.solver].build(h, a, prob.max_iter, prob.eps)
             self._variants[key] = _Variant(qp, scale, solver)
         variant = self._variants[key]
         self._qp, self._scale, self._solver = variant.qp, variant.scale, variant.solver
+        self._warm_start = SOLVERS[self.prob.solver].warm_start
 
     @property
     def outputs_enabled(self) -> np.ndarray:
@@ -342,7 +342,7 @@ class Mpc:
             self._a_low[self._low_rows] = self._y_low_rows - qp.psi_low @ z
         var, row = self._scale.var, self._scale.row
         warm = None
-        if self._plan is not None and isinstance(self._solver, OsqpSolver):
+        if self._plan is not None and self._warm_start:
             warm = self._warm / var
         out = self._solver.solve(self._f * var, self._x_low / var, self._x_high / var,
                                  self._a_low * row, self._a_high * row, warm)

@@ -16,7 +16,9 @@ a_low ≤ Ax ≤ a_high) and return a `QpOutcome`; the caller maps x back and gu
 from __future__ import annotations
 
 import time
-from typing import Literal, NamedTuple, Protocol
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, NamedTuple, Protocol, get_args
 
 import daqp
 import numpy as np
@@ -109,3 +111,25 @@ class OsqpSolver:
         solve_s = time.perf_counter() - t0
         ok = res.info.status_val in _OSQP_USABLE and res.x is not None
         return QpOutcome(res.x if ok else None, res.info.status, int(res.info.iter), solve_s)
+
+
+@dataclass(frozen=True)
+class SolverKind:
+    """One QP backend: how to build it on (H, A) with the controller's settings, whether it takes the
+    previous plan as a starting point (`warm_start`: DAQP keeps its active set in its own workspace, OSQP
+    takes x), and what to tell an engineer when it finds no solution at the operating point."""
+
+    build: Callable[[np.ndarray, np.ndarray, int, float], QpSolver]
+    warm_start: bool
+    exact: bool
+    no_solution_hint: str = ""
+
+
+# Every backend, by the name `[controller] solver` gives (the table qpsolvers and OSQP keep of theirs).
+SOLVERS: dict[str, SolverKind] = {
+    "daqp": SolverKind(lambda h, a, max_iter, _eps: DaqpSolver(h, a, max_iter), warm_start=False, exact=True),
+    "osqp": SolverKind(lambda h, a, max_iter, eps: OsqpSolver(h, a, max_iter, eps), warm_start=True, exact=False,
+                       no_solution_hint='OSQP does that with CV limits (y_low/y_high, [limits.variables]) on some '
+                                        'plants: the default solver = "daqp" solves them (docs/mpc.md)'),
+}
+assert set(SOLVERS) == set(get_args(QpSolverName)), "every solver name has its record"

@@ -41,6 +41,7 @@ from apc_common.model import InnovationsModel
 from apc_common.wire import Command, Keys, Truth, WireError, decode, encode
 from service.config import ConfigError, ServiceConfig
 from service.core.mpc import MpcStatus
+from service.core.qpsolvers import SOLVERS
 from service.edge.traces import make_sink
 from service.runtime.eventlog import EventLog
 from service.runtime.pairing import Pairing, Unpaired
@@ -50,6 +51,7 @@ from service.runtime.statewriter import StateWriter
 from service.scan.events import Restarted, ScanError, WatchdogStall
 from service.scan.intake import Freshness, MeasurementInbox
 from service.scan.requests import ROLE_RANK, Role, parse_op
+from service.scan.status import RuntimeStatus, StatusReply
 from service.scan.supervisor import ScanOutcome, Supervisor
 from service.scan.trace import ScanTrace, scan_trace, trace_event
 
@@ -62,10 +64,9 @@ def check_first_move(cfg: ServiceConfig, model: InnovationsModel) -> None:
     sup = Supervisor(cfg, model)
     result = sup.core.scan(model.y0.copy(), sup.setpoints, 0.0)
     if result.mpc is not None and result.mpc.status is MpcStatus.FALLBACK:
-        hint = ('; OSQP does that with CV limits (y_low/y_high, [limits.variables]) on some plants: the default '
-                'solver = "daqp" solves them (docs/mpc.md)' if cfg.controller.solver == "osqp" else "")
+        hint = SOLVERS[cfg.controller.solver].no_solution_hint
         raise ConfigError(f"{cfg.source} [controller]: the solver found no solution at the operating point "
-                          f"({result.mpc.solver_status}), so every scan would fall back{hint}")
+                          f"({result.mpc.solver_status}), so every scan would fall back{f'; {hint}' if hint else ''}")
     if not np.all(np.isfinite(result.u)):
         raise ConfigError(f"{cfg.source} [controller]: the first move is not finite")
 
@@ -185,23 +186,27 @@ class Controller:
         self._report(ev)
 
     def _on_status(self, _payload: bytes) -> bytes:
+        """The status reply: the scan's part, this host's runtime figures and the pairing's, one
+        `StatusReply` (service.scan.status) — validated, so no field reaches the wire that the model lacks."""
         # A scan stuck past LOCK_WAIT_S changes nothing meanwhile: the status is read without the lock
         # (the same fields; `watchdog_stalls` tells).
         locked = self.lock.acquire(timeout=self.LOCK_WAIT_S)
         try:
-            status = self.sup.status()
-            status |= self.clock.stats.as_dict()
-            status |= {"watchdog_stalls": self.watchdog_stalls, "restored": self.restored,
-                       "meas_dropped": self.meas_inbox.dropped, "trace_dropped": self.sink.dropped,
-                       "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
-                       "period_s": self.config.period_s, "time_scale": self.time_scale,
-                       "redundancy": self.pairing.status()}
+            scan = self.sup.status()
+            redundancy = self.pairing.status()
         finally:
             if locked:
                 self.lock.release()
-        # Refused on arrival and refused at the scan: one count per reason.
-        status["rejected"] = dict(Counter(status["rejected"]) + Counter(self.meas_inbox.refused()))
-        return json.dumps(status).encode()
+        clock = self.clock.stats.as_dict()
+        runtime = RuntimeStatus(
+            **{k: v for k, v in clock.items() if k != "scans"}, watchdog_stalls=self.watchdog_stalls,
+            restored=self.restored, meas_dropped=self.meas_inbox.dropped, trace_dropped=self.sink.dropped,
+            writer_errors=self.writer.errors, scan_errors=self.scan_errors, period_s=self.config.period_s,
+            time_scale=self.time_scale)
+        # Refused on arrival and refused at the scan: one count per reason; scans: the clock's count.
+        refused = Counter(scan["rejected"]) + Counter(self.meas_inbox.refused())
+        scan |= {"scans": clock["scans"], "rejected": dict(refused)}
+        return StatusReply(**scan, **runtime.model_dump(), redundancy=redundancy).model_dump_json().encode()
 
     def _on_ops(self, payload: bytes, role: Role = "operator", requester: str | None = None) -> bytes:
         # Size cap, parsing and the role check outside the scan lock.
