@@ -9,6 +9,7 @@ for `apc_common.bus` and imports zenoh only when it is called (that is, when a s
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -63,3 +64,14 @@ class ZenohSettings(BaseModel):
         return conf
 
 
+def zenoh_from_environment(table: dict[str, Any], env: Mapping[str, str]) -> dict[str, Any]:
+    """A [zenoh] table with the deployment's environment overrides: APC_ZENOH_CONNECT and APC_ZENOH_LISTEN
+    (comma-separated endpoints), APC_ZENOH_MODE."""
+    zenoh = dict(table)
+    if "APC_ZENOH_CONNECT" in env:
+        zenoh["connect"] = [e for e in env["APC_ZENOH_CONNECT"].split(",") if e]
+    if "APC_ZENOH_LISTEN" in env:
+        zenoh["listen"] = [e for e in env["APC_ZENOH_LISTEN"].split(",") if e]
+    if "APC_ZENOH_MODE" in env:
+        zenoh["mode"] = env["APC_ZENOH_MODE"]
+    return zenoh

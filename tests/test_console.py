@@ -7,6 +7,8 @@ router is tests/test_console_hil.py."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -323,3 +325,15 @@ def test_a_shelve_reason_is_one_line_of_printable_text_with_a_visible_character(
     ok = parse_op(json.dumps({"op": "shelve_alarm", "alarm": "a1", "duration_s": 60,
                               "reason": "Ventil in Wartung, Auftrag #4711 \u2013 ok"}).encode())
     assert ok.request is not None and ok.request.reason.endswith("\u2013 ok")
+
+
+def test_the_console_knows_the_built_in_plant_id_without_loading_the_configuration() -> None:
+    """`apc ctl` without --config uses the built-in configuration's plant id, which it keeps itself so as
+    not to import the configuration (and with it the numeric core) on every call."""
+    from service.config import ServiceConfig
+
+    assert ServiceConfig.builtin_csth().plant_id == ctl.BUILTIN_PLANT_ID
+    code = ("import sys, service.cli as c; c.build_parser('ctl'); "
+            "print(sorted(m for m in sys.modules if m.startswith(('scipy', 'service.core', 'service.config'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

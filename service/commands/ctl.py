@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -46,10 +47,11 @@ from pydantic import ValidationError
 from apc_common.argtypes import option_default, positive_float
 from apc_common.bus import Bus, BusError, Inbox, add_zenoh_arguments, zenoh_settings_from_args
 from apc_common.wire import Keys
-from apc_common.zenoh_settings import ZenohSettings
-from service.config import ConfigError, load_config
-from service.scan.events import event_text, parse_record
+from apc_common.zenoh_settings import ZenohSettings, zenoh_from_environment
 from service.scan.requests import CONSOLE, REQUIRED_ROLE, ROLE_RANK, UsageError
+
+# The built-in configuration's plant id (service.config.ServiceConfig; tests/test_console.py checks it).
+BUILTIN_PLANT_ID = "csth"
 
 EXIT_APPLIED, EXIT_REJECTED, EXIT_USAGE, EXIT_ABSENT, EXIT_NOT_DURABLE, EXIT_NO_ANSWER = 0, 1, 2, 3, 4, 5
 
@@ -288,6 +290,8 @@ def format_event(rec: dict[str, Any]) -> str:
     """One line per event record: its number, plant time, level and text; a kind this client does
     not know is shown with its raw fields."""
     try:
+        from service.scan.events import event_text, parse_record  # the event models (loaded for events only)
+
         text = event_text(parse_record(rec))
     except ValidationError:
         fields = {k: v for k, v in rec.items() if k not in ("id", "kind", "level", "t_s", "scan", "operator_visible")}
@@ -355,13 +359,24 @@ def execute(args: argparse.Namespace, link: Link, keys: Keys) -> int:
     return EXIT_APPLIED
 
 
+def service_keys_and_zenoh(args: argparse.Namespace) -> tuple[Keys, ZenohSettings]:
+    """The service's keys and where its [zenoh] table says it is. Without --config: the built-in
+    configuration's plant id and the environment's overrides, read without loading the configuration (a
+    console call must not import the numeric core: it starts in a fraction of a second)."""
+    if args.config is None:
+        zenoh = ZenohSettings(**zenoh_from_environment({}, os.environ))
+        return Keys(args.plant_id or BUILTIN_PLANT_ID), client_zenoh_settings(zenoh, args)
+    from service.config import load_config  # the whole configuration: its schema needs the core's
+
+    cfg = load_config(args.config)
+    return Keys(args.plant_id or cfg.plant_id, cfg.namespace), client_zenoh_settings(cfg.zenoh, args)
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         request_of(args)  # usage errors before any session opens
-        cfg = load_config(args.config)
-        keys = Keys(args.plant_id or cfg.plant_id, cfg.namespace)
-        settings = client_zenoh_settings(cfg.zenoh, args)
-    except (UsageError, ConfigError, ValueError) as err:
+        keys, settings = service_keys_and_zenoh(args)
+    except (UsageError, ValueError) as err:  # a ConfigError is a ValueError
         print(f"apc ctl: {err}", file=sys.stderr)
         return EXIT_USAGE
     try:

@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 
 from apc_common.errors import describe
 from apc_common.model import InnovationsModel
-from apc_common.zenoh_settings import ZenohSettings
+from apc_common.zenoh_settings import ZenohSettings, zenoh_from_environment
 from service.config.paths import shipped_model_path
 from service.config.sections import (
     AlarmsConfig,
@@ -147,14 +147,7 @@ def load_config(path: Path | None, env: dict[str, str] | None = None) -> Service
                                         for section, name, why in missing))
         if str(data["model"]).startswith(SHIPPED_PREFIX):
             data["model"] = str(shipped_model_path(str(data["model"])[len(SHIPPED_PREFIX):]))
-    zenoh = dict(data.get("zenoh") or {})
-    if "APC_ZENOH_CONNECT" in env:
-        zenoh["connect"] = [e for e in env["APC_ZENOH_CONNECT"].split(",") if e]
-    if "APC_ZENOH_LISTEN" in env:
-        zenoh["listen"] = [e for e in env["APC_ZENOH_LISTEN"].split(",") if e]
-    if "APC_ZENOH_MODE" in env:
-        zenoh["mode"] = env["APC_ZENOH_MODE"]
-    data["zenoh"] = zenoh
+    data["zenoh"] = zenoh_from_environment(data.get("zenoh") or {}, env)
     if "APC_STATE_DIR" in env:
         data["state_dir"] = env["APC_STATE_DIR"]
     try:
