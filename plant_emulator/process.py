@@ -8,7 +8,7 @@ applies it at the next sample. Bad commands are counted and ignored, never fatal
 token `plant/<id>/alive` is held while it runs.
 
 Commands of a hot-standby pair carry an epoch: a command of an older epoch than the newest applied
-is refused (`service.availability.redundancy.EpochFence`), counted, and reported on `plant/<id>/stale` (the
+is refused (the epoch fence of `apc_common.gateway`), counted, and reported on `plant/<id>/stale` (the
 commander that sent it steps down). `plant/<id>/status` answers the counters (JSON): commands
 applied, the fence's `epoch`, `stale_commands`, `steps_with_two_epochs` (steps run on inputs of two
 commanders), `handover_steps` (steps in which two commanders' commands were taken),

@@ -1,6 +1,6 @@
 """One controller's side of a hot-standby pair on the bus: roles, replication, takeover.
 
-`Pair` is what a `daemon.Controller` with `[redundancy] mode = "auto"` holds; the rules are
+`Pair` is the `Pairing` (service.runtime.pairing) of a controller with `[redundancy] mode = "auto"`; the rules are
 `service.availability.redundancy` (pure). Keys (docs/availability.md):
 
 - the primary holds the liveliness token apc/<id>/primary/<instance>, answers apc/<id>/status and

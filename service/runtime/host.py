@@ -79,7 +79,7 @@ class WouldStart(NamedTuple):
 
 
 def would_start(cfg: ServiceConfig) -> WouldStart:
-    """What `apc serve` builds for `cfg` before it opens anything (`daemon.Controller` starts from it)
+    """What `apc serve` builds for `cfg` before it opens anything (`Controller` starts from it)
     — the model, the first move, the supervisor, the retained state restored into it — with nothing
     opened or written. Raises
     ConfigError or ValueError (a ModelFileError is one) with the reason it would not start."""

@@ -10,7 +10,7 @@ The session is supervised: a lost connection (socket closed, the periodic server
 failing, a session timeout) closes it, and the bridge reconnects with exponential back-off.
 A new session forgets every earlier sample, so no command computed before the loss is written.
 Commands of a hot-standby pair carry an epoch: one older than the newest written is never written
-(`service.availability.redundancy.EpochFence`, the emulator's rule), counted as `cmd_stale_epoch` and reported
+(`apc_common.fence.EpochFence` in the gateway, the emulator's rule), counted as `cmd_stale_epoch` and reported
 on `plant/<id>/stale`, so the old commander steps down. Like the emulator it answers
 `plant/<id>/status` with the fence's counters (newest epoch, the published samples — the plant's
 steps — on which each epoch's commands were written): a pair's standby reads there whether the
