@@ -14,7 +14,10 @@ Fault semantics (active for at_s ≤ t_k < at_s + duration_s; no duration_s = pe
   (its current value if there is none);
 - sensor_dropout: the measurement is absent from the sample;
 - actuator_bias: adds `magnitude` to the true input, not to the command;
-- disturbance_step: adds `magnitude` to the disturbance.
+- disturbance_step: adds `magnitude` to the disturbance;
+- disturbance_ramp: adds a linear change of `magnitude` over `ramp_s` seconds to the disturbance,
+  then holds it: over the step from t_k the offset is magnitude · min(1, (t_k − at_s + T) / ramp_s),
+  the ramp's value at the step's end (so ramp_s = T is a step; a slow load drift is a long ramp).
 """
 
 from __future__ import annotations
@@ -129,10 +132,25 @@ class DisturbanceStep(_Fault):
     magnitude: Finite
 
 
+class DisturbanceRamp(_Fault):
+    """A load that drifts: the disturbance changes linearly by `magnitude` over `ramp_s` seconds
+    from at_s, then holds (until duration_s, if given, from at_s)."""
+
+    kind: Literal["disturbance_ramp"]
+    magnitude: Finite
+    ramp_s: Finite = Field(gt=0)
+
+    def fraction(self, t_s: float, sample_time_s: float) -> float:
+        """Share of `magnitude` in force over the step from t_s: the ramp's value at the step's end."""
+        return min(1.0, (t_s - self.at_s + sample_time_s) / self.ramp_s)
+
+
 Fault = Annotated[
-    SensorBias | SensorFreeze | SensorDropout | ActuatorBias | DisturbanceStep, Field(discriminator="kind")
+    SensorBias | SensorFreeze | SensorDropout | ActuatorBias | DisturbanceStep | DisturbanceRamp,
+    Field(discriminator="kind"),
 ]
 SENSOR_FAULTS = (SensorBias, SensorFreeze, SensorDropout)
+DISTURBANCE_FAULTS = (DisturbanceStep, DisturbanceRamp)
 
 
 class Scenario(BaseModel):
@@ -285,7 +303,7 @@ class ScenarioPlant:
         self.rate_limited += int(limited.sum())
         t = self.t_s
         bias = self._offsets(ActuatorBias, self.spec.input_names, t)
-        d_offset = self._offsets(DisturbanceStep, self.spec.disturbance_names, t)
+        d_offset = self._offsets(DISTURBANCE_FAULTS, self.spec.disturbance_names, t)
         true_input, _ = clip_to_ranges(self.spec, command + bias)
         self.plant.step(true_input, d_offset)
         self._command, self._true_input = command, true_input
@@ -309,11 +327,12 @@ class ScenarioPlant:
             raise ValueError(f"u: shape {vec.shape}, expected {self._command.shape}")
         return vec
 
-    def _offsets(self, kind: type[_Fault], names: tuple[str, ...], t: float) -> np.ndarray:
+    def _offsets(self, kind: type[_Fault] | tuple[type[_Fault], ...], names: tuple[str, ...], t: float) -> np.ndarray:
         out = np.zeros(len(names))
         for f in self.scenario.faults:
             if isinstance(f, kind) and f.active(t):
-                out[names.index(f.signal)] += f.magnitude
+                share = f.fraction(t, self.sample_time_s) if isinstance(f, DisturbanceRamp) else 1.0
+                out[names.index(f.signal)] += share * f.magnitude  # type: ignore[attr-defined]
         return out
 
     def _make_sample(self) -> Sample:

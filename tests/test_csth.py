@@ -23,11 +23,11 @@ from plant_emulator.csth.tables import level_cm_to_ma, level_ma_to_cm, temperatu
 ZERO = np.zeros(1)
 
 
-def run(p: CsthPlant, n: int, u=None, d=0.0, true: bool = True) -> np.ndarray:
+def run(p: CsthPlant, n: int, u=None, d=0.0, true: bool = True, cold=None) -> np.ndarray:
     u = p.spec.nominal_inputs if u is None else np.asarray(u, dtype=float)
     out = np.empty((n, 4))
     for i in range(n):
-        p.step(u, np.array([d]))
+        p.step(u, np.array([d] if cold is None else [d, cold]))
         out[i] = p.measure()[1 if true else 0]
     return out
 
@@ -70,21 +70,22 @@ def test_spec_seed():
     assert s.input_names == ("level_setpoint", "steam_valve")
     assert s.output_names == ("level", "temperature")
     assert s.measurement_names == ("level", "temperature", "cold_water_flow", "hot_water_flow")
-    assert s.disturbance_names == ("hot_water_setpoint",)
-    assert all(sig.unit == "mA" for sig in s.inputs + s.outputs + s.extras + s.disturbances)
+    assert s.disturbance_names == ("hot_water_setpoint", "cold_water_temperature")
+    assert all(sig.unit == "mA" for sig in s.inputs + s.outputs + s.extras + s.disturbances[:1])
+    assert s.disturbances[1].unit == "°C" and s.disturbances[1].nominal == 24.0
     for sig in s.inputs + s.outputs + s.extras + s.disturbances:
         assert sig.low <= sig.nominal <= sig.high, sig
     np.testing.assert_allclose(s.nominal_outputs, [12.0, 11.0], atol=1e-9)
     meas, true = p.measure()
     assert meas.shape == true.shape == (4,)
     np.testing.assert_allclose(true, [12.0, 11.0, s.extras[0].nominal, 7.0], atol=1e-9)
-    np.testing.assert_allclose(p.disturbances(), [7.0])
+    np.testing.assert_allclose(p.disturbances(), [7.0, 24.0])
 
 
 def test_spec_published():
     p = CsthPlant(CsthConfig(preset="published", noise="off"))
     assert p.spec.input_names == ("level_setpoint", "temperature_setpoint")
-    assert p.spec.disturbance_names == ("hot_water_valve",)
+    assert p.spec.disturbance_names == ("hot_water_valve", "cold_water_temperature")
     np.testing.assert_allclose(p.spec.nominal_inputs, [12.0, 10.5])
 
 
@@ -251,7 +252,24 @@ def test_hot_water_setpoint_step_new_steady_state():
         y[-1], [12.0, float(temperature_c_to_ma(t_c)), tables.CW_METER_TABLE(valve), 8.0], atol=1e-4
     )
     assert t_c - eq.temperature_c == pytest.approx(4.2, abs=0.1)
-    np.testing.assert_allclose(p.disturbances(), [8.0])
+    np.testing.assert_allclose(p.disturbances(), [8.0, 24.0])
+
+
+def test_cold_water_supply_temperature_new_steady_state():
+    """The cold-water side's load: the supply 5 °C warmer, steam held. The volumes do not see it, so the
+    flows stay; the energy balance alone (CSTH.md, solved here apart from the plant) gives the tank's new
+    temperature."""
+    p = CsthPlant(CsthConfig(noise="off"))
+    eq = p.eq
+    y = run(p, 2000, cold=5.0)
+    f_hw = 0.1111e-3
+    f_cw = eq.f_out_m3_s - f_hw
+    w = tables.STEAM_TABLE(eq.steam_valve_ma)
+    e = (w + f_cw * tables.energy_density(29) + f_hw * tables.energy_density(50)) / eq.f_out_m3_s
+    t_c = inv(tables.energy_density, e, 20, 80)
+    np.testing.assert_allclose(y[-1, :2], [12.0, float(temperature_c_to_ma(t_c))], atol=1e-4)
+    assert t_c - eq.temperature_c == pytest.approx(5.0 * f_cw / eq.f_out_m3_s, abs=0.1)
+    np.testing.assert_allclose(p.disturbances(), [7.0, 29.0])
 
 
 def test_published_temperature_loop_tracks_setpoint():

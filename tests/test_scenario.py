@@ -103,6 +103,36 @@ def test_disturbance_step_adds_to_disturbance() -> None:
     assert s[3].true_outputs["y"] == pytest.approx(0.3)
 
 
+def test_disturbance_ramp_changes_linearly_then_holds() -> None:
+    """T = 2 s, a ramp of 3 over 6 s from 4 s: over the steps from t = 4, 6, 8 the value at the step's end
+    (1, 2, 3), then held; over the steps before 4 s nothing."""
+    plant, s = fake_run(
+        [{"kind": "disturbance_ramp", "signal": "d", "at_s": 4, "ramp_s": 6, "magnitude": 3.0}], [1.0] * 6
+    )
+    assert [d for _, d in plant.steps] == pytest.approx([0.0, 0.0, 1.0, 2.0, 3.0, 3.0])
+    assert [x.disturbances["d"] for x in s[1:]] == pytest.approx([0.0, 0.0, 1.0, 2.0, 3.0, 3.0])
+
+
+def test_a_ramp_over_one_sample_is_a_step() -> None:
+    ramp, _ = fake_run(
+        [{"kind": "disturbance_ramp", "signal": "d", "at_s": 4, "ramp_s": 2, "magnitude": -0.7}], [1.0] * 4)
+    step, _ = fake_run([{"kind": "disturbance_step", "signal": "d", "at_s": 4, "magnitude": -0.7}], [1.0] * 4)
+    assert ramp.steps == step.steps
+
+
+def test_a_ramp_needs_a_disturbance_and_a_positive_ramp_time() -> None:
+    base = {"plant": {"kind": "csth", "duration_s": 100}}
+    ok = parse_scenario(base | {"faults": [{"kind": "disturbance_ramp", "signal": "cold_water_temperature",
+                                            "at_s": 10, "ramp_s": 50, "magnitude": 2.0}]})
+    assert ok.faults[0].ramp_s == 50
+    with pytest.raises(ScenarioError, match="ramp_s"):
+        parse_scenario(base | {"faults": [{"kind": "disturbance_ramp", "signal": "hot_water_setpoint",
+                                           "at_s": 10, "ramp_s": 0, "magnitude": 1.0}]})
+    with pytest.raises(ScenarioError, match="is not a disturbance"):
+        parse_scenario(base | {"faults": [{"kind": "disturbance_ramp", "signal": "level", "at_s": 10,
+                                           "ramp_s": 5, "magnitude": 1.0}]})
+
+
 def test_sensor_freeze_holds_last_value_before_the_fault() -> None:
     _, s = fake_run(
         [{"kind": "sensor_freeze", "signal": "y", "at_s": 4, "duration_s": 4}], [1.0, 2.0, 3.0, 4.0, 5.0]

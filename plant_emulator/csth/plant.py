@@ -40,17 +40,23 @@ from plant_emulator.csth.tables import (
     TEMPERATURE_MA,
     VOLUME_TO_CM,
     VOLUME_TO_LEVEL_MA,
+    energy_density,
     hw_flow_to_ma,
 )
 from plant_emulator.csth.tank import (
     CW_VALVE_DELAY_S,
     CW_VALVE_TAU_S,
+    E_COLD,
     OUTLET_DELAY_S,
+    T_COLD_C,
     TEMPERATURE_SENSOR_DELAY_S,
     V_MAX_M3,
     V_MIN_M3,
     tank_rhs,
 )
+
+# The cold-water supply temperature a scenario may move (a load on the cold-water side), °C.
+COLD_WATER_RANGE_C = (5.0, 45.0)
 
 
 class _PI:
@@ -77,19 +83,19 @@ class _PI:
 
 def _tank_step(v: float, h: float, z: float, u_del: float, w: float, f_hw: float, ed0: float, ed1: float,
                ed_now: float, d_cw: float, lag_h: float, lag_f: float, dt: float,
-               drain_scale: float) -> tuple[float, float, float]:
+               drain_scale: float, e_cold: float) -> tuple[float, float, float]:
     """One internal step of the tank: RK4 on V and H with the cold-water valve's lag exact (toward the
     command issued 1 s ago) and the outlet energy density delayed half a step (ed0 → ed1); overflow and
-    the volume floor. Returns (V, H, valve position)."""
+    the volume floor; e_cold the cold water's energy density. Returns (V, H, valve position)."""
     half, cwf_tab, rhs = 0.5 * dt, CW_FLOW_TABLE, tank_rhs
     z_h = u_del + (z - u_del) * lag_h
     z_f = u_del + (z - u_del) * lag_f
     fc0, fch, fc1 = cwf_tab(z + d_cw), cwf_tab(z_h + d_cw), cwf_tab(z_f + d_cw)
     edh = 0.5 * (ed0 + ed1)
-    k1v, k1h = rhs(v, fc0, f_hw, w, ed0, drain_scale)
-    k2v, k2h = rhs(v + half * k1v, fch, f_hw, w, edh, drain_scale)
-    k3v, k3h = rhs(v + half * k2v, fch, f_hw, w, edh, drain_scale)
-    k4v, k4h = rhs(v + dt * k3v, fc1, f_hw, w, ed1, drain_scale)
+    k1v, k1h = rhs(v, fc0, f_hw, w, ed0, drain_scale, e_cold)
+    k2v, k2h = rhs(v + half * k1v, fch, f_hw, w, edh, drain_scale, e_cold)
+    k3v, k3h = rhs(v + half * k2v, fch, f_hw, w, edh, drain_scale, e_cold)
+    k4v, k4h = rhs(v + dt * k3v, fc1, f_hw, w, ed1, drain_scale, e_cold)
     v += dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
     h += dt / 6.0 * (k1h + 2.0 * k2h + 2.0 * k3h + k4h)
     if v > V_MAX_M3:  # overflow: the surplus leaves at the tank's energy density
@@ -143,6 +149,7 @@ class CsthPlant:
         self._k = 0  # sample index
         self._dist = 0.0  # stochastic hot-water disturbance (AR state)
         self._d_hw = k.hot_water_nominal_ma  # disturbance in force over the last step
+        self._t_cw, self._e_cold = T_COLD_C, E_COLD  # cold-water supply temperature and energy density
         self._update_measurement()
         self.spec = self._make_spec()
 
@@ -175,7 +182,7 @@ class CsthPlant:
                     "hot_water_flow", ma, hw_flow_to_ma(0.0), hw_flow_to_ma(max(HW_FLOW_M3_S)), eq.hw_flow_ma
                 ),
             ),
-            disturbances=(d,),
+            disturbances=(d, Signal("cold_water_temperature", "°C", *COLD_WATER_RANGE_C, T_COLD_C)),
         )
 
     @property
@@ -210,17 +217,23 @@ class CsthPlant:
         return self._meas.copy(), self._true.copy()
 
     def disturbances(self) -> np.ndarray:
-        return np.array([self._d_hw])
+        return np.array([self._d_hw, self._t_cw])
 
     def _hold_inputs(self, u, d_offset) -> tuple[float, float, float]:
         """Clip this sample's inputs to their ranges and hold them over it; advance the stochastic
-        hot-water disturbance. Returns the level setpoint, the temperature setpoint (used only with
-        the temperature loop closed; otherwise u[1] is the steam valve) and the hot-water disturbance."""
+        hot-water disturbance; d_offset[1], when given, moves the cold-water supply temperature (°C).
+        Returns the level setpoint, the temperature setpoint (used only with the temperature loop
+        closed; otherwise u[1] is the steam valve) and the hot-water disturbance."""
         k = self.constants
         u = np.asarray(u, dtype=float).reshape(-1)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             raise ValueError(f"u: expected 2 finite inputs {self.spec.input_names}, got {u}")
-        d_off = 0.0 if d_offset is None else float(np.asarray(d_offset, dtype=float).reshape(-1)[0])
+        d_vec = np.zeros(1) if d_offset is None else np.asarray(d_offset, dtype=float).reshape(-1)
+        d_off = float(d_vec[0])
+        t_cw = min(max(T_COLD_C + (float(d_vec[1]) if d_vec.size > 1 else 0.0), COLD_WATER_RANGE_C[0]),
+                   COLD_WATER_RANGE_C[1])
+        if t_cw != self._t_cw:  # the table only when the supply moved: the nominal run stays bit for bit
+            self._t_cw, self._e_cold = t_cw, energy_density(t_cw)
         sp_level = min(max(float(u[0]), SETPOINT_RANGE_MA[0]), SETPOINT_RANGE_MA[1])
         sp_temp = min(max(float(u[1]), TEMPERATURE_MA[0]), TEMPERATURE_MA[-1])
         if not k.temperature_loop:
@@ -241,7 +254,7 @@ class CsthPlant:
 
         # Locals for the inner loop (it runs `substeps` times per sample: the plant's whole cost).
         dt = self._dt
-        drain_scale = k.drain_scale
+        drain_scale, e_cold = k.drain_scale, self._e_cold
         dv_noise = LEVEL_NOISE_M3_PER_MA * self._noise.level
         d_cw, n_t = self._noise.cold_water, self._noise.temperature
         eb, ne, n_out, n_meas = self._eb, len(self._eb), self._n_outlet, self._n_meas
@@ -273,7 +286,7 @@ class CsthPlant:
                 steam = t_pi(sp_temp - t_meas)
                 w = steam_tab(steam)
             v, h, z = _tank_step(v, h, z, u_del, w, f_hw, eb[(p - n_out) % ne], eb[(p - n_out + 1) % ne], eb[p], d_cw,
-                                 lag_h, lag_f, dt, drain_scale)
+                                 lag_h, lag_f, dt, drain_scale, e_cold)
             p += 1
             if p == ne:
                 p = 0

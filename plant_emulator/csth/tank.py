@@ -33,8 +33,10 @@ def drain_flow(v_m3: float, drain_scale: float) -> float:
     return drain_scale * 1e-4 * (DRAIN_A * sqrt(DRAIN_B + VOLUME_TO_CM(v_m3)) + DRAIN_C)
 
 
-def tank_rhs(v: float, f_cw: float, f_hw: float, w_kw: float, e_out: float, drain_scale: float):
-    """(dV/dt, dH/dt) of the tank: the published balances, e_out the (delayed) outlet energy density.
+def tank_rhs(v: float, f_cw: float, f_hw: float, w_kw: float, e_out: float, drain_scale: float,
+             e_cold: float = E_COLD):
+    """(dV/dt, dH/dt) of the tank: the published balances, e_out the (delayed) outlet energy density,
+    e_cold the cold water's (the supply at T_COLD_C unless a scenario moves it).
 
     Overflow: at V ≥ V_MAX the surplus inflow leaves as extra outflow (at the outlet's energy density).
     """
@@ -42,4 +44,4 @@ def tank_rhs(v: float, f_cw: float, f_hw: float, w_kw: float, e_out: float, drai
     f_out = drain_flow(v, drain_scale)
     if v >= V_MAX_M3 and f_in > f_out:
         f_out = f_in
-    return f_in - f_out, w_kw + f_cw * E_COLD + f_hw * E_HOT - f_out * e_out
+    return f_in - f_out, w_kw + f_cw * e_cold + f_hw * E_HOT - f_out * e_out

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from plant_emulator.scenario import ActuatorBias, DisturbanceStep, Scenario
+from plant_emulator.scenario import DISTURBANCE_FAULTS, ActuatorBias, Scenario
 
 # Event times are k·T in floating point: "at or after" within this tolerance.
 _TIME_TOL_S = 1e-6
@@ -61,11 +61,11 @@ class IntroducedFault:
 
 
 def introduced_faults(scenario: Scenario, disturbance_hypothesis: bool) -> list[IntroducedFault]:
-    """The scenario's faults as FTCS locations. Disturbance steps count only with the hypothesis on
-    (without it, nothing can isolate them correctly)."""
+    """The scenario's faults as FTCS locations. Disturbance steps and ramps count only with the
+    hypothesis on (without it, nothing can isolate them correctly)."""
     out = []
     for f in scenario.faults:
-        if isinstance(f, DisturbanceStep):
+        if isinstance(f, DISTURBANCE_FAULTS):
             # Steps in several disturbances at once are one event for the FDI: one disturbance
             # isolation on any innovation channel finds them all (one entry, the earliest start).
             seen = [g for g in out if g.type == "disturbance"]
