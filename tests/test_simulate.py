@@ -211,3 +211,47 @@ def test_each_trial_reports_the_compensation_in_force_at_the_end_and_isolations_
     assert iso and all(lo < e["magnitude"] < hi for e in iso for lo, hi in [e["interval_95"]])
     off, _ = sim.study(setup, 2, False, workers=1, progress=False)
     assert all(t["compensation_final"] == {} for t in off["per_trial"])
+
+
+def test_each_trial_carries_the_interval_of_the_compensation_in_force() -> None:
+    """`compensation_interval_95` per trial (issue 29), beside `compensation_final`: one [low, high] per
+    compensation in force that was estimated, centred on it, and the interval of the last estimate that
+    changed it (read again here from the trial's events, a second derivation)."""
+    setup = sim.make_setup(_csth_bias(800, seed=8), model_io.load(ROOT / "models" / "csth.json"))
+    doc, _ = sim.study(setup, 2, True, workers=1, progress=False)
+    for t in doc["per_trial"]:
+        intervals, final = t["compensation_interval_95"], t["compensation_final"]
+        assert "sensor:temperature" in intervals and set(intervals) <= set(final)
+        for key, (low, high) in intervals.items():
+            assert low < final[key] < high and (low + high) / 2 == pytest.approx(final[key])
+    trial0 = sim.trial(setup, 0, ftcs_enabled=True, compare=False)
+    last = [e for e in trial0["events"] if e["kind"] == "compensation_applied"
+            and e["location"] == {"type": "sensor", "signal": "temperature"}][-1]
+    assert doc["per_trial"][0]["compensation_interval_95"]["sensor:temperature"] == pytest.approx(last["interval_95"])
+    off, _ = sim.study(setup, 2, False, workers=1, progress=False)
+    assert all(t["compensation_interval_95"] == {} for t in off["per_trial"])
+
+
+def test_a_config_with_the_disturbance_hypothesis_changes_the_detector_and_the_json_says_so(tmp_path: Path) -> None:
+    """A service config that lists its instruments and sets `disturbance_hypothesis = true` (issue 29:
+    bit for bit the same as without, and the JSON said false): the detector now tests the innovation
+    channels too, and `apc simulate --json` reports the hypothesis in force."""
+    text = (ROOT / "examples" / "csth-service.toml").read_text()
+    listed = 'enabled = ["sensor:level", "sensor:temperature", "actuator:level_setpoint", "actuator:steam_valve"]\n'
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('[plant]\nkind = "csth"\nseed = 7\nduration_s = 900\n\n[[faults]]\n'
+                        'kind = "sensor_bias"\nsignal = "temperature"\nat_s = 500\nmagnitude = 0.4\n')
+    parser = argparse.ArgumentParser()
+    sim.add_arguments(parser)
+    docs = {}
+    for on in (False, True):
+        config = tmp_path / f"service-{on}.toml"
+        ftcs = "[ftcs]\n" + listed + f"disturbance_hypothesis = {str(on).lower()}\n"
+        config.write_text(text.replace("[ftcs]\n", ftcs))
+        out = tmp_path / f"out-{on}.json"
+        args = parser.parse_args(["--scenario", str(scenario), "--config", str(config), "--json", str(out), "--quiet"])
+        assert sim.run(args) == 0
+        docs[on] = json.loads(out.read_text())
+    assert docs[False]["disturbance_hypothesis"] is False and docs[True]["disturbance_hypothesis"] is True
+    glr = {on: next(e["glr"] for e in d["events"] if e["kind"] == "fault_isolated") for on, d in docs.items()}
+    assert set(glr[True]) - set(glr[False]) == {"disturbance:level", "disturbance:temperature"}

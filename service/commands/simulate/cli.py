@@ -60,7 +60,8 @@ def document(settings: SimulationSettings, setup: Setup) -> dict[str, Any]:
     return {
         "scenario": str(settings.scenario), "plant": setup.scenario.plant.kind,
         "controller": settings.controller.value, "ftcs": settings.ftcs,
-        "disturbance_hypothesis": settings.disturbance_hypothesis,
+        # In force: the flag's, or a config's [ftcs] disturbance_hypothesis.
+        "disturbance_hypothesis": setup.ftcs.disturbance_hypothesis,
         "model": str(model_path(settings, setup.scenario, None if settings.config is None
                                 else load_config(settings.config))),
         "config": None if settings.config is None else str(settings.config),

@@ -41,6 +41,7 @@ class ClosedLoopRun:
     held_scans: int = 0
     clipped: int = 0
     compensation_final: dict[str, float] = field(default_factory=dict)  # in force at the end (FTCS on)
+    compensation_interval_95: dict[str, list[float]] = field(default_factory=dict)  # of those estimated
     traces: list[ScanTrace] = field(default_factory=list)
     trace_events: list[TraceEvent] = field(default_factory=list)
     # The divergence guard (service.core.divergence), per scan: s(k) (NaN: it did not look) and the energy of
@@ -100,5 +101,6 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
             s = sp.apply(u)
     run.clipped = sp.clipped
     run.compensation_final = dict(core.ftcs.compensation) if core.ftcs_enabled else {}
+    run.compensation_interval_95 = dict(core.ftcs.compensation_interval_95) if core.ftcs_enabled else {}
     run.formulation_final = core.formulation.value
     return run

@@ -53,6 +53,7 @@ def trial(setup: Setup, index: int, ftcs_enabled: bool, compare: bool) -> dict[s
         "found": {f.key: hit for f, hit in zip(faults, c.found, strict=True)},
         "bias_estimate": c.estimates[0] if faults and c.found[0] else None,
         "held_scans": run.held_scans, "clipped": run.clipped, "compensation_final": run.compensation_final,
+        "compensation_interval_95": run.compensation_interval_95,
         "events": run.events,
     }
     if compare:
