@@ -424,6 +424,31 @@ def test_config_presets_and_errors():
     assert ftcs.fct_threshold == pytest.approx(chi2.ppf(0.99, 22))
 
 
+def test_the_disturbance_hypothesis_with_a_list_of_instruments_tests_every_innovation_channel():
+    """A config that lists its instruments and switches the hypothesis on (issue 29: it changed
+    nothing, bit for bit): the hypothesis adds every innovation channel, and a disturbance step then
+    ends as an innovation offset, not as the sensor compensation the list alone gives."""
+    model = make_model(*MODELS["2x2"])
+    listed = ["sensor:y1", "sensor:y2", "actuator:u1"]
+    keys = {cfg: FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=listed, disturbance_hypothesis=cfg))
+            for cfg in (False, True)}
+    assert keys[False].compensation_interval_95 == {} and keys[False].innovation_offset.keys() == {
+        "disturbance:y1", "disturbance:y2"}
+    energy, _ = window_energy(model, "sensor", 1, WINDOW)
+    b = SNR / np.sqrt(energy)
+    ends = {}
+    for on, ftcs in keys.items():
+        simulate(ftcs, model, 4 * WINDOW, [("disturbance", 1, b, 10)], rng=np.random.default_rng(4))
+        ends[on] = (ftcs.compensation["sensor:y2"], ftcs.innovation_offset["disturbance:y2"])
+    assert ends[False][0] == pytest.approx(b, rel=0.5) and ends[False][1] == 0.0
+    assert ends[True][0] == 0.0 and ends[True][1] == pytest.approx(b, rel=0.5)
+    only = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=["sensor:y1", "disturbance:y2"],
+                                            disturbance_hypothesis=True))
+    assert list(only.glr_locations) == ["sensor:y1", "disturbance:y2"]  # a list that names one: as listed
+    assert list(FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=[], disturbance_hypothesis=True))
+                .glr_locations) == []  # [] stays detection only
+
+
 # ------------------------------------------------------------------------------------------
 # Compensation bounds
 
@@ -577,10 +602,10 @@ if __name__ == "__main__":
 SPIKE_SCAN = 10
 
 
-def spike_then_sensor_bias(model, snr, onset):
+def spike_then_sensor_bias(model, snr, onset, **config):
     """Noise-free but for one spike at scan 10 that opens a window; a y1 bias of snr·σ from
     `onset`. Returns the bias and the events of 3 windows after the onset."""
-    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW))
+    ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, **config))
     b = snr * np.sqrt(model.ve[0, 0])
     spike = 6.0 * np.sqrt(np.diag(model.ve))
     x = np.zeros(model.n)
@@ -629,9 +654,20 @@ def test_fault_hidden_in_a_rejected_window_is_isolated_from_its_onset():
     isolation from there is exact, where one aligned at the alarm (the signature's start missed)
     would be biased."""
     model, onset = make_model(*MODELS["2x2"]), 48
-    b, events = spike_then_sensor_bias(model, 3.0, onset)
+    b, events = spike_then_sensor_bias(model, 3.0, onset, onset_confirmation=False)
     assert [ev.candidate_s for ev in events if ev.kind == "fct_rejected"][:1] == [float(SPIKE_SCAN)]
     assert only_isolation(model, events, b, onset).confirmed_s > SPIKE_SCAN + 2 * WINDOW
+
+
+def test_the_onset_confirmation_keeps_a_fault_the_window_of_a_false_alarm_would_lose():
+    """The same fault with the onset confirmation (the default): the spike window's own tests fail,
+    but the GLR over the onsets inside it passes its Bonferroni threshold; the window is moved to the
+    best onset there and, one window on, isolated exactly from the fault's onset — a window earlier than
+    through the rejected window and the earlier-onset search."""
+    model, onset = make_model(*MODELS["2x2"]), 48
+    b, events = spike_then_sensor_bias(model, 3.0, onset)
+    assert not [ev for ev in events if ev.kind == "fct_rejected" and ev.candidate_s == SPIKE_SCAN]
+    assert only_isolation(model, events, b, onset).confirmed_s <= SPIKE_SCAN + 2 * WINDOW + 1
 
 
 @pytest.mark.parametrize("kind", ["sensor", "actuator"])
@@ -751,7 +787,7 @@ def test_glr_confirmation_finds_absorbed_actuator_biases_the_chi2_test_misses():
     for rule in ("chi2", "chi2_or_glr"):
         hits[rule] = 0
         for seed in range(10):
-            ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, confirmation=rule))
+            ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, confirmation=rule, onset_confirmation=False))
             recs = simulate(ftcs, model, 300, [("actuator", 0, b, 0)], np.random.default_rng(seed))
             iso = events_of(recs, "fault_isolated")
             hits[rule] += bool(iso) and iso[0].location.key == location_key(model, "actuator", 0)
@@ -830,7 +866,7 @@ def test_every_refinement_step_equals_the_least_squares_fit_from_the_onset(kind)
     energy, _ = window_energy(model, kind, i, WINDOW)
     b = SNR / np.sqrt(energy)
     ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=[key], refinement_precision=1e-9,
-                                            refinement_max_windows=6))
+                                            refinement_max_windows=6, interval="model"))
     recs = simulate(ftcs, model, 7 * WINDOW, [(kind, i, b, 0)], np.random.default_rng(22))
     (iso,) = events_of(recs, "fault_isolated")  # and no false confirmation in this realisation
     onset, shift = int(iso.occurred_s), 1 if kind == "actuator" else 0
@@ -864,7 +900,8 @@ def test_refinement_stops_at_its_precision():
     b = SNR / np.sqrt(energy)
 
     def steps(precision):
-        ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=["sensor:y2"], refinement_precision=precision))
+        ftcs = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=["sensor:y2"], refinement_precision=precision,
+                                                interval="model"))
         recs = simulate(ftcs, model, 11 * WINDOW, [("sensor", i, b, 0)], np.random.default_rng(22))
         confirmed = [ev.scan for ev in events_of(recs, "fault_confirmed")] + [np.inf]
         return [(ev.cumulative, (ev.interval_95[1] - ev.interval_95[0]) / (2 * 1.959964))
@@ -950,3 +987,87 @@ def test_a_new_fault_takes_back_the_refinement_steps_made_after_its_onset():
     (fit,), *_ = np.linalg.lstsq(a, z, rcond=None)
     assert y1[-1].cumulative == pytest.approx(fit, rel=1e-9) and y1[-1].cumulative != y1[-2].cumulative
     assert ftcs.compensation["sensor:y1"] == y1[-1].cumulative
+
+
+# ------------------------------------------------------------------------------------------
+# Issue 29: the sandwich interval, the onset confirmation, the withdrawal of a sensor compensation
+
+
+@pytest.mark.parametrize("a", [0.0, 0.5, -0.5])
+def test_the_sandwich_standard_error_is_the_closed_form_of_ar1_innovations(a):
+    """Innovations e(t) = a e(t−1) + w(t), Γ(k) = a^|k| V: for a constant signature g over n rows,
+    Var D = gᵀV⁻¹g · Σ_{i,l} a^|i−l| (closed form, no estimation), so se = √(Var D)/C with
+    C = n gᵀV⁻¹g. The running sandwich fed 40 000 such innovations must give it within 8 % (the
+    Bartlett weights' bias at 2N lags is 1.2 % here, the estimate's noise ≈ 3 %); with a < 0 the
+    variance is below the bound and the standard error is the bound, 1/√C."""
+    from service.core.ftcs.intervals import InnovationCovariance
+
+    ve, n, N = np.diag([1.0, 0.5]), 200, 40
+    cov = InnovationCovariance(ve, 2 * N, 1000 * N, N)
+    rng = np.random.default_rng(5)
+    e = np.zeros(2)
+    for _ in range(40000):
+        e = a * e + np.sqrt(1 - a * a) * rng.multivariate_normal(np.zeros(2), ve)
+        cov.push(e)
+    g = np.array([1.0, 0.5])
+    q = float(g @ np.linalg.inv(ve) @ g)
+    c = n * q
+    pairs = n + 2 * sum((n - k) * a**k for k in range(1, n))
+    exact = max(np.sqrt(q * pairs) / c, 1 / np.sqrt(c))
+    weighted = np.tile(np.linalg.inv(ve) @ g, (n, 1))
+    assert cov.standard_error(weighted, c) == pytest.approx(exact, rel=0.08)
+    if a < 0:
+        assert cov.standard_error(weighted, c) == 1 / np.sqrt(c)
+
+
+def test_the_onset_confirmation_adds_at_most_alpha_fct_false_confirmations():
+    """Under no fault the GLR maximised over the N − N/10 later onsets of a window and H hypotheses
+    exceeds χ²₁ at αFCT/(H·onsets) with probability ≤ αFCT (Bonferroni), so the confirmations it adds
+    to the other two tests stay within αFCT of them (4 binomial sd of slack)."""
+    model = make_model(*MODELS["3out"])
+    rates, tests = {}, 0
+    for onset in (False, True):
+        cfg = FtcsConfig(window=10, alpha_fdt=0.2, alpha_fct=0.05, alpha_isolation=1e-12, onset_confirmation=onset)
+        recs = simulate(FaultTolerance(model, cfg), model, 20000, (), np.random.default_rng(9))
+        confirmed = len(events_of(recs, "fault_confirmed"))
+        tests = confirmed + len(events_of(recs, "fct_rejected"))
+        rates[onset] = confirmed / tests
+    assert 0.0 <= rates[True] - rates[False] <= 0.05 + 4 * np.sqrt(0.05 / tests), rates
+
+
+# Model 15's first channel: a sensor bias and an innovation shift on it correlate 0.94 over a window,
+# so a window often cannot tell them apart, while ten windows can (their difference in T grows with
+# the rows).
+RECLASSIFY_MODEL = (15, 5, 2, 2)
+
+
+def test_a_load_compensated_as_a_sensor_bias_is_withdrawn_and_becomes_an_innovation_offset():
+    """An innovation shift (a load the model's noise path carries) on y1, 5 σ of its one-window estimate,
+    with the sensor and disturbance hypotheses of y1 and no separation (the isolation takes the argmax,
+    so a window that cannot tell the two apart often picks the sensor). Over 12 seeds (measured: 6 end
+    with a sensor compensation without the withdrawal, 3 with it) the withdrawal halves the seeds that
+    end with one, and where it acts it undoes the compensation exactly: the predictor's state right after
+    it is the one of an FDI that never compensated anything (an innovation offset changes no state). The
+    same size of real sensor bias is never withdrawn."""
+    model = make_model(*RECLASSIFY_MODEL)
+    sigma = 1 / np.sqrt(np.linalg.inv(model.ve)[0, 0] * (WINDOW + 1))
+    b, fault = 5.0 * sigma, ("disturbance", 0, 5.0 * sigma, 20)
+    left = {}
+    for reclassify in (False, True):
+        cfg = FtcsConfig(window=WINDOW, disturbance_hypothesis=True, separation=False, refinement_precision=1e-9,
+                         enabled=["sensor:y1", "disturbance:y1"], reclassify=reclassify)
+        left[reclassify] = 0
+        for seed in range(12):
+            ftcs = FaultTolerance(model, cfg)
+            recs = simulate(ftcs, model, 12 * WINDOW, [fault], rng=np.random.default_rng(seed))
+            left[reclassify] += ftcs.compensation["sensor:y1"] != 0.0
+            scans = [k for k, rec in enumerate(recs) if any(ev.kind == "compensation_withdrawn"
+                                                            for ev in rec["step"].events)]
+            if scans:
+                plain = FaultTolerance(model, FtcsConfig(window=WINDOW, enabled=[]))
+                ref = simulate(plain, model, scans[0] + 1, [fault], rng=np.random.default_rng(seed))
+                np.testing.assert_allclose(recs[scans[0]]["xhat"], ref[-1]["xhat"], atol=1e-9)
+            real = FaultTolerance(model, cfg)
+            assert not events_of(simulate(real, model, 12 * WINDOW, [("sensor", 0, b, 20)],
+                                          rng=np.random.default_rng(seed)), "compensation_withdrawn"), seed
+    assert left[True] <= left[False] / 2 and left[False] >= 4, left

@@ -107,7 +107,7 @@ def test_manual_to_auto_is_bumpless(sup):
 
 
 def test_restart_restores_compensation_setpoints_and_resumes_via_fallback(sup):
-    sup.core.ftcs._y_comp[1] = 0.4  # as if a temperature bias had been accommodated
+    sup.core.ftcs._comp.sensor[1] = 0.4  # as if a temperature bias had been accommodated
     sup.handle_op(b'{"op": "set_setpoint", "signal": "level", "value": 12.5}')
     state = json.loads(json.dumps(sup.retained_state()))
     cfg = ServiceConfig.builtin_csth()

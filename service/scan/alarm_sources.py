@@ -73,7 +73,10 @@ SOURCES: dict[str, AlarmSource] = {s.name: s for s in (
         "fault isolated at {subject}",
         raised_by={"fault_isolated": lambda ev: (_location(ev), f"fault isolated at {_location(ev)}: magnitude "
                                                                  f"{ev.magnitude:.4g}")},
-        returned_by={"compensation_reset": _reset}, subject="location"),
+        returned_by={"compensation_reset": _reset,
+                     "compensation_withdrawn": lambda ev: (_location(ev), f"compensation at {_location(ev)} withdrawn: "
+                                                                          "a disturbance explains the innovations")},
+        subject="location"),
     AlarmSource(
         "compensation_beyond_bound", 1, "a failed instrument or forged data the FTCS refuses to compensate",
         "compensation at {subject} beyond its bound",

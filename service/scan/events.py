@@ -25,7 +25,7 @@ Level = Literal["INFO", "WARN", "ERROR", "DEBUG"]
 FTCS_LEVELS: dict[str, Level] = {
     "fdt_alarm": "DEBUG", "fct_rejected": "DEBUG", "fault_confirmed": "WARN", "fault_isolated": "WARN",
     "fault_unisolated": "WARN", "compensation_applied": "INFO", "compensation_reset": "INFO",
-    "compensation_beyond_bound": "WARN",
+    "compensation_beyond_bound": "WARN", "compensation_withdrawn": "WARN",
 }
 
 

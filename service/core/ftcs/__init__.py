@@ -9,7 +9,10 @@ One module per concept:
 - `config`: `FtcsConfig`, the parameters and presets;
 - `bounds`: per-location compensation bounds and their defaults from the instrument;
 - `events`: the typed events and their union (`EVENT_ADAPTER`);
-- `detector`: `FaultTolerance`, the scan-by-scan FDI, with its step result and retained state.
+- `intervals`: the 95 % intervals, with the sandwich from the innovations' running autocovariances;
+- `compensation`: what is in force (compensations, innovation offsets, their standard errors);
+- `step`, `retained`: what a scan returns; what survives a restart;
+- `detector`: `FaultTolerance`, the scan-by-scan FDI.
 
 The package re-exports the public names of the former single module `service/ftcs.py`, and the
 bounds' (`default_compensation_bounds`, `CompensationBeyondBound`).
@@ -27,6 +30,7 @@ from service.core.ftcs.events import (
     CompensationApplied,
     CompensationBeyondBound,
     CompensationReset,
+    CompensationWithdrawn,
     FaultConfirmed,
     FaultIsolated,
     FaultUnisolated,
@@ -53,6 +57,7 @@ __all__ = [
     "CompensationApplied",
     "CompensationBeyondBound",
     "CompensationReset",
+    "CompensationWithdrawn",
     "FaultConfirmed",
     "FaultIsolated",
     "FaultTolerance",

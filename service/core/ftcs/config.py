@@ -15,7 +15,8 @@ from service.core.ftcs.locations import parse_location
 class FtcsConfig(BaseModel):
     """FDI parameters. `enabled`: hypotheses to test ("sensor:<name>", "actuator:<name>",
     "disturbance:<name>"); None means every sensor and actuator, plus every innovation
-    channel when `disturbance_hypothesis` is on; [] means detection only."""
+    channel when `disturbance_hypothesis` is on; a list that names no disturbance gets every
+    innovation channel added when `disturbance_hypothesis` is on; [] means detection only."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -40,6 +41,20 @@ class FtcsConfig(BaseModel):
         "innovation left out) exceeds χ²₁ at αFCT/H, H the number of hypotheses (Bonferroni), so the "
         "false-confirmation rate stays ≤ 2 αFCT while faults whose signature the predictor absorbs "
         "within the window are still found (docs/ftcs.md)")
+    onset_confirmation: bool = Field(True, description="also confirm a window whose test fails when the GLR "
+                                     "maximised over onsets inside it (and the hypotheses) exceeds χ²₁ at "
+                                     "αFCT/(H·onsets) (Bonferroni): a fault that begins inside a false alarm's "
+                                     "window is then watched from its onset instead of lost (docs/ftcs.md)")
+    interval: Literal["model", "sandwich"] = Field(
+        "sandwich", description="standard error of every estimate: model = 1/√C (the Cramér–Rao bound of the "
+        "model's white innovations); sandwich = the larger of that and the variance the innovations' running "
+        "autocovariances give (service/ftcs/intervals.py)")
+    interval_memory_windows: int = Field(100, ge=1, description="the sandwich's autocovariances: plain average "
+                                         "over this many windows, then forgetting with it")
+    reclassify: bool = Field(True, description="with the disturbance hypothesis: at each refinement step of a "
+                             "sensor compensation, withdraw it when the disturbance on the same channel explains "
+                             "the innovations since the onset better by the isolation threshold, and make the "
+                             "disturbance's offset instead (compensation_withdrawn, fault_isolated)")
     enabled: list[str] | None = None
     compensation_bounds: dict[str, StrictFloat] = Field(
         default_factory=dict, description="largest |cumulative compensation| per location, \"sensor:<output>\" "

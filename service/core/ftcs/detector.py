@@ -1,6 +1,7 @@
 """The FDI, scan by scan (`FaultTolerance`): FDT/FCT, GLR isolation, cumulative compensation and
 state correction on the innovations of the model's predictor (METHOD.md §4), with what a scan
-returns (`FtcsStep`) and what survives a restart (`RetainedState`). Pure: no clock, no I/O.
+returns (`FtcsStep`, step.py) and what survives a restart (`RetainedState`, retained.py). Pure: no
+clock, no I/O.
 
 Scan semantics (one `update` per scan, before the controller's estimator):
 
@@ -35,89 +36,45 @@ Choices where the sources are silent:
   alarm (service/ftcs/bounds.py).
 - At a confirmation the onset is estimated as well (`_onset`: GLR over onsets from
   LOOKBACK_WINDOWS windows before the alarm scan to near the window's end): with a high αFDT a
-  fault usually begins inside, or just before, a window opened by a false alarm.
+  fault usually begins inside, or just before, a window opened by a false alarm. A window whose
+  tests fail is also confirmed when the GLR maximised over the onsets inside it is significant
+  at αFCT after Bonferroni over hypotheses and onsets (`onset_confirmation`): it is then watched
+  from that onset and isolated at the end of that window (a sensor bias the predictor absorbs at
+  once is a single large innovation, which a window aligned at an earlier false alarm misses).
 - Detection state (a candidate being watched) is not retained across a restart;
   compensation, innovation offsets and the predictor state are.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Literal, NamedTuple
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from scipy.stats import chi2, norm
+from scipy.stats import chi2
 
 from apc_common.model import InnovationsModel
+from service.core.ftcs.accommodation import Accommodation
 from service.core.ftcs.bounds import CompensationBounds
+from service.core.ftcs.compensation import Compensation
 from service.core.ftcs.config import FtcsConfig
 from service.core.ftcs.events import (
-    CompensationApplied,
-    CompensationBeyondBound,
     CompensationReset,
     FaultConfirmed,
-    FaultIsolated,
-    FaultUnisolated,
     FctRejected,
     FdtAlarm,
 )
 from service.core.ftcs.hypotheses import build_hypotheses, config_signature_horizon, history_length
-from service.core.ftcs.locations import FAULT_TYPES, Location, parse_location
-from service.core.ftcs.refinement import Refinement, RefinementStep
-from service.core.ftcs.signatures import StateCorrection, signatures, state_correction
+from service.core.ftcs.intervals import InnovationCovariance
+from service.core.ftcs.locations import FAULT_TYPES, Location
+from service.core.ftcs.refinement import Refinement
+from service.core.ftcs.retained import RetainedState, check_retained
+from service.core.ftcs.signatures import StateCorrection, signatures
+from service.core.ftcs.step import Candidate, FtcsStep
 
-# Half-width of a 95 % interval in standard errors (the estimates are Gaussian: linear in the innovations).
-Z_95 = float(norm.ppf(0.975))
-
-# ---------------------------------------------------------------------------------------------
-# Scan results and retained state
-
-
-@dataclass(frozen=True)
-class FtcsStep:
-    """What one scan produced. fct_sum is None when no candidate is being watched; glr holds
-    T of every enabled hypothesis on a confirmation scan."""
-
-    events: list[Any]
-    innovation: np.ndarray
-    epsilon: float
-    fdt_threshold: float
-    fct_sum: float | None
-    fct_threshold: float
-    glr: dict[str, float] | None = None
-    corrections: list[StateCorrection] = field(default_factory=list)
+__all__ = ["Candidate", "FaultTolerance", "FtcsStep", "RetainedState"]
 
 
-class RetainedState(BaseModel):
-    """What survives a restart (JSON-able)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    format: Literal["ftcs-state/1"] = "ftcs-state/1"
-    compensation: dict[str, float]
-    standard_error: dict[str, float] = Field(default_factory=dict, description="of each compensation "
-                                             "in force that has an estimate (absent: none, or a file from before)")
-    innovation_offset: dict[str, float]
-    x: list[float]
-    e: list[float]
-    primed: bool
-    scan: int = Field(ge=0)
-
-
-# ---------------------------------------------------------------------------------------------
-# The FDI (the refinement's state is a `Refinement`, service/ftcs/refinement.py)
-
-
-class Candidate(NamedTuple):
-    """The window being watched: opened by the FDT alarm at `scan` (time `t_s`), or moved to a
-    fault's onset found inside the window it opened."""
-
-    scan: int
-    t_s: float
-
-
-class FaultTolerance:
+class FaultTolerance(Accommodation):
     """GLR fault tolerance on the innovations model's predictor: set up once, one `update` per scan."""
 
     def __init__(
@@ -141,15 +98,15 @@ class FaultTolerance:
             for kind in FAULT_TYPES
         }
         self._max_rows = config.refinement_max_windows * N  # longest refinement, innovations from the onset
-        self._names = {"sensor": model.output_names, "actuator": model.input_names,
-                       "disturbance": model.output_names}
-        self._hyp = build_hypotheses(config, self._names, self.signature, self._ve_inv)
-        self._bounds = CompensationBounds(config.compensation_bounds, self._names)
-        self.glr_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / max(len(self._hyp.locations), 1), 1))
-        self._y_comp = np.zeros(r)
-        self._u_comp = np.zeros(model.m)
-        self._offset = np.zeros(r)
-        self._standard_error: dict[str, float] = {}  # of the compensations in force, by location key
+        names = {"sensor": model.output_names, "actuator": model.input_names, "disturbance": model.output_names}
+        self._hyp = build_hypotheses(config, names, self.signature, self._ve_inv)
+        self._bounds = CompensationBounds(config.compensation_bounds, names)
+        hyps = max(len(self._hyp.locations), 1)
+        self.glr_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / hyps, 1))
+        self._later_onsets = N - max(N // 10, 1)  # onsets 1 … this after the alarm (see _onset)
+        self.onset_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / (hyps * self._later_onsets), 1))
+        self._comp = Compensation(names)
+        self._cov = InnovationCovariance(model.ve, 2 * N, config.interval_memory_windows * N, N)
         self._x = np.zeros(n) if x0 is None else np.array(x0, dtype=float)
         self._e = np.zeros(r)  # raw innovation of the last scan, for the time update
         self._primed = False
@@ -168,16 +125,16 @@ class FaultTolerance:
 
     def compensate_measurement(self, y: np.ndarray) -> np.ndarray:
         """yc = y − Σ b̃y (deviation variables)."""
-        return y - self._y_comp
+        return y - self._comp.sensor
 
     def compensate_input(self, u: np.ndarray) -> np.ndarray:
         """uc = u + Σ b̃u: the input the plant is believed to receive, for estimators and predictions."""
-        return u + self._u_comp
+        return u + self._comp.actuator
 
     @property
     def compensation(self) -> dict[str, float]:
         """Cumulative sensor and actuator bias estimates by location key."""
-        return self._keyed("sensor", self._y_comp) | self._keyed("actuator", self._u_comp)
+        return self._comp.in_force
 
     @property
     def compensation_interval_95(self) -> dict[str, list[float]]:
@@ -186,8 +143,12 @@ class FaultTolerance:
         interval is the last estimate's, cumulative ± 1.96 standard errors: an estimate made with an
         earlier compensation of the same location in force measures the rest of the bias, given
         the earlier one."""
-        comp = self.compensation
-        return {key: [comp[key] - Z_95 * se, comp[key] + Z_95 * se] for key, se in self._standard_error.items()}
+        return self._comp.interval_95()
+
+    @property
+    def glr_locations(self) -> tuple[str, ...]:
+        """Keys of the hypotheses tested, in the order of the GLR statistics."""
+        return tuple(loc.key for loc in self._hyp.locations)
 
     @property
     def refining(self) -> str | None:
@@ -197,10 +158,7 @@ class FaultTolerance:
     @property
     def innovation_offset(self) -> dict[str, float]:
         """Cumulative disturbance (innovation mean shift) estimates the FDI removes before its tests."""
-        return self._keyed("disturbance", self._offset)
-
-    def _keyed(self, kind: str, values: np.ndarray) -> dict[str, float]:
-        return {f"{kind}:{s}": float(v) for s, v in zip(self._names[kind], values, strict=True)}
+        return self._comp.keyed("disturbance")
 
     @property
     def state_estimate(self) -> np.ndarray:
@@ -211,12 +169,13 @@ class FaultTolerance:
     def watching(self) -> bool:
         return self._candidate is not None
 
-    def _store(self, loc: Location) -> tuple[np.ndarray, int]:
-        names = self._names[loc.type]
-        if loc.signal not in names:
-            raise ValueError(f"location: {loc.key!r} is not a location of this model")
-        store = {"sensor": self._y_comp, "actuator": self._u_comp, "disturbance": self._offset}[loc.type]
-        return store, names.index(loc.signal)
+    def standard_error(self, h: int, rows: int) -> float:
+        """Standard error of hypothesis h's estimate over `rows` innovations from its onset: the model's
+        bound 1/√C, or with `interval = "sandwich"` the larger of that and the sandwich (intervals.py)."""
+        energy = float(self._hyp.energy_cum[rows - 1, h])
+        if self.config.interval == "model":
+            return 1.0 / np.sqrt(energy)
+        return self._cov.standard_error(self._hyp.weighted[:rows, :, h], energy)
 
     def reset(self, location: str, t_s: float) -> list[Any]:
         """Operator reset (instrument recalibrated): that location's cumulative estimate becomes 0."""
@@ -224,10 +183,10 @@ class FaultTolerance:
         if kind not in FAULT_TYPES:
             raise ValueError(f"location: {location!r} is not '<{'|'.join(FAULT_TYPES)}>:<signal name>'")
         loc = Location(type=kind, signal=name)  # type: ignore[arg-type]
-        store, i = self._store(loc)
+        store, i = self._comp.store(loc)
         previous = float(store[i])
         store[i] = 0.0
-        self._standard_error.pop(loc.key, None)
+        self._comp.standard_error.pop(loc.key, None)
         self._bounds.rearm(loc)
         self._refine = None  # the instrument was recalibrated: nothing left to refine
         self._changed_compensation(self._scan)
@@ -239,15 +198,16 @@ class FaultTolerance:
         """The FDI predictor's step: time update with u, this scan's test innovation e and ε."""
         model = self.model
         if self._primed:
-            self._x = model.phi @ self._x + model.gamma @ (u + self._u_comp) + model.k @ self._e
+            self._x = model.phi @ self._x + model.gamma @ (u + self._comp.actuator) + model.k @ self._e
         self._primed = True
         scan = self._scan
         self._scan += 1
-        e_raw = y - self._y_comp - model.c @ self._x
-        e = e_raw - self._offset
+        e_raw = y - self._comp.sensor - model.c @ self._x
+        e = e_raw - self._comp.offset
         self._ring[self._ring_pos] = e
         self._ring_pos = (self._ring_pos + 1) % self._ring.shape[0]
         self._e = e_raw
+        self._cov.push(e)
         return scan, e, float(e @ self._ve_inv @ e)
 
     def _history(self, length: int) -> np.ndarray:
@@ -278,17 +238,28 @@ class FaultTolerance:
             return FtcsStep(events, e, eps, self.fdt_threshold,
                             self._fct_sum if self._candidate else None, self.fct_threshold, corrections=refined)
         self._fct_sum += eps
-        fct_sum = self._fct_sum
+        if scan - self._candidate.scan < N:
+            return FtcsStep(events, e, eps, self.fdt_threshold, self._fct_sum, self.fct_threshold,
+                            corrections=refined)
+        return self._window_end(y, t_s, scan, e, eps, refined, events)
+
+    def _window_end(self, y: np.ndarray, t_s: float, scan: int, e: np.ndarray, eps: float,
+                    refined: list[StateCorrection], events: list[Any]) -> FtcsStep:
+        """The watched window is complete: reject it, move it to the fault's onset, or isolate."""
+        N, fct_sum = self.config.window, self._fct_sum
+        assert self._candidate is not None
         cand_scan, cand_t = self._candidate
-        if scan - cand_scan < N:
-            return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, corrections=refined)
         self._candidate = None
-        if fct_sum <= self.fct_threshold and not self._glr_confirms():
-            self._reanchored = False
-            events.append(FctRejected(t_s=t_s, scan=scan, candidate_s=cand_t, fct_sum=fct_sum,
-                                      threshold=self.fct_threshold))
-            return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, corrections=refined)
-        onset = self._onset(cand_scan)
+        # A window moved to the onset found in a confirmed one stays confirmed: it is watched for the
+        # isolation only (its own first innovation, the fault's, is not an alarm picked by the FDT).
+        if self._reanchored or fct_sum > self.fct_threshold or self._glr_confirms():
+            onset = self._onset(cand_scan)
+        else:
+            onset = self._onset_confirms()
+            if onset <= 0:
+                events.append(FctRejected(t_s=t_s, scan=scan, candidate_s=cand_t, fct_sum=fct_sum,
+                                          threshold=self.fct_threshold))
+                return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, corrections=refined)
         if onset > 0 and not self._reanchored:
             # The window opened on a false FDT alarm and the fault began inside it: watch a full
             # window from the fault's onset instead, so that isolation sees the whole signature.
@@ -304,6 +275,7 @@ class FaultTolerance:
         # the innovations from its onset, with the signature aligned there (likewise a later
         # onset found in a re-anchored window).
         self._reanchored = False
+        self._cov.taint()
         onset_t = cand_t + onset * self.sample_time_s
         events.append(FaultConfirmed(t_s=t_s, scan=scan, occurred_s=onset_t, fct_sum=fct_sum,
                                      threshold=self.fct_threshold))
@@ -311,91 +283,11 @@ class FaultTolerance:
             # A new fault: the refinement ends, back at its estimate from before the new onset if
             # a step used innovations from after it.
             refinement, self._refine = self._refine, None
-            back = refinement.estimate_before(self._hyp, cand_scan + onset)
+            back = refinement.estimate_before(self._hyp, cand_scan + onset, self.standard_error)
             if back is not None:
                 refined = refined + self._refine_to(refinement, back, y, t_s, scan, events)
         glr, corrections = self._isolate(y, t_s, scan, onset_t, N + 1 - onset, events)
-        corrections = refined + corrections
-        return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, glr, corrections)
-
-    def _refine_step(
-        self, e: np.ndarray, y: np.ndarray, t_s: float, scan: int, events: list[Any]
-    ) -> list[StateCorrection]:
-        """Add this scan's innovation to the refinement's window; when a step is due, compensate the
-        ML estimate from the onset (service/ftcs/refinement.py)."""
-        refinement = self._refine
-        if refinement is None:
-            return []
-        refinement.observe(self._hyp, scan, e)
-        if not refinement.due(self.config.window, self._max_rows):
-            return []
-        step = refinement.step(self._hyp, self.isolation_threshold, self.config.refinement_precision, self._max_rows)
-        if step is None or step.final:
-            self._refine = None
-        return [] if step is None else self._refine_to(refinement, step, y, t_s, scan, events)
-
-    def _refine_to(self, refinement: Refinement, step: RefinementStep, y: np.ndarray, t_s: float, scan: int,
-                   events: list[Any]) -> list[StateCorrection]:
-        """Make the refined fault's compensation step.estimate, as if in force since its onset: the
-        state correction, and the innovations still held corrected likewise, so that a window being
-        watched stays consistent with the compensation (a refinement step does not end it)."""
-        delta = step.estimate - refinement.applied
-        corrections = self._accommodate(refinement.hypothesis, delta, step.age, y, t_s, scan, events, "refinement",
-                                        step.standard_error, refinement.onset)
-        if corrections:
-            refinement.applied = step.estimate
-        else:  # beyond its bound: nothing changed, nothing more to refine
-            self._refine = None
-        return corrections
-
-    def _accommodate(self, h: int, delta: float, age: int, y: np.ndarray, t_s: float, scan: int,
-                     events: list[Any], step: Literal["isolation", "refinement"], standard_error: float,
-                     onset: int | None = None) -> list[StateCorrection]:
-        """Add `delta` to hypothesis h's cumulative compensation and correct the predictor's state
-        for a bias that has acted for `age` samples; returns the correction for the controller.
-        `standard_error`: of the estimate that made the compensation. With `onset` (a refinement
-        step) the held innovations from that scan on are corrected as well and detection goes on;
-        without, detection restarts on innovations computed with the new compensation.
-
-        Beyond the location's bound nothing changes (no compensation, no state correction: the
-        predictor stays the one of the compensation in force, as after an unisolated fault) and
-        the alarm is raised, once until that location's compensation changes; returns []."""
-        hyp = self._hyp
-        loc, i = hyp.locations[h], int(hyp.index[h])
-        store, _ = self._store(loc)
-        bound = self._bounds.exceeded(loc, float(store[i] + delta))
-        if bound is not None:
-            if self._bounds.annunciate(loc):
-                events.append(CompensationBeyondBound(
-                    t_s=t_s, scan=scan, location=loc, step=step, estimate=delta, cumulative=float(store[i]),
-                    bound=bound, interval_95=_interval(delta, standard_error)))
-            return []
-        store[i] += delta
-        self._standard_error[loc.key] = standard_error
-        self._bounds.rearm(loc)
-        events.append(CompensationApplied(t_s=t_s, scan=scan, location=loc, delta=delta, cumulative=float(store[i]),
-                                          interval_95=_interval(float(store[i]), standard_error)))
-        corrections = [StateCorrection(loc, i, delta, age)]
-        self._x += state_correction(corrections, self.signature["sensor"][1], self.signature["actuator"][1])
-        # The innovation the corrected, compensated predictor would have had this scan (for its time update).
-        self._e = y - self._y_comp - self.model.c @ self._x
-        if onset is None:
-            self._changed_compensation(scan + 1)
-        else:
-            self._correct_history(h, onset, delta, scan)
-        return corrections
-
-    def _correct_history(self, h: int, onset: int, delta: float, scan: int) -> None:
-        """The held test innovations as they would have been with hypothesis h's compensation
-        `delta` larger since `onset` (e −= δ g_h(row)), and the watched window's FCT sum over its
-        scans before this one (the caller adds this scan's ε)."""
-        size = self._ring.shape[0]
-        rows = (scan - onset) - (self._ring_pos - 1 - np.arange(size)) % size
-        held = rows >= 0
-        self._ring[held] -= delta * self._hyp.signature[rows[held], :, h]
-        if self._candidate is not None:
-            window = self._history(scan - self._candidate.scan + 1)[:-1]
-            self._fct_sum = float(np.einsum("ja,ab,jb->", window, self._ve_inv, window))
+        return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, glr, refined + corrections)
 
     def _changed_compensation(self, clean_since: int) -> None:
         """Innovations before `clean_since` were computed with another compensation: no window may
@@ -409,6 +301,17 @@ class FaultTolerance:
         if self.config.confirmation != "chi2_or_glr" or not self._hyp.locations:
             return False
         return self._hyp.max_statistic_after_alarm(self._history(self.config.window)) > self.glr_confirm_threshold
+
+    def _onset_confirms(self) -> int:
+        """The onset (scans after the alarm, 1 … N − N/10) of the window just completed whose GLR,
+        maximised over those onsets and the hypotheses, exceeds χ²₁ at αFCT/(H · onsets); 0 when none
+        does (or `onset_confirmation` is off). Bonferroni bounds the false confirmations it adds by αFCT
+        per window; the fault's own first innovation counts here, unlike in the alarm-aligned test."""
+        if not self.config.onset_confirmation or not self._hyp.locations:
+            return 0
+        scores = self._hyp.onset_scores(self._history(self.config.window + 1), 0, 1, self._later_onsets)
+        o = int(np.argmax(scores))
+        return o + 1 if scores[o] > self.onset_confirm_threshold else 0
 
     def _onset(self, cand_scan: int) -> int:
         """Offset (scans from the FDT alarm) of the fault's onset, when another onset explains the
@@ -424,51 +327,14 @@ class FaultTolerance:
             return 0
         back = history_length(N) - (N + 1)  # the alarm scan's innovation in the history
         first = -min(back, max(cand_scan - self._clean_since, 0))
-        last = N - max(N // 10, 1)
-        return hyp.best_onset(self._history(history_length(N)), back, first, last, self.isolation_threshold)
-
-    def _isolate(
-        self, y: np.ndarray, t_s: float, scan: int, onset_t: float, length: int, events: list[Any]
-    ) -> tuple[dict[str, float], list[StateCorrection]]:
-        """GLR over the last `length` innovations (the first is the onset's); accommodate the
-        winner if significant."""
-        hyp = self._hyp
-        d, energy = hyp.statistic(self._history(length))
-        t_stat = d * d / energy
-        glr = {loc.key: float(v) for loc, v in zip(hyp.locations, t_stat, strict=True)}
-        ranked = np.sort(t_stat)[::-1]
-        # Isolate only when the best hypothesis is significant against "no fault" and, when there
-        # is a runner-up, against it too: T is 2 log LR against no fault, so T₁ − T₂ is 2 log LR
-        # of the best against the second; when the data cannot tell two locations apart, report
-        # and compensate nothing rather than compensate the wrong instrument.
-        ambiguous = self.config.separation and ranked.size > 1 and ranked[0] - ranked[1] < self.isolation_threshold
-        if not glr or ranked[0] < self.isolation_threshold or ambiguous:
-            events.append(FaultUnisolated(t_s=t_s, scan=scan, glr=glr, threshold=self.isolation_threshold,
-                                          occurred_s=onset_t, confirmed_s=t_s))
-            return glr, []
-        h = int(np.argmax(t_stat))
-        loc, i = hyp.locations[h], int(hyp.index[h])
-        b, standard_error = float(d[h] / energy[h]), float(1 / np.sqrt(energy[h]))
-        events.append(FaultIsolated(t_s=t_s, scan=scan, location=loc, magnitude=b, glr=glr,
-                                    occurred_s=onset_t, confirmed_s=t_s, interval_95=_interval(b, standard_error)))
-        if loc.type == "disturbance":
-            # J_d ≡ 0: the predictor's state is right; only the tests' offset changes.
-            store, _ = self._store(loc)
-            store[i] += b
-            self._changed_compensation(scan + 1)
-            return glr, []
-        corrections = self._accommodate(h, b, length - 1 + int(hyp.shift[h]), y, t_s, scan, events, "isolation",
-                                        standard_error)
-        if self.config.refine and corrections:  # nothing to refine when the estimate was beyond its bound
-            self._refine = Refinement.start(hyp, h, scan + 1 - length, length, float(d[h]), b, self._max_rows,
-                                            self.config.refinement_precision)
-        return glr, corrections
+        return hyp.best_onset(self._history(history_length(N)), back, first, self._later_onsets,
+                              self.isolation_threshold)
 
     # -- restart survival -------------------------------------------------------------------
 
     def retained_state(self) -> dict[str, Any]:
         return RetainedState(
-            compensation=self.compensation, standard_error=dict(self._standard_error),
+            compensation=self.compensation, standard_error=dict(self._comp.standard_error),
             innovation_offset=self.innovation_offset,
             x=self._x.tolist(), e=self._e.tolist(), primed=self._primed, scan=self._scan,
         ).model_dump(mode="json")
@@ -476,42 +342,21 @@ class FaultTolerance:
     def check_retained(self, state: dict[str, Any]) -> RetainedState:
         """`state` validated against this FDI (model, locations, bounds); raises ValueError naming
         the field. Changes nothing."""
-        try:
-            s = RetainedState.model_validate(state)
-        except ValidationError as err:
-            raise ValueError(f"ftcs state: {err}") from None
-        if set(s.compensation) != set(self.compensation):
-            raise ValueError(f"compensation: locations {sorted(s.compensation)} do not match the model's")
-        if set(s.innovation_offset) != set(self.innovation_offset):
-            raise ValueError(f"innovation_offset: locations {sorted(s.innovation_offset)} "
-                             "do not match the model's")
-        if not set(s.standard_error) <= set(s.compensation):
-            raise ValueError(f"standard_error: locations {sorted(set(s.standard_error) - set(s.compensation))} "
-                             "are not compensation locations")
-        if len(s.x) != self.model.n or len(s.e) != self.model.r:
-            raise ValueError(f"x/e: lengths {len(s.x)}/{len(s.e)}, expected {self.model.n}/{self.model.r}")
-        beyond = {k: v for k, v in s.compensation.items()
-                  if self._bounds.exceeded(parse_location(k), v) is not None}
-        if beyond:  # a compensation the service would never have applied: the file is not this service's
-            raise ValueError(f"compensation: {beyond} beyond the configured bounds")
-        return s
+        return check_retained(state, set(self.compensation), set(self.innovation_offset), self.model.n,
+                              self.model.r, self._bounds)
 
     def restore(self, state: dict[str, Any]) -> None:
         """Restore from `retained_state()`; detection restarts idle. Raises ValueError naming the
         field, changing nothing."""
         s = self.check_retained(state)
-        self._y_comp[:] = [s.compensation[f"sensor:{n}"] for n in self._names["sensor"]]
-        self._u_comp[:] = [s.compensation[f"actuator:{n}"] for n in self._names["actuator"]]
-        self._offset[:] = [s.innovation_offset[f"disturbance:{n}"] for n in self._names["disturbance"]]
-        self._standard_error = dict(s.standard_error)
+        names = self._comp.names
+        self._comp.sensor[:] = [s.compensation[f"sensor:{n}"] for n in names["sensor"]]
+        self._comp.actuator[:] = [s.compensation[f"actuator:{n}"] for n in names["actuator"]]
+        self._comp.offset[:] = [s.innovation_offset[f"disturbance:{n}"] for n in names["disturbance"]]
+        self._comp.standard_error = dict(s.standard_error)
         self._x = np.array(s.x)
         self._e = np.array(s.e)
         self._primed, self._scan = s.primed, s.scan
         self._changed_compensation(s.scan)
         self._bounds.rearm()
         self._refine = None
-
-
-def _interval(estimate: float, standard_error: float) -> tuple[float, float]:
-    """The 95 % interval estimate ± 1.96 standard errors."""
-    return (estimate - Z_95 * standard_error, estimate + Z_95 * standard_error)

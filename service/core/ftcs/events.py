@@ -14,7 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 from service.core.ftcs.locations import Location
 
 Interval95 = tuple[float, float]
-_INTERVAL = "95 % interval [low, high] of the estimate: ± 1.96 standard errors, 1/√c of the window it is from"
+_INTERVAL = ("95 % interval [low, high] of the estimate: ± 1.96 standard errors, the larger of 1/√c of the window it "
+             "is from and the sandwich from the innovations seen (service/ftcs/intervals.py)")
 
 
 class _Event(BaseModel):
@@ -106,9 +107,25 @@ class CompensationBeyondBound(_Event):
     interval_95: Interval95 | None = Field(None, description=f"of estimate; {_INTERVAL}")
 
 
+class CompensationWithdrawn(_Event):
+    """A sensor compensation taken back: over the innovations since its fault's onset a disturbance
+    (an innovation shift, a load the model's noise path carries) explains them better than the
+    constant sensor bias did, by the isolation threshold (`glr`: T of both). `delta` is minus the
+    isolation's share of the compensation, `cumulative` what stays in force; a `fault_isolated` of the
+    disturbance follows (its innovation offset)."""
+
+    kind: Literal["compensation_withdrawn"] = "compensation_withdrawn"
+    operator_visible: Literal[True] = True
+    location: Location
+    delta: float
+    cumulative: float
+    occurred_s: float = Field(description="onset of the fault whose compensation is withdrawn")
+    glr: dict[str, float]
+
+
 FtcsEvent = Annotated[
     FdtAlarm | FctRejected | FaultConfirmed | FaultIsolated | FaultUnisolated | CompensationApplied
-    | CompensationReset | CompensationBeyondBound,
+    | CompensationReset | CompensationBeyondBound | CompensationWithdrawn,
     Field(discriminator="kind"),
 ]
 EVENT_ADAPTER: TypeAdapter[Any] = TypeAdapter(FtcsEvent)

@@ -11,6 +11,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from service.core.ftcs.config import FtcsConfig
 from service.core.ftcs.locations import FaultType, Location
@@ -66,16 +67,32 @@ class Hypotheses:
         energy = np.maximum(self.energy_cum[n] - self.energy_cum[0], MIN_SIGNATURE_ENERGY)
         return float(np.max(d * d / energy))
 
+    def onset_scores(self, history: np.ndarray, alarm: int, first: int, last: int) -> np.ndarray:
+        """max_h T_h of the window history[alarm + o:] for each onset offset o = first … last from the
+        alarm's innovation history[alarm] (all at once: the windows are one sliding view)."""
+        start = alarm + first
+        length = history.shape[0] - start  # the window of the first onset; later ones are shorter
+        padded = np.zeros((length + last - first, history.shape[1]))
+        padded[:length] = history[start:]
+        view = sliding_window_view(padded, length, axis=0)  # (onsets, r, length): zeros past the end
+        d = np.einsum("oaj,jah->oh", view, self.weighted[:length])
+        rows = length - np.arange(last - first + 1)
+        return np.max(d * d / self.energy_cum[rows - 1], axis=1)
+
     def best_onset(self, history: np.ndarray, alarm: int, first: int, last: int, margin: float) -> int:
         """The onset offset o ∈ [first, last] from the alarm's innovation history[alarm] whose window
         history[alarm + o:] has the largest max_h T_h, when it beats the alarm's (o = 0) by `margin`;
         0 otherwise (GLR maximised over the onset as well as the hypothesis, Willsky–Jones)."""
-        best = np.empty(last - first + 1)
-        for o in range(first, last + 1):
-            d, c = self.statistic(history[alarm + o :])
-            best[o - first] = np.max(d * d / c)
+        best = self.onset_scores(history, alarm, first, last)
         o = int(np.argmax(best)) + first
         return o if best[o - first] - best[-first] > margin else 0
+
+    def find(self, kind: FaultType, index: int) -> int | None:
+        """The hypothesis of `kind` at component `index`, if enabled."""
+        for h, loc in enumerate(self.locations):
+            if loc.type == kind and self.index[h] == index:
+                return h
+        return None
 
 
 def build_hypotheses(
@@ -97,6 +114,10 @@ def build_hypotheses(
                 hint = " (set disturbance_hypothesis)" if key.startswith("disturbance:") else ""
                 raise ValueError(f"enabled: {key!r} is not a location of this model{hint}")
         locs = [by_key[key] for key in config.enabled]
+        if config.disturbance_hypothesis and locs and not any(loc.type == "disturbance" for loc in locs):
+            # A list of instruments with the hypothesis switched on: the hypothesis means every
+            # innovation channel (a list that names none would have left it without effect).
+            locs += [loc for loc in all_locs if loc.type == "disturbance"]
     rows = config_signature_horizon(config)  # ages shift … shift + rows − 1
     cols, index, shift = [], [], []
     for loc in locs:

@@ -28,11 +28,21 @@ finds the new fault from its own onset. (With b̃ = b_last this is d₂² / (c�
 FDI confirms another fault while refining, the refinement ends and its compensation returns to
 the estimate from the innovations before that fault's onset (`estimate_before`), so that none of the
 new fault is folded into this one.
+
+Reclassification (a sensor bias that is a load): with the disturbance hypothesis on, the refinement of a
+sensor bias also keeps the GLR numerator of the disturbance (innovation shift) on the same channel over
+the same rows, D_a(j) = Σ g_a(i)ᵀVe⁻¹e⁰(i), from the innovations it sees as D is:
+D_a(j) = D_a(j−1) + g_a(j)ᵀVe⁻¹e(j) + b̃(j) g_a(j)ᵀVe⁻¹g(j). When a step is due and
+T_a − T = D_a²/C_a − D²/C exceeds the isolation threshold (2 log LR of the disturbance against the
+sensor bias, over every innovation since the onset: a constant sensor bias no longer explains them),
+`disturbance_explains` says so and the detector withdraws the compensation.
+
+Standard errors: `se_of(rows)`, the detector's (the model's bound or the sandwich, intervals.py).
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -51,11 +61,16 @@ class RefinementStep(NamedTuple):
     final: bool
 
 
+SeOf = Callable[[int, int], float]  # (hypothesis, rows from the onset) -> standard error
+
+
 @dataclass
 class Refinement:
     """The growing window of hypothesis `hypothesis` since its onset scan `onset`: D(j) for the rows
     from the isolation's last (`first_row`) to the last observed (`row`), the fault's compensation
-    in force (`applied`), and the row of the last step (`last_row`)."""
+    in force (`applied`), and the row of the last step (`last_row`); with an `alternative` (the
+    disturbance on a sensor's channel) its D_a likewise, and the standard error of the location's
+    compensation before the isolation (`prior_se`: what a withdrawal restores)."""
 
     hypothesis: int
     onset: int
@@ -64,31 +79,58 @@ class Refinement:
     last_row: int
     applied: float
     d: np.ndarray  # D(first_row + i) at index i, preallocated to the longest refinement
+    alternative: int | None = None
+    d_alt: float = 0.0
+    prior_se: float | None = None
 
     @classmethod
-    def start(cls, hyp: Hypotheses, h: int, onset: int, length: int, d: float, applied: float,
-              max_rows: int, precision: float) -> Refinement | None:
-        """After an isolation over `length` innovations from `onset` with GLR numerator `d` and the
-        compensation `applied`; None when that window is already the longest refinement, or its
-        estimate already precise enough."""
-        if length >= max_rows or 1 / math.sqrt(hyp.energy_cum[length - 1, h]) <= precision * abs(applied):
+    def start(cls, hyp: Hypotheses, h: int, onset: int, length: int, d: np.ndarray, max_rows: int,
+              precision: float, standard_error: float, alternative: int | None = None,
+              prior_se: float | None = None) -> Refinement | None:
+        """After an isolation of h over `length` innovations from `onset` with GLR numerators `d` (every
+        hypothesis's) and standard error `standard_error`; None when that window is already the longest
+        refinement, or its estimate already precise enough."""
+        applied = float(d[h] / hyp.energy_cum[length - 1, h])
+        if length >= max_rows or standard_error <= precision * abs(applied):
             return None
         buf = np.empty(max_rows - length + 1)
-        buf[0] = d
-        return cls(h, onset, length - 1, length - 1, length - 1, applied, buf)
+        buf[0] = d[h]
+        d_alt = 0.0 if alternative is None else float(d[alternative])
+        return cls(h, onset, length - 1, length - 1, length - 1, applied, buf, alternative, d_alt, prior_se)
 
     def observe(self, hyp: Hypotheses, scan: int, e: np.ndarray) -> None:
-        """Add the test innovation e of `scan` (the next row) to D."""
+        """Add the test innovation e of `scan` (the next row) to D (and D_a)."""
         h, row = self.hypothesis, scan - self.onset
         w = hyp.energy_cum[row, h] - hyp.energy_cum[row - 1, h]
         i = row - self.first_row
         self.d[i] = self.d[i - 1] + float(hyp.weighted[row, :, h] @ e) + self.applied * w
+        a = self.alternative
+        if a is not None:
+            wa = hyp.weighted[row, :, a]
+            self.d_alt += float(wa @ e) + self.applied * float(wa @ hyp.signature[row, :, h])
         self.row = row
+
+    def disturbance_explains(self, hyp: Hypotheses, threshold: float) -> dict[int, float] | None:
+        """{hypothesis: T, alternative: T} over rows 0 … row when the alternative beats the refined
+        sensor bias by `threshold`; None otherwise (or without an alternative)."""
+        a = self.alternative
+        if a is None:
+            return None
+        d_now = self.d[self.row - self.first_row]
+        t_h = d_now * d_now / hyp.energy_cum[self.row, self.hypothesis]
+        t_a = self.d_alt * self.d_alt / hyp.energy_cum[self.row, a]
+        return {self.hypothesis: float(t_h), a: float(t_a)} if t_a - t_h > threshold else None
+
+    def alternative_estimate(self, hyp: Hypotheses) -> float:
+        """The alternative's ML estimate over rows 0 … row (the disturbance's size)."""
+        assert self.alternative is not None
+        return self.d_alt / float(hyp.energy_cum[self.row, self.alternative])
 
     def due(self, window: int, max_rows: int) -> bool:
         return self.row - self.last_row >= window or self.row >= max_rows - 1
 
-    def step(self, hyp: Hypotheses, threshold: float, precision: float, max_rows: int) -> RefinementStep | None:
+    def step(self, hyp: Hypotheses, threshold: float, precision: float, max_rows: int,
+             se_of: SeOf) -> RefinementStep | None:
         """The ML estimate over rows 0 … row, or None when the rows since the last step do not fit
         the isolated fault alone (the refinement then ends)."""
         h, c = self.hypothesis, hyp.energy_cum[:, self.hypothesis]
@@ -99,12 +141,12 @@ class Refinement:
             gap = (d_now - d_last) / c_block - d_last / c_last
             if gap * gap / (1 / c_block + 1 / c_last) > threshold:
                 return None
-        estimate, se = float(d_now / c_now), 1 / math.sqrt(c_now)
+        estimate, se = float(d_now / c_now), se_of(h, self.row + 1)
         self.last_row = self.row
         final = bool(se <= precision * abs(estimate) or self.row >= max_rows - 1)
         return RefinementStep(estimate, se, self.row + int(hyp.shift[h]), final)
 
-    def estimate_before(self, hyp: Hypotheses, scan: int) -> RefinementStep | None:
+    def estimate_before(self, hyp: Hypotheses, scan: int, se_of: SeOf) -> RefinementStep | None:
         """The estimate from the innovations before `scan` (another fault's onset; no earlier than
         the isolation's window), with the state correction's age at the last observed row; None
         when the compensation in force is from rows before `scan` only (nothing to take back)."""
@@ -113,5 +155,5 @@ class Refinement:
         if row >= self.last_row:
             return None
         c = float(hyp.energy_cum[row, h])
-        return RefinementStep(float(self.d[row - self.first_row]) / c, 1 / math.sqrt(c),
+        return RefinementStep(float(self.d[row - self.first_row]) / c, se_of(h, row + 1),
                               self.row + int(hyp.shift[h]), True)
