@@ -1071,3 +1071,29 @@ def test_a_load_compensated_as_a_sensor_bias_is_withdrawn_and_becomes_an_innovat
             assert not events_of(simulate(real, model, 12 * WINDOW, [("sensor", 0, b, 20)],
                                           rng=np.random.default_rng(seed)), "compensation_withdrawn"), seed
     assert left[True] <= left[False] / 2 and left[False] >= 4, left
+
+
+def test_a_refinement_step_that_is_no_more_precise_is_not_applied():
+    """The rule on its own (Refinement with a given standard error per window length): a step whose
+    standard error is not below that of the estimate in force leaves it in force (apply false, the
+    estimate and its standard error the ones in force, the consistency test still against them), one
+    below it is applied; the last row ends the refinement either way."""
+    from service.core.ftcs.refinement import Refinement
+
+    model, N = make_model(*MODELS["2x2"]), WINDOW
+    hyp = FaultTolerance(model, FtcsConfig(window=N, enabled=["sensor:y2"]))._hyp
+    rng = np.random.default_rng(1)
+    history = rng.multivariate_normal(np.zeros(2), model.ve, size=N + 1) + 3.0 * hyp.signature[: N + 1, :, 0]
+    d, _ = hyp.statistic(history)
+    ses = {N + 1: 1.0, 2 * N + 1: 1.2, 3 * N + 1: 0.9, 4 * N: 0.95}  # rows → standard error
+    ref = Refinement.start(hyp, 0, 0, N + 1, d, 4 * N, 1e-9, ses[N + 1])
+    steps = []
+    for scan in range(N + 1, 4 * N):
+        ref.observe(hyp, scan, rng.multivariate_normal(np.zeros(2), model.ve))
+        if ref.due(N, 4 * N):
+            steps.append(ref.step(hyp, np.inf, 1e-9, 4 * N, lambda h, rows: ses[rows]))
+    first = float(d[0] / hyp.energy_cum[N, 0])
+    assert [(s.apply, s.final) for s in steps] == [(False, False), (True, False), (False, True)]
+    assert (steps[0].estimate, steps[0].standard_error) == (first, 1.0)  # the isolation's stays
+    assert steps[1].standard_error == 0.9 and steps[2].standard_error == 0.9
+    assert ref.last_row == 3 * N  # the estimate in force is from row 3N

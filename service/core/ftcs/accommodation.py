@@ -110,7 +110,7 @@ class Accommodation:
                                self.standard_error)
         if step is None or step.final:
             self._refine = None
-        return [] if step is None else self._refine_to(refinement, step, y, t_s, scan, events)
+        return [] if step is None or not step.apply else self._refine_to(refinement, step, y, t_s, scan, events)
 
     def _refine_to(self, refinement: Refinement, step: RefinementStep, y: np.ndarray, t_s: float, scan: int,
                    events: list[Any]) -> list[StateCorrection]:

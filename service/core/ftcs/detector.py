@@ -106,7 +106,9 @@ class FaultTolerance(Accommodation):
         self._later_onsets = N - max(N // 10, 1)  # onsets 1 … this after the alarm (see _onset)
         self.onset_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / (hyps * self._later_onsets), 1))
         self._comp = Compensation(names)
-        self._cov = InnovationCovariance(model.ve, 2 * N, config.interval_memory_windows * N, N)
+        # Lags up to the longest window an estimate uses (intervals.py: the valve's excess is that slow).
+        self._cov = InnovationCovariance(model.ve, max(self._max_rows, history_length(N)),
+                                         config.interval_memory_windows * N, N)
         self._x = np.zeros(n) if x0 is None else np.array(x0, dtype=float)
         self._e = np.zeros(r)  # raw innovation of the last scan, for the time update
         self._primed = False

@@ -16,14 +16,16 @@ fewer than `memory` scans, then exponentially forgetting with that memory; it st
 max(1/√C, √(Var D)/C): never below the model's bound (a sample covariance below Ve is more likely
 noise than information the model does not have).
 
-Cost: (M+1)·r² products per scan (once per window in a batch); a sandwich at each estimate,
-O(M · rows · r²) (rows ≤ the longest refinement): 1–2 ms for M = 200, 1000 rows, r = 2.
+The lags reach the longest window an estimate uses (the refinement's, 10 N): the steam valve's excess
+lies at periods of hundreds of samples (measured on the CSTH: the sandwich over 2N lags gives 1.27 of
+the 1.57 times its bound the estimate spreads over 1000 rows, over 1000 lags 1.55). Cost: (M+1)·r²
+products per scan (a batch per window: ≈ 0.5 ms per window for M = 1000); a sandwich at each estimate by
+FFT, O(rows log rows · r²).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from scipy.stats import norm
 
 # Half-width of a 95 % interval in standard errors (the estimates are Gaussian: linear in the innovations).
@@ -68,20 +70,24 @@ class InnovationCovariance:
 
     def _add(self, history: np.ndarray, rows: int) -> None:
         """Add the lag products of the last `rows` innovations of `history` (it holds `rows + lags`)."""
-        new = history[-rows:]
-        past = sliding_window_view(history, self.lags + 1, axis=0)  # (rows, r, lags+1)
-        products = np.einsum("ta,tbk->kab", new, past[:, :, ::-1])  # Σ_t e(t) e(t−k)ᵀ
+        size = 1 << (history.shape[0] + rows).bit_length()
+        spectrum = np.fft.rfft(np.ascontiguousarray(history.T), size)  # (r, frequencies)
+        spectrum_new = np.fft.rfft(np.ascontiguousarray(history[-rows:].T), size)
+        # x[a, b, m] = Σ_t new_a(t) history_b(t + m); e(t) = history[lags + t], so Σ_t e(t) e(t−k)ᵀ = x[:, :, lags − k]
+        x = np.fft.irfft(np.conj(spectrum_new)[:, None, :] * spectrum[None, :, :], size)
+        products = x[:, :, self.lags :: -1].transpose(2, 0, 1)
         share = rows / min(self._weight + rows, self._memory)
         self.gamma += share * (products / rows - self.gamma)
         self._weight = min(self._weight + rows, self._memory)
 
     def standard_error(self, weighted: np.ndarray, energy: float) -> float:
         """max(1/√C, √(Var D)/C) of an estimate whose rows have the weights Ve⁻¹ g(j) (`weighted`, rows × r)
-        and C = `energy`."""
+        and C = `energy`. B_k for every lag at once: the weights' cross-correlations, by FFT."""
         n = weighted.shape[0]
         lags = min(self.lags, n - 1)
-        var = 0.0
-        for k in range(lags + 1):
-            b_k = weighted[: n - k].T @ weighted[k:]  # Σ_i w(i) w(i+k)ᵀ
-            var += self._kappa[k] * float(np.sum(self.gamma[k] * b_k.T))  # tr(Γ(k) B_k)
+        size = 1 << (2 * n - 1).bit_length()
+        spectrum = np.fft.rfft(np.ascontiguousarray(weighted.T), size)  # (r, frequencies)
+        # cross[a, b, k] = Σ_i w_a(i) w_b(i+k): the (a, b) entry of B_k
+        cross = np.fft.irfft(np.conj(spectrum)[:, None, :] * spectrum[None, :, :], size)[:, :, : lags + 1]
+        var = float(np.einsum("k,kab,bak->", self._kappa[: lags + 1], self.gamma[: lags + 1], cross))
         return max(1.0 / np.sqrt(energy), np.sqrt(max(var, 0.0)) / energy)

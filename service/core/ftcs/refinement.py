@@ -17,8 +17,10 @@ compensation in force at row j, and D is accumulated from them:
 
 A step is due N rows after the last one (the isolation's is row L−1, L its window's length) and at
 the longest refinement's last row (refinement_max_windows · N rows): the compensation becomes
-b̂(row). The refinement ends after a step whose standard error is at most refinement_precision of
-|b̂|, or at that last row.
+b̂(row) if its standard error is below that of the estimate in force (with the model's bound it always
+is; with the sandwich more rows can mean less precision, and the better estimate stays). The
+refinement ends after a step whose standard error is at most refinement_precision of |b̂|, or at that
+last row.
 
 Consistency: the rows since the last step must fit the isolated fault alone. Their own estimate
 b_w = (D − D_last)/(C − C_last) and the estimate at the last step, D_last/C_last, are independent
@@ -53,12 +55,14 @@ from service.core.ftcs.hypotheses import Hypotheses
 
 class RefinementStep(NamedTuple):
     """A compensation the refinement asks for: `estimate` (the fault's whole size, not the increment)
-    with its standard error, the state correction's age, and whether the refinement ends with it."""
+    with its standard error, the state correction's age, and whether the refinement ends with it;
+    `apply` false: the estimate in force stays (the new one is no more precise)."""
 
     estimate: float
     standard_error: float
     age: int
     final: bool
+    apply: bool = True
 
 
 SeOf = Callable[[int, int], float]  # (hypothesis, rows from the onset) -> standard error
@@ -68,7 +72,8 @@ SeOf = Callable[[int, int], float]  # (hypothesis, rows from the onset) -> stand
 class Refinement:
     """The growing window of hypothesis `hypothesis` since its onset scan `onset`: D(j) for the rows
     from the isolation's last (`first_row`) to the last observed (`row`), the fault's compensation
-    in force (`applied`), and the row of the last step (`last_row`); with an `alternative` (the
+    in force (`applied`, its standard error `applied_se`, the row it is from `last_row`), the row of the
+    last step, applied or not (`checked`); with an `alternative` (the
     disturbance on a sensor's channel) its D_a likewise, and the standard error of the location's
     compensation before the isolation (`prior_se`: what a withdrawal restores)."""
 
@@ -82,6 +87,8 @@ class Refinement:
     alternative: int | None = None
     d_alt: float = 0.0
     prior_se: float | None = None
+    checked: int = 0  # row of the last step, applied or not
+    applied_se: float = np.inf  # standard error of the estimate in force
 
     @classmethod
     def start(cls, hyp: Hypotheses, h: int, onset: int, length: int, d: np.ndarray, max_rows: int,
@@ -96,7 +103,8 @@ class Refinement:
         buf = np.empty(max_rows - length + 1)
         buf[0] = d[h]
         d_alt = 0.0 if alternative is None else float(d[alternative])
-        return cls(h, onset, length - 1, length - 1, length - 1, applied, buf, alternative, d_alt, prior_se)
+        return cls(h, onset, length - 1, length - 1, length - 1, applied, buf, alternative, d_alt, prior_se,
+                   length - 1, standard_error)
 
     def observe(self, hyp: Hypotheses, scan: int, e: np.ndarray) -> None:
         """Add the test innovation e of `scan` (the next row) to D (and D_a)."""
@@ -127,12 +135,15 @@ class Refinement:
         return self.d_alt / float(hyp.energy_cum[self.row, self.alternative])
 
     def due(self, window: int, max_rows: int) -> bool:
-        return self.row - self.last_row >= window or self.row >= max_rows - 1
+        return self.row - self.checked >= window or self.row >= max_rows - 1
 
     def step(self, hyp: Hypotheses, threshold: float, precision: float, max_rows: int,
              se_of: SeOf) -> RefinementStep | None:
         """The ML estimate over rows 0 … row, or None when the rows since the last step do not fit
-        the isolated fault alone (the refinement then ends)."""
+        the isolated fault alone (the refinement then ends). Not applied when its standard error is
+        not below that of the estimate in force: against the real plant more rows need not mean more
+        precision (the CSTH temperature sensor's tail rows carry the innovations' slow excess,
+        docs/ftcs.md), and the better estimate stays."""
         h, c = self.hypothesis, hyp.energy_cum[:, self.hypothesis]
         d_now, d_last = self.d[self.row - self.first_row], self.d[self.last_row - self.first_row]
         c_now, c_last = float(c[self.row]), float(c[self.last_row])
@@ -142,9 +153,13 @@ class Refinement:
             if gap * gap / (1 / c_block + 1 / c_last) > threshold:
                 return None
         estimate, se = float(d_now / c_now), se_of(h, self.row + 1)
-        self.last_row = self.row
+        self.checked = self.row
         final = bool(se <= precision * abs(estimate) or self.row >= max_rows - 1)
-        return RefinementStep(estimate, se, self.row + int(hyp.shift[h]), final)
+        age = self.row + int(hyp.shift[h])
+        if se >= self.applied_se:
+            return RefinementStep(self.applied, self.applied_se, age, final, apply=False)
+        self.last_row, self.applied_se = self.row, se
+        return RefinementStep(estimate, se, age, final)
 
     def estimate_before(self, hyp: Hypotheses, scan: int, se_of: SeOf) -> RefinementStep | None:
         """The estimate from the innovations before `scan` (another fault's onset; no earlier than
