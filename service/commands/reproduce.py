@@ -16,6 +16,7 @@ import datetime as dt
 import json
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -60,25 +61,49 @@ def _variant(path: Path, faults: list[dict[str, Any]] | None = None, **fault_cha
 
 
 class Studies:
-    """Runs the studies; keeps every JSON document for --out and the throughput seen."""
+    """Runs the studies on one pool of worker processes (kept for the whole run); keeps every JSON
+    document for --out and the throughput seen."""
 
     def __init__(self, trials: int, workers: int, out: Path, progress: bool) -> None:
         self.trials, self.workers, self.out, self.progress = trials, workers, out, progress
         self.models = {k: model_io.load(sim.default_model_path(k)) for k in ("scp", "csth")}
         self.docs: dict[str, Any] = {}
         self.scans_per_s: list[float] = []
+        self.pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
 
-    def run(self, name: str, scenario: Scenario, controller: Formulation, ftcs: bool, trials: int,
-            hypothesis: bool = False, model: InnovationsModel | None = None,
-            q_disturbance: float | None = None) -> dict[str, Any]:
-        """One study; `model` replaces the plant's shipped model (model error), `q_disturbance` the preset's."""
+    def setup(self, scenario: Scenario, controller: Formulation, hypothesis: bool = False,
+              model: InnovationsModel | None = None, q_disturbance: float | None = None) -> sim.Setup:
+        """`model` replaces the plant's shipped model (model error), `q_disturbance` the preset's."""
         setup = sim.make_setup(scenario, model or self.models[scenario.plant.kind], controller, hypothesis)
         if q_disturbance is not None:
             setup = dataclasses.replace(setup, mpc=setup.mpc.model_copy(update={"q_disturbance": q_disturbance}))
-        doc, rate = sim.study(setup, trials, ftcs, self.workers, self.progress, label=f"{name}: ")
+        return setup
+
+    def run(self, name: str, scenario: Scenario, controller: Formulation, ftcs: bool, trials: int,
+            hypothesis: bool = False, model: InnovationsModel | None = None,
+            q_disturbance: float | None = None, pi: bool = True) -> dict[str, Any]:
+        """One study (`pi`: also the conventional runs of the PI)."""
+        setup = self.setup(scenario, controller, hypothesis, model, q_disturbance)
+        doc, rate = sim.study(setup, trials, ftcs, self.workers, self.progress, label=f"{name}: ", pi=pi,
+                              pool=self.pool)
         self.scans_per_s.append(rate)
         self.docs[name] = doc
         return doc
+
+    def run_singles(self, runs: dict[str, tuple[sim.Setup, bool]]) -> dict[str, dict[str, Any]]:
+        """One-trial studies {name: (setup, ftcs)} side by side on the pool (each alone uses one process)."""
+        jobs = {name: (setup, 1, ftcs, 1, False) for name, (setup, ftcs) in runs.items()}
+        if self.pool is None:
+            done = {name: sim.study(*job)[0] for name, job in jobs.items()}
+        else:
+            futures = {name: self.pool.submit(sim.study, *job) for name, job in jobs.items()}
+            done = {name: fut.result()[0] for name, fut in futures.items()}
+        self.docs.update(done)
+        return done
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
 
     def save(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -98,8 +123,12 @@ def scp_controllers(st: Studies) -> list[str]:
     lines = ["### Table 2 — case 1, controller comparison (FTCS off, one realisation, seed 1)", "",
              "| controller | J ours | J paper | max abs y1 ours | paper |", "|---|---|---|---|---|"]
     scen = load_scenario(SCENARIOS_DIR / "scp-case1.toml")
+    cases = {case: load_scenario(SCENARIOS_DIR / f"scp-case{case}.toml") for case in (2, 3, 4, 5)}
+    runs = st.run_singles({f"scp-case1-{f.value}": (st.setup(scen, f), False) for f in Formulation}
+                          | {f"scp-case{case}-{f.value}": (st.setup(sc, f), False) for case, sc in cases.items()
+                             for f in (Formulation.CMPC, Formulation.SSMPC_B)})
     for f in Formulation:
-        m = st.run(f"scp-case1-{f.value}", scen, f, False, 1)["metrics"]
+        m = runs[f"scp-case1-{f.value}"]["metrics"]
         pj, py = PAPER_TABLE2[f.value]
         lines.append(f"| {f.value} | {m['J']:.3f} | {pj} | {m['max_abs_dev']['top_end_point']:.3f} | {py} |")
     # SCP.md's second calibration figure: closed-loop input std under the stochastic part only.
@@ -112,9 +141,7 @@ def scp_controllers(st: Studies) -> list[str]:
               "| case | J CMPC ours | paper | J SSMPC-B ours | paper | input clips CMPC / SSMPC-B |",
               "|---|---|---|---|---|---|"]
     for case in (2, 3, 4, 5):
-        scen = load_scenario(SCENARIOS_DIR / f"scp-case{case}.toml")
-        docs = [st.run(f"scp-case{case}-{f.value}", scen, f, False, 1) for f in (Formulation.CMPC,
-                                                                                Formulation.SSMPC_B)]
+        docs = [runs[f"scp-case{case}-{f.value}"] for f in (Formulation.CMPC, Formulation.SSMPC_B)]
         pc, pb = PAPER_TABLE3[case]
         lines.append(f"| {case} | {docs[0]['metrics']['J']:.3f} | {'infeasible' if pc is None else pc} | "
                      f"{docs[1]['metrics']['J']:.3f} | {pb} | {docs[0]['clipped']} / {docs[1]['clipped']} |")
@@ -165,8 +192,12 @@ def csth(st: Studies) -> list[str]:
     # tables' local slope at the operating point (both tables are close to linear there).
     slope = {"level": _slope(level_ma_to_cm, y0["level"]), "temperature": _slope(temperature_ma_to_c,
                                                                                 y0["temperature"])}
+    faults = {name: load_scenario(SCENARIOS_DIR / f"{name}.toml") for name in PAPER_CSTH_RUNS}
+    runs = st.run_singles({f"csth-regulatory-{f.value}": (st.setup(scen, f), False)
+                           for f in (Formulation.CMPC, Formulation.SSMPC_B)}
+                          | {name: (st.setup(fs, Formulation.CMPC), True) for name, fs in faults.items()})
     for f in (Formulation.CMPC, Formulation.SSMPC_B):
-        m = st.run(f"csth-regulatory-{f.value}", scen, f, False, 1)["metrics"]
+        m = runs[f"csth-regulatory-{f.value}"]["metrics"]
         p = PAPER_TABLE10[f.value]
         mx, ise = m["max_abs_dev"], m["ise"]
         lines.append(f"| {f.value} | {mx['level'] * slope['level']:.3f} cm | {p[0]} | "
@@ -175,7 +206,7 @@ def csth(st: Studies) -> list[str]:
                      f"{ise['temperature'] * slope['temperature'] ** 2:.1f} °C² | {p[3]} | {m['J']:.2f} | {p[4]} |")
     lines += ["", "### CSTH fault runs (CMPC with FTCS, scenario seed 7)", ""]
     for name, paper in PAPER_CSTH_RUNS.items():
-        doc = st.run(name, load_scenario(SCENARIOS_DIR / f"{name}.toml"), Formulation.CMPC, True, 1)
+        doc = runs[name]
         found = [f"{e['location']['type']}:{e['location']['signal']} b̂ {e['magnitude']:.3f} (from "
                  f"{e['occurred_s']:.0f} s, confirmed {e['confirmed_s']:.0f} s)"
                  for e in doc["events"] if e["kind"] == "fault_isolated"]
@@ -186,8 +217,7 @@ def csth(st: Studies) -> list[str]:
         try:
             from service.commands.simulate.recording import write_rrd  # the Rerun adapter, only here
 
-            write_rrd(sim.make_setup(load_scenario(SCENARIOS_DIR / f"{name}.toml"), st.models["csth"]),
-                      True, 7, st.out / f"{name}.rrd")
+            write_rrd(st.setup(faults[name], Formulation.CMPC), True, 7, st.out / f"{name}.rrd")
         except (ImportError, OSError, ValueError, TypeError) as err:
             lines.append(f"  (recording not written: {err})")
     return lines
@@ -237,14 +267,20 @@ def model_error(st: Studies) -> list[str]:
             fault_scen = _variant(SCENARIOS_DIR / fault, magnitude=0.087)
         lines += ["", f"**{plant.upper()}** ({fault_text}):", "",
                   "| model | " + " | ".join(f.value for f in Formulation) + " |", "|---" * 5 + "|"]
-        for label, wrong in {"exact (shipped)": None, **ERRORS}.items():
-            model = None if wrong is None else wrong(st.models[plant])
+        models = {label: None if wrong is None else wrong(st.models[plant])
+                  for label, wrong in {"exact (shipped)": None, **ERRORS}.items()}
+        keys = {(label, f): f"model-error-{plant}-{label.split(' (')[0].replace(' ', '-')}-{f.value}"
+                for label in models for f in Formulation}
+        regular_scen = load_scenario(SCENARIOS_DIR / regular)
+        js = st.run_singles({key: (st.setup(regular_scen, f, model=models[label]), False)
+                             for (label, f), key in keys.items()})
+        for label, model in models.items():
             cells = []
             for f in Formulation:
-                key = f"model-error-{plant}-{label.split(' (')[0].replace(' ', '-')}-{f.value}"
-                j = st.run(key, load_scenario(SCENARIOS_DIR / regular), f, False, 1, model=model)["metrics"]["J"]
-                s = st.run(f"{key}-ftcs", fault_scen, f, True, nt, model=model)["summary"]
-                cells.append(f"{j:.3g} · {s['pst']:.0f} · {s['fai']:.3f}")
+                key = keys[label, f]
+                # PST and FAI only: no conventional runs (the PI is not reported here)
+                s = st.run(f"{key}-ftcs", fault_scen, f, True, nt, model=model, pi=False)["summary"]
+                cells.append(f"{js[key]['metrics']['J']:.3g} · {s['pst']:.0f} · {s['fai']:.3f}")
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines
 
@@ -331,8 +367,11 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     st = Studies(trials, args.workers, args.out, not args.quiet)
     start = time.perf_counter()
-    body = ["## Shell control problem", "", *scp_controllers(st), "", *scp_ftcs(st), "", "## CSTH", "", *csth(st),
-            "", "## Beyond the paper", "", *ssmpc_tuning(st), "", *model_error(st)]
+    try:
+        body = ["## Shell control problem", "", *scp_controllers(st), "", *scp_ftcs(st), "", "## CSTH", "",
+                *csth(st), "", "## Beyond the paper", "", *ssmpc_tuning(st), "", *model_error(st)]
+    finally:
+        st.close()
     elapsed = time.perf_counter() - start
     st.save()
     command = "apc reproduce" + (" --quick" if args.quick else "") + (f" --trials {args.trials}" if args.trials

@@ -7,7 +7,8 @@ from __future__ import annotations
 import math
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from contextlib import ExitStack
 from typing import Any
 
 import numpy as np
@@ -104,21 +105,25 @@ def summarise(setup: Setup, per_trial: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run_trials(
     setup: Setup, trials: int, ftcs_enabled: bool, workers: int = 2, progress: bool = True, label: str = "",
+    pi: bool = True, pool: Executor | None = None,
 ) -> tuple[list[dict[str, Any]], float]:
     """Trials 0 … trials−1 (ordered by trial), and the throughput in scans per second.
 
-    With FTCS on and more than one trial each trial also runs the conventional controller (for PI).
+    With FTCS on, more than one trial and `pi`, each trial also runs the conventional controller (for
+    PI). `pool`: the worker processes to use (a caller's, kept across studies), else `workers` new ones.
     """
-    compare = ftcs_enabled and trials > 1
+    compare = ftcs_enabled and trials > 1 and pi
     jobs = [(setup, i, ftcs_enabled, compare) for i in range(trials)]
     start = time.perf_counter()
     results: list[dict[str, Any] | None] = [None] * trials
-    if workers == 1 or trials == 1:
+    if pool is None and (workers == 1 or trials == 1):
         for i, job in enumerate(jobs):
             results[i] = _trial_job(job)
             _progress(progress, label, i + 1, trials)
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ExitStack() as stack:
+            if pool is None:
+                pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers))
             futures = {pool.submit(_trial_job, job): job[1] for job in jobs}
             for done, fut in enumerate(as_completed(futures), start=1):
                 results[futures[fut]] = fut.result()
@@ -135,9 +140,10 @@ def _progress(show: bool, label: str, done: int, total: int) -> None:
 
 
 def study(setup: Setup, trials: int, ftcs_enabled: bool, workers: int = 2, progress: bool = True,
-          label: str = "") -> tuple[dict[str, Any], float]:
-    """The JSON document of `apc simulate` (without its header), and the throughput (scans/s)."""
-    per_trial, rate = run_trials(setup, trials, ftcs_enabled, workers, progress, label)
+          label: str = "", pi: bool = True, pool: Executor | None = None) -> tuple[dict[str, Any], float]:
+    """The JSON document of `apc simulate` (without its header), and the throughput (scans/s); `pi` and
+    `pool` as for `run_trials`."""
+    per_trial, rate = run_trials(setup, trials, ftcs_enabled, workers, progress, label, pi, pool)
     first = per_trial[0]
     doc: dict[str, Any] = {
         "events": first["events"],
