@@ -20,8 +20,9 @@ its mean width against the bound's (2 · 1.96 σ).
 (inputs held, steady state) as much as a 0.3 mA sensor bias does (measured on the plant: +0.43 mA of
 hot-water setpoint, +4.1 °C of cold-water supply → +0.30 mA). Reported: the seeds with a sensor
 compensation in force at the end, the isolations by kind, and each output's offset at the end (mean of
-y_true − setpoint over the last N scans) in σ of that output's sensor bound; the same with FTCS off
-beside it (what the controller alone leaves).
+y_true − setpoint over the last END_WINDOWS · N scans) in σ of that output's sensor bound; the same with
+FTCS off beside it (what the controller alone leaves under the hot-water disturbance), and the part the
+FTCS adds (the same mean of y_true(FTCS on) − y_true(FTCS off), same realisation).
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ DRIFT_CASES: dict[str, tuple[str, float, float, float]] = {  # name → (signal,
     "cold-4.1/400s": ("cold_water_temperature", -4.1, 500.0, 400.0),
 }
 DRIFT_DURATION_S = 2500.0
+END_WINDOWS = 5  # the end: the last 5 N scans (the ramps are over by 1100 s)
 
 
 def bound(model: InnovationsModel, kind: str, signal: str, rows: int) -> float:
@@ -143,7 +145,7 @@ def size_case(name: str, trials: int, base: int, ftcs: FtcsConfig, workers: int)
 def _drift_trial(job: tuple[sim.Setup, int, bool]) -> dict[str, Any]:
     setup, seed, ftcs_on = job
     run = sim.simulate(setup, ftcs_on, seed)
-    tail = slice(len(run.t_s) - setup.window, None)
+    tail = slice(len(run.t_s) - END_WINDOWS * setup.window, None)
     kinds: dict[str, int] = {}
     for e in run.events:
         if e["kind"] == "fault_isolated":
@@ -168,6 +170,7 @@ def drift_case(name: str, trials: int, base: int, ftcs: FtcsConfig, workers: int
     kept = [r for r in on if r["sensor"]]
     z_on = np.abs(np.array([r["offset"] for r in on])) / sigma
     z_off = np.abs(np.array([r["offset"] for r in off])) / sigma
+    z_ftcs = np.abs(np.array([a["offset"] for a in on]) - np.array([b["offset"] for b in off])) / sigma
     kinds: dict[str, int] = {}
     for r in on:
         for k, v in r["kinds"].items():
@@ -177,8 +180,9 @@ def drift_case(name: str, trials: int, base: int, ftcs: FtcsConfig, workers: int
           f"{[(r['seed'], r['sensor']) for r in kept]}; events {kinds}; |offset| at the end (σ of "
           f"{model.output_names}): FTCS on max {z_on.max(axis=0).round(2).tolist()}, median "
           f"{np.median(z_on, axis=0).round(2).tolist()}, within 2 σ {within}/{trials}; FTCS off max "
-          f"{z_off.max(axis=0).round(2).tolist()}, within 2 σ {int(np.sum(np.all(z_off <= 2, axis=1)))}/{trials}",
-          flush=True)
+          f"{z_off.max(axis=0).round(2).tolist()}, within 2 σ {int(np.sum(np.all(z_off <= 2, axis=1)))}/{trials}; "
+          f"the FTCS's part max {z_ftcs.max(axis=0).round(2).tolist()}, within 2 σ "
+          f"{int(np.sum(np.all(z_ftcs <= 2, axis=1)))}/{trials}", flush=True)
     return {"case": name, "kept": len(kept), "within": within, "kinds": kinds}
 
 
