@@ -104,7 +104,8 @@ class FaultTolerance(Accommodation):
         hyps = max(len(self._hyp.locations), 1)
         self.glr_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / hyps, 1))
         self._later_onsets = N - max(N // 10, 1)  # onsets 1 … this after the alarm (see _onset)
-        self.onset_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / (hyps * self._later_onsets), 1))
+        # Bonferroni over the hypotheses and the onsets 0 … _later_onsets searched (0: a moved window's own)
+        self.onset_confirm_threshold = float(chi2.ppf(1 - config.alpha_fct / (hyps * (self._later_onsets + 1)), 1))
         self._comp = Compensation(names)
         # Lags up to the longest window an estimate uses (intervals.py: the valve's excess is that slow).
         self._cov = InnovationCovariance(model.ve, max(self._max_rows, history_length(N)),
@@ -120,6 +121,7 @@ class FaultTolerance(Accommodation):
         self._clean_since = 0  # first scan whose innovation is consistent with the compensation in force
         self._candidate: Candidate | None = None
         self._reanchored = False  # the candidate was moved to a later onset once already
+        self._preconfirmed = False  # … by the onset confirmation: its window is isolated without a test
         self._refine: Refinement | None = None  # of the last isolation, while it is being refined
         self._fct_sum = 0.0
 
@@ -220,7 +222,7 @@ class FaultTolerance(Accommodation):
         """FTCS switched off: keep the predictor on the plant (so switching on is bumpless) but
         test nothing; a window or refinement under way is dropped."""
         self._predict(y, u)
-        self._candidate, self._refine, self._reanchored = None, None, False
+        self._candidate, self._refine, self._reanchored, self._preconfirmed = None, None, False, False
 
     def update(self, y: np.ndarray, u: np.ndarray, t_s: float) -> FtcsStep:
         """One scan: y(k) measured (deviation), u the command applied over (k−1, k] (deviation,
@@ -252,16 +254,19 @@ class FaultTolerance(Accommodation):
         assert self._candidate is not None
         cand_scan, cand_t = self._candidate
         self._candidate = None
-        # A window moved to the onset found in a confirmed one stays confirmed: it is watched for the
-        # isolation only (its own first innovation, the fault's, is not an alarm picked by the FDT).
-        if self._reanchored or fct_sum > self.fct_threshold or self._glr_confirms():
+        preconfirmed, self._preconfirmed = self._preconfirmed, False
+        if preconfirmed or fct_sum > self.fct_threshold or self._glr_confirms():
             onset = self._onset(cand_scan)
         else:
-            onset = self._onset_confirms()
-            if onset <= 0:
+            # A window moved to an onset is tested again, its own first innovation included (it was
+            # found by the search, not picked by the FDT): against the search's Bonferroni threshold.
+            found = self._onset_confirms(0 if self._reanchored else 1)
+            if found is None:
+                self._reanchored = False
                 events.append(FctRejected(t_s=t_s, scan=scan, candidate_s=cand_t, fct_sum=fct_sum,
                                           threshold=self.fct_threshold))
                 return FtcsStep(events, e, eps, self.fdt_threshold, fct_sum, self.fct_threshold, corrections=refined)
+            onset, preconfirmed = found, True
         if onset > 0 and not self._reanchored:
             # The window opened on a false FDT alarm and the fault began inside it: watch a full
             # window from the fault's onset instead, so that isolation sees the whole signature.
@@ -270,7 +275,7 @@ class FaultTolerance(Accommodation):
             tail = self._history(N + 1 - onset)
             self._candidate = Candidate(cand_scan + onset, cand_t + onset * self.sample_time_s)
             self._fct_sum = float(np.einsum("ja,ab,jb->", tail, self._ve_inv, tail))
-            self._reanchored = True
+            self._reanchored, self._preconfirmed = True, preconfirmed
             return FtcsStep(events, e, eps, self.fdt_threshold, self._fct_sum, self.fct_threshold,
                             corrections=refined)
         # onset < 0: the fault began in a window before, whose test it did not pass; isolate on
@@ -295,7 +300,7 @@ class FaultTolerance(Accommodation):
         """Innovations before `clean_since` were computed with another compensation: no window may
         use them, so a window being watched (opened by a refinement's window, say) is dropped."""
         self._clean_since = clean_since
-        self._candidate, self._reanchored = None, False
+        self._candidate, self._reanchored, self._preconfirmed = None, False, False
 
     def _glr_confirms(self) -> bool:
         """The GLR confirmation (config.confirmation = "chi2_or_glr"). The window's first innovation
@@ -304,16 +309,17 @@ class FaultTolerance(Accommodation):
             return False
         return self._hyp.max_statistic_after_alarm(self._history(self.config.window)) > self.glr_confirm_threshold
 
-    def _onset_confirms(self) -> int:
-        """The onset (scans after the alarm, 1 … N − N/10) of the window just completed whose GLR,
-        maximised over those onsets and the hypotheses, exceeds χ²₁ at αFCT/(H · onsets); 0 when none
-        does (or `onset_confirmation` is off). Bonferroni bounds the false confirmations it adds by αFCT
-        per window; the fault's own first innovation counts here, unlike in the alarm-aligned test."""
+    def _onset_confirms(self, first: int) -> int | None:
+        """The onset (scans after the window's first innovation, `first` … N − N/10) of the window just
+        completed whose GLR, maximised over those onsets and the hypotheses, exceeds χ²₁ at
+        αFCT/(H · onsets); None when none does (or `onset_confirmation` is off). Bonferroni bounds the false
+        confirmations it adds by αFCT per window; the fault's own first innovation counts here, unlike in
+        the alarm-aligned test (a sensor bias the predictor absorbs at once is little else)."""
         if not self.config.onset_confirmation or not self._hyp.locations:
-            return 0
-        scores = self._hyp.onset_scores(self._history(self.config.window + 1), 0, 1, self._later_onsets)
+            return None
+        scores = self._hyp.onset_scores(self._history(self.config.window + 1), 0, first, self._later_onsets)
         o = int(np.argmax(scores))
-        return o + 1 if scores[o] > self.onset_confirm_threshold else 0
+        return o + first if scores[o] > self.onset_confirm_threshold else None
 
     def _onset(self, cand_scan: int) -> int:
         """Offset (scans from the FDT alarm) of the fault's onset, when another onset explains the
