@@ -381,5 +381,5 @@ class Supervisor:
 
 
 # Events that change what is retained: the state is written durably in their scan.
-RETAINED_KINDS = frozenset({"compensation_applied", "compensation_reset", "fallback_entered", "fallback_left",
-                            "mode_changed", "variable_taken_out"})
+RETAINED_KINDS = frozenset({"compensation_applied", "compensation_reset", "compensation_withdrawn", "fallback_entered",
+                            "fallback_left", "mode_changed", "variable_taken_out"})
