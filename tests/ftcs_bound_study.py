@@ -3,7 +3,7 @@ coverage, and load drifts that must not end as sensor compensations (figures in 
 
 Lock-step runs, CMPC with FTCS, the shipped CSTH model, plant seeds base … base + trials − 1.
 
-    PYTHONPATH=. python tests/ftcs_bound_study.py sizes [--trials 20] [--base 7] [--cases a,b]
+    PYTHONPATH=. python tests/ftcs_bound_study.py sizes [--trials 20] [--base 7] [--cases a,b] [--warmup S]
     PYTHONPATH=. python tests/ftcs_bound_study.py drifts [--trials 20] [--base 7]
 
 Options for either: --workers W, and FtcsConfig overrides (--disturbance-hypothesis on|off,
@@ -14,7 +14,8 @@ Options for either: --workers W, and FtcsConfig overrides (--disturbance-hypothe
 model's signatures, apart from the detector). Reported: isolated (the right location, at least once),
 false isolations, then at 10N after the onset over the isolated seeds the mean error and the spread
 (sd) in σ, the worst |error| in σ, the interval's coverage (over all seeds: a miss is not covered) and
-its mean width against the bound's (2 · 1.96 σ).
+its mean width against the bound's (2 · 1.96 σ). `--warmup S` starts the fault S seconds later (the FDI
+has then seen S more seconds of fault-free innovations: what the sandwich's autocovariances learn from).
 
 `drifts`: load ramps on the CSTH's hot-water and cold-water sides, each sized to move the temperature
 (inputs held, steady state) as much as a 0.3 mA sensor bias does (measured on the plant: +0.43 mA of
@@ -115,8 +116,9 @@ def _size_trial(job: tuple[sim.Setup, dict[str, Any], int]) -> dict[str, Any]:
     return {"seed": seed, "found": c.found[0], "false": c.false_alarms, "value": value, "interval": interval}
 
 
-def size_case(name: str, trials: int, base: int, ftcs: FtcsConfig, workers: int) -> dict[str, Any]:
+def size_case(name: str, trials: int, base: int, ftcs: FtcsConfig, workers: int, warmup: float = 0.0) -> dict[str, Any]:
     kind, signal, b, at_s = SIZE_CASES[name]
+    at_s += warmup
     model = model_io.load(sim.default_model_path("csth"))
     if b == 0.0:  # the level's 3 σ of one window
         b = 3 * bound(model, kind, signal, ftcs.window + 1)
@@ -193,6 +195,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--base", type=int, default=7, help="plant seed of the first trial")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--cases", default=None, help="comma-separated case names (default: all)")
+    p.add_argument("--warmup", type=float, default=0.0, help="sizes: start the fault this many seconds later")
     p.add_argument("--disturbance-hypothesis", choices=["on", "off"], default=None)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an FtcsConfig field (JSON value)")
     args = p.parse_args(argv)
@@ -205,9 +208,11 @@ def main(argv: list[str]) -> int:
     print(f"FTCS overrides {overrides}; seeds {args.base}–{args.base + args.trials - 1}", flush=True)
     table = SIZE_CASES if args.what == "sizes" else DRIFT_CASES
     names = list(table) if args.cases is None else args.cases.split(",")
-    run = size_case if args.what == "sizes" else drift_case
     for name in names:
-        run(name, args.trials, args.base, ftcs, args.workers)
+        if args.what == "sizes":
+            size_case(name, args.trials, args.base, ftcs, args.workers, args.warmup)
+        else:
+            drift_case(name, args.trials, args.base, ftcs, args.workers)
     return 0
 
 
