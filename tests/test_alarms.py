@@ -300,6 +300,40 @@ def test_fallback_by_silence_is_an_alarm_that_returns_with_the_data():
     assert reply["accepted"] and alarm(sup, "fallback")["state"] == "normal"
 
 
+def test_a_controller_with_no_plant_data_says_so_and_the_first_sample_ends_it():
+    """Issue 25: with no plant (a wrong plant id or endpoint) the controller sat in auto, plant time 0,
+    no alarm and no event. Nothing was ever published, so there is no fallback; after a fallback's worth
+    of scans since the start without a valid sample there is a no_plant_data event, its priority-1 alarm
+    and a status that says so; the first valid sample ends it."""
+    sup = make_sup()
+    after = sup.config.fallback.after_scans
+    kinds = [[e.kind for e in sup.scan([b"x", meas_of(0, plant_id="other")]).events] for _ in range(after + 5)]
+    assert kinds[after - 1] == ["no_plant_data", "alarm_changed"] and not any(kinds[:after - 1] + kinds[after:])
+    status = sup.status()
+    assert status["mode"] == "auto" and status["no_plant_data"] is True and status["plant_time_s"] == 0.0
+    assert (alarm(sup, "no_plant_data")["state"], alarm(sup, "no_plant_data")["priority"]) == (
+        "active_unacknowledged", 1)
+    out = sup.scan([meas_of(0)])
+    arrived = [e for e in out.events if e.kind == "plant_data_arrived"]
+    assert arrived and arrived[0].silent_scans == after + 5 and out.command is not None
+    assert sup.status()["no_plant_data"] is False and alarm(sup, "no_plant_data")["state"] == "returned_unacknowledged"
+    for _ in range(2 * after):  # a later silence is a fallback, not a controller that never had data
+        assert "no_plant_data" not in [e.kind for e in sup.scan([]).events]
+    assert sup.mode == "fallback"
+
+
+def test_a_plant_that_comes_in_time_raises_no_plant_data_alarm():
+    sup = make_sup()
+    for _ in range(sup.config.fallback.after_scans - 1):
+        assert sup.scan([]).events == []
+    out = sup.scan([meas_of(0)])
+    assert "plant_data_arrived" not in [e.kind for e in out.events] and alarm(sup, "no_plant_data")["state"] == "normal"
+
+
+def meas_of(seq: int, plant_id: str = "csth") -> bytes:
+    return encode(Measurement(plant_id=plant_id, seq=seq, t_s=float(seq), values={"level": 12.0, "temperature": 11.0}))
+
+
 def test_an_alarm_arising_in_manual_is_suppressed_then_annunciated_on_return_to_auto():
     sup = make_sup()
     plant = CsthPlant(CsthConfig(noise="generated"), rng=3)

@@ -323,3 +323,24 @@ def test_a_shelve_reason_is_one_line_of_printable_text_with_a_visible_character(
     ok = parse_op(json.dumps({"op": "shelve_alarm", "alarm": "a1", "duration_s": 60,
                               "reason": "Ventil in Wartung, Auftrag #4711 \u2013 ok"}).encode())
     assert ok.request is not None and ok.request.reason.endswith("\u2013 ok")
+
+
+def test_status_says_when_no_plant_data_has_come_since_the_start(capsys) -> None:
+    """Issue 25: mode auto, plant time 0 and no alarm for 865 scans with no plant. The status of a real
+    supervisor that never had a sample, shown by `apc ctl status`, says so; one that had data does not."""
+    from apc_common import model as model_io
+    from service.config import ServiceConfig
+    from service.scan.supervisor import Supervisor
+
+    cfg = ServiceConfig.builtin_csth()
+    sup = Supervisor(cfg, model_io.load(cfg.model))
+    for _ in range(cfg.fallback.after_scans):
+        sup.scan([b'{"plant_id": "other"}'])
+    assert ctl.execute(_args("status"), FakeLink([sup.status()], True), KEYS) == ctl.EXIT_APPLIED
+    lines = capsys.readouterr().out.splitlines()
+    assert "mode auto" in lines[0] and lines[1].startswith(f"NO PLANT DATA: no valid sample since the start "
+                                                           f"({cfg.fallback.after_scans} scans)")
+    assert any("1 not normal" in line for line in lines)  # its alarm
+    sup.scan([b'{"plant_id": "csth", "seq": 0, "t_s": 0, "values": {"level": 12.0, "temperature": 11.0}}'])
+    assert ctl.execute(_args("status"), FakeLink([sup.status()], True), KEYS) == ctl.EXIT_APPLIED
+    assert "NO PLANT DATA" not in capsys.readouterr().out

@@ -237,6 +237,10 @@ def format_status(status: dict[str, Any]) -> str:
     if "redundancy" in s:
         r = s["redundancy"]
         lines[0] += f"   {_num(r.get('role'))} (epoch {_num(r.get('epoch'))}, {_num(r.get('instance'))})"
+    if s.get("no_plant_data"):
+        lines.append(f"NO PLANT DATA: no valid sample since the start ({_num(s.get('scans'))} scans); the mode "
+                     "says what would run, nothing does: is the plant running, on this plant id and these Zenoh "
+                     "endpoints? (health: rejected)")
     limits = s.get("limits", {})
 
     def limit(name: str, end: str) -> str:

@@ -89,6 +89,12 @@ SOURCES: dict[str, AlarmSource] = {s.name: s for s in (
         raised_by={"fallback_entered": lambda ev: (None, f"fallback: {ev.reason}; {ev.action}")},
         returns_after="mode_left", mode_left="fallback"),
     AlarmSource(
+        "no_plant_data", 1, "the controller has had nothing to control from since it started: a wrong plant id or "
+        "endpoint, or no plant", "no plant data: no valid sample since the start",
+        raised_by={"no_plant_data": lambda ev: (None, f"no plant data: {ev.reason}")},
+        returned_by={"plant_data_arrived": lambda ev: (None, f"first valid sample after {ev.silent_scans} scans")},
+        in_manual=True),  # the operator's outputs then go to a plant that may not be listening
+    AlarmSource(
         "watchdog", 1, "a stuck scan also stops the operator's outputs", "watchdog: a scan stuck",
         raised_by={"watchdog": lambda ev: (None, f"watchdog: {ev.reason}")}, in_manual=True,
         returns_after="clean_scans", clean_scans_field="watchdog_return_scans", clean_of="a stall"),

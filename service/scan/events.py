@@ -90,6 +90,25 @@ class OpRejected(_OpAudit, _ServiceEvent):
     request: str = Field(description="the start of the request as received")
 
 
+class NoPlantData(_ServiceEvent):
+    """No valid sample since the service started, for a fallback's worth of scans (the no_plant_data
+    alarm): a wrong plant id or endpoint, a plant that is not running, or every sample refused. A
+    controller that never published a command stays in its mode (there is nothing to fall back from)."""
+
+    kind: Literal["no_plant_data"] = "no_plant_data"
+    level: Literal["ERROR"] = "ERROR"
+    scans: int = Field(description="scans since the start, none with a valid sample")
+    reason: str
+
+
+class PlantDataArrived(_ServiceEvent):
+    """The first valid sample since the start arrived, after a no_plant_data (its alarm returns)."""
+
+    kind: Literal["plant_data_arrived"] = "plant_data_arrived"
+    level: Literal["INFO"] = "INFO"
+    silent_scans: int = Field(description="scans since the start before it, none with a valid sample")
+
+
 class ModeChanged(_ServiceEvent):
     kind: Literal["mode_changed"] = "mode_changed"
     level: Literal["INFO"] = "INFO"
@@ -196,8 +215,8 @@ class ClockSkew(_ServiceEvent):
 
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
-    | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged \
-    | StandbyUnsynced | ClockSkew | EstimatorDiverged
+    | NoPlantData | PlantDataArrived | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged \
+    | VariableTakenOut | RoleChanged | StandbyUnsynced | ClockSkew | EstimatorDiverged
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

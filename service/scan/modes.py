@@ -20,6 +20,10 @@ preconditions:
 
 A fallback_left therefore always follows its fallback_entered: a fallback that was never announced
 (a restart's) ends with mode_changed.
+
+Data health also says when no valid sample has arrived since the start for `after_scans` scans
+(no_plant_data, in any mode: a controller that never published stays in auto without a fallback, so
+nothing else would tell), and when the first one then arrives (plant_data_arrived).
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 from service.config.sections import FallbackPolicy
-from service.scan.events import FallbackEntered, FallbackLeft, ModeChanged
+from service.scan.events import FallbackEntered, FallbackLeft, ModeChanged, NoPlantData, PlantDataArrived
 
 Mode = Literal["auto", "manual", "fallback"]
 
@@ -55,6 +59,8 @@ class ModeArbiter:
         # Restored in fallback (a restart) and not yet announced: announced when the silence after the restart
         # reaches after_scans, or at once when only an operator ends it.
         self._restart_pending = False
+        self.sampled = False  # a valid sample arrived since the start
+        self.no_plant_data = False  # none had for a fallback's worth of scans since the start (announced)
 
     @property
     def mode(self) -> Mode:
@@ -69,10 +75,32 @@ class ModeArbiter:
 
     def observe(self, sample: bool, has_command: bool, t_s: float, scan: int) -> Transition:
         """A scan had a valid sample or not: the transitions data health makes."""
+        silent_before = self.bad_scans
         if sample:
             self.bad_scans, self.good_scans = 0, self.good_scans + 1
         else:
             self.bad_scans, self.good_scans = self.bad_scans + 1, 0
+        first = self._first_data(sample, silent_before, t_s, scan)
+        out = self._mode_transition(has_command, t_s, scan)
+        return out._replace(events=[*first, *out.events])
+
+    def _first_data(self, sample: bool, silent_before: int, t_s: float, scan: int) -> list[Any]:
+        """no_plant_data once the scans since the start without a valid sample reach after_scans (until
+        the first sample bad_scans counts them all), plant_data_arrived with the first sample after it."""
+        if sample and not self.sampled:
+            self.sampled = True
+            if self.no_plant_data:
+                self.no_plant_data = False
+                return [PlantDataArrived(t_s=t_s, scan=scan, silent_scans=silent_before)]
+        elif not self.sampled and not self.no_plant_data and self.silent:
+            self.no_plant_data = True
+            return [NoPlantData(t_s=t_s, scan=scan, scans=self.bad_scans,
+                                reason=f"no valid sample in the {self.bad_scans} scans since the start: is the plant "
+                                       "running, on this plant id and these Zenoh endpoints? (the status's "
+                                       "`rejected` counts what was refused)")]
+        return []
+
+    def _mode_transition(self, has_command: bool, t_s: float, scan: int) -> Transition:
         fb = self.policy
         self._restart_pending &= self._mode == "fallback"  # left since the restart: nothing to announce
         if self._mode == "auto" and has_command and self.silent:

@@ -31,6 +31,8 @@ class ScanStatus(BaseModel):
 
     plant_id: Name
     mode: Literal["auto", "manual", "fallback"]
+    no_plant_data: bool = Field(False, description="no valid sample since the start for a fallback's worth of "
+                                "scans (the no_plant_data alarm): the mode says what would run, not that it runs")
     ftcs: bool = Field(description="FTCS switched on")
     setpoints: dict[str, float] = Field(description="per controlled output, in force")
     manual_outputs: dict[str, float] = Field(description="per input: what manual mode applies")

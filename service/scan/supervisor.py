@@ -343,9 +343,9 @@ class Supervisor:
             return dict(zip(names, map(kind, values), strict=True))
 
         return ScanStatus(
-            plant_id=self.config.plant_id, mode=self.mode, ftcs=self.core.ftcs_enabled,
+            plant_id=self.config.plant_id, mode=self.mode, no_plant_data=self.modes.no_plant_data,
             setpoints=per(self.outputs, self.setpoints), manual_outputs=per(self.inputs, self.manual_outputs),
-            last_command=per(self.inputs, self.last_command),
+            last_command=per(self.inputs, self.last_command), ftcs=self.core.ftcs_enabled,
             compensation=ftcs.compensation if ftcs is not None else {},
             # 95 % interval of each compensation in force, and the one still being refined (or None).
             compensation_interval_95=ftcs.compensation_interval_95 if ftcs is not None else {},
