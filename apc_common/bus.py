@@ -10,11 +10,13 @@ is one, `Bus.scope()` gives others on the same session, each undeclared on its o
 from __future__ import annotations
 
 import argparse
+import re
+import socket
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
@@ -60,6 +62,38 @@ def zenoh_settings_from_args(args: argparse.Namespace, base: ZenohSettings | Non
     if args.no_multicast:
         given["multicast_scouting"] = False
     return ZenohSettings(**given)
+
+
+class Reach(NamedTuple):
+    """What a session reached: the Zenoh ids of the routers and peers it has a link to, and the
+    endpoints it was given to connect to (none: multicast scouting only)."""
+
+    linked: list[str]
+    endpoints: list[str]
+
+
+def connect_endpoints(settings: ZenohSettings) -> list[str]:
+    """The endpoints a session of `settings` connects to (the file's, then the fields'); [] if its
+    configuration does not load (the error is the session's to report)."""
+    try:
+        given = settings.effective()
+    except (zenoh.ZError, OSError):
+        return []
+    connect = given["connect"]  # a list, or one list per mode
+    return list(connect.get(given["mode"], []) if isinstance(connect, dict) else connect)
+
+
+def listening(endpoint: str, timeout: float = 0.5) -> bool | None:
+    """Whether anything accepts a TCP connection at a `tcp/` or `tls/` endpoint (`HOST:PORT`, `[V6]:PORT`,
+    with or without `#…`/`?…` metadata); None for another protocol (it cannot tell)."""
+    found = re.fullmatch(r"(?:tcp|tls)/\[?([^\]]*?)\]?:(\d+)(?:[#?].*)?", endpoint)
+    if found is None:
+        return None
+    try:
+        with socket.create_connection((found.group(1), int(found.group(2))), timeout=timeout):
+            return True
+    except OSError:
+        return False
 
 
 class Inbox(DropOldestQueue[bytes]):
@@ -157,6 +191,12 @@ class Bus(Scope):
         except zenoh.ZError as err:
             raise BusError(f"cannot open the zenoh session: {err}") from None
         super().__init__(session)
+        self.settings = settings
+
+    def reach(self) -> Reach:
+        """The routers and peers this session is linked to now, and the endpoints it was given."""
+        info = self._session.info
+        return Reach([str(z) for z in (*info.routers_zid(), *info.peers_zid())], connect_endpoints(self.settings))
 
     def __enter__(self) -> Bus:
         return self

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from apc_common.bus import Bus
+from apc_common.bus import Bus, Reach
 from apc_common.wire import Keys
+from apc_common.zenoh_settings import ZenohSettings
 from service import cli
 from service.commands import ctl
 from service.scan.requests import OpRequest, parse_op
@@ -96,9 +97,12 @@ def test_an_unreadable_config_exits_2(tmp_path: Path, capsys) -> None:
 class FakeLink:
     """A service that answers with `replies` (none: silent) and whose token is or is not alive."""
 
-    def __init__(self, replies: list[dict], alive: bool) -> None:
-        self.replies, self.alive = replies, alive
+    def __init__(self, replies: list[dict], alive: bool, reached: bool = True) -> None:
+        self.replies, self.alive, self.reached = replies, alive, reached
         self.sent: list[tuple[str, bytes, bool]] = []
+
+    def reach(self) -> Reach:
+        return Reach(["1f2e"] if self.reached else [], ["tcp/127.0.0.1:7447"])
 
     def query(self, key: str, payload: bytes = b"", timeout: float = 2.0, *, identify: bool = False) -> list[bytes]:
         self.sent.append((key, payload, identify))
@@ -120,7 +124,7 @@ OUTCOMES = [
      "not confirmed on disk"),
     ([{"accepted": False, "reason": "value: 99 outside [3.6, 21.0]", "durable": True}], True, ctl.EXIT_REJECTED,
      "rejected: value: 99"),
-    ([], False, ctl.EXIT_ABSENT, "the service is not running"),
+    ([], False, ctl.EXIT_ABSENT, "reached at tcp/127.0.0.1:7447, but the service is not running there"),
     ([], True, ctl.EXIT_NO_ANSWER, "may not send on apc/csth/ops/engineer"),
     # A standby answering beside the primary: applied by one is applied.
     ([{"accepted": False, "reason": "standby", "durable": True},
@@ -143,6 +147,39 @@ def test_exit_code_and_message_of_each_outcome(replies, alive, code, says, capsy
     assert says in out.out + out.err
     assert link.sent == [("apc/csth/ops/engineer", b'{"op": "set_setpoint", "signal": "level", "value": 12.5}',
                           True)]
+
+
+def test_no_router_reached_is_its_own_exit_code_and_says_where(capsys) -> None:
+    """Issue 25: against a wrong endpoint the console said the service was not running (3)."""
+    link = FakeLink([], alive=False, reached=False)
+    assert ctl.execute(_args("status"), link, KEYS) == ctl.EXIT_NO_ROUTER == 6
+    assert "no Zenoh router or peer reachable at tcp/127.0.0.1:7447" in capsys.readouterr().err
+    assert ctl.execute(_args("events", "--for", "0.1"), link, KEYS) == ctl.EXIT_NO_ROUTER
+    # The codes that were there keep their numbers (docs/console.md).
+    assert (ctl.EXIT_APPLIED, ctl.EXIT_REJECTED, ctl.EXIT_USAGE, ctl.EXIT_ABSENT, ctl.EXIT_NOT_DURABLE,
+            ctl.EXIT_NO_ANSWER) == (0, 1, 2, 3, 4, 5)
+
+
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_over_zenoh_a_wrong_endpoint_and_a_router_without_the_service_are_told_apart(mode, free_port, capsys):
+    """Real sessions on loopback: nothing listens at the endpoint (6, a peer session opens anyway, a
+    client's does not), a router listens but no service is behind it (3), something that is not a Zenoh
+    router listens (2: the session cannot open, as with wrong credentials)."""
+    import socket
+
+    nowhere = f"tcp/127.0.0.1:{free_port()}"
+    argv = ["--mode", mode, "--no-multicast", "--timeout", "0.5"]
+    assert ctl.run(_args("status", *argv, "--connect", nowhere)) == ctl.EXIT_NO_ROUTER
+    assert f"no Zenoh router or peer reachable at {nowhere}" in capsys.readouterr().err
+    router = f"tcp/127.0.0.1:{free_port()}"
+    with Bus(ZenohSettings(mode="router", listen=[router], multicast_scouting=False)):
+        assert ctl.run(_args("status", *argv, "--connect", router)) == ctl.EXIT_ABSENT
+    assert f"reached at {router}, but the service is not running there" in capsys.readouterr().err
+    with socket.create_server(("127.0.0.1", 0)) as plain:
+        other = f"tcp/127.0.0.1:{plain.getsockname()[1]}"
+        if mode == "client":
+            assert ctl.run(_args("status", *argv, "--connect", other)) == ctl.EXIT_USAGE
+            assert "cannot open the zenoh session" in capsys.readouterr().err
 
 
 class PairLink(FakeLink):

@@ -21,14 +21,17 @@ prints those published while it listens (the log itself is STATE_DIR/events.json
 Exit codes:
   0  applied (and on disk), or the status/events were shown
   1  rejected by the service (the reason is printed; nothing changed), or it lacks what was asked
-  2  usage or configuration error (bad arguments, unreadable --config, the Zenoh session cannot open)
-  3  no reply, and the service is not running (its liveliness token apc/<id>/alive is not seen;
-     events: the token is not seen before it listens)
+  2  usage or configuration error (bad arguments, unreadable --config, the Zenoh session cannot open
+     although something listens at its endpoints: credentials, TLS)
+  3  no reply: a Zenoh router (or peer) was reached, but the service is not running there (its
+     liveliness token apc/<id>/alive is not seen; events: the token is not seen before it listens)
   4  applied, but not durable: the service did not confirm the change on disk within 2 s, or (a
      hot-standby pair) the standby did not acknowledge it within sync_wait_s ("replicated": false:
      in force on the primary, lost if it dies before the standby catches up)
   5  no reply although the service is running: this identity may not send on that key (the
      router drops what its access control denies), or the service is not answering
+  6  no Zenoh router or peer reachable: nothing answered at the endpoints given (--connect, the
+     config's [zenoh], --zenoh-config), or without endpoints multicast scouting found none
 """
 
 from __future__ import annotations
@@ -44,19 +47,27 @@ from typing import Any, Protocol
 from pydantic import ValidationError
 
 from apc_common.argtypes import option_default, positive_float
-from apc_common.bus import Bus, BusError, Inbox, add_zenoh_arguments, zenoh_settings_from_args
+from apc_common.bus import Bus, BusError, Inbox, Reach, add_zenoh_arguments, zenoh_settings_from_args
 from apc_common.wire import Keys
 from apc_common.zenoh_settings import ZenohSettings
+from service.commands.ctl_absent import (  # noqa: F401 (the console's exit codes are ctl.EXIT_*)
+    ALIVE_WAIT_S,
+    EXIT_ABSENT,
+    EXIT_APPLIED,
+    EXIT_NO_ANSWER,
+    EXIT_NO_ROUTER,
+    EXIT_NOT_DURABLE,
+    EXIT_REJECTED,
+    EXIT_USAGE,
+    no_reply,
+    not_running,
+    open_failed,
+)
 from service.config import ConfigError, load_config
 from service.scan.events import event_text, parse_record
 from service.scan.requests import CONSOLE, REQUIRED_ROLE, ROLE_RANK, UsageError
 
-EXIT_APPLIED, EXIT_REJECTED, EXIT_USAGE, EXIT_ABSENT, EXIT_NOT_DURABLE, EXIT_NO_ANSWER = 0, 1, 2, 3, 4, 5
-
 EXIT_CODES_HELP = __doc__[__doc__.index("Exit codes:"):]
-
-# How long to look for the service's liveliness token once a query got no reply.
-ALIVE_WAIT_S = 1.0
 
 
 class Link(Protocol):
@@ -69,6 +80,9 @@ class Link(Protocol):
         ...
 
     def on_payload(self, key: str, callback: Callable[[bytes], None]) -> None:
+        ...
+
+    def reach(self) -> Reach:
         ...
 
 
@@ -137,20 +151,6 @@ def client_zenoh_settings(service: ZenohSettings, args: argparse.Namespace) -> Z
     if service.connect or listened:
         given["connect"] = [*service.connect, *listened]
     return zenoh_settings_from_args(args, ZenohSettings(**given))
-
-
-def no_reply(link: Link, keys: Keys, key: str, timeout: float) -> int:
-    """Say why a query on `key` got no reply: the service is not running, or it is and this
-    identity may not send there (or it does not answer)."""
-    if link.wait_for_token(keys.apc_alive, ALIVE_WAIT_S):
-        print(f"apc ctl: no reply on {key} within {timeout:g} s, although the service is running (its token "
-              f"{keys.apc_alive} is seen): this identity may not send on {key} (the router drops what its "
-              "access control denies; check --zenoh-config and --role), or the service is not answering",
-              file=sys.stderr)
-        return EXIT_NO_ANSWER
-    print(f"apc ctl: no reply on {key} within {timeout:g} s: the service is not running (no liveliness token "
-          f"{keys.apc_alive}), or this identity may not send on {key}", file=sys.stderr)
-    return EXIT_ABSENT
 
 
 def _replies(payloads: Iterable[bytes]) -> list[dict[str, Any]]:
@@ -305,9 +305,7 @@ def watch_events(link: Link, keys: Keys, follow: bool, listen_s: float, as_json:
     inbox = Inbox(4096)
     link.on_payload(keys.events, inbox.push)
     if not link.wait_for_token(keys.apc_alive, ALIVE_WAIT_S):
-        print(f"apc ctl: the service is not running (no liveliness token {keys.apc_alive} within "
-              f"{ALIVE_WAIT_S:g} s)", file=sys.stderr)
-        return EXIT_ABSENT
+        return not_running(link, keys, f"no liveliness token {keys.apc_alive} within {ALIVE_WAIT_S:g} s")
     end = time.monotonic() + listen_s
     while follow or time.monotonic() < end:
         show(inbox.get(0.2), as_json)
@@ -371,8 +369,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         bus = Bus(settings)
     except BusError as err:
-        print(f"apc ctl: {err}", file=sys.stderr)
-        return EXIT_USAGE
+        return open_failed(settings, err)
     try:
         return execute(args, bus, keys)
     except KeyboardInterrupt:  # events --follow ends with Ctrl-C
