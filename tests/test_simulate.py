@@ -209,3 +209,25 @@ def test_each_trial_reports_the_compensation_in_force_at_the_end_and_isolations_
     assert iso and all(lo < e["magnitude"] < hi for e in iso for lo, hi in [e["interval_95"]])
     off, _ = sim.study(setup, 2, False, workers=1, progress=False)
     assert all(t["compensation_final"] == {} for t in off["per_trial"])
+
+
+def test_the_summary_has_a_line_per_isolation_with_its_size_and_interval(tmp_path: Path, capsys) -> None:
+    """Issue 25: `apc simulate` printed `isolations 2 (false 0)`; the times, sizes and intervals were only
+    in the JSON. Now one line per isolation, the same figures as the JSON's events."""
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('[plant]\nkind = "csth"\nseed = 3\nduration_s = 400\n\n[[faults]]\n'
+                        'kind = "sensor_bias"\nsignal = "level"\nat_s = 100\nmagnitude = 0.5\n')
+    parser = argparse.ArgumentParser()
+    sim.add_arguments(parser)
+    out = tmp_path / "out.json"
+    assert sim.run(parser.parse_args(["--scenario", str(scenario), "--json", str(out)])) == 0
+    doc = json.loads(out.read_text())
+    [iso] = [e for e in doc["events"] if e["kind"] == "fault_isolated"]
+    lines = capsys.readouterr().err.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("onset s"))
+    assert lines[header].split()[:6] == ["onset", "s", "confirmed", "s", "location", "size"]
+    row = lines[header + 1].split()
+    low, high = iso["interval_95"]
+    assert row == [f"{iso['occurred_s']:g}", f"{iso['confirmed_s']:g}", "sensor:level", f"{iso['magnitude']:.4g}",
+                   f"[{low:.4g},", f"{high:.4g}]", f"{doc['compensation_final']['sensor:level']:.4g}", "yes"]
+    assert len(lines) == header + 2  # no other isolation

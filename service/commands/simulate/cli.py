@@ -12,6 +12,7 @@ from pydantic import ValidationError
 
 from apc_common.errors import describe
 from plant_emulator.scenario import ScenarioError
+from service.commands.simulate.metrics import introduced_faults, match_isolation
 from service.commands.simulate.setup import Setup, SimulationSettings, model_path, setup_from_settings
 from service.commands.simulate.study import study
 from service.config import load_config
@@ -70,6 +71,26 @@ def document(settings: SimulationSettings, setup: Setup) -> dict[str, Any]:
     }
 
 
+def isolation_table(setup: Setup, events: list[dict[str, Any]], in_force: dict[str, float]) -> list[str]:
+    """Trial 0's isolations, one line each: the onset and confirmation times, the location, the size at
+    isolation with its 95 % interval, the compensation in force at the end, and whether it is one of the
+    scenario's faults (else a false alarm); the JSON's events have the rest."""
+    faults = introduced_faults(setup.scenario, setup.ftcs.disturbance_hypothesis)
+    rows = [["onset s", "confirmed s", "location", "size", "95 % interval", "in force", "fault"]]
+    for ev in (e for e in events if e["kind"] == "fault_isolated"):
+        where = f"{ev['location']['type']}:{ev['location']['signal']}"
+        ci = ev.get("interval_95")
+        rows.append([f"{ev['occurred_s']:g}", f"{ev['confirmed_s']:g}", where, f"{ev['magnitude']:.4g}",
+                     "-" if ci is None else f"[{ci[0]:.4g}, {ci[1]:.4g}]",
+                     f"{in_force[where]:.4g}" if where in in_force else "-",
+                     "false alarm" if match_isolation(ev, faults) is None else "yes"])
+    if len(rows) == 1:
+        return []
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return ["  ".join(c.rjust(w) if i in (0, 1, 3, 5) else c.ljust(w) for i, (c, w) in
+                      enumerate(zip(r, widths, strict=True))).rstrip() for r in rows]
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         settings = settings_from_args(args)
@@ -89,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
         ise_text = ", ".join(f"{k} {v:.4g}" for k, v in m["ise"].items())
         print(f"J {m['J']:.4g}; ISE {ise_text}; isolations {out['isolations']['isolations']} "
               f"(false {out['isolations']['false_alarms']}); {rate:.0f} scans/s", file=sys.stderr)
+        for line in isolation_table(setup, out["events"], out["compensation_final"]):
+            print(line, file=sys.stderr)
         if "summary" in out:
             s = out["summary"]
             print(f"PST {s['pst']}, FAI {s['fai']:.4g}, PI {s['pi']}, b̂ {s['bias_estimate']}", file=sys.stderr)

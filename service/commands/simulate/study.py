@@ -144,6 +144,7 @@ def study(setup: Setup, trials: int, ftcs_enabled: bool, workers: int = 2, progr
         "isolations": {k: first[k] for k in ("isolations", "unisolated", "false_alarms", "found",
                                              "bias_estimate")},
         "held_scans": first["held_scans"], "clipped": first["clipped"],
+        "compensation_final": first["compensation_final"],
     }
     if trials > 1:
         doc["trials"] = trials
