@@ -193,3 +193,39 @@ def test_live_excitation_over_zenoh_records_what_lock_step_records(tmp_path, fre
     reference = run_experiment(plant, u - plant.spec.nominal_inputs, warmup=first_seq)
     assert np.array_equal(live.u, reference.u)
     assert np.array_equal(live.y, reference.y)
+
+
+def test_live_excitation_started_before_the_plant_waits_for_its_first_sample(tmp_path, free_port):
+    """Issue 25: `apc excite --live` started before the plant stopped after 5 periods (1.25 s at ×240):
+    the silence rule counted before the first sample. It now waits (`--wait-for-plant`), then records the
+    whole design; with no plant at all it says to start the plant first."""
+    import subprocess
+    import sys
+    import time
+
+    from service.core.identification.data import load
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    flags = ["--live", "--id", "wb", "--inputs", "reflux,steam", "--nominal", "1.95,1.71", "--sample-time", "60",
+             "--low", "1,1", "--high", "3,3", "--amplitude", "0.1", "--hold", "5", "--samples", "20",
+             "--outputs", "top_composition,bottoms_composition", "--no-multicast", "--time-scale", "240"]
+    excite = subprocess.Popen([sys.executable, "-m", "service.cli", "excite", *flags, "--listen", endpoint,
+                               "--out", str(tmp_path / "live.csv")], stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)  # more than 5 periods of the plant before it starts
+    emulator = subprocess.Popen([sys.executable, "-m", "service.cli", "emulate", "--scenario", str(WB / "plant.toml"),
+                                 "--id", "wb", "--time-scale", "240", "--connect", endpoint, "--no-multicast",
+                                 "--quiet"])
+    try:
+        _, err = excite.communicate(timeout=120)
+        assert excite.returncode == 0, err
+    finally:
+        emulator.terminate()
+        emulator.wait(timeout=30)
+    assert "waiting up to 60 s for the plant's first sample" in err
+    assert load(tmp_path / "live.csv", ["reflux", "steam"], ["top_composition", "bottoms_composition"]).u.shape == (
+        20, 2)
+    nobody = subprocess.run([sys.executable, "-m", "service.cli", "excite", *flags, "--wait-for-plant", "1",
+                             "--connect", f"tcp/127.0.0.1:{free_port()}", "--out", str(tmp_path / "none.csv")],
+                            capture_output=True, text=True, timeout=60)
+    assert nobody.returncode == 1 and "within 1.25 s: start the plant first" in nobody.stderr
+    assert not (tmp_path / "none.csv").exists()

@@ -22,10 +22,11 @@ the inputs and the outputs, ready for `apc identify --data`. Progress goes to st
 `--live` runs the design against a plant over Zenoh (`LiveExperiment`): each measurement on
 `plant/<id>/meas` is answered with the design's next input on `plant/<id>/cmd` (source
 `apc-excite`), and the measurement and that input are recorded, so y(k) is measured before u(k)
-is applied, as in lock-step. `--low/--high` are required (every command within them). It stops
-with an error — and the inputs back at nominal — when a sample is lost (the record must be
-uniform), when no sample comes for 5 periods, or on Ctrl-C; the samples recorded so far are
-written. Nothing else may command the plant meanwhile: stop `apc serve` for it (or put it in
+is applied, as in lock-step. `--low/--high` are required (every command within them). It waits up
+to `--wait-for-plant` seconds (default 60) for the first sample, so it may be started before the
+plant. It stops with an error — and the inputs back at nominal — when a sample is lost (the record
+must be uniform), when no sample comes for 5 periods after the first, or on Ctrl-C; the samples
+recorded so far are written. Nothing else may command the plant meanwhile: stop `apc serve` for it (or put it in
 manual mode and keep its outputs at the nominal inputs).
 """
 
@@ -36,13 +37,15 @@ import csv
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from apc_common.bus import Bus, add_zenoh_arguments, zenoh_settings_from_args
+from apc_common.argtypes import positive_float
+from apc_common.bus import Bus, Inbox, add_zenoh_arguments, zenoh_settings_from_args
 from apc_common.errors import describe
 from apc_common.wire import Command, Keys, Measurement, WireError, decode, encode
 from plant_emulator.scenario import ScenarioError, load_scenario
@@ -190,25 +193,17 @@ def run_live(args: argparse.Namespace, design: ExperimentDesign, u: np.ndarray) 
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    silence_s = LIVE_SILENCE_PERIODS * design.sample_time_s / args.time_scale
-    step = max(1, design.samples // 10)
     error = None
     with Bus(zenoh_settings_from_args(args)) as bus:
         inbox = bus.subscribe(keys.meas, maxlen=1024)
         cmd = bus.publisher(keys.cmd)
-        print(f"apc excite: live on {keys.meas} → {keys.cmd}: {design.samples} samples", file=sys.stderr)
+        print(f"apc excite: live on {keys.meas} → {keys.cmd}: {design.samples} samples; waiting up to "
+              f"{args.wait_for_plant:g} s for the plant's first sample (start the plant if it is not running)",
+              file=sys.stderr)
         last: Measurement | None = None
         try:
             while not live.done and not stop.is_set():
-                payload = inbox.get(timeout=silence_s)
-                if payload is None:
-                    raise LiveError(f"no sample on {keys.meas} for {LIVE_SILENCE_PERIODS:g} periods")
-                try:
-                    msg = decode(Measurement, payload)
-                except WireError:
-                    continue
-                if msg.plant_id != args.plant_id:
-                    continue
+                msg = _next_sample(inbox, keys, args, design, first=last is None)
                 if last is None:
                     print(f"apc excite: first sample seq {msg.seq} (t {msg.t_s} s)", file=sys.stderr)
                 command = live.answer(msg)
@@ -216,7 +211,7 @@ def run_live(args: argparse.Namespace, design: ExperimentDesign, u: np.ndarray) 
                 if command is not None:
                     cmd.put(encode(command))
                 done = len(live.rows)
-                if done % step == 0 or live.done:
+                if done % max(1, design.samples // 10) == 0 or live.done:
                     print(f"apc excite: {done}/{design.samples} samples ({100 * done // design.samples} %)",
                           file=sys.stderr)
         except LiveError as err:
@@ -229,6 +224,31 @@ def run_live(args: argparse.Namespace, design: ExperimentDesign, u: np.ndarray) 
         print(f"apc excite: stopped: {error or 'interrupted'}; inputs returned to nominal", file=sys.stderr)
         return 1
     return 0
+
+
+def _next_sample(inbox: Inbox, keys: Keys, args: argparse.Namespace, design: ExperimentDesign,
+                 first: bool) -> Measurement:
+    """The plant's next sample. The first may take `--wait-for-plant` s (the plant may start after this:
+    the silence rule counted from the start, so a test started first stopped after 5 periods); after it,
+    a silence of LIVE_SILENCE_PERIODS periods stops the test. Payloads of another plant or that do not
+    decode are skipped, within the same deadline."""
+    silence_s = LIVE_SILENCE_PERIODS * design.sample_time_s / args.time_scale
+    wait_s = max(args.wait_for_plant, silence_s) if first else silence_s
+    deadline = time.monotonic() + wait_s
+    while (left := deadline - time.monotonic()) > 0:
+        payload = inbox.get(timeout=left)
+        if payload is None:
+            break
+        try:
+            msg = decode(Measurement, payload)
+        except WireError:
+            continue
+        if msg.plant_id == args.plant_id:
+            return msg
+    if first:
+        raise LiveError(f"no sample on {keys.meas} within {wait_s:g} s: start the plant first (apc emulate, the "
+                        "OPC UA bridge), and check --id and the Zenoh endpoints (--connect, --listen)")
+    raise LiveError(f"no sample on {keys.meas} for {LIVE_SILENCE_PERIODS:g} periods")
 
 
 # -- command line --------------------------------------------------------------------------------
@@ -266,6 +286,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     live.add_argument("--prefix", default="", help="key namespace")
     live.add_argument("--time-scale", type=float, default=1.0, help="the plant's time scale (for the silence "
                       "timeout)")
+    live.add_argument("--wait-for-plant", type=positive_float, default=60.0, metavar="S",
+                      help="seconds to wait for the plant's first sample (default 60; at least the 5 periods of "
+                           "silence that stop a test once it runs), so the test may be started before the plant")
     add_zenoh_arguments(live)
     parser.add_argument("--out", type=Path, required=True, help="CSV to write")
 
