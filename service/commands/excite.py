@@ -1,7 +1,6 @@
 """`apc excite`: design an identification experiment for any plant, and run it.
 
-The design (`ExperimentDesign`, pydantic: the CLI's boundary) gives each input a signal (GBN,
-PRBS or multisine; service/identification/excitation.py), an amplitude about its nominal
+The design gives each input a signal (GBN, PRBS or multisine), an amplitude about its nominal
 value, a hold time (GBN mean hold, PRBS clock) or a band (multisine), an optional rate limit
 (|Δu| per sample) and the input limits the test must stay within (a design that would leave
 them is refused, naming the input: a clipped test signal is not the designed one).
@@ -10,7 +9,7 @@ them is refused, naming the input: a clipped test signal is not the designed one
                --amplitude 0.05 --hold 10 --samples 3000 --out design.csv
     apc excite --scenario plant.toml --signal gbn --amplitude 0.05 --hold 10 --samples 3000 --out id.csv
 
-    apc excite --live --id wood-berry --inputs reflux,steam --nominal 1.95,1.71 --sample-time 60 \
+    apc excite --live --id wood-berry --inputs reflux,steam --nominal 1.95,1.71 --sample-time 60 \\
                --low 1,1 --high 3,3 --amplitude 0.1 --hold 30 --samples 6000 --connect tcp/host:7447 --out id.csv
 
 Without `--scenario` it writes the design (columns `time` and one per input). With it, the
@@ -19,7 +18,7 @@ ones, a model file, a user's class), the experiment runs in lock-step on that pl
 are not applied: an identification test is run on a healthy plant) and the file holds `time`,
 the inputs and the outputs, ready for `apc identify --data`. Progress goes to stderr.
 
-`--live` runs the design against a plant over Zenoh (`LiveExperiment`): each measurement on
+`--live` runs the design against a plant over Zenoh: each measurement on
 `plant/<id>/meas` is answered with the design's next input on `plant/<id>/cmd` (source
 `apc-excite`), and the measurement and that input are recorded, so y(k) is measured before u(k)
 is applied, as in lock-step. `--low/--high` are required (every command within them). It waits up

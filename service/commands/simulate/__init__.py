@@ -1,17 +1,15 @@
 """Lock-step closed-loop simulation, the performance measures of METHOD.md §5, and Monte Carlo studies.
 
-`apc simulate` runs a scenario's plant (plant_emulator.scenario) and the very same `ControlCore`
-the service runs, stepped in lock-step (no bus, no clock), so a run is a pure function of its
-settings and seed. Trial i of a study uses plant seed = scenario seed + i for every controller,
-so compared controllers see identical noise realisations.
-
-    setup.py      SimulationSettings (the CLI's boundary), Setup (scenario + model + tunings)
-    loop.py       simulate(): one closed-loop run → ClosedLoopRun
-    metrics.py    ISE, J, PI, PST, FAI; isolations classified against the introduced faults
-    study.py      trials, Monte Carlo summaries, the JSON document
-    recording.py  a run as a Rerun recording (imports rerun; only `--rrd` loads it)
-    cli.py        the flags and `run(args)`
+`apc simulate` runs a scenario's plant and the same controller and FTCS the service runs, stepped in
+lock-step (no bus, no clock), so a run is a pure function of its settings and seed. Trial i of a study
+uses plant seed = scenario seed + i for every controller, so compared controllers see identical noise
+realisations. It prints the performance figures and one line per isolation of trial 0; `--json` writes
+everything, `--rrd` trial 0 as a recording for the operator view (docs/simulate.md).
 """
+
+# This docstring is `apc simulate --help`. The modules: setup (SimulationSettings, Setup), loop
+# (simulate → ClosedLoopRun), metrics, study (trials, the JSON document), recording (the only one that
+# imports rerun), cli (the flags); docs/simulate.md has the table.
 
 from service.commands.simulate.cli import add_arguments, document, run, settings_from_args
 from service.commands.simulate.loop import ClosedLoopRun, simulate
