@@ -33,6 +33,7 @@ from apc_common.errors import describe
 from apc_common.output_block import rate_limited
 from plant_emulator.base import Plant, PlantSpec
 from plant_emulator.plants import build_plant
+from plant_emulator.user_plant import resolve_class
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 # A sample is "at or after" an instant within this tolerance (k·T in floating point).
@@ -195,9 +196,8 @@ def load_scenario(path: str | Path) -> Scenario:
     if isinstance(plant, dict):
         if isinstance(plant.get("model"), str):
             plant["model"] = str(path.parent / plant["model"])
-        ref = plant.get("class")
-        if isinstance(ref, str) and ref.rpartition(":")[0].endswith(".py"):
-            plant["class"] = str(path.parent / ref)
+        if isinstance(plant.get("class"), str):
+            plant["class"] = resolve_class(plant["class"], path.parent)
     return parse_scenario(data, str(path))
 
 

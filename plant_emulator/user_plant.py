@@ -1,7 +1,7 @@
 """Your own plant in the emulator and the simulator: a small protocol and its adapter.
 
-A user's plant is a Python class, named `module:Class` (an importable module) or
-`path/to/file.py:Class` (relative to the scenario file), with
+A user's plant is a Python class, named `module:Class` (an importable module, or a module file beside
+the scenario file) or `path/to/file.py:Class` (relative to the scenario file), with
 
     class MyPlant:
         input_names: tuple[str, ...]       # manipulated inputs, in command order
@@ -38,6 +38,28 @@ class UserPlantError(ValueError):
     """A plant class that cannot be loaded or does not follow the protocol; names what is wrong."""
 
 
+def resolve_class(ref: str, base: Path) -> str:
+    """The class reference a scenario file at `base` means: `file.py:Class` relative to it; `module:Class`
+    as it is when the module can be imported, else the module's file beside the scenario if there is one
+    (`wood_berry:WoodBerryColumn` next to `wood_berry.py`: a file a user just wrote is not on the path)."""
+    module_name, sep, class_name = ref.rpartition(":")
+    if not sep or not module_name:
+        return ref
+    if module_name.endswith(".py"):
+        return f"{base / module_name}:{class_name}"
+    beside = base / (module_name.replace(".", "/") + ".py")
+    if beside.is_file() and not _importable(module_name):
+        return f"{beside}:{class_name}"
+    return ref
+
+
+def _importable(module_name: str) -> bool:
+    try:
+        return importlib.util.find_spec(module_name) is not None
+    except (ImportError, ValueError):  # a parent package that does not import
+        return False
+
+
 def load_class(ref: str) -> type:
     """The class `module:Class` or `file.py:Class` names."""
     module_name, sep, class_name = ref.rpartition(":")
@@ -55,6 +77,11 @@ def load_class(ref: str) -> type:
             module = importlib.import_module(module_name)
     except UserPlantError:
         raise
+    except ModuleNotFoundError as err:
+        file = module_name.replace(".", "/") + ".py"
+        raise UserPlantError(f"class: {ref!r}: cannot import {module_name} ({err}): name its file, class = "
+                             f"\"{file}:{class_name}\" (relative to the scenario file, where {file} is looked for "
+                             f"too), or put the directory that holds it on PYTHONPATH") from None
     except Exception as err:  # the user's module: any error while importing it is reported, named
         raise UserPlantError(f"class: {ref!r}: cannot import {module_name}: {type(err).__name__}: {err}") from None
     cls = getattr(module, class_name, None)

@@ -12,7 +12,7 @@ import pytest
 
 from apc_common import model as model_io
 from plant_emulator.scenario import ScenarioError, ScenarioPlant, load_scenario, parse_scenario
-from plant_emulator.user_plant import ClassPlant, UserPlantError
+from plant_emulator.user_plant import ClassPlant, UserPlantError, resolve_class
 from service.cli import main
 from service.commands.excite import ExperimentDesign, build_design
 from service.commands.simulate import simulate
@@ -229,3 +229,24 @@ def test_live_excitation_started_before_the_plant_waits_for_its_first_sample(tmp
                             capture_output=True, text=True, timeout=60)
     assert nobody.returncode == 1 and "within 1.25 s: start the plant first" in nobody.stderr
     assert not (tmp_path / "none.csv").exists()
+
+
+def test_a_module_beside_the_scenario_file_is_found_and_a_missing_one_says_how(tmp_path):
+    """Issue 25: `class = "module:Class"` did not find a module next to the scenario file
+    (ModuleNotFoundError), and the message suggested neither PYTHONPATH nor the `file.py:Class` form."""
+    import shutil
+
+    shutil.copy(WB / "wood_berry.py", tmp_path / "my_column.py")
+    (tmp_path / "plant.toml").write_text('[plant]\nkind = "python"\nclass = "my_column:WoodBerryColumn"\n'
+                                         'seed = 1\nduration_s = 600\n')
+    plant = load_scenario(tmp_path / "plant.toml").plant.build()
+    assert plant.spec.input_names == ("reflux", "steam")
+    (tmp_path / "other.toml").write_text('[plant]\nkind = "python"\nclass = "no_column_here:WoodBerryColumn"\n'
+                                         'seed = 1\nduration_s = 600\n')
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(tmp_path / "other.toml").plant.build()
+    assert 'class = "no_column_here.py:WoodBerryColumn"' in str(err.value) and "PYTHONPATH" in str(err.value)
+    # An importable module is imported, whatever lies beside the scenario; the file form stays relative to it.
+    (tmp_path / "json.py").write_text("raise AssertionError('the file beside was loaded')\n")
+    assert resolve_class("json:JSONDecoder", tmp_path) == "json:JSONDecoder"
+    assert resolve_class("my_column.py:C", tmp_path) == f"{tmp_path / 'my_column.py'}:C"
