@@ -27,3 +27,14 @@ def clip(text: str, limit: int = MAX_TEXT) -> str:
         return text
     return f"{text[:limit]}… ({len(text) - limit} more characters)"
 
+
+
+def printable(value: object) -> str:
+    """`value` as one line of text that cannot drive a terminal: every character that is not printable
+    (newlines, ESC and the other control characters, format characters such as U+200B or a bidirectional
+    override) shown as its Python escape (`\\n`, `\\x1b`, `\\u200b`). Whatever came over the wire goes
+    through this before it is printed."""
+    text = str(value)
+    if text.isprintable():
+        return text
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)

@@ -48,6 +48,7 @@ from pydantic import ValidationError
 
 from apc_common.argtypes import option_default, positive_float
 from apc_common.bus import Bus, BusError, Inbox, Reach, add_zenoh_arguments, zenoh_settings_from_args
+from apc_common.errors import printable
 from apc_common.wire import Keys
 from apc_common.zenoh_settings import ZenohSettings
 from service.commands.ctl_absent import (  # noqa: F401 (the console's exit codes are ctl.EXIT_*)
@@ -204,14 +205,9 @@ def fetch_status(link: Link, keys: Keys, timeout: float) -> dict[str, Any] | int
 # -- showing ----------------------------------------------------------------------------------------
 
 def safe(value: Any) -> str:
-    """`value` as one line of text that cannot drive the terminal: every character that is not
-    printable (newlines, ESC and the other control characters, format characters such as U+200B or
-    a bidirectional override) shown as its Python escape (`\\n`, `\\x1b`, `\\u200b`). Whatever came
-    over the wire goes through this before it is printed."""
-    text = str(value)
-    if text.isprintable():
-        return text
-    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
+    """`value` as one line of text that cannot drive the terminal (apc_common.errors.printable): whatever
+    came over the wire goes through this before it is printed."""
+    return printable(value)
 
 
 def _num(value: Any) -> str:

@@ -45,7 +45,8 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
                         "host name)")
     parser.add_argument("--rrd", type=Path, help="also write the operator traces to this Rerun file")
     parser.add_argument("--max-scans", type=int, help="stop after this many scans (tests, demos)")
-    parser.add_argument("--quiet", action="store_true", help="no summary line on exit")
+    parser.add_argument("--quiet", action="store_true", help="nothing on the console: no line per isolation, mode "
+                        "change and alarm while it runs, no summary line on exit")
     parser.add_argument("--check", action="store_true", help="build everything serve builds (model, controller "
                         "and its QP, FTCS, retained-state compatibility) without Zenoh; print the config, warnings "
                         "and what is in force (config or retained); exit 2 on any error")

@@ -42,6 +42,7 @@ from apc_common.wire import Command, Keys, Truth, WireError, decode, encode
 from service.config import ConfigError, ServiceConfig
 from service.core.mpc import MpcStatus
 from service.edge.traces import make_sink
+from service.runtime.console import console_line
 from service.runtime.eventlog import EventLog
 from service.runtime.pairing import Pairing, Unpaired
 from service.runtime.retain import RetainedStore
@@ -142,8 +143,7 @@ class Controller:
         self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else Inbox(1)
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
         self.events_pub = self.bus.publisher(self.keys.events)
-        self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()),
-                                  replicate=self.pairing.replicate)
+        self.writer = StateWriter(self.store, self.log, self._publish_event, replicate=self.pairing.replicate)
         self.writer.start()
         try:
             self.pairing.attach(bus)
@@ -160,6 +160,13 @@ class Controller:
             ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
                            compensation=self.sup.status()["compensation"])
             self._report(ev)
+
+    def _publish_event(self, rec: dict[str, Any]) -> None:
+        """An event on disk (the writer thread): on apc/<id>/events and, unless quiet, its console line."""
+        self.events_pub.put(json.dumps(rec).encode())
+        line = None if self.quiet else console_line(self.name, rec)
+        if line is not None:
+            print(line, flush=True)
 
     def declare_service_keys(self, scope: Scope) -> None:
         """The status and ops queryables (of a pair: the primary's, declared while it is primary)."""
