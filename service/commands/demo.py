@@ -1,16 +1,20 @@
 """`apc demo`: the product end to end — emulator and service as two processes over Zenoh on loopback.
 
 Plays the CSTH sequential-fault scenario (temperature sensor bias 0.4 mA at 400 s, then
-steam-valve bias 3 mA at 1000 s) accelerated, writes `OUT/demo.rrd` (open it with
-`rerun OUT/demo.rrd`) and `OUT/summary.json` (`{"events": [...], "truth": [...]}`), and
-prints what the FTCS found beside the truth. `--realtime` runs at the real 1 s period with
+steam-valve bias 3 mA at 1000 s) accelerated, printing the plant time every tenth of the run beside
+the service's line per isolation, mode change and alarm; stops the service once it has taken the
+scenario's last sample, then the plant; writes `OUT/demo.rrd` (open it with `rerun OUT/demo.rrd`) and
+`OUT/summary.json` (`{"events": [...], "truth": [...]}`), and prints what the FTCS found beside the
+truth. `--realtime` runs at the real 1 s period with
 a web viewer served by the service, until Ctrl-C.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import shutil
 import signal
 import socket
@@ -21,10 +25,13 @@ from pathlib import Path
 from typing import Any
 
 from plant_emulator.scenario import load_scenario
+from service.commands.viewer import rerun_command
 from service.config.paths import PROJECT_ROOT, SCENARIOS_DIR
 from service.runtime.eventlog import read_all
+from service.runtime.retain import RetainedStore
 
 SCENARIO = SCENARIOS_DIR / "csth-sequential.toml"
+APC = [sys.executable, "-m", "service.cli"]
 OPERATOR_EVENTS = ("fault_isolated", "fault_unisolated", "compensation_applied", "fallback_entered", "fallback_left")
 
 
@@ -48,32 +55,25 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     scale = 1.0 if args.realtime else args.time_scale
-    port = _free_port()
-    apc = [sys.executable, "-m", "service.cli"]
-    zenoh_listen = ["--listen", f"tcp/127.0.0.1:{port}", "--no-multicast"]
-    zenoh_connect = ["--connect", f"tcp/127.0.0.1:{port}", "--no-multicast"]
-    serve_cmd = [*apc, "serve", "--time-scale", str(scale), "--state-dir", str(out / "state"), *zenoh_listen]
-    if args.realtime:
-        cfg = out / "service.toml"
-        cfg.write_text(f'[rerun]\nserve_web = true\nfile = "{(out / "demo.rrd").resolve()}"\n')
-        serve_cmd += ["--config", str(cfg)]
-    else:
-        serve_cmd += ["--rrd", str(out / "demo.rrd")]
-    print(f"demo: {args.scenario.name}, {scenario.plant.duration_s:.0f} s of plant time at ×{scale:g}", flush=True)
-    service = subprocess.Popen(serve_cmd, cwd=PROJECT_ROOT)
+    period = scenario.plant.build().spec.sample_time_s
+    duration = scenario.plant.duration_s
+    print(f"demo: {args.scenario.name}, {duration:.0f} s of plant time at ×{scale:g}", flush=True)
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    service = subprocess.Popen(_serve_command(args, out, scale, endpoint), cwd=PROJECT_ROOT)
     time.sleep(2.0)  # let the service declare its subscribers first
-    emulator = subprocess.Popen([*apc, "emulate", "--scenario", str(args.scenario), "--time-scale", str(scale),
-                                 "--quiet", *zenoh_connect], cwd=PROJECT_ROOT)
-    try:
-        if args.realtime:
-            print("demo: web viewer on http://127.0.0.1:9090 — Ctrl-C to stop", flush=True)
-        rc = emulator.wait()
-    except KeyboardInterrupt:
-        emulator.send_signal(signal.SIGINT)
-        rc = emulator.wait()
-    time.sleep(1.5 / scale)  # the last sample's scan, before the silence would trip the fallback
-    service.send_signal(signal.SIGTERM)
-    src = service.wait(timeout=30)
+    # The plant runs on past the scenario's end (its last state, faults and all) and the service is stopped
+    # first, once it has taken the scenario's last sample: a plant that stops first is a plant loss for the
+    # service (a fallback and its alarm, retained), which every demo used to end with.
+    emulator = subprocess.Popen([*APC, "emulate", "--scenario", str(args.scenario), "--time-scale", str(scale),
+                                 "--duration-s", str(duration + 100 * period), "--quiet", "--connect", endpoint,
+                                 "--no-multicast"],
+                                cwd=PROJECT_ROOT)
+    if args.realtime:
+        print("demo: web viewer on http://127.0.0.1:9090 — Ctrl-C to stop", flush=True)
+    with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C (the processes get it too): stop and report
+        _follow(out / "state", math.ceil(duration / period - 1e-9) * period - period, emulator)
+    src = _stop(service)
+    rc = _stop(emulator)
     if rc != 0 or src != 0:
         print(f"demo: emulator exit {rc}, service exit {src}", file=sys.stderr)
         return 1
@@ -81,8 +81,41 @@ def run(args: argparse.Namespace) -> int:
     truth = [f.model_dump(mode="json") for f in scenario.faults]
     (out / "summary.json").write_text(json.dumps({"events": events, "truth": truth}, indent=1))
     print_table(events, truth)
-    print(f"demo: wrote {out / 'demo.rrd'} (open: rerun {out / 'demo.rrd'}) and {out / 'summary.json'}")
+    print(f"demo: wrote {out / 'demo.rrd'} (open: {rerun_command()} {out / 'demo.rrd'}) and {out / 'summary.json'}")
     return 0
+
+
+def _serve_command(args: argparse.Namespace, out: Path, scale: float, endpoint: str) -> list[str]:
+    cmd = [*APC, "serve", "--time-scale", str(scale), "--state-dir", str(out / "state"), "--listen", endpoint,
+           "--no-multicast"]
+    if args.realtime:
+        cfg = out / "service.toml"
+        cfg.write_text(f'[rerun]\nserve_web = true\nfile = "{(out / "demo.rrd").resolve()}"\n')
+        return [*cmd, "--config", str(cfg)]
+    return [*cmd, "--rrd", str(out / "demo.rrd")]
+
+
+def _follow(state: Path, last_sample_s: float, emulator: subprocess.Popen) -> None:
+    """Until the service has taken the scenario's last sample (its retained plant time), printing the
+    plant time every tenth of the run; or until the emulator stops by itself."""
+    shown = 0
+    while emulator.poll() is None:
+        retained = RetainedStore.read(state / "retained.json")
+        t_s = float((retained or {}).get("last_t_s") or 0.0)
+        if t_s >= last_sample_s:
+            print(f"demo: plant time {t_s:.0f} s, the scenario's last sample: stopping the service, then the plant",
+                  flush=True)
+            return
+        while t_s >= (shown + 1) * last_sample_s / 10:
+            shown += 1
+            print(f"demo: plant time {t_s:.0f} of {last_sample_s:.0f} s ({10 * shown} %)", flush=True)
+        time.sleep(0.2)
+
+
+def _stop(proc: subprocess.Popen) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    return proc.wait(timeout=30)
 
 
 def print_table(events: list[dict[str, Any]], truth: list[dict[str, Any]]) -> None:

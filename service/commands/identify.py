@@ -19,6 +19,7 @@ from apc_common import model as model_io
 from apc_common.model import InnovationsModel, ModelFileError
 from plant_emulator.plants import build_plant
 from service.commands.experiment import run_experiment
+from service.commands.viewer import rerun_command
 from service.config.paths import models_dir
 from service.core.identification import data as data_io
 from service.core.identification import gobf, subspace
@@ -262,7 +263,7 @@ def run(args: argparse.Namespace) -> int:
 
             held_out = data.split(1.0 - spec.validation_fraction)[1] if spec.validation_fraction else data
             write_identification_recording(args.rrd, validation_curves(model, held_out), summary(model, results))
-            _log(f"wrote {args.rrd} (open: rerun {args.rrd})")
+            _log(f"wrote {args.rrd} (open: {rerun_command()} {args.rrd})")
         return 0
     except (data_io.DataError, ModelFileError, ValueError, ValidationError) as err:
         print(f"apc identify: error: {err}", file=sys.stderr)
