@@ -66,6 +66,25 @@ def test_a_config_file_must_name_plant_model_and_input_limits(tmp_path, missing)
     assert f"{path} {section}{missing}: required" in str(err.value)
 
 
+def test_an_unknown_section_or_field_lists_the_known_ones(tmp_path):
+    """Issue 25: an unknown section read "Extra inputs are not permitted" (and a misspelt [controler]
+    as u_low and u_high missing); now it names it and lists what the config has."""
+    path = write(tmp_path, rest="[limts]\nauto_take_out = true\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path, env={})
+    assert f"{path} [limts]: not a section or field of the config (its sections: [controller], [ftcs]" in str(err.value)
+    assert "[limits]" in str(err.value) and "Extra inputs" not in str(err.value)
+    path.write_text(path.read_text().replace("[controller]", "[controler]"))
+    with pytest.raises(ConfigError) as err:
+        load_config(path, env={})
+    assert str(err.value).startswith(f"{path} [controler]: not a section") and "required" not in str(err.value)
+    path = write(tmp_path, controller="horizon = 20")
+    with pytest.raises(ConfigError) as err:
+        load_config(path, env={})
+    assert f"{path} [controller] horizon: not a field of [controller] (its fields: formulation, prediction_horizon" \
+        in str(err.value)
+
+
 MISTAKES = {  # what the user wrote → what the error must say (file, section, field)
     "u_low 1 entry": (dict(u_low="[0.0]"),
                       "[controller] u_low: 1 entry, the model has 2 inputs (pump_a, pump_b)"),

@@ -19,7 +19,7 @@ import math
 import os
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args, get_origin
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
@@ -140,6 +140,9 @@ def load_config(path: Path | None, env: dict[str, str] | None = None) -> Service
         except (OSError, tomllib.TOMLDecodeError) as err:
             raise ConfigError(f"{path}: cannot read config: {err}") from None
         base = Path(path).resolve().parent
+        unknown = unknown_keys(data)
+        if unknown:
+            raise ConfigError("; ".join(f"{field_path(path, section, name)}: {why}" for section, name, why in unknown))
         missing = [(section, name, why) for section, name, why in REQUIRED_IN_FILE
                    if name not in (data if section is None else data.get(section) or {})]
         if missing:
@@ -168,6 +171,36 @@ def load_config(path: Path | None, env: dict[str, str] | None = None) -> Service
     if path is not None:
         cfg._source = str(path)
     return cfg
+
+
+def _section_model(name: str) -> type[BaseModel] | None:
+    """The model of a [section] of the config, or None: `name` is a plain field."""
+    annotation = ServiceConfig.model_fields[name].annotation
+    for t in (annotation, *get_args(annotation)):
+        if isinstance(t, type) and issubclass(t, BaseModel):
+            return t
+    return None
+
+
+def unknown_keys(data: dict[str, Any]) -> list[tuple[str | None, str, str]]:
+    """(section, key, what is known) of each key of a config file that names no section or field: a
+    misspelt section otherwise read as "Extra inputs are not permitted" (and its fields as missing)."""
+    fields = ServiceConfig.model_fields
+    sections = [n for n, f in fields.items() if _section_model(n) is not None or get_origin(f.annotation) is dict]
+    out: list[tuple[str | None, str, str]] = []
+    for key, value in data.items():
+        if key not in fields:
+            out.append((None, f"[{key}]" if isinstance(value, dict) else key,
+                        f"not a section or field of the config (its sections: "
+                        f"{', '.join(f'[{n}]' for n in sections)}; its fields: "
+                        f"{', '.join(n for n in fields if n not in sections)})"))
+            continue
+        model = _section_model(key)
+        if model is not None and isinstance(value, dict):
+            own = list(model.model_fields)
+            out += [(key, name, f"not a field of [{key}] (its fields: {', '.join(own)})")
+                    for name in value if name not in own and model.model_config.get("extra") == "forbid"]
+    return out
 
 
 def field_path(source: str | Path, section: str | None, name: str) -> str:
