@@ -85,6 +85,22 @@ def test_excitation_designs_keep_amplitudes_rate_and_input_limits():
         build_design(d.model_copy(update={"high": [1.2, 9.0, 9.0]}))
 
 
+def test_the_gbn_of_a_design_is_balanced_about_the_nominal_input_whatever_the_hold():
+    """Issue 25: with a 120-sample mean hold an input's mean was 2.815 against a nominal 3.0 (GBN's own
+    balance over a few dozen holds), which moved the operating point the model was identified about.
+    Over seeds and holds the mean is now the nominal to one sample, and the signal is still a GBN: two
+    levels, holds of the asked mean (independent count of the switches)."""
+    for seed, hold, samples in ((0, 120, 3600), (1, 120, 3601), (2, 30, 6000), (3, 300, 2000), (4, 120, 60000)):
+        d = ExperimentDesign(input_names=["pump1", "pump2"], nominal=[3.0, 3.0], sample_time_s=1.0,
+                             samples=samples, amplitude=[0.5], hold=[hold], seed=seed)
+        dev = build_design(d) - 3.0
+        assert np.all(np.abs(dev.mean(axis=0)) <= 0.5 / samples + 1e-12), (seed, hold, dev.mean(axis=0))
+        assert set(np.round(dev.ravel(), 12)) == {-0.5, 0.5}
+    # 500 holds per input: their mean within 20 % of the asked one (its standard error is 4.5 %).
+    switches = np.count_nonzero(np.diff(dev, axis=0), axis=0)
+    assert np.all(np.abs(samples / (switches + 1) - hold) < 0.2 * hold), switches
+
+
 def test_multisine_inputs_have_disjoint_lines_in_the_band():
     x = multisine(1000, 2, (0.02, 0.2))
     spectra = np.abs(np.fft.rfft(x, axis=0))

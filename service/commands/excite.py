@@ -1,7 +1,7 @@
 """`apc excite`: design an identification experiment for any plant, and run it.
 
-The design gives each input a signal (GBN, PRBS or multisine), an amplitude about its nominal
-value, a hold time (GBN mean hold, PRBS clock) or a band (multisine), an optional rate limit
+The design gives each input a signal (GBN, balanced so that its mean is the nominal input; PRBS; or
+a multisine), an amplitude about its nominal value, a hold time (GBN mean hold, PRBS clock) or a band (multisine), an optional rate limit
 (|Δu| per sample) and the input limits the test must stay within (a design that would leave
 them is refused, naming the input: a clipped test signal is not the designed one).
 
@@ -107,7 +107,7 @@ def build_design(d: ExperimentDesign) -> np.ndarray:
     sines = multisine(d.samples, m, d.band) if "multisine" in signals else None
     for j, (kind, hold) in enumerate(zip(signals, holds, strict=True)):
         if kind == "gbn":
-            base[:, j] = gbn(d.samples, 1, hold, rng)[:, 0]
+            base[:, j] = gbn(d.samples, 1, hold, rng, balanced=True)[:, 0]  # the mean is the nominal input
         elif kind == "prbs":
             # shifted per input as prbs() does, so PRBS inputs stay uncorrelated
             base[:, j] = prbs(d.samples, m, hold)[:, j]

@@ -56,9 +56,18 @@ def prbs(samples: int, inputs: int, switch_time: int) -> np.ndarray:
     return np.column_stack([np.resize(c, samples) for c in cols])
 
 
-def gbn(samples: int, inputs: int, switch_time: int, rng: np.random.Generator) -> np.ndarray:
+def gbn(samples: int, inputs: int, switch_time: int, rng: np.random.Generator, balanced: bool = False) -> np.ndarray:
     """Generalised binary noise (Tulleken): ±1, switching at each sample with probability
-    1/switch_time (mean hold time `switch_time`), inputs independent."""
+    1/switch_time (mean hold time `switch_time`), inputs independent.
+
+    `balanced`: inverse repeat, the second half the first negated, so each input spends as long at +1 as
+    at −1 (to one sample). A record of a few dozen mean holds is otherwise off balance by chance: means
+    of ±0.09 of the amplitude with a 30-sample hold over 6000 samples, ±0.15 with 120 over 3600 (seeds
+    0–2), which moves the operating point the model is identified about (issue 25: 2.815 against a nominal
+    3.0). An inverse-repeat signal also cancels even-order nonlinear distortion in the estimate."""
+    if balanced:
+        half = gbn(-(-samples // 2), inputs, switch_time, rng)
+        return np.concatenate([half, -half])[:samples]
     switches = rng.random((samples, inputs)) < 1.0 / switch_time
     start = np.where(rng.random(inputs) < 0.5, -1.0, 1.0)
     return start * np.cumprod(np.where(switches, -1.0, 1.0), axis=0)
