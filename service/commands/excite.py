@@ -1,9 +1,10 @@
 """`apc excite`: design an identification experiment for any plant, and run it.
 
 The design gives each input a signal (GBN, balanced so that its mean is the nominal input; PRBS; or
-a multisine), an amplitude about its nominal value, a hold time (GBN mean hold, PRBS clock) or a band (multisine), an optional rate limit
-(|Δu| per sample) and the input limits the test must stay within (a design that would leave
-them is refused, naming the input: a clipped test signal is not the designed one).
+a multisine), an amplitude about its nominal value, a hold time (GBN mean hold, PRBS clock) or a
+band (multisine), an optional rate limit (|Δu| per sample) and the input limits the test must stay
+within (a design that would leave them is refused, naming the input: a clipped test signal is not
+the designed one).
 
     apc excite --inputs reflux,steam --nominal 1.95,1.71 --sample-time 60 --signal gbn \\
                --amplitude 0.05 --hold 10 --samples 3000 --out design.csv
