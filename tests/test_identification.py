@@ -197,6 +197,17 @@ def test_data_round_trip_and_identify_from_a_file(tmp_path, synthetic):
     assert results[1].fit_one_step[0] > 80
 
 
+def test_apc_identify_prints_its_verdict(tmp_path, synthetic, capsys):
+    u, y = synthetic
+    data_io.save(data_io.Dataset(u, y, 1.0, ("a", "b"), ("c", "d"), "synthetic"), tmp_path / "d.csv")
+    from service.cli import main
+
+    assert main(["identify", "--data", str(tmp_path / "d.csv"), "--inputs", "a,b", "--outputs", "c,d",
+                 "--method", "subspace", "--horizon", "10", "--out", str(tmp_path / "m.json")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1] == "verdict: fit for control"  # CVA recovers this system (above)
+
+
 def test_validation_recording_holds_the_held_out_data_and_the_tests(tmp_path, synthetic):
     """`apc identify --rrd`: read the recording back and compare with the arrays that went in."""
     from rerun.chunk import RrdReader
@@ -223,6 +234,38 @@ def test_validation_recording_holds_the_held_out_data_and_the_tests(tmp_path, sy
     assert auto[0] == pytest.approx(1.0) and max(abs(a) for a in auto[1:]) < curves.bound
     # Five time constants of the slowest mode: within 1 % of the DC gain.
     assert values["/step_response/c/a"][-1] == pytest.approx(dc_gain(exact)[0, 0], rel=1e-2)
+
+
+def test_the_verdict_passes_the_true_model_and_says_what_is_wrong_with_wrong_ones(synthetic):
+    """Issue 25: `apc identify` gave figures but no verdict. Against the system that made the data: the
+    true model is fit for control with nothing to add; one without the second input's path, or with its
+    gains 30 % high, is not fit (its simulation error several times what its noise model allows), naming
+    the input it misses; one with half the Kalman gain (its residuals coloured) is fit with the
+    reservation that the residuals are not white."""
+    from service.core.identification.validation import validate
+    from service.core.identification.verdict import verdict
+
+    u, y = synthetic
+    data = data_io.Dataset(u, y, 1.0, ("a", "b"), ("c", "d"), "synthetic")
+
+    def judged(phi, gamma, k):
+        model = model_io.InnovationsModel.from_arrays(phi, gamma, C, k, VE, input_names=["a", "b"],
+                                                      output_names=["c", "d"])
+        return verdict(model, [validate(model, part) for part in data.split(0.7)])
+
+    exact = judged(PHI, GAMMA, K)
+    assert (exact.fit, exact.reasons, exact.headline) == (True, (), "fit for control")
+    no_b = judged(PHI, GAMMA * [1.0, 0.0], K)
+    assert not no_b.fit and no_b.headline == "not fit for control"
+    assert [r.split(":")[0] for r in no_b.reasons[:2]] == ["c", "d"] and "times what its own noise" in no_b.reasons[0]
+    assert any("correlate with b" in r for r in no_b.reasons) and not any("with a " in r for r in no_b.reasons)
+    assert "--samples" in no_b.text()  # what to do
+    high_gains = judged(PHI, GAMMA * 1.3, K)
+    assert not high_gains.fit
+    half_noise_model = judged(PHI, GAMMA, K / 2)
+    assert half_noise_model.fit and half_noise_model.headline == "fit for control, with reservations"
+    assert any(r.startswith("c: residuals not white") for r in half_noise_model.reasons)
+    assert "apc simulate --config" in half_noise_model.text()
 
 
 # ---------------------------------------------------------------------------------------------

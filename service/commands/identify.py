@@ -25,6 +25,7 @@ from service.core.identification import data as data_io
 from service.core.identification import gobf, subspace
 from service.core.identification.excitation import ExcitationSpec, design
 from service.core.identification.validation import Validation, dc_gain, summary, validate, validation_curves
+from service.core.identification.verdict import verdict
 
 
 def _log(msg: str) -> None:
@@ -257,6 +258,7 @@ def run(args: argparse.Namespace) -> int:
             model, results = identify_dataset(data, spec, provenance={"tool": "apc identify"})
         model_io.save(model, args.out)
         print(summary(model, results))
+        print(verdict(model, results).text())
         _log(f"wrote {args.out}")
         if args.rrd:
             from dashboards.identification import write_identification_recording  # Rerun, only when asked

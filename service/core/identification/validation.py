@@ -142,6 +142,7 @@ class Validation:
     fit_simulation: tuple[float, ...]
     residual_std: tuple[float, ...]
     tests: ResidualTests
+    simulation_error_std: tuple[float, ...] = ()  # of y − the simulation from the inputs alone
 
     def as_dict(self) -> dict:
         t = self.tests
@@ -179,6 +180,7 @@ def validate(model: InnovationsModel, data: Dataset, multi_steps: int = 10, lags
         fit_simulation=tuple(nrmse_fit(y[skip:], ys[skip:]).tolist()),
         residual_std=tuple(np.std(e[skip:], axis=0).tolist()),
         tests=residual_tests(e[skip:], u[skip:], lags),
+        simulation_error_std=tuple(np.std(y[skip:] - ys[skip:], axis=0).tolist()),
     )
 
 
