@@ -458,7 +458,7 @@ def test_retained_inverted_limits_are_refused_naming_the_field_and_change_nothin
     state["limits"]["steam_valve"] = [2.0, 25.0, 3.0, 21.0]
     again.restore(state)
     assert again.status()["limits"]["steam_valve"] == {"low": 4.0, "high": 20.0, "target_low": 4.0,
-                                                       "target_high": 20.0}
+                                                       "target_high": 20.0, "held": None}
 
 
 def test_a_configured_mv_ramp_above_du_max_is_a_warning_naming_the_field():
@@ -495,3 +495,28 @@ def test_a_cv_back_in_moves_the_command_as_a_setpoint_step_of_its_accrued_error(
     print(f"setpoint_filter {setpoint_filter}: back in {back_in.round(3)}, setpoint step {stepped.round(3)} mA")
     np.testing.assert_allclose(back_in, stepped, rtol=0.02)
     assert stepped[0] > 0.3  # a real move: the test could fail
+
+
+def test_the_status_of_an_mv_out_of_service_shows_the_value_the_mpc_holds_it_at(capsys):
+    """Issue 25: after `apc ctl mv <mv> out` the status showed the run-time limits, not the held bound the
+    MPC uses. Its `held` is the bound the core was given (low = high), and `apc ctl status` shows it."""
+    from service import cli
+    from service.commands import ctl
+    from service.scan.supervisor import Supervisor
+
+    cfg = ServiceConfig.builtin_csth()
+    sup = Supervisor(cfg, model_io.load(cfg.model))
+    sup.scan([encode(Measurement(plant_id="csth", seq=0, t_s=0.0, values={"level": 12.0, "temperature": 11.0}))])
+    assert sup.status()["limits"]["steam_valve"]["held"] is None
+    reply, _, _ = sup.handle_op(b'{"op": "set_mv", "signal": "steam_valve", "in_service": false}')
+    assert reply["accepted"], reply
+    entry = sup.status()["limits"]["steam_valve"]
+    i = sup.inputs.index("steam_valve")
+    given = (sup.core._u_low[i] + sup.model.u0[i], sup.core._u_high[i] + sup.model.u0[i])  # what the MPC has
+    assert entry["held"] == pytest.approx(sup.last_command[i]) and given == pytest.approx((entry["held"],) * 2)
+    assert entry["low"] < entry["held"] < entry["high"]  # the limits it returns to stay shown beside it
+    link = type("Link", (), {"query": lambda self, *a, **k: [json.dumps(sup.status()).encode()],
+                             "wait_for_token": lambda self, *a: True})()
+    assert ctl.execute(cli.build_parser("ctl").parse_args(["ctl", "status"]), link, ctl.Keys("csth")) == 0
+    [row] = [line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("steam_valve ")]
+    assert row[3:7] == ["held", f"{entry['held']:.4g}", "held", f"{entry['held']:.4g}"] and row[-1] == "no"

@@ -240,8 +240,10 @@ def format_status(status: dict[str, Any]) -> str:
     limits = s.get("limits", {})
 
     def limit(name: str, end: str) -> str:
-        """The limit in force, and `→ target` while it ramps to another one."""
+        """The limit in force, `→ target` while it ramps to another one; an MV out of service: held at."""
         entry = limits.get(name, {})
+        if entry.get("held") is not None:
+            return f"held {_num(entry['held'])}"
         in_force, target = entry.get(end), entry.get(f"target_{end}", entry.get(end))
         return _num(in_force) if target == in_force else f"{_num(in_force)} → {_num(target)}"
 

@@ -180,11 +180,17 @@ class LimitBook:
     # -- status and retained state -----------------------------------------------------------
 
     def status(self) -> dict[str, dict[str, float | None]]:
+        """Per variable its limits in force and target; an MV's `held` too: out of service, the value the
+        MPC holds it at (its bounds low = high = that), else null."""
         def num(x: float) -> float | None:
             return float(x) if math.isfinite(x) else None
 
-        return {n: {"low": num(self.low[j]), "high": num(self.high[j]), "target_low": num(self.target_low[j]),
-                    "target_high": num(self.target_high[j])} for j, n in enumerate(self.names)}
+        r = len(self.outputs)
+        out = {n: {"low": num(self.low[j]), "high": num(self.high[j]), "target_low": num(self.target_low[j]),
+                   "target_high": num(self.target_high[j])} for j, n in enumerate(self.names)}
+        for i, n in enumerate(self.names[r:]):
+            out[n]["held"] = None if self.mv_in_service[i] else float(self.mv_held[i])
+        return out
 
     def retained(self) -> dict[str, list[float]]:
         """[low, high, target_low, target_high] of each settable variable (the others never change)."""

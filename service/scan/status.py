@@ -60,7 +60,8 @@ class ScanStatus(BaseModel):
                                  "`shelved_until_s` and `since_s` are on it")
     limits: dict[str, dict[str, float | None]] = Field(
         description="per CV and MV: low/high in force and target_low/target_high (the last set_limits, ramped "
-        "toward); null: no limit on that side")
+        "toward); null: no limit on that side. Per MV also `held`: out of service, the value the MPC holds it "
+        "at (its bounds low = high = held; low/high are what it returns to), else null")
     cv_enabled: dict[str, bool] = Field(description="per controlled output: in the controller's cost and limits")
     mv_in_service: dict[str, bool] = Field(description="per manipulated input: in service (false: held)")
     guard: GuardStatus | None = Field(None, description="the divergence guard (docs/mpc.md); null: off (absent "
