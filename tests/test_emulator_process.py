@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import re
 import signal
 import subprocess
 import sys
@@ -195,7 +196,12 @@ def test_emulator_stops_at_duration_and_rejects_bad_scenario(tmp_path: Path, fre
         timeout=60,
     )
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1].startswith("samples=20 ")
+    last = done.stdout.strip().splitlines()[-1]
+    assert last.startswith("samples=20 ")
+    # The last line has the fields docs/emulator.md shows, in its order (issue 25: the doc lacked one).
+    doc = (ROOT / "docs" / "emulator.md").read_text()
+    shown = doc[doc.index("Last line on stdout:"):].split("`")[1]
+    assert re.findall(r"(\w+)=", last) == [f for f in re.findall(r"(\w+)=", shown) if f != "reason"]
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\nkind = 'scp'\nduration_s = 100\ncase = 9\n")
     failed = subprocess.run(
