@@ -19,7 +19,7 @@ the hot-water flow) simulates from its inputs alone with a low fit however right
 shipped CSTH model: 49.7 % on temperature), and the model says so through its noise model. Measured
 (docs/identification.md): 0.99 and 0.97 for the true model of a known system, 4.2 and 5.7 without one of
 its inputs' paths, 2.3 with its gains 30 % high; the tutorial's Wood–Berry model 1.26 and 1.15 (fit, with
-reservations: its residuals are not white), the shipped CSTH recipe's model fit with nothing to add.
+reservations: its residuals are not white), the shipped CSTH model 0.95 and 1.15 (fit, nothing to add).
 """
 
 from __future__ import annotations
