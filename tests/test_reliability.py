@@ -26,12 +26,12 @@ def test_a_junk_flood_never_evicts_the_valid_sample():
     inbox = MeasurementInbox("csth", maxlen=16)
     valid = encode(Measurement(plant_id="csth", seq=7, t_s=7.0, values={"level": 12.0, "temperature": 11.0}))
     inbox.push(valid)
-    junk = [b"{", b'{"plant_id": "csth"}', valid.replace(b'"csth"', b'"other"'), b" " * 70_000]
+    junk = [b'{"plant_id": "csth"', b'{"plant_id": "csth"}', valid.replace(b'"csth"', b'"other"'), b" " * 70_000]
     for i in range(100_000):
         inbox.push(junk[i % len(junk)])
     drained = inbox.drain()
     assert [m.seq for m in drained] == [7] and inbox.dropped == 0
-    assert inbox.refused() == {"json": 25_000, "schema": 25_000, "plant_id": 25_000, "size": 25_000}
+    assert inbox.refused() == {"json": 25_000, "schema": 25_000, "not_this_plant": 25_000, "size": 25_000}
 
 
 def test_oversized_and_malformed_requests_never_wait_for_the_scan_lock(tmp_path, free_port):

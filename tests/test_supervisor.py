@@ -34,8 +34,8 @@ def test_bad_samples_are_rejected_by_reason_and_never_give_nan(sup):
                 meas(5, GOOD), meas(3, GOOD), meas(9, {"level": 12.0}), meas(10, {"level": 99.0, "temperature": 11}),
                 meas(11, GOOD, plant_id="other")]
     out = sup.scan(payloads)
-    assert dict(sup.counters.rejected) == {"json": 1, "non_finite": 1, "schema": 1, "replayed": 1, "out_of_order": 1,
-                                           "missing_signal": 1, "out_of_range": 1, "plant_id": 1}
+    assert dict(sup.counters.rejected) == {"not_this_plant": 2, "non_finite": 1, "schema": 1, "replayed": 1,
+                                           "out_of_order": 1, "missing_signal": 1, "out_of_range": 1}
     assert out.result is None and sup.counters.late_samples == 1
     assert all(np.isfinite(v) for v in out.command.values())
 
@@ -321,10 +321,30 @@ def test_admission_refuses_junk_and_other_plants_before_the_inbox():
 
     good = meas(1, GOOD)
     assert isinstance(admit(good, "csth"), Measurement)
-    assert admit(meas(1, GOOD, plant_id="other"), "csth") == "plant_id"
+    assert admit(meas(1, GOOD, plant_id="other"), "csth") == "not_this_plant"
     assert admit(b"x" * 70_000, "csth") == "size"
-    assert admit(b"junk", "csth") == "json"
+    assert admit(b"junk", "csth") == "not_this_plant"
+    assert admit(b'{"plant_id": "csth", "seq": ', "csth") == "json"
     assert admit(b'{"plant_id": "csth"}', "csth") == "schema"
+    # Names this plant only in a value's name: parsed, and refused for its plant id.
+    assert admit(meas(1, GOOD | {"csth": 1.0}, plant_id="other"), "csth") == "plant_id"
+    assert admit(b'{"plant_id":"csth2","seq":1,"t_s":1,"values":{}}', "csth") == "not_this_plant"
+
+
+def test_junk_that_does_not_name_the_plant_is_refused_unparsed(monkeypatch):
+    """Issue 25's flood: each junk payload was parsed and validated (3–9 µs and a ValidationError) on the
+    thread that also delivers the plant's samples; one that does not carry the plant's id is now refused
+    by a substring search, without decoding."""
+    from service.scan import intake
+
+    def decode(*_a):
+        raise AssertionError("parsed")
+
+    monkeypatch.setattr(intake, "decode", decode)
+    inbox = intake.MeasurementInbox("csth", maxlen=16)
+    for junk in (b"x", b"{}", b'{"plant_id":"other","seq":1,"t_s":1,"values":{}}', b"\xff" * 100):
+        inbox.push(junk)
+    assert inbox.refused() == {"not_this_plant": 4} and inbox.drain() == []
 
 
 def test_retained_state_is_validated_and_errors_name_the_field(sup):

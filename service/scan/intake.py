@@ -7,6 +7,8 @@ top (it holds the stream's state), the daemon admits on Zenoh's callback thread 
 
 from __future__ import annotations
 
+import functools
+import json
 import math
 import threading
 from collections import Counter
@@ -14,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from apc_common.dropqueue import DropOldestQueue
-from apc_common.wire import Measurement, WireError, decode
+from apc_common.wire import MAX_PAYLOAD_BYTES, Measurement, WireError, decode
 
 
 def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]]) -> str | None:
@@ -30,13 +32,28 @@ def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str
     return None
 
 
+@functools.cache
+def _named(plant_id: str) -> bytes:
+    return json.dumps(plant_id).encode()
+
+
 def admit(payload: bytes, plant_id: str, outputs: Sequence[str] = (),
           ranges: Mapping[str, tuple[float, float]] | None = None) -> Measurement | str:
     """What may enter the measurement inbox (checked on Zenoh's callback thread, before any
     queue): a payload of bounded size that is a well-formed `Measurement` of this plant, with
     every one of `outputs` present and within `ranges`. A sample that could never be used must
-    not take a place a usable one needs. Returns the sample or the reason it was refused (a
-    `WireError` reason, "plant_id", "missing_signal" or "out_of_range")."""
+    not take a place a usable one needs. Returns the sample or the reason it was refused ("size",
+    "not_this_plant", a `WireError` reason, "plant_id", "missing_signal" or "out_of_range").
+
+    A sample of this plant names it: its id as a JSON string (`"csth"`) occurs in the payload (the
+    name characters [A-Za-z0-9_.-] are never escaped by a JSON encoder). One substring search refuses,
+    unparsed, a payload that does not ("not_this_plant"): the junk of a flood costs that, not a parse
+    and a validation error (about 0.3 µs against 3–9 µs here, on the thread that also delivers the
+    plant's samples)."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return "size"
+    if _named(plant_id) not in payload:
+        return "not_this_plant"
     try:
         msg = decode(Measurement, payload)
     except WireError as err:

@@ -45,9 +45,9 @@ class ScanStatus(BaseModel):
     scans: int = Field(description="scans since start (the clock's count)")
     late_samples: int = Field(description="scans without a valid sample")
     valid_samples: int
-    rejected: dict[str, int] = Field(description="samples refused, by reason (size, json, non_finite, schema, "
-                                     "plant_id, missing_signal, out_of_range, stale, future, replayed, "
-                                     "out_of_order, implausible_step), and read-backs not used "
+    rejected: dict[str, int] = Field(description="samples refused, by reason (size, not_this_plant, json, "
+                                     "non_finite, schema, plant_id, missing_signal, out_of_range, stale, future, "
+                                     "replayed, out_of_order, implausible_step), and read-backs not used "
                                      "(readback_out_of_range)")
     fdt_alarms: int
     fct_rejections: int
