@@ -65,6 +65,34 @@ def test_oversized_and_malformed_requests_never_wait_for_the_scan_lock(tmp_path,
     assert len(logged) == 2 and all(len(json.dumps(e)) < 1000 for e in logged)
 
 
+def test_the_status_is_served_off_the_scan_path(tmp_path, free_port):
+    """Issue 25: a status query waited up to 1 s for the scan lock on one of Zenoh's callback threads. With
+    the scan holding the lock the status is answered at once (no wait for the lock at all: a scan takes
+    milliseconds, the wait was up to a second), and it shows a request accepted before."""
+    import threading
+
+    from service.config import ServiceConfig
+    from service.runtime.host import Daemon
+
+    cfg = ServiceConfig.builtin_csth().model_copy(update={
+        "state_dir": tmp_path,
+        "zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{free_port()}"], multicast_scouting=False),
+    })
+    daemon = Daemon(cfg, quiet=True)
+    daemon._open()
+    try:
+        assert json.loads(daemon._on_ops(b'{"op": "set_setpoint", "signal": "level", "value": 12.5}'))["accepted"]
+        replies: list[dict] = []
+        with daemon.lock:  # a scan in progress
+            answer = threading.Thread(target=lambda: replies.append(json.loads(daemon._on_status(b""))))
+            answer.start()
+            answer.join(timeout=0.5 * daemon.LOCK_WAIT_S)
+            assert not answer.is_alive(), "the status waited for the scan lock"
+        assert replies[0]["setpoints"]["level"] == 12.5
+    finally:
+        daemon.close()
+
+
 @pytest.mark.hil
 def test_an_accepted_setpoint_survives_kill9_right_after_the_reply(free_port, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -129,6 +129,7 @@ class Controller:
         self.watchdog_stalls = 0
         self.max_scans: int | None = None
         self.previous_scan_wall: float | None = None
+        self._scan_status = self.sup.status()  # the scan's part of the status, as last built (`_on_status`)
         self.pairing: Pairing = Unpaired(self, config.redundancy.instance) if pairing is None else pairing(self)
 
     # -- edges ------------------------------------------------------------------------------
@@ -145,17 +146,19 @@ class Controller:
         self.events_pub = self.bus.publisher(self.keys.events)
         self.writer = StateWriter(self.store, self.log, self._publish_event, replicate=self.pairing.replicate)
         self.writer.start()
+        # The sink before the queryables: a status or a request may come as soon as they are declared.
+        hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
+        self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
+        self.sink.start()
         try:
             self.pairing.attach(bus)
         except BaseException:  # refused (another instance of this name): the writer must not keep it alive
+            self.sink.close()
             self.writer.close()
             self.pairing.close()
             self.bus.close()
             raise
         self.bus.token(self.keys.apc_alive)
-        hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
-        self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
-        self.sink.start()
         if self.restored:
             ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
                            compensation=self.sup.status()["compensation"])
@@ -192,20 +195,23 @@ class Controller:
         self._report(ev)
 
     def _on_status(self, _payload: bytes) -> bytes:
-        # A scan stuck past LOCK_WAIT_S changes nothing meanwhile: the status is read without the lock
-        # (the same fields; `watchdog_stalls` tells).
-        locked = self.lock.acquire(timeout=self.LOCK_WAIT_S)
-        try:
-            status = self.sup.status()
-            status |= self.clock.stats.as_dict()
-            status |= {"watchdog_stalls": self.watchdog_stalls, "restored": self.restored,
-                       "meas_dropped": self.meas_inbox.dropped, "trace_dropped": self.sink.dropped,
-                       "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
-                       "period_s": self.config.period_s, "time_scale": self.time_scale,
-                       "redundancy": self.pairing.status()}
-        finally:
-            if locked:
+        """The status, served off the scan path: it never waits for the scan (it waited up to LOCK_WAIT_S for
+        the lock on one of Zenoh's callback threads, under a flood behind a scan slowed down by it). The
+        scan's part is rebuilt when the lock is free, else the last one is served (a scan old at most; a
+        stuck scan changes nothing meanwhile, and `watchdog_stalls` tells); an accepted request rebuilds it,
+        so a status read after its reply shows the change."""
+        if self.lock.acquire(blocking=False):
+            try:
+                self._scan_status = self.sup.status()
+            finally:
                 self.lock.release()
+        status = dict(self._scan_status)
+        status |= self.clock.stats.as_dict()
+        status |= {"watchdog_stalls": self.watchdog_stalls, "restored": self.restored,
+                   "meas_dropped": self.meas_inbox.dropped, "trace_dropped": self.sink.dropped,
+                   "writer_errors": self.writer.errors, "scan_errors": self.scan_errors,
+                   "period_s": self.config.period_s, "time_scale": self.time_scale,
+                   "redundancy": self.pairing.status()}
         # Refused on arrival and refused at the scan: one count per reason.
         status["rejected"] = dict(Counter(status["rejected"]) + Counter(self.meas_inbox.refused()))
         return json.dumps(status).encode()
@@ -223,6 +229,7 @@ class Controller:
             try:
                 reply, events, retain = self.sup.apply_op(parsed)
                 state = self.sup.retained_state() if retain else None
+                self._scan_status = self.sup.status()  # what a status read after the reply shows
             finally:
                 self.lock.release()
         # "accepted" means on disk: wait for the fsync of the state and the events (group commit).
