@@ -22,6 +22,7 @@ import zenoh
 
 from apc_common.argtypes import option_default
 from apc_common.dropqueue import DropOldestQueue
+from apc_common.qos import qos_of
 from apc_common.zenoh_settings import ZenohSettings
 
 # Re-exported for type hints elsewhere, so that no other module imports zenoh.
@@ -62,6 +63,16 @@ def zenoh_settings_from_args(args: argparse.Namespace, base: ZenohSettings | Non
     if args.no_multicast:
         given["multicast_scouting"] = False
     return ZenohSettings(**given)
+
+
+def _qos(key: str) -> dict[str, Any]:
+    """The keyword arguments of `key`'s QoS (apc_common.qos) for a publisher or a query."""
+    qos = qos_of(key)
+    if qos is None:
+        return {}
+    return {"priority": getattr(zenoh.Priority, qos.priority.upper()),
+            "congestion_control": getattr(zenoh.CongestionControl, qos.congestion_control.upper()),
+            "express": qos.express}
 
 
 class Reach(NamedTuple):
@@ -119,8 +130,9 @@ class Scope:
         return entity
 
     def publisher(self, key: str) -> Publisher:
-        """A publisher: `put(bytes)`; `matching_status.matching` tells whether anyone subscribes."""
-        return self._keep(self._session.declare_publisher(key))
+        """A publisher: `put(bytes)`; `matching_status.matching` tells whether anyone subscribes. Its QoS
+        is the key's (apc_common.qos)."""
+        return self._keep(self._session.declare_publisher(key, **_qos(key)))
 
     def subscribe(self, key: str, maxlen: int = 1024) -> Inbox:
         """Payloads published on `key` (may hold wildcards) from now on, into a bounded inbox."""
@@ -137,7 +149,8 @@ class Scope:
         """Answer queries on `key` with handler(query payload) (empty bytes when the query has none).
         With `with_requester`: handler(payload, requester), the querier's Zenoh id as the query's
         source info states it (`query(..., identify=True)` sends it), or None when it states none.
-        The router does not check it: it is what the querier says it is."""
+        The router does not check it: it is what the querier says it is. A reply goes with its query's
+        priority and express flag (Zenoh 1.10 ignores a replier's), so the querier's key QoS decides."""
 
         def answer(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -152,9 +165,10 @@ class Scope:
 
     def query(self, key: str, payload: bytes = b"", timeout: float = 2.0, *, identify: bool = False) -> list[bytes]:
         """Payloads of the successful replies to a query on `key`; with `identify` the query states
-        this session's id in its source info (what a queryable `with_requester` receives)."""
+        this session's id in its source info (what a queryable `with_requester` receives). The query goes
+        with the key's QoS (apc_common.qos)."""
         source = zenoh.SourceInfo(self._session.id, 0) if identify else None
-        replies = self._session.get(key, payload=payload, timeout=timeout, source_info=source)
+        replies = self._session.get(key, payload=payload, timeout=timeout, source_info=source, **_qos(key))
         return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
 
     @property

@@ -17,6 +17,18 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr
 if TYPE_CHECKING:
     import zenoh
 
+# What a session's links may hold in flight, unless its config file says otherwise: small, so that a
+# flood's backlog waits in the sender's per-priority queues (a router's), where the plant's samples and the
+# operators' queries overtake it, not in the kernel's socket buffers or a half-sent batch, which are first
+# come first served. Linux grows the buffers to megabytes, Zenoh's batches are 64 KiB: seconds of junk at a
+# Python subscriber's pace. A link's batch size is the smaller of its two ends', so the service's own
+# setting bounds what a router sends it. Measured under a junk flood (docs/reliability.md): status p50
+# 251–291 ms with the defaults, 37–51 ms with these; a status reply (≈ 5 kB) is sent in two fragments.
+TCP_BUFFER_BYTES = 8192  # the kernel doubles it
+BATCH_BYTES = 4096
+_SMALL_LINKS = {"transport/link/tcp/so_rcvbuf": TCP_BUFFER_BYTES, "transport/link/tcp/so_sndbuf": TCP_BUFFER_BYTES,
+                "transport/link/tx/batch_size": BATCH_BYTES}
+
 # ZenohSettings field -> its path in a Zenoh configuration.
 _ZENOH_CONFIG_PATHS = {
     "mode": "mode",
@@ -55,6 +67,10 @@ class ZenohSettings(BaseModel):
             # An empty endpoint list leaves zenoh's default (a peer listens on a random port).
             if field in explicit and value != []:
                 conf.insert_json5(path, json.dumps(value))
+        defaults = zenoh.Config()  # what a file that does not set a value leaves
+        for path, value in _SMALL_LINKS.items():
+            if conf.get_json(path) == defaults.get_json(path):
+                conf.insert_json5(path, str(value))
         if self.user is not None and self.password is not None:
             conf.insert_json5(
                 "transport/auth/usrpwd",

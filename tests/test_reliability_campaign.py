@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 from test_service_hil import KEYS, Watcher, start_emulator, start_service, stop, zenoh_args
 
+from apc_common.bus import Bus
 from apc_common.wire import Command, Measurement, decode
 from apc_common.zenoh_settings import ZenohSettings
 from service.runtime.eventlog import read_all
@@ -59,16 +60,20 @@ def events_of(state: Path, kind: str) -> list[dict]:
 
 
 class Loop:
-    """Service + emulator peer to peer on loopback, and the test's own session."""
+    """Service + emulator peer to peer on loopback (or, `via_router`, both clients of a router at
+    `endpoint`), and the test's own session."""
 
     def __init__(self, tmp_path: Path, endpoint: str, scenario: str = SCENARIO,
-                 duration_s: float | None = None, scale: float = 25.0) -> None:
+                 duration_s: float | None = None, scale: float = 25.0, via_router: bool = False) -> None:
         self.state, self.endpoint, self.scenario, self.scale = tmp_path / "state", endpoint, scenario, scale
-        self.service = start_service(self.state, zenoh_args("listen", endpoint), scale=scale)
+        side = "client" if via_router else "listen"
+        self.service = start_service(self.state, zenoh_args(side, endpoint), scale=scale)
         time.sleep(1.5)
-        self.watch = Watcher(ZenohSettings(connect=[endpoint], multicast_scouting=False))
+        self.watch = Watcher(ZenohSettings(mode="client" if via_router else "peer", connect=[endpoint],
+                                           multicast_scouting=False))
         self.cmds = self.watch.bus.subscribe(KEYS.cmd, maxlen=1_000_000)
-        self.emulator = start_emulator(scenario, zenoh_args("connect", endpoint), duration_s, scale)
+        self.emulator = start_emulator(scenario, zenoh_args("client" if via_router else "connect", endpoint),
+                                       duration_s, scale)
 
     def restart_service(self) -> None:
         self.service = start_service(self.state, zenoh_args("listen", self.endpoint), scale=self.scale)
@@ -207,10 +212,14 @@ conf = zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoint
                                            "scouting": {"multicast": {"enabled": False}}}))
 s = zenoh.open(conf)
 pub = s.declare_publisher(sys.argv[2])
-end = time.monotonic() + float(sys.argv[3])
+start = time.monotonic()
+end, rate = start + float(sys.argv[3]), float(sys.argv[4])
 n = 0
 junk = [b"x", b"{}", b'{"plant_id":"csth"}', b'{"plant_id":"other","seq":1,"t_s":1,"values":{}}']
-while time.monotonic() < end:
+while (now := time.monotonic()) < end:
+    if rate and n > rate * (now - start):  # at `rate` messages/s; 0: as fast as it can
+        time.sleep(0.0005)
+        continue
     for j in junk:
         pub.put(j)
     n += len(junk)
@@ -218,18 +227,26 @@ print(n)
 """
 
 
-def test_junk_flood(tmp_path, free_port):
-    """At time scale 10 (100 ms periods), as the issue's campaign: the flooder takes one of the
+@pytest.mark.parametrize("through", ["peers", "router"])
+def test_junk_flood(tmp_path, free_port, through):
+    """Peers: at time scale 10 (100 ms periods), as the issue's campaign: the flooder takes one of the
     two cores, and at ×25 the plant's own samples then often missed their scan (all were still
-    used, caught up a scan later)."""
+    used, caught up a scan later). Router (issue 25): the service and the emulator clients of a router at
+    ×20, the flooder a peer of it; every sample, query and junk message shares the router's one link to
+    the service. Before the QoS table, the cheap refusal and the small socket buffers the service fell
+    back and answered 11 status queries in 10 s (the junk at 49 000 messages/s)."""
     duration = 10.0 * SIZE
-    loop = Loop(tmp_path, f"tcp/127.0.0.1:{free_port()}", scale=10.0)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Bus(ZenohSettings(mode="router", listen=[endpoint], multicast_scouting=False)) \
+        if through == "router" else None
+    loop = Loop(tmp_path, endpoint, scale=20.0 if router else 10.0, via_router=router is not None)
     try:
         loop.watch.wait_plant_time(20, 60)
         before = loop.watch.status()
         loop.watch.pump()
         seq0 = loop.watch.truths[-1].seq
-        flood = subprocess.Popen([sys.executable, "-c", FLOOD, loop.endpoint, KEYS.meas, str(duration)],
+        rate = "49000" if router else "0"  # the issue's rate through a router; as fast as it can peer to peer
+        flood = subprocess.Popen([sys.executable, "-c", FLOOD, loop.endpoint, KEYS.meas, str(duration), rate],
                                  stdout=subprocess.PIPE, text=True)
         latencies = []
         while flood.poll() is None:
@@ -243,13 +260,15 @@ def test_junk_flood(tmp_path, free_port):
         published = loop.watch.truths[-1].seq - seq0
     finally:
         loop.close()
+        if router is not None:
+            router.close()
     scans = after["scans"] - before["scans"]
     late = after["late_samples"] - before["late_samples"]
     fallbacks = len(events_of(loop.state, "fallback_entered"))
     lat_ms = np.array(latencies) * 1e3
     used = after["valid_samples"] - before["valid_samples"]
-    report("flood", duration_s=duration, junk_messages=flooded, scans=scans, scans_without_valid_sample=late,
-           plant_samples=published, valid_samples_used=used,
+    report(f"flood through {through}", duration_s=duration, junk_messages=flooded, scans=scans,
+           scans_without_valid_sample=late, plant_samples=published, valid_samples_used=used,
            fallbacks=fallbacks, status_p50_ms=round(float(np.median(lat_ms)), 1),
            status_p99_ms=round(float(np.percentile(lat_ms, 99)), 1), status_queries=len(lat_ms))
     # What the service guarantees whatever its CPU share: no sample evicted, none lost, no
