@@ -255,3 +255,25 @@ def test_a_config_with_the_disturbance_hypothesis_changes_the_detector_and_the_j
     assert docs[False]["disturbance_hypothesis"] is False and docs[True]["disturbance_hypothesis"] is True
     glr = {on: next(e["glr"] for e in d["events"] if e["kind"] == "fault_isolated") for on, d in docs.items()}
     assert set(glr[True]) - set(glr[False]) == {"disturbance:level", "disturbance:temperature"}
+
+
+def test_the_summary_has_a_line_per_isolation_with_its_size_and_interval(tmp_path: Path, capsys) -> None:
+    """Issue 25: `apc simulate` printed `isolations 2 (false 0)`; the times, sizes and intervals were only
+    in the JSON. Now one line per isolation, the same figures as the JSON's events."""
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('[plant]\nkind = "csth"\nseed = 3\nduration_s = 400\n\n[[faults]]\n'
+                        'kind = "sensor_bias"\nsignal = "level"\nat_s = 100\nmagnitude = 0.5\n')
+    parser = argparse.ArgumentParser()
+    sim.add_arguments(parser)
+    out = tmp_path / "out.json"
+    assert sim.run(parser.parse_args(["--scenario", str(scenario), "--json", str(out)])) == 0
+    doc = json.loads(out.read_text())
+    [iso] = [e for e in doc["events"] if e["kind"] == "fault_isolated"]
+    lines = capsys.readouterr().err.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("onset s"))
+    assert lines[header].split()[:6] == ["onset", "s", "confirmed", "s", "location", "size"]
+    row = lines[header + 1].split()
+    low, high = iso["interval_95"]
+    assert row == [f"{iso['occurred_s']:g}", f"{iso['confirmed_s']:g}", "sensor:level", f"{iso['magnitude']:.4g}",
+                   f"[{low:.4g},", f"{high:.4g}]", f"{doc['compensation_final']['sensor:level']:.4g}", "yes"]
+    assert len(lines) == header + 2  # no other isolation

@@ -12,7 +12,7 @@ import pytest
 
 from apc_common import model as model_io
 from plant_emulator.scenario import ScenarioError, ScenarioPlant, load_scenario, parse_scenario
-from plant_emulator.user_plant import ClassPlant, UserPlantError
+from plant_emulator.user_plant import ClassPlant, UserPlantError, resolve_class
 from service.cli import main
 from service.commands.excite import ExperimentDesign, build_design
 from service.commands.simulate import simulate
@@ -83,6 +83,22 @@ def test_excitation_designs_keep_amplitudes_rate_and_input_limits():
     assert np.max(np.abs(dev[:, 2])) == pytest.approx(0.1)
     with pytest.raises(ValueError, match=r"takes a above its high limit 1\.2"):
         build_design(d.model_copy(update={"high": [1.2, 9.0, 9.0]}))
+
+
+def test_the_gbn_of_a_design_is_balanced_about_the_nominal_input_whatever_the_hold():
+    """Issue 25: with a 120-sample mean hold an input's mean was 2.815 against a nominal 3.0 (GBN's own
+    balance over a few dozen holds), which moved the operating point the model was identified about.
+    Over seeds and holds the mean is now the nominal to one sample, and the signal is still a GBN: two
+    levels, holds of the asked mean (independent count of the switches)."""
+    for seed, hold, samples in ((0, 120, 3600), (1, 120, 3601), (2, 30, 6000), (3, 300, 2000), (4, 120, 60000)):
+        d = ExperimentDesign(input_names=["pump1", "pump2"], nominal=[3.0, 3.0], sample_time_s=1.0,
+                             samples=samples, amplitude=[0.5], hold=[hold], seed=seed)
+        dev = build_design(d) - 3.0
+        assert np.all(np.abs(dev.mean(axis=0)) <= 0.5 / samples + 1e-12), (seed, hold, dev.mean(axis=0))
+        assert set(np.round(dev.ravel(), 12)) == {-0.5, 0.5}
+    # 500 holds per input: their mean within 20 % of the asked one (its standard error is 4.5 %).
+    switches = np.count_nonzero(np.diff(dev, axis=0), axis=0)
+    assert np.all(np.abs(samples / (switches + 1) - hold) < 0.2 * hold), switches
 
 
 def test_multisine_inputs_have_disjoint_lines_in_the_band():
@@ -193,3 +209,60 @@ def test_live_excitation_over_zenoh_records_what_lock_step_records(tmp_path, fre
     reference = run_experiment(plant, u - plant.spec.nominal_inputs, warmup=first_seq)
     assert np.array_equal(live.u, reference.u)
     assert np.array_equal(live.y, reference.y)
+
+
+def test_live_excitation_started_before_the_plant_waits_for_its_first_sample(tmp_path, free_port):
+    """Issue 25: `apc excite --live` started before the plant stopped after 5 periods (1.25 s at ×240):
+    the silence rule counted before the first sample. It now waits (`--wait-for-plant`), then records the
+    whole design; with no plant at all it says to start the plant first."""
+    import subprocess
+    import sys
+    import time
+
+    from service.core.identification.data import load
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    flags = ["--live", "--id", "wb", "--inputs", "reflux,steam", "--nominal", "1.95,1.71", "--sample-time", "60",
+             "--low", "1,1", "--high", "3,3", "--amplitude", "0.1", "--hold", "5", "--samples", "20",
+             "--outputs", "top_composition,bottoms_composition", "--no-multicast", "--time-scale", "240"]
+    excite = subprocess.Popen([sys.executable, "-m", "service.cli", "excite", *flags, "--listen", endpoint,
+                               "--out", str(tmp_path / "live.csv")], stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)  # more than 5 periods of the plant before it starts
+    emulator = subprocess.Popen([sys.executable, "-m", "service.cli", "emulate", "--scenario", str(WB / "plant.toml"),
+                                 "--id", "wb", "--time-scale", "240", "--connect", endpoint, "--no-multicast",
+                                 "--quiet"])
+    try:
+        _, err = excite.communicate(timeout=120)
+        assert excite.returncode == 0, err
+    finally:
+        emulator.terminate()
+        emulator.wait(timeout=30)
+    assert "waiting up to 60 s for the plant's first sample" in err
+    assert load(tmp_path / "live.csv", ["reflux", "steam"], ["top_composition", "bottoms_composition"]).u.shape == (
+        20, 2)
+    nobody = subprocess.run([sys.executable, "-m", "service.cli", "excite", *flags, "--wait-for-plant", "1",
+                             "--connect", f"tcp/127.0.0.1:{free_port()}", "--out", str(tmp_path / "none.csv")],
+                            capture_output=True, text=True, timeout=60)
+    assert nobody.returncode == 1 and "within 1.25 s: start the plant first" in nobody.stderr
+    assert not (tmp_path / "none.csv").exists()
+
+
+def test_a_module_beside_the_scenario_file_is_found_and_a_missing_one_says_how(tmp_path):
+    """Issue 25: `class = "module:Class"` did not find a module next to the scenario file
+    (ModuleNotFoundError), and the message suggested neither PYTHONPATH nor the `file.py:Class` form."""
+    import shutil
+
+    shutil.copy(WB / "wood_berry.py", tmp_path / "my_column.py")
+    (tmp_path / "plant.toml").write_text('[plant]\nkind = "python"\nclass = "my_column:WoodBerryColumn"\n'
+                                         'seed = 1\nduration_s = 600\n')
+    plant = load_scenario(tmp_path / "plant.toml").plant.build()
+    assert plant.spec.input_names == ("reflux", "steam")
+    (tmp_path / "other.toml").write_text('[plant]\nkind = "python"\nclass = "no_column_here:WoodBerryColumn"\n'
+                                         'seed = 1\nduration_s = 600\n')
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(tmp_path / "other.toml").plant.build()
+    assert 'class = "no_column_here.py:WoodBerryColumn"' in str(err.value) and "PYTHONPATH" in str(err.value)
+    # An importable module is imported, whatever lies beside the scenario; the file form stays relative to it.
+    (tmp_path / "json.py").write_text("raise AssertionError('the file beside was loaded')\n")
+    assert resolve_class("json:JSONDecoder", tmp_path) == "json:JSONDecoder"
+    assert resolve_class("my_column.py:C", tmp_path) == f"{tmp_path / 'my_column.py'}:C"

@@ -19,11 +19,13 @@ from apc_common import model as model_io
 from apc_common.model import InnovationsModel, ModelFileError
 from plant_emulator.plants import build_plant
 from service.commands.experiment import run_experiment
+from service.commands.viewer import rerun_command
 from service.config.paths import models_dir
 from service.core.identification import data as data_io
 from service.core.identification import gobf, subspace
 from service.core.identification.excitation import ExcitationSpec, design
 from service.core.identification.validation import Validation, dc_gain, summary, validate, validation_curves
+from service.core.identification.verdict import verdict
 
 
 def _log(msg: str) -> None:
@@ -256,13 +258,14 @@ def run(args: argparse.Namespace) -> int:
             model, results = identify_dataset(data, spec, provenance={"tool": "apc identify"})
         model_io.save(model, args.out)
         print(summary(model, results))
+        print(verdict(model, results).text())
         _log(f"wrote {args.out}")
         if args.rrd:
             from dashboards.identification import write_identification_recording  # Rerun, only when asked
 
             held_out = data.split(1.0 - spec.validation_fraction)[1] if spec.validation_fraction else data
             write_identification_recording(args.rrd, validation_curves(model, held_out), summary(model, results))
-            _log(f"wrote {args.rrd} (open: rerun {args.rrd})")
+            _log(f"wrote {args.rrd} (open: {rerun_command()} {args.rrd})")
         return 0
     except (data_io.DataError, ModelFileError, ValueError, ValidationError) as err:
         print(f"apc identify: error: {err}", file=sys.stderr)

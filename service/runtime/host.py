@@ -43,6 +43,7 @@ from service.config import ConfigError, ServiceConfig
 from service.core.mpc import MpcStatus
 from service.core.qpsolvers import SOLVERS
 from service.edge.traces import make_sink
+from service.runtime.console import console_line
 from service.runtime.eventlog import EventLog
 from service.runtime.pairing import Pairing, Unpaired
 from service.runtime.retain import RetainedStore
@@ -129,6 +130,7 @@ class Controller:
         self.watchdog_stalls = 0
         self.max_scans: int | None = None
         self.previous_scan_wall: float | None = None
+        self._scan_status = self.sup.status()  # the scan's part of the status, as last built (`_on_status`)
         self.pairing: Pairing = Unpaired(self, config.redundancy.instance) if pairing is None else pairing(self)
 
     # -- edges ------------------------------------------------------------------------------
@@ -143,24 +145,32 @@ class Controller:
         self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else Inbox(1)
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
         self.events_pub = self.bus.publisher(self.keys.events)
-        self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()),
-                                  replicate=self.pairing.replicate)
+        self.writer = StateWriter(self.store, self.log, self._publish_event, replicate=self.pairing.replicate)
         self.writer.start()
+        # The sink before the queryables: a status or a request may come as soon as they are declared.
+        hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
+        self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
+        self.sink.start()
         try:
             self.pairing.attach(bus)
         except BaseException:  # refused (another instance of this name): the writer must not keep it alive
+            self.sink.close()
             self.writer.close()
             self.pairing.close()
             self.bus.close()
             raise
         self.bus.token(self.keys.apc_alive)
-        hypotheses = tuple(self.sup.core.ftcs.compensation) if self.sup.core.ftcs is not None else ()
-        self.sink = make_sink(self.config.rerun, self.model.output_names, self.model.input_names, hypotheses)
-        self.sink.start()
         if self.restored:
             ev = Restarted(t_s=self.sup.last_t_s, scan=0, mode=self.sup.mode,
                            compensation=self.sup.status()["compensation"])
             self._report(ev)
+
+    def _publish_event(self, rec: dict[str, Any]) -> None:
+        """An event on disk (the writer thread): on apc/<id>/events and, unless quiet, its console line."""
+        self.events_pub.put(json.dumps(rec).encode())
+        line = None if self.quiet else console_line(self.name, rec)
+        if line is not None:
+            print(line, flush=True)
 
     def declare_service_keys(self, scope: Scope) -> None:
         """The status and ops queryables (of a pair: the primary's, declared while it is primary)."""
@@ -186,17 +196,19 @@ class Controller:
         self._report(ev)
 
     def _on_status(self, _payload: bytes) -> bytes:
-        """The status reply: the scan's part, this host's runtime figures and the pairing's, one
-        `StatusReply` (service.scan.status) — validated, so no field reaches the wire that the model lacks."""
-        # A scan stuck past LOCK_WAIT_S changes nothing meanwhile: the status is read without the lock
-        # (the same fields; `watchdog_stalls` tells).
-        locked = self.lock.acquire(timeout=self.LOCK_WAIT_S)
-        try:
-            scan = self.sup.status()
-            redundancy = self.pairing.status()
-        finally:
-            if locked:
+        """The status reply, served off the scan path: the scan's part, this host's runtime figures and the
+        pairing's, one `StatusReply` (service.scan.status), validated, so no field reaches the wire that the
+        model lacks. It never waits for the scan (it waited up to LOCK_WAIT_S for the lock on one of Zenoh's
+        callback threads, under a flood behind a scan slowed down by it): the scan's part is rebuilt when the
+        lock is free, else the last one is served (a scan old at most; a stuck scan changes nothing meanwhile,
+        and `watchdog_stalls` tells); an accepted request rebuilds it, so a status read after its reply shows
+        the change."""
+        if self.lock.acquire(blocking=False):
+            try:
+                self._scan_status = self.sup.status()
+            finally:
                 self.lock.release()
+        scan = dict(self._scan_status)
         clock = self.clock.stats.as_dict()
         runtime = RuntimeStatus(
             **{k: v for k, v in clock.items() if k != "scans"}, watchdog_stalls=self.watchdog_stalls,
@@ -206,7 +218,7 @@ class Controller:
         # Refused on arrival and refused at the scan: one count per reason; scans: the clock's count.
         refused = Counter(scan["rejected"]) + Counter(self.meas_inbox.refused())
         scan |= {"scans": clock["scans"], "rejected": dict(refused)}
-        return StatusReply(**scan, **runtime.model_dump(), redundancy=redundancy).model_dump_json().encode()
+        return StatusReply(**scan, **runtime.model_dump(), redundancy=self.pairing.status()).model_dump_json().encode()
 
     def _on_ops(self, payload: bytes, role: Role = "operator", requester: str | None = None) -> bytes:
         # Size cap, parsing and the role check outside the scan lock.
@@ -221,6 +233,7 @@ class Controller:
             try:
                 reply, events, retain = self.sup.apply_op(parsed)
                 state = self.sup.retained_state() if retain else None
+                self._scan_status = self.sup.status()  # what a status read after the reply shows
             finally:
                 self.lock.release()
         # "accepted" means on disk: wait for the fsync of the state and the events (group commit).

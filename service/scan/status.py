@@ -31,6 +31,8 @@ class ScanStatus(BaseModel):
 
     plant_id: Name
     mode: Literal["auto", "manual", "fallback"]
+    no_plant_data: bool = Field(False, description="no valid sample since the start for a fallback's worth of "
+                                "scans (the no_plant_data alarm): the mode says what would run, not that it runs")
     ftcs: bool = Field(description="FTCS switched on")
     setpoints: dict[str, float] = Field(description="per controlled output, in force")
     manual_outputs: dict[str, float] = Field(description="per input: what manual mode applies")
@@ -43,9 +45,9 @@ class ScanStatus(BaseModel):
     scans: int = Field(description="scans since start (the clock's count)")
     late_samples: int = Field(description="scans without a valid sample")
     valid_samples: int
-    rejected: dict[str, int] = Field(description="samples refused, by reason (size, json, non_finite, schema, "
-                                     "plant_id, missing_signal, out_of_range, stale, future, replayed, "
-                                     "out_of_order, implausible_step), and read-backs not used "
+    rejected: dict[str, int] = Field(description="samples refused, by reason (size, not_this_plant, json, "
+                                     "non_finite, schema, plant_id, missing_signal, out_of_range, stale, future, "
+                                     "replayed, out_of_order, implausible_step), and read-backs not used "
                                      "(readback_out_of_range)")
     fdt_alarms: int
     fct_rejections: int
@@ -58,7 +60,8 @@ class ScanStatus(BaseModel):
                                  "`shelved_until_s` and `since_s` are on it")
     limits: dict[str, dict[str, float | None]] = Field(
         description="per CV and MV: low/high in force and target_low/target_high (the last set_limits, ramped "
-        "toward); null: no limit on that side")
+        "toward); null: no limit on that side. Per MV also `held`: out of service, the value the MPC holds it "
+        "at (its bounds low = high = held; low/high are what it returns to), else null")
     cv_enabled: dict[str, bool] = Field(description="per controlled output: in the controller's cost and limits")
     mv_in_service: dict[str, bool] = Field(description="per manipulated input: in service (false: held)")
     guard: GuardStatus | None = Field(None, description="the divergence guard (docs/mpc.md); null: off (absent "
