@@ -25,15 +25,18 @@ Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from apc_common.model import InnovationsModel
+from service.core.estimator import steady_state_gains
 from service.core.ftcs import FaultTolerance, FtcsConfig, FtcsStep
 from service.core.guarding import Guarding
 from service.core.mpc import MpcConfig, MpcProblem, MpcResult, MpcStatus
+from service.core.optimizer import EconomicLayer, OptimizerConfig
 
 
 @dataclass
@@ -56,6 +59,7 @@ class ControlCore(Guarding):
     def __init__(
         self, model: InnovationsModel, mpc_config: MpcConfig, ftcs_config: FtcsConfig | None = None,
         ftcs_enabled: bool = True, ftcs_settle_scans: int = 0, limitable_outputs: np.ndarray | None = None,
+        optimizer: OptimizerConfig | None = None,
     ) -> None:
         self.model = model
         self.mpc_config = mpc_config
@@ -70,6 +74,7 @@ class ControlCore(Guarding):
         self._bu = np.zeros(model.m)  # actuator compensation in force in the MPC
         self.ftcs_settle_scans = ftcs_settle_scans
         self.settling = ftcs_settle_scans  # scans left in which the FDI predictor only tracks
+        self._set_up_economics(optimizer)
 
     def start_settling(self) -> None:
         """From now on the FDI predictor tracks the plant for `ftcs_settle_scans` scans before it
@@ -79,6 +84,8 @@ class ControlCore(Guarding):
         self.settling = self.ftcs_settle_scans
         if self.guard is not None and not self.guard.tripped:
             self.guard.restart()
+        if self.economics is not None:
+            self.economics.reset()
 
     # -- limits and compensation --------------------------------------------------------
 
@@ -146,6 +153,63 @@ class ControlCore(Guarding):
         self._sync_input_offset()
         return events
 
+    # -- the steady-state economic layer (service.core.optimizer) ------------------------------------
+
+    def _set_up_economics(self, config: OptimizerConfig | None) -> None:
+        """The layer, when configured; the steady-state offset map Gd of each controller (by formulation)."""
+        self.economics: EconomicLayer | None = None
+        self.last_optimizer_s = 0.0  # wall time of the layer's last step (statistics, benchmarks)
+        if config is None:
+            return
+        g, _ = steady_state_gains(self.aug)
+        model = self.model
+        self.economics = EconomicLayer(config, model.output_names, model.input_names, g, self.problem.u_low,
+                                       self.problem.u_high, model.u0, model.y0)
+        self._offset_maps = {id(t): steady_state_gains(t.aug)[1] for t, _ in self._controllers}
+
+    def _economic_target(self, z: np.ndarray, yc: np.ndarray, r_dev: np.ndarray, t_s: float,
+                         events: list[Any]) -> tuple[np.ndarray, np.ndarray] | None:
+        """The layer's (u_ss, y_ss) for this scan (true inputs, deviations), its relaxation events into
+        `events`; None without the layer or with it switched off. The offset is the disturbance estimate after
+        this scan's measurement (z's disturbance states), as the MPC's own prediction has it."""
+        econ = self.economics
+        if econ is None or not econ.enabled:
+            return None
+        t0 = time.perf_counter()
+        tracked = self._controllers[self._active][0]
+        offset = self._offset_maps[id(tracked)] @ z[self.aug.n:]
+        mpc = self.mpc
+        y_low, y_high = mpc.output_limits()
+        bu = self._bu
+        target = econ.step(offset, self._u_low + bu, self._u_high + bu, y_low, y_high, r_dev, mpc.outputs_enabled,
+                           bu, self.u_prev, yc)
+        events += econ.relaxation_events(t_s, self.scans)
+        self.last_optimizer_s = time.perf_counter() - t0
+        return target
+
+    def set_optimizer(self, enabled: bool | None = None, costs: dict[str, float] | None = None,
+                      ranks: dict[str, int] | None = None, t_s: float = 0.0) -> list[Any]:
+        """Run-time changes of the layer (checked by the caller); the events of the relaxations a switch-off
+        ends."""
+        econ = self.economics
+        if econ is None:
+            raise ValueError("optimizer: no [optimizer] section is configured for this service")
+        events: list[Any] = []
+        if costs:
+            econ.set_costs(costs)
+        if ranks:
+            econ.set_ranks(ranks)
+        if enabled is not None and enabled != econ.enabled:
+            econ.enabled = enabled
+            econ.reset()
+            if not enabled:
+                events = econ.relaxation_events(t_s, self.scans, end_all=True)
+        return events
+
+    def optimizer_status(self) -> dict[str, Any] | None:
+        """The layer for the service's status (service.core.optimizer.OptimizerStatus); None: none configured."""
+        return None if self.economics is None else self.economics.status()
+
     # -- the scan -------------------------------------------------------------------------
 
     def scan(
@@ -182,7 +246,9 @@ class ControlCore(Guarding):
             manual_u = input_in_force
         elif self.holding is not None:
             manual_u = self._hold_move()
-        res, u_dev, u_true_dev = self._move(zs[0], yc, np.asarray(setpoint, dtype=float) - model.y0, manual_u, bu)
+        r_dev = np.asarray(setpoint, dtype=float) - model.y0
+        target = self._economic_target(zs[0], yc, r_dev, t_s, events) if manual_u is None else None
+        res, u_dev, u_true_dev = self._move(zs[0], yc, r_dev, manual_u, bu, target)
         for t, z_t in zip(tracked, zs, strict=True):  # 5. commit the input the plant receives
             t.predictor.commit(z_t, u_true_dev)
         self.u_prev = u_dev
@@ -218,12 +284,15 @@ class ControlCore(Guarding):
         return None, y_dev
 
     def _move(self, z: np.ndarray, yc: np.ndarray, r_dev: np.ndarray, manual_u: np.ndarray | None,
-              bu: np.ndarray | None) -> tuple[MpcResult | None, np.ndarray, np.ndarray]:
+              bu: np.ndarray | None, target: tuple[np.ndarray, np.ndarray] | None = None,
+              ) -> tuple[MpcResult | None, np.ndarray, np.ndarray]:
         """4. optimise: the MPC's move (auto), or the given input (manual, a hold, an input in force), within
-        the limits in force; (the MPC's result or None, command, true input), deviations."""
+        the limits in force; (the MPC's result or None, command, true input), deviations. `target`: the
+        steady-state layer's (u_ss, y_ss), which the MPC tracks instead of the setpoint and its own target."""
         if manual_u is None:
             u_prev_true = self.u_prev if bu is None else self.u_prev + bu
-            res = self.mpc.solve(z, yc, r_dev, u_prev_true, self.predictor.disturbance)
+            r, us = (r_dev, None) if target is None else (target[1], target[0])
+            res = self.mpc.solve(z, yc, r, u_prev_true, self.predictor.disturbance, us)
             return res, (res.u if bu is None else res.u - bu), res.u
         u_dev = self.clip_command(np.asarray(manual_u, dtype=float)) - self.model.u0
         self.mpc.reset_plan()

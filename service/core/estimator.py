@@ -81,6 +81,15 @@ class AugmentedModel:
         return self.n + self.nd
 
 
+def steady_state_gains(aug: AugmentedModel) -> tuple[np.ndarray, np.ndarray]:
+    """(G, Gd): the steady state under constant inputs u and disturbance states d is y = G u + Gd d,
+    G = C (I − Φ)⁻¹ Γ, Gd = C (I − Φ)⁻¹ Bd + Cd (the plant part of Φ is stable)."""
+    n = aug.n
+    inv = np.linalg.inv(np.eye(n) - aug.phi[:n, :n])
+    c = aug.c[:, :n]
+    return c @ inv @ aug.gamma[:n], c @ inv @ aug.bd + aug.cd
+
+
 # Paper default for Qβ and Qη (× I); the paper used Qβ = 1e-5 I on the CSTH.
 DEFAULT_Q_DISTURBANCE = 1e-4
 

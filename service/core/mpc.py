@@ -23,7 +23,7 @@ from scipy.optimize import lsq_linear
 
 from apc_common.model import InnovationsModel
 from service.core.divergence import GuardConfig
-from service.core.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation
+from service.core.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation, steady_state_gains
 from service.core.qp import CondensedQp, QpInstance, QpProblem, Scaling, condense, condition
 from service.core.qpsolvers import SOLVERS, QpSolver, QpSolverName
 
@@ -205,11 +205,7 @@ class Mpc:
         # Steady-state target data (only used when WS ≠ 0).
         self._use_target = bool(np.any(prob.ws > 0))
         if self._use_target:
-            n = aug.n
-            inv = np.linalg.inv(np.eye(n) - aug.phi[:n, :n])
-            c = aug.c[:, :n]
-            self._g_ss = c @ inv @ aug.gamma[:n]
-            self._g_d = c @ inv @ aug.bd + aug.cd
+            self._g_ss, self._g_d = steady_state_gains(aug)
         self.last_solution: np.ndarray | None = None
         self.last_solve_s = 0.0  # wall time of the last bare solve (statistics, benchmarks)
 
@@ -320,9 +316,12 @@ class Mpc:
         return np.clip(np.nan_to_num(nxt, nan=0.0), lo, hi)
 
     def solve(
-        self, z: np.ndarray, y: np.ndarray, r: np.ndarray, u_prev: np.ndarray, d_hat: np.ndarray | None = None
+        self, z: np.ndarray, y: np.ndarray, r: np.ndarray, u_prev: np.ndarray, d_hat: np.ndarray | None = None,
+        us: np.ndarray | None = None,
     ) -> MpcResult:
-        """One scan: z from the predictor, measured y, setpoint r, last applied input (deviations)."""
+        """One scan: z from the predictor, measured y, setpoint r, last applied input (deviations). `us`: the
+        input target WS pulls toward, given (the steady-state optimizer's, service.core.optimizer) instead of
+        this MPC's own `steady_target` (used only when WS ≠ 0)."""
         qp, m, q = self._qp, self.m, self.q
         nm = qp.n_moves
         v = self._v
@@ -331,7 +330,8 @@ class Mpc:
         v[self._ir] = r
         v[self._iu] = u_prev
         if self._use_target:
-            v[self._ius] = self.steady_target(r, np.zeros(self.aug.nd) if d_hat is None else d_hat)
+            v[self._ius] = us if us is not None else self.steady_target(r, np.zeros(self.aug.nd) if d_hat is None
+                                                                        else d_hat)
         np.dot(qp.cost_map, v, out=self._f[:nm])
         if self._rate_limited:  # the first move's rate row holds u_prev
             self._a_low[:m] = u_prev - self.prob.du_max
