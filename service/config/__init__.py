@@ -37,6 +37,7 @@ from service.config.sections import (
 )
 from service.core.ftcs import FtcsConfig
 from service.core.mpc import MpcConfig
+from service.core.optimizer import OptimizerConfig
 
 
 class ConfigError(ValueError):
@@ -88,6 +89,8 @@ class ServiceConfig(BaseModel):
                                  "suppression (docs/alarms.md)")
     limits: LimitsSection = Field(default_factory=LimitsSection)
     redundancy: RedundancySettings = Field(default_factory=RedundancySettings)  # a hot-standby pair
+    optimizer: OptimizerConfig | None = Field(None, description="the steady-state economic layer "
+                                              "(docs/optimizer.md); absent: none, the MPC as before")
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 

@@ -206,6 +206,15 @@ class ControlCore(Guarding):
                 events = econ.relaxation_events(t_s, self.scans, end_all=True)
         return events
 
+    def ranked_constraints(self) -> list[str]:
+        """The layer's CV constraints ("<cv>:<low|high|setpoint>": its alarms' subjects); none without it."""
+        if self.economics is None:
+            return []
+        low, high = self.mpc.output_limits()
+        exists = {"low": np.isfinite(low), "high": np.isfinite(high), "setpoint": ~self.economics.zone_mask}
+        return [key for key in self.economics.ranks
+                if exists[key.rpartition(":")[2]][self.model.output_names.index(key.rpartition(":")[0])]]
+
     def optimizer_status(self) -> dict[str, Any] | None:
         """The layer for the service's status (service.core.optimizer.OptimizerStatus); None: none configured."""
         return None if self.economics is None else self.economics.status()

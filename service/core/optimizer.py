@@ -83,6 +83,8 @@ class OptimizerStatus(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     enabled: bool
+    costs: dict[str, float] = Field(description="the costs in force, per MV or CV")
+    ranks: dict[str, int] = Field(description='the ranks in force, "<cv>:<low|high|setpoint>" → rank')
     targets: dict[str, float] = Field(description="per MV and CV: the steady-state target the MPC tracks")
     optimum: dict[str, float] = Field(description="per MV and CV: this scan's lexicographic optimum (the MV "
                                       "targets stay within the deadband of it)")
@@ -157,7 +159,7 @@ class EconomicLayer:
         w_rest = np.where(np.isnan(rest), 0.0, config.resting_weight) / self.span**2
         self._w_rest, self._w_prev = w_rest, config.previous_weight / self.span**2
         self._solver = LexicographicSolver(g, np.diag(2.0 * (self._w_rest + self._w_prev)))
-        self._zone = np.array([n in config.zone for n in outputs])
+        self.zone_mask = np.array([n in config.zone for n in outputs])
         self._concern = np.array([config.concern.get(n, 1.0) for n in outputs])
         self.enabled = config.enabled
         self.set_costs(config.costs)
@@ -187,6 +189,18 @@ class EconomicLayer:
         self.ranks = {**current, **ranks}
         self._ranks = np.array([[self.ranks[f"{n}:{k}"] for k in KINDS] for n in self.outputs], dtype=int)
 
+    def retained(self) -> dict[str, Any]:
+        """What a restart keeps: the run-time settings (an engineer's changes)."""
+        return {"enabled": self.enabled, "costs": dict(self.costs), "ranks": dict(self.ranks)}
+
+    def restore(self, kept: dict[str, Any]) -> None:
+        """The run-time settings of `retained`; names this configuration does not have are left out (the
+        configuration wins)."""
+        names = set(self.inputs) | set(self.outputs)
+        self.enabled = bool(kept.get("enabled", self.enabled))
+        self.set_costs({n: float(c) for n, c in (kept.get("costs") or {}).items() if n in names})
+        self.set_ranks({k: int(v) for k, v in (kept.get("ranks") or {}).items() if k in self.ranks})
+
     def reset(self) -> None:
         """Forget the previous target (a return to auto: the next target is the optimum itself)."""
         self.published = None
@@ -204,7 +218,7 @@ class EconomicLayer:
         previous = self.published if self.published is not None else u_now + bu
         off = ~cv_on
         p = RankedProblem(offset, u_low, u_high, np.where(off, -np.inf, y_low), np.where(off, np.inf, y_high),
-                          np.where(off | self._zone, np.nan, setpoint), self._ranks, self._concern,
+                          np.where(off | self.zone_mask, np.nan, setpoint), self._ranks, self._concern,
                           self._linear_fixed - 2.0 * self._w_prev * previous)
         sol = self._solver.solve(p)
         if not sol.ok:
@@ -247,6 +261,14 @@ class EconomicLayer:
 
     # -- what people see -----------------------------------------------------------------------------
 
+    def targets(self) -> tuple[np.ndarray, np.ndarray, float | None] | None:
+        """The targets of the last step (MV commands, CVs; absolute) and objective_now; None before the first.
+        The arrays of `status` without building it (a simulation records them every scan)."""
+        if self.last is None or self.published is None:
+            return None
+        return (self.published - self._bu + self.u0, self.last.y + self.y0,
+                None if self._now is None else self._objective(*self._now))
+
     def _objective(self, u_cmd_abs: np.ndarray, y_abs: np.ndarray) -> float:
         return float(self._c_u @ u_cmd_abs + self._c_y @ y_abs)
 
@@ -254,14 +276,15 @@ class EconomicLayer:
         """`OptimizerStatus` of the last step."""
         sol, p = self.last, self._last_problem
         if sol is None or p is None or self.published is None:
-            return OptimizerStatus(enabled=self.enabled, targets={}, optimum={}, state={}, relaxed={},
+            return OptimizerStatus(enabled=self.enabled, costs=self.costs, ranks=self.ranks, targets={}, optimum={},
+                                   state={}, relaxed={},
                                    shadow_prices={}, objective_now=None, objective_at_target=None, offset={},
                                    deadband_held=False, qps=0, failures=self.failures).model_dump()
         u_target = self.published - self._bu + self.u0
         y_target = sol.y + self.y0
         now = None if self._now is None else self._objective(*self._now)
         return OptimizerStatus(
-            enabled=self.enabled, targets=self._named(u_target, y_target),
+            enabled=self.enabled, costs=self.costs, ranks=self.ranks, targets=self._named(u_target, y_target),
             optimum=self._named(sol.u - self._bu + self.u0, y_target), state=self._states(sol, p),
             relaxed={f"{self.outputs[i]}:{KINDS[k]}": float(sol.relaxed[i, k])
                      for i, k in zip(*np.nonzero(sol.relaxed), strict=True)},

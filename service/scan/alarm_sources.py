@@ -18,7 +18,7 @@ from service.config.sections import AlarmsConfig
 
 # An event → (the alarm's subject or None, the text), or None: this event does not concern the source.
 Match = Callable[[Any], tuple[str | None, str] | None]
-Subject = Literal["location", "bounded_location", "variable"]
+Subject = Literal["location", "bounded_location", "variable", "constraint"]
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,8 @@ class AlarmSource:
     watches: str  # what an alarm of this source watches ("{subject}" is its location or variable)
     raised_by: Mapping[str, Match]  # event kind → what it says
     returned_by: Mapping[str, Match] = field(default_factory=dict)  # event kind → what it says (None: not this)
-    subject: Subject | None = None  # None: one alarm; else one per FTCS location, bounded location or variable
+    subject: Subject | None = None  # None: one alarm; else one per FTCS location, bounded location, variable or
+    # steady-state constraint ("<cv>:<low|high|setpoint>")
     in_manual: bool = False  # annunciated in manual too (else suppressed by design there)
     # Other returns: "clean_scans" (scans without a new activation, the count an [alarms] field gives),
     # "solved" (a scan whose MPC solved), "mode_left" (the controller is no longer in `mode_left`).
@@ -37,6 +38,9 @@ class AlarmSource:
     clean_scans_field: str | None = None  # with "clean_scans": the [alarms] field of the count
     clean_of: str = ""  # with "clean_scans": what a clean scan is without ("a stall")
     mode_left: str | None = None
+    # The priority the raising event gives its alarm, over `priority` (an [alarms] priority still wins); None:
+    # `priority` for every alarm of the source.
+    event_priority: Callable[[Any], Literal[1, 2, 3]] | None = None
 
     def alarm_id(self, subject: str | None) -> str:
         return self.name if subject is None else f"{self.name}:{subject}"
@@ -121,6 +125,14 @@ SOURCES: dict[str, AlarmSource] = {s.name: s for s in (
         returned_by={"op_applied": lambda ev: (None, "divergence guard re-armed by an operator (set_mode auto)")
                      if _request(ev, "set_mode", mode="auto") else None},
         in_manual=True),
+    AlarmSource(
+        "optimizer_relaxation", 2, "the steady-state layer gives up a ranked CV limit or setpoint; its priority "
+        "follows the rank (1 → 1, 2 → 2, 3 and beyond → 3)", "steady-state target: {subject} given up",
+        raised_by={"relaxation_started": lambda ev: (ev.constraint, f"{ev.constraint} (rank {ev.rank}) given up by "
+                                                                   f"{ev.amount:.4g} at the steady-state target")},
+        returned_by={"relaxation_ended": lambda ev: (ev.constraint, f"{ev.constraint} held again (largest "
+                                                                   f"relaxation {ev.largest:.4g})")},
+        subject="constraint", event_priority=lambda ev: min(ev.rank, 3)),
 )}
 
 

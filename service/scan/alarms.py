@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Annotated, Any, NamedTuple
+from typing import Annotated, Any, Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -78,6 +78,7 @@ class RetainedAlarm(BaseModel):
     shelve_reason: str | None = None
     text: str
     clean_scans: Annotated[int, Field(ge=0)] = 0
+    priority: Literal[1, 2, 3] | None = None  # what its raising event gave it; None: the source's (older files)
 
 
 class RetainedAlarms(BaseModel):
@@ -117,6 +118,7 @@ class _Alarm:
     shelved_until_s: float | None = None
     shelve_reason: str | None = None
     clean_scans: int = 0  # scans done without a new stall or error (the watchdog and scan error return)
+    priority: int | None = None  # what the raising event gave it (AlarmSource.event_priority), else None
 
 
 class AlarmBook:
@@ -138,8 +140,9 @@ class AlarmBook:
         for alarm in alarms:
             self._add(alarm)
 
-    def priority_of(self, source: AlarmSource) -> int:
-        return self.config.priority.get(source.name, source.priority)
+    def priority_of(self, a: _Alarm) -> int:
+        """An [alarms] priority of its source, else what its raising event gave it, else the source's."""
+        return self.config.priority.get(a.source.name, a.priority or a.source.priority)
 
     def _add(self, alarm: str) -> _Alarm:
         source = source_of(alarm)
@@ -158,7 +161,7 @@ class AlarmBook:
     def _event(self, a: _Alarm, previous: AlarmState, reason: str, t_s: float, scan: int) -> AlarmChanged:
         if a.state != previous:
             a.since_s = self.clock_s
-        return AlarmChanged(t_s=t_s, scan=scan, alarm=a.alarm, priority=self.priority_of(a.source),
+        return AlarmChanged(t_s=t_s, scan=scan, alarm=a.alarm, priority=self.priority_of(a),
                             previous=previous, state=a.state, reason=clip(reason))
 
     def _condition(self, a: _Alarm, active: bool, text: str, t_s: float, scan: int) -> list[AlarmChanged]:
@@ -195,7 +198,10 @@ class AlarmBook:
                 a = self._alarms.get(alarm)
                 if a is None and not active:
                     continue  # a return of an alarm never raised
-                out += self._condition(a or self._add(alarm), active, text, t_s, scan)
+                a = a or self._add(alarm)
+                if active and a.source.event_priority is not None:
+                    a.priority = a.source.event_priority(ev)
+                out += self._condition(a, active, text, t_s, scan)
         for a in self._alarms.values():  # a source that returns when the controller leaves a mode
             if a.source.returns_after == "mode_left" and a.condition and mode != a.source.mode_left:
                 out += self._condition(a, False, f"controller left {a.source.mode_left} ({mode})", t_s, scan)
@@ -267,7 +273,7 @@ class AlarmBook:
 
     def status(self) -> list[dict[str, Any]]:
         """Every alarm (status field `alarms`), in a fixed order."""
-        return [AlarmStatus(alarm=a.alarm, priority=self.priority_of(a.source), state=a.state,
+        return [AlarmStatus(alarm=a.alarm, priority=self.priority_of(a), state=a.state,
                             shelved_until_s=a.shelved_until_s, shelve_reason=a.shelve_reason, text=self._text(a),
                             since_s=a.since_s).model_dump() for a in self._alarms.values()]
 
@@ -277,15 +283,15 @@ class AlarmBook:
         rank = {"active_unacknowledged": 0, "returned_unacknowledged": 1, "active_acknowledged": 2, "normal": 3}
         shown = [a for a in self._alarms.values()
                  if a.state != "normal" or a.shelved_until_s is not None or a.condition]
-        shown.sort(key=lambda a: (self.priority_of(a.source), rank[a.state], a.since_s, a.alarm))
-        return [AlarmRow(a.alarm, self.priority_of(a.source), a.state, a.shelved_until_s is not None,
+        shown.sort(key=lambda a: (self.priority_of(a), rank[a.state], a.since_s, a.alarm))
+        return [AlarmRow(a.alarm, self.priority_of(a), a.state, a.shelved_until_s is not None,
                          self._text(a)) for a in shown]
 
     def retained_state(self) -> dict[str, Any]:
         return RetainedAlarms(clock_s=self.clock_s, alarms=[
             RetainedAlarm(alarm=a.alarm, condition=a.condition, state=a.state, since_s=a.since_s,
                           shelved_until_s=a.shelved_until_s, shelve_reason=a.shelve_reason, text=a.text,
-                          clean_scans=a.clean_scans) for a in self._alarms.values()]).model_dump()
+                          clean_scans=a.clean_scans, priority=a.priority) for a in self._alarms.values()]).model_dump()
 
     @staticmethod
     def check_retained(state: dict[str, Any]) -> RetainedAlarms:
@@ -310,4 +316,4 @@ class AlarmBook:
             a = self._alarms.get(r.alarm) or self._add(r.alarm)
             a.condition, a.state, a.since_s, a.text, a.clean_scans = r.condition, r.state, r.since_s, r.text, \
                 r.clean_scans
-            a.shelved_until_s, a.shelve_reason = r.shelved_until_s, r.shelve_reason
+            a.shelved_until_s, a.shelve_reason, a.priority = r.shelved_until_s, r.shelve_reason, r.priority

@@ -30,4 +30,5 @@ def build_core(config: ServiceConfig, model: InnovationsModel, limits: LimitBook
     settling its scans), the QP rows of every CV whose limits may be set at run time."""
     ftcs = None if config.ftcs is None else bounded_ftcs(config, model)
     return ControlCore(model, config.controller, ftcs, ftcs_enabled=bool(ftcs and ftcs.active),
-                       ftcs_settle_scans=ftcs.settling if ftcs else 0, limitable_outputs=limits.limitable_outputs)
+                       ftcs_settle_scans=ftcs.settling if ftcs else 0, limitable_outputs=limits.limitable_outputs,
+                       optimizer=config.optimizer)

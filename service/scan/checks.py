@@ -14,7 +14,7 @@ from service.config import ConfigError, ServiceConfig, field_path, measurement_r
 from service.config.sections import VariableLimitsConfig
 from service.core.ftcs.locations import parse_location
 from service.scan.alarm_sources import check_alarms_config
-from service.scan.limits import check_limits
+from service.scan.limits import LimitBook, check_limits
 
 
 def _names(kind: str, names: tuple[str, ...] | list[str]) -> str:
@@ -125,9 +125,46 @@ def _inputs(cfg: ServiceConfig, model: InnovationsModel, f: Findings) -> None:
                    f"of {name!r}: its limits ramp at {du_max:g} per scan")
 
 
+def _optimizer(cfg: ServiceConfig, model: InnovationsModel, f: Findings) -> None:
+    """[optimizer]: its names are the model's, each ranked limit exists, a zone CV has no setpoint rank, the
+    resting values lie within the input limits, and the MPC can track MV targets (WS on every MV)."""
+    opt = cfg.optimizer
+    if opt is None:
+        return
+    outputs, inputs = list(model.output_names), list(model.input_names)
+    f.known("optimizer", "costs", opt.costs, outputs + inputs, "output or input")
+    f.known("optimizer", "resting", opt.resting, inputs, "input")
+    f.known("optimizer", "concern", opt.concern, outputs, "output")
+    f.known("optimizer", "zone", opt.zone, outputs, "output")
+    book = LimitBook(cfg.limits, cfg.controller, tuple(outputs), tuple(inputs))
+    r = len(outputs)
+    for key in opt.ranks:
+        name, _, kind = key.rpartition(":")
+        if name not in outputs:
+            f.error("optimizer", f'ranks."{key}"', f"{name!r} is not an output of the model ({', '.join(outputs)})")
+        elif kind == "setpoint" and name in opt.zone:
+            f.error("optimizer", f'ranks."{key}"', f"{name} is a zone CV (optimizer.zone): it has no setpoint")
+        elif kind != "setpoint" and not math.isfinite((book.low if kind == "low" else book.high)[outputs.index(name)]):
+            f.error("optimizer", f'ranks."{key}"', f"{name} has no {kind} limit ([controller] y_{kind}, or "
+                    f"[limits.variables.{name}] engineering bounds)")
+    for name, value in opt.resting.items():
+        j = r + inputs.index(name) if name in inputs else None
+        if j is not None and not book.low[j] <= value <= book.high[j]:
+            f.error("optimizer", f"resting.{name}", f"{value} outside the input limits [{book.low[j]:g}, "
+                    f"{book.high[j]:g}]")
+    for name in opt.zone:
+        if name in outputs and not (math.isfinite(book.low[outputs.index(name)])
+                                    or math.isfinite(book.high[outputs.index(name)])):
+            f.warn("optimizer", "zone", f"{name} has no limit: as a zone CV it is free, the economics alone place it")
+    ws = cfg.controller.ws
+    if ws is None or any(w <= 0 for w in ws):
+        f.error("controller", "ws", "the MPC tracks the optimizer's MV targets through WS: give every input a weight "
+                "> 0 (e.g. a tenth of wu; docs/optimizer.md)")
+
+
 # The checks, in two stages: the names and sizes first (the value checks index by them).
 STRUCTURE_CHECKS = (_signals_and_sizes,)
-VALUE_CHECKS = (_policies, _outputs, _inputs)
+VALUE_CHECKS = (_policies, _outputs, _inputs, _optimizer)
 
 
 def check_against_model(cfg: ServiceConfig, model: InnovationsModel) -> list[str]:

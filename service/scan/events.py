@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
 from service.core import ftcs
 from service.core.divergence import EstimatorDiverged
+from service.core.optimizer import RelaxationEnded, RelaxationStarted
 
 Level = Literal["INFO", "WARN", "ERROR", "DEBUG"]
 
@@ -197,7 +198,7 @@ class ClockSkew(_ServiceEvent):
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
     | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged \
-    | StandbyUnsynced | ClockSkew | EstimatorDiverged
+    | StandbyUnsynced | ClockSkew | EstimatorDiverged | RelaxationStarted | RelaxationEnded
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

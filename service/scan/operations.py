@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from apc_common.errors import clip
 from service.scan import audit
 from service.scan.events import OpApplied, OpRejected
@@ -23,6 +25,7 @@ from service.scan.requests import (
     SetLimits,
     SetMode,
     SetMv,
+    SetOptimizer,
     SetSetpoint,
 )
 
@@ -146,6 +149,27 @@ class Operations:
         sup.push_limits()
         held = f"out of service at {sup.last_command[i]:g}"
         return f"mv {req.signal} {'in service' if req.in_service else held}", []
+
+    def set_optimizer(self, req: SetOptimizer, role: Role, t_s: float, scan: int) -> tuple[str, list[Any]]:
+        sup = self.sup
+        econ = sup.core.economics
+        if econ is None:
+            raise ValueError("op: this service has no [optimizer] section (docs/optimizer.md)")
+        for name in req.costs or {}:
+            _index(name, sup.outputs + sup.inputs, f"costs.{name}", "a controlled output or input")
+        low, high = sup.limits.output_limits()
+        for key in req.ranks or {}:
+            name, _, kind = key.rpartition(":")
+            i = _index(name, sup.outputs, f"ranks.{key}", "a controlled output")
+            if kind == "setpoint" and name in econ.config.zone:
+                raise ValueError(f"ranks.{key}: {name} is a zone CV (no setpoint)")
+            if kind != "setpoint" and not np.isfinite((low if kind == "low" else high)[i]):
+                raise ValueError(f"ranks.{key}: {name} has no {kind} limit")
+        events = sup.core.set_optimizer(req.enabled, req.costs, req.ranks, t_s)
+        said = [f"{'on' if req.enabled else 'off'}"] if req.enabled is not None else []
+        said += [f"costs {req.costs}"] if req.costs else []
+        said += [f"ranks {req.ranks}"] if req.ranks else []
+        return "optimizer " + ", ".join(said), [ev.model_copy(update={"scan": scan}) for ev in events]
 
     def alarm(self, req: Any, role: Role, t_s: float, scan: int) -> tuple[str, list[Any]]:
         return self.sup.alarms.apply(req, t_s, scan)

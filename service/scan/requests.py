@@ -129,6 +129,20 @@ class SetMv(_Op):
     in_service: bool
 
 
+RankKey = Annotated[str, Field(max_length=80, pattern=r"^[A-Za-z0-9_.-]+:(low|high|setpoint)$")]
+Rank = Annotated[int, Field(strict=True, ge=1, le=99)]
+
+
+class SetOptimizer(_Op):
+    """The steady-state layer (engineer): on or off, costs (per MV or CV), ranks ("<cv>:<low|high|setpoint>");
+    what the request does not name stays as it is."""
+
+    op: Literal["set_optimizer"]
+    enabled: bool | None = None
+    costs: Annotated[dict[Name, StrictFinite], Field(max_length=64)] | None = None
+    ranks: Annotated[dict[RankKey, Rank], Field(max_length=64)] | None = None
+
+
 Role = Literal["operator", "engineer"]
 ROLE_RANK: dict[str, int] = {"operator": 1, "engineer": 2}
 
@@ -220,6 +234,29 @@ def _setpoint_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("value", type=finite_float)
 
 
+def _optimizer_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("state", nargs="?", choices=("on", "off"), help="switch the layer on or off")
+    p.add_argument("--cost", action="append", type=name_value, default=[], metavar="NAME=VALUE",
+                   help="linear cost of an MV or CV per engineering unit (repeatable; negative maximises)")
+    p.add_argument("--rank", action="append", type=name_value, default=[], metavar="CV:SIDE=RANK",
+                   help="rank of a CV's low, high or setpoint (repeatable; 1 = given up last)")
+
+
+def _optimizer_request(args: argparse.Namespace) -> dict[str, Any]:
+    request: dict[str, Any] = {"op": "set_optimizer"}
+    if args.state is not None:
+        request["enabled"] = args.state == "on"
+    if args.cost:
+        request["costs"] = dict(args.cost)
+    for key, rank in args.rank:
+        if rank != int(rank):
+            raise UsageError(f"--rank {key}={rank:g}: a rank is a whole number")
+        request.setdefault("ranks", {})[key] = int(rank)
+    if len(request) == 1:
+        raise UsageError("optimizer: give on|off, --cost NAME=VALUE or --rank CV:SIDE=RANK")
+    return request
+
+
 _ALARMS = Console("alarms", "alarms: list, ack ID, shelve ID --for S --reason TEXT, unshelve ID", _alarm_arguments,
                   _alarm_request)
 
@@ -247,6 +284,9 @@ REQUESTS: dict[str, RequestKind] = {
     "set_mv": RequestKind(SetMv, "operator", "set_mv", Console(
         "mv", "set_mv: an input in or out of service", _named("state", ("in", "out")),
         lambda a: {"op": "set_mv", "signal": a.name, "in_service": a.state == "in"})),
+    "set_optimizer": RequestKind(SetOptimizer, "engineer", "set_optimizer", Console(
+        "optimizer", "set_optimizer: the steady-state layer on or off, its costs and ranks (engineer)",
+        _optimizer_arguments, _optimizer_request)),
     "ack_alarm": RequestKind(AckAlarm, "operator", "alarm", _ALARMS),
     "shelve_alarm": RequestKind(ShelveAlarm, "operator", "alarm", _ALARMS),
     "unshelve_alarm": RequestKind(UnshelveAlarm, "operator", "alarm", _ALARMS),
@@ -255,7 +295,7 @@ REQUESTS: dict[str, RequestKind] = {
 REQUIRED_ROLE: dict[str, Role] = {op: kind.role for op, kind in REQUESTS.items()}
 CONSOLE: dict[str, Console] = {kind.console.action: kind.console for kind in REQUESTS.values()}
 
-Request = SetSetpoint | SetMode | SetFtcs | ResetCompensation | SetLimits | SetCv | SetMv | AlarmOp
+Request = SetSetpoint | SetMode | SetFtcs | ResetCompensation | SetLimits | SetCv | SetMv | SetOptimizer | AlarmOp
 OpRequest = TypeAdapter(Annotated[Request, Field(discriminator="op")])
 assert set(get_args(Request)) == {kind.model for kind in REQUESTS.values()}, "every request model has its record"
 

@@ -24,6 +24,16 @@ if TYPE_CHECKING:
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
+class RetainedOptimizer(BaseModel):
+    """The steady-state layer's run-time settings (service.core.optimizer.EconomicLayer.retained)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    enabled: bool
+    costs: dict[str, Finite]
+    ranks: dict[str, Annotated[int, Field(ge=1, le=99)]]
+
+
 class RetainedSupervisor(BaseModel):
     """The supervisor's retained state (the core's own part is checked by the core)."""
 
@@ -45,6 +55,8 @@ class RetainedSupervisor(BaseModel):
     mv_in_service: list[bool] | None = None
     core: dict[str, Any]
     alarms: dict[str, Any] | None = None  # the alarm book's (service/alarms.py); None: a file from before alarms
+    # The steady-state layer's run-time settings (enabled, costs, ranks); None: none configured, or an older file.
+    optimizer: RetainedOptimizer | None = None
     # The stream position the state was computed at (a standby catches up from it; a restart ignores it).
     last_seq: int | None = None
     last_t_s: Annotated[float, Field(allow_inf_nan=False)] | None = None
@@ -143,6 +155,7 @@ def retained_state(sup: Supervisor) -> dict[str, Any]:
         ftcs_enabled=sup.core.ftcs_enabled, fingerprint=sup.fingerprint, core=sup.core.retained_state(),
         alarms=sup.alarms.retained_state(), limits=sup.limits.retained(), cv_enabled=sup.limits.cv_enabled.tolist(),
         mv_in_service=sup.limits.mv_in_service.tolist(), last_seq=sup.last_seq, last_t_s=sup.last_t_s,
+        optimizer=None if sup.core.economics is None else sup.core.economics.retained(),
     ).model_dump()
 
 
@@ -169,6 +182,8 @@ def restore(sup: Supervisor, state: dict[str, Any], source: str, state_dir: str)
     sup.manual_outputs[out] = sup.last_command[out]
     sup.has_command = kept.has_command
     sup.core.set_ftcs(sup.core.ftcs_enabled if kept.ftcs_enabled is None else kept.ftcs_enabled)
+    if kept.optimizer is not None and sup.core.economics is not None:
+        sup.core.economics.restore(kept.optimizer.model_dump())
     sup.modes.restored(kept.mode)
     sup.core.start_settling()
     return kept

@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from apc_common.wire import Name
 from service.core.divergence import GuardStatus
+from service.core.optimizer import OptimizerStatus
 from service.scan.alarms import AlarmStatus
 
 
@@ -63,6 +64,8 @@ class ScanStatus(BaseModel):
     mv_in_service: dict[str, bool] = Field(description="per manipulated input: in service (false: held)")
     guard: GuardStatus | None = Field(None, description="the divergence guard (docs/mpc.md); null: off (absent "
                                       "from older services)")
+    optimizer: OptimizerStatus | None = Field(None, description="the steady-state economic layer "
+                                              "(docs/optimizer.md); null: none configured (absent from older services)")
 
 
 class RuntimeStatus(BaseModel):

@@ -84,7 +84,8 @@ class Supervisor:
         locations = [*ftcs.compensation, *ftcs.innovation_offset] if ftcs is not None else []
         bounded = list(ftcs.config.compensation_bounds) if ftcs is not None else []
         self.alarms = AlarmBook(config.alarms, alarm_ids({"location": locations, "bounded_location": bounded,
-                                                           "variable": [*self.outputs, *self.inputs]}))
+                                                           "variable": [*self.outputs, *self.inputs],
+                                                           "constraint": self.core.ranked_constraints()}))
         # Watchdog events the host reports from its clock thread while a scan holds the lock
         # (deque: append and popleft are atomic); the alarm book takes them at the end of a scan.
         self._watchdog_reports: deque[WatchdogStall] = deque()
@@ -356,6 +357,7 @@ class Supervisor:
             alarm_clock_s=self.alarms.clock_s, limits=self.limits.status(),
             cv_enabled=per(self.outputs, self.limits.cv_enabled, bool),
             mv_in_service=per(self.inputs, self.limits.mv_in_service, bool), guard=self.core.guard_status(),
+            optimizer=self.core.optimizer_status(),
         ).model_dump()
 
     def retained_state(self) -> dict[str, Any]:

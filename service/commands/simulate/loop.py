@@ -49,6 +49,19 @@ class ClosedLoopRun:
     guard_statistic: np.ndarray | None = None
     guard_threshold: float | None = None
     formulation_final: str | None = None
+    # The steady-state layer (service.core.optimizer), per scan: its targets (K × (m + r): the MVs' commands,
+    # then the CVs; NaN where it did not run) and objective_now; None: no [optimizer] section.
+    ss_targets: np.ndarray | None = None
+    optimizer_objective: np.ndarray | None = None
+
+    def ss_target_final(self, input_names: tuple[str, ...], output_names: tuple[str, ...]) -> dict[str, float] | None:
+        """The layer's targets at the last scan it ran, by name (None: no layer, or it never ran)."""
+        if self.ss_targets is None:
+            return None
+        ran = np.flatnonzero(np.isfinite(self.ss_targets[:, 0]))
+        if ran.size == 0:
+            return None
+        return dict(zip((*input_names, *output_names), map(float, self.ss_targets[ran[-1]]), strict=True))
 
 
 def sample_message(plant_id: str, s: Sample) -> Measurement:
@@ -74,6 +87,9 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
     if guard is not None:
         run.guard_score, run.guard_statistic = np.full(n, np.nan), np.zeros(n)
         run.guard_threshold = guard.threshold
+    econ = core.economics
+    if econ is not None:
+        run.ss_targets, run.optimizer_objective = np.full((n, model.m + model.r), np.nan), np.full(n, np.nan)
     s = sp.sample()
     for k in range(n):
         out = sup.scan([sample_message(config.plant_id, s)])
@@ -93,6 +109,9 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
             run.trace_events.extend(trace_event(e, k, s.t_s) for e in out.events)
         if guard is not None:
             run.guard_statistic[k] = guard.statistic
+        if econ is not None and res is not None and res.mpc is not None and (now := econ.targets()) is not None:
+            run.ss_targets[k] = np.concatenate(now[:2])
+            run.optimizer_objective[k] = np.nan if now[2] is None else now[2]
         run.t_s[k] = s.t_s
         run.y_true[k] = [s.true_outputs[name] for name in names]
         run.u[k] = u

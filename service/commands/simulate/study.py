@@ -40,6 +40,16 @@ def run_metrics(setup: Setup, run: ClosedLoopRun) -> dict[str, Any]:
     }
 
 
+def optimizer_metrics(setup: Setup, run: ClosedLoopRun) -> dict[str, Any]:
+    """The steady-state layer's figures of a run (null without one): its targets at the end, by name, and the
+    mean of its objective_now over the scans it ran (the economics the run achieved)."""
+    model = setup.model
+    obj = run.optimizer_objective
+    ran = None if obj is None else obj[np.isfinite(obj)]
+    return {"ss_target_final": run.ss_target_final(model.input_names, model.output_names),
+            "optimizer_objective_mean": None if ran is None or ran.size == 0 else float(ran.mean())}
+
+
 def trial(setup: Setup, index: int, ftcs_enabled: bool, compare: bool) -> dict[str, Any]:
     """Trial `index` (plant seed base + index): its metrics and events, and with `compare` also the
     same realisation with FTCS off (conventional) and the PI."""
@@ -53,7 +63,7 @@ def trial(setup: Setup, index: int, ftcs_enabled: bool, compare: bool) -> dict[s
         "found": {f.key: hit for f, hit in zip(faults, c.found, strict=True)},
         "bias_estimate": c.estimates[0] if faults and c.found[0] else None,
         "held_scans": run.held_scans, "clipped": run.clipped, "compensation_final": run.compensation_final,
-        "events": run.events,
+        **optimizer_metrics(setup, run), "events": run.events,
     }
     if compare:
         conv = simulate(setup, False, seed)
@@ -140,7 +150,7 @@ def study(setup: Setup, trials: int, ftcs_enabled: bool, workers: int = 2, progr
     first = per_trial[0]
     doc: dict[str, Any] = {
         "events": first["events"],
-        "metrics": {k: first[k] for k in ("ise", "J", "max_abs_dev")},
+        "metrics": {k: first[k] for k in ("ise", "J", "max_abs_dev", "ss_target_final", "optimizer_objective_mean")},
         "isolations": {k: first[k] for k in ("isolations", "unisolated", "false_alarms", "found",
                                              "bias_estimate")},
         "held_scans": first["held_scans"], "clipped": first["clipped"],
