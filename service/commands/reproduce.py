@@ -23,6 +23,7 @@ from apc_common import model as model_io
 from apc_common.model import InnovationsModel
 from plant_emulator.csth import level_ma_to_cm, temperature_ma_to_c
 from plant_emulator.scenario import Scenario, load_scenario, parse_scenario
+from service.commands import economics
 from service.commands import simulate as sim
 from service.config.paths import PROJECT_ROOT, SCENARIOS_DIR
 from service.core.estimator import Formulation
@@ -332,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
     st = Studies(trials, args.workers, args.out, not args.quiet)
     start = time.perf_counter()
     body = ["## Shell control problem", "", *scp_controllers(st), "", *scp_ftcs(st), "", "## CSTH", "", *csth(st),
-            "", "## Beyond the paper", "", *ssmpc_tuning(st), "", *model_error(st)]
+            "", "## Beyond the paper", "", *ssmpc_tuning(st), "", *model_error(st), "", *economics.section()]
     elapsed = time.perf_counter() - start
     st.save()
     command = "apc reproduce" + (" --quick" if args.quick else "") + (f" --trials {args.trials}" if args.trials

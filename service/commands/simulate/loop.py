@@ -53,6 +53,7 @@ class ClosedLoopRun:
     # then the CVs; NaN where it did not run) and objective_now; None: no [optimizer] section.
     ss_targets: np.ndarray | None = None
     optimizer_objective: np.ndarray | None = None
+    optimizer_final: dict[str, Any] | None = None  # its status at the end (service.core.optimizer.OptimizerStatus)
 
     def ss_target_final(self, input_names: tuple[str, ...], output_names: tuple[str, ...]) -> dict[str, float] | None:
         """The layer's targets at the last scan it ran, by name (None: no layer, or it never ran)."""
@@ -120,4 +121,5 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
     run.clipped = sp.clipped
     run.compensation_final = dict(core.ftcs.compensation) if core.ftcs_enabled else {}
     run.formulation_final = core.formulation.value
+    run.optimizer_final = core.optimizer_status()
     return run
