@@ -28,6 +28,7 @@ CONSOLE_EXAMPLES = {
     "set_limits": ["limits", "steam_valve", "--low", "5", "--high", "18"],
     "set_cv": ["cv", "temperature", "disable"],
     "set_mv": ["mv", "steam_valve", "out"],
+    "set_optimizer": ["optimizer", "on", "--cost", "steam_valve=1.5", "--rank", "temperature:low=2"],
     "ack_alarm": ["alarms", "ack", "fallback"],
     "shelve_alarm": ["alarms", "shelve", "fallback", "--for", "60", "--reason", "maintenance"],
     "unshelve_alarm": ["alarms", "unshelve", "fallback"],
