@@ -75,7 +75,8 @@ def test_every_alarm_source_is_complete(name: str) -> None:
         assert s.clean_scans_field and s.clean_of
     if s.returns_after == "mode_left":
         assert s.mode_left in ("auto", "manual", "fallback")
-    ids = alarm_ids({"location": ["sensor:x"], "bounded_location": ["sensor:x"], "variable": ["x"]})
+    ids = alarm_ids({"location": ["sensor:x"], "bounded_location": ["sensor:x"], "variable": ["x"],
+                     "constraint": ["x:low"]})
     mine = [a for a in ids if source_of(a) is s]
     assert len(mine) == 1 and (s.subject is None) == (":" not in mine[0])
 
