@@ -5,8 +5,8 @@ adapter (`service.edge.traces`) and the panels cannot drift apart. Signal names 
 any name the model carries is a single path part. A fault location "<type>:<signal>" becomes
 the two parts "<type>/<signal>".
 
-    outputs/<y>/{measured,compensated,truth,setpoint,reference,limit_low,limit_high,predicted_end}
-    inputs/<u>/{command,true,limit_low,limit_high}
+    outputs/<y>/{measured,compensated,truth,setpoint,reference,limit_low,limit_high,predicted_end,ss_target}
+    inputs/<u>/{command,true,limit_low,limit_high,ss_target}   ss_target: the steady-state layer's target
     predictions/<y>               p scalars per scan: ŷ(k+1|k) ... ŷ(k+p|k)
     innovations/<y>
     fdi/fdt/{stat,threshold}      fdi/fct/{sum,threshold}
@@ -17,6 +17,8 @@ the two parts "<type>/<signal>".
     health/{scan_ms,jitter_ms,overruns}, health/mode (text log, on change)
     status/variables              markdown: mode, each CV and MV (in / out, limits, at a limit), on change
     alarms                        markdown: the alarm list (priority, state, shelved), on change
+    status/steady_state           markdown: the steady-state layer (targets against now, active and relaxed
+                                  limits, shadow prices), on change; only with an [optimizer] section
 
 See docs/operator-view.md for what each panel tells the operator.
 """
@@ -32,10 +34,11 @@ SCAN_TIMELINE = "scan"
 PLANT_TIMELINE = "plant_time"
 
 OUTPUT_ROLES = ("measured", "compensated", "truth", "setpoint", "reference", "limit_low", "limit_high",
-                "predicted_end")
-INPUT_ROLES = ("command", "true", "limit_low", "limit_high")
+                "predicted_end", "ss_target")
+INPUT_ROLES = ("command", "true", "limit_low", "limit_high", "ss_target")
 EVENTS = "events"
 VARIABLES = "status/variables"
+STEADY_STATE = "status/steady_state"
 ALARMS = "alarms"
 MODE = "health/mode"
 HEALTH = ("scan_ms", "jitter_ms", "overruns")
@@ -145,6 +148,7 @@ def operator_blueprint(
     faults = [
         rrb.TextDocumentView(name="Alarms", origin=ALARMS),
         rrb.TextDocumentView(name="Variables", origin=VARIABLES),
+        rrb.TextDocumentView(name="Steady state", origin=STEADY_STATE),
         rrb.TextLogView(name="Events", origin="/", contents=[EVENTS, MODE]),
         plot("Compensation in force", "fault/compensation", compensated or ["fault/compensation/**"]),
         plot("Scan health", "health", [health_path(h) for h in HEALTH]),

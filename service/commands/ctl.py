@@ -265,6 +265,10 @@ def format_status(status: dict[str, Any]) -> str:
                                for loc, v in comp.items()])]
         if s.get("refining"):
             lines.append(f"refining {_num(s['refining'])}")
+    if s.get("optimizer"):
+        from service.commands.optimizer_view import optimizer_lines  # the steady-state layer's rows
+
+        lines += ["", *optimizer_lines(s["optimizer"], _table)]
     if "alarms" in s:
         active = [a for a in s["alarms"] if a.get("state") != "normal"]
         lines += ["", f"alarms: {len(active)} not normal of {len(s['alarms'])} (apc ctl alarms list)"]

@@ -85,6 +85,7 @@ class OptimizerStatus(BaseModel):
     enabled: bool
     costs: dict[str, float] = Field(description="the costs in force, per MV or CV")
     ranks: dict[str, int] = Field(description='the ranks in force, "<cv>:<low|high|setpoint>" → rank')
+    now: dict[str, float] = Field(description="per MV and CV: the last command and the compensated measurement")
     targets: dict[str, float] = Field(description="per MV and CV: the steady-state target the MPC tracks")
     optimum: dict[str, float] = Field(description="per MV and CV: this scan's lexicographic optimum (the MV "
                                       "targets stay within the deadband of it)")
@@ -276,7 +277,8 @@ class EconomicLayer:
         """`OptimizerStatus` of the last step."""
         sol, p = self.last, self._last_problem
         if sol is None or p is None or self.published is None:
-            return OptimizerStatus(enabled=self.enabled, costs=self.costs, ranks=self.ranks, targets={}, optimum={},
+            return OptimizerStatus(enabled=self.enabled, costs=self.costs, ranks=self.ranks, now={}, targets={},
+                                   optimum={},
                                    state={}, relaxed={},
                                    shadow_prices={}, objective_now=None, objective_at_target=None, offset={},
                                    deadband_held=False, qps=0, failures=self.failures).model_dump()
@@ -284,7 +286,8 @@ class EconomicLayer:
         y_target = sol.y + self.y0
         now = None if self._now is None else self._objective(*self._now)
         return OptimizerStatus(
-            enabled=self.enabled, costs=self.costs, ranks=self.ranks, targets=self._named(u_target, y_target),
+            enabled=self.enabled, costs=self.costs, ranks=self.ranks, now={} if self._now is None else
+            self._named(*self._now), targets=self._named(u_target, y_target),
             optimum=self._named(sol.u - self._bu + self.u0, y_target), state=self._states(sol, p),
             relaxed={f"{self.outputs[i]}:{KINDS[k]}": float(sol.relaxed[i, k])
                      for i, k in zip(*np.nonzero(sol.relaxed), strict=True)},

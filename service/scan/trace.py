@@ -8,7 +8,7 @@ traces with `scan_trace` and their event lines with `trace_event`, and hand them
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, get_args
+from typing import TYPE_CHECKING, Any, get_args
 
 import numpy as np
 from pydantic import BaseModel
@@ -64,6 +64,14 @@ class ScanTrace:
     # completed window must exceed; None: the guard is off.
     guard_energy: float | None = None
     guard_threshold: float | None = None
+    # The steady-state layer (service.core.optimizer.OptimizerStatus as a dict): targets against now, states,
+    # relaxations, shadow prices; None: no [optimizer] section.
+    steady_state: dict[str, Any] | None = None
+
+    def ss_target(self, names: tuple[str, ...]) -> np.ndarray | None:
+        """The layer's targets of `names` (an MV's as a command), None without a layer or a target yet."""
+        targets = (self.steady_state or {}).get("targets") or {}
+        return np.array([targets[n] for n in names]) if targets else None
 
     def at_limit(self) -> dict[str, str | None]:
         """Per variable, "low" or "high" when it is at (or beyond) a limit in force, else None: an output's
@@ -141,6 +149,7 @@ def scan_trace(
         compensation_interval_95=core.ftcs.compensation_interval_95 if core.ftcs is not None else None,
         guard_energy=None if core.guard is None else core.guard.energy,
         guard_threshold=None if core.guard is None else core.guard.threshold,
+        steady_state=core.optimizer_status(),
     )
 
 

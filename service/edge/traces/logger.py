@@ -22,6 +22,7 @@ from dashboards.operator import (
     MODE,
     PLANT_TIMELINE,
     SCAN_TIMELINE,
+    STEADY_STATE,
     VARIABLES,
     compensation_interval_path,
     compensation_path,
@@ -55,10 +56,12 @@ _OUTPUT_STYLE = {
     "setpoint": ("line", [20, 20, 20]),
     "reference": ("line", [148, 103, 189]),
     "predicted_end": ("line", [158, 202, 225]),  # ŷ(k+p|k): where the output is heading
+    "ss_target": ("line", [227, 119, 194]),  # the steady-state layer's target: where it is meant to rest
 }
 _LIMIT_COLOR = [214, 39, 40]
 _LIMIT_ROLES = ("limit_low", "limit_high")
-_INPUT_STYLE = {"command": ("line", [31, 119, 180]), "true": ("line", [255, 127, 14])}
+_INPUT_STYLE = {"command": ("line", [31, 119, 180]), "true": ("line", [255, 127, 14]),
+                "ss_target": ("line", [227, 119, 194])}
 _STAT = [31, 119, 180]
 _THRESHOLD = [214, 39, 40]
 
@@ -169,6 +172,8 @@ class TraceLogger:
             self._vector(self.output_names, values, output_path, role)
         self._vector(self.input_names, tr.command, input_path, "command")
         self._vector(self.input_names, tr.input_true, input_path, "true")
+        self._vector(self.output_names, tr.ss_target(self.output_names), output_path, "ss_target")
+        self._vector(self.input_names, tr.ss_target(self.input_names), input_path, "ss_target")
         self._vector(self.output_names, tr.innovation, lambda name, _: innovation_path(name), "innovation")
         if tr.predicted is not None:
             pred = np.asarray(tr.predicted, dtype=float)
@@ -211,6 +216,8 @@ class TraceLogger:
             rec.log(MODE, rr.TextLog(f"mode: {tr.mode}", level=rr.TextLogLevel.INFO))
         self._document(VARIABLES, variables_markdown(tr))
         self._document(ALARMS, alarms_markdown(tr.alarms))
+        if tr.steady_state is not None:
+            self._document(STEADY_STATE, steady_state_markdown(tr.steady_state))
 
     def _document(self, path: str, text: str) -> None:
         if self._documents.get(path) != text:
@@ -249,6 +256,29 @@ def variables_markdown(tr: ScanTrace) -> str:
             state = on if flags is None or flags[i] else off
             lim = "–" if limits is None else _limit_text(float(limits[0][i]), float(limits[1][i]))
             lines.append(f"| {name} | {kind} | {state} | {lim} | {at[name] or ''} |")
+    return "\n".join(lines)
+
+
+def steady_state_markdown(opt: dict) -> str:
+    """The Steady state panel: the layer on or off and its objective, then one row per MV and CV: now against
+    its target, its state, what is given up and the shadow prices of what binds."""
+    on = "on" if opt.get("enabled") else "**off**"
+    head = [f"**Steady-state layer: {on}**" + ("" if opt.get("objective_now") is None else
+            f" — objective now {opt['objective_now']:.4g}, at target {opt['objective_at_target']:.4g}")]
+    targets = opt.get("targets") or {}
+    if not targets:
+        return "\n".join([*head, "", "No target yet."])
+    lines = [*head, "", "| variable | now | target | state | relaxed | shadow price |", "|---|---|---|---|---|---|"]
+    now, state = opt.get("now") or {}, opt.get("state") or {}
+    for name, target in targets.items():
+        relaxed = ", ".join(f"{k.rpartition(':')[2]} {v:.4g}" for k, v in opt.get("relaxed", {}).items()
+                            if k.startswith(f"{name}:"))
+        prices = ", ".join(f"{k.rpartition(':')[2]} {v:.4g}" for k, v in opt.get("shadow_prices", {}).items()
+                           if k.startswith(f"{name}:") and v)
+        value = now.get(name)
+        marked = f"**{state.get(name, '')}**" if state.get(name) == "relaxed" else state.get(name, "")
+        lines.append(f"| {name} | {'–' if value is None else f'{value:.4g}'} | {target:.4g} | {marked} | "
+                     f"{relaxed} | {prices} |")
     return "\n".join(lines)
 
 
