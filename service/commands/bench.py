@@ -27,6 +27,7 @@ from apc_common.model import InnovationsModel
 from service.commands.fleet_bench import run_fleet_bench
 from service.core.controller import ControlCore
 from service.core.mpc import Mpc, MpcConfig, MpcStatus
+from service.core.optimizer import OptimizerConfig
 from service.core.qpsolvers import PRIMAL_TOL, SOLVERS
 from service.core.synthetic import csth_like, scp_like
 
@@ -38,6 +39,11 @@ def _csth_bench() -> tuple[InnovationsModel, MpcConfig]:
 
 
 SIZES = {"csth": _csth_bench, "scp": lambda: scp_like(0)}
+# The steady-state layer on each size (docs/optimizer.md): a cost on the last input, the last CV a zone CV (the
+# CSTH-like's without limits: free); with the random setpoints the ranked path (a setpoint or limit given up)
+# runs in a share of the scans too.
+OPTIMIZERS = {"csth": OptimizerConfig(costs={"u2": 1.0}, zone=["y2"], deadband=0.01),
+              "scp": OptimizerConfig(costs={"u3": 1.0}, zone=["y3"], deadband=0.01)}
 SETPOINT_SPAN = {"csth": 0.3, "scp": 0.65}  # setpoints uniform in ±span: limits active about a third of scans
 
 
@@ -53,6 +59,27 @@ def exact_move(mpc: Mpc) -> tuple[np.ndarray, bool]:
     lam = np.asarray(info["lam"])
     active = bool(np.any(np.abs(lam[: mpc.q * mpc.m]) > 1e-9) or np.any(np.abs(lam[n:]) > 1e-9))
     return np.asarray(x)[: mpc.m], active
+
+
+def bench_optimizer(name: str, scans: int = 3000, seed: int = 0) -> dict[str, float]:
+    """The steady-state layer's own time per scan (its step: the lexicographic solve, the deadband, the relaxation
+    events) in the same closed loop as `bench_size`, with WS on every input; and how often it relaxed."""
+    model, cfg = SIZES[name]()
+    core = ControlCore(model, cfg.model_copy(update=dict(ws=[0.1] * model.m)), optimizer=OPTIMIZERS[name])
+    rng = np.random.default_rng(seed)
+    x, r = np.zeros(model.n), np.zeros(model.r)
+    step_s, ranked = np.empty(scans), 0
+    for k in range(scans):
+        if k % 100 == 0:
+            r = rng.uniform(-SETPOINT_SPAN[name], SETPOINT_SPAN[name], size=model.r)
+        e = rng.normal(scale=0.05, size=model.r)
+        res = core.scan(model.c @ x + e, r, float(k))
+        step_s[k] = core.last_optimizer_s
+        ranked += core.economics.last.qps > 1
+        x = model.phi @ x + model.gamma @ res.u + model.k @ e
+    p50, p99 = np.percentile(step_s[100:], [50, 99]) * 1e3
+    return {"optimizer_p50_ms": round(float(p50), 4), "optimizer_p99_ms": round(float(p99), 4),
+            "optimizer_ranked_fraction": round(ranked / scans, 3)}
 
 
 def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp") -> dict[str, float | str | int]:
@@ -89,7 +116,8 @@ def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp"
             "scan_p99_ms": round(float(p99), 4), "solve_p50_ms": round(solve_p50, 4),
             "ratio": round(float(p50) / solve_p50, 3), "max_move_error": float(f"{errors.max():.3g}"),
             "frac_within_1e-4": round(float(np.mean(errors <= 1e-4)), 4), "fallbacks": int(fallbacks),
-            "iterations_p99": int(np.percentile(iterations, 99)), "active_fraction": round(active / scans, 3)}
+            "iterations_p99": int(np.percentile(iterations, 99)), "active_fraction": round(active / scans, 3),
+            **bench_optimizer(name, scans, seed)}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -119,12 +147,15 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"sizes": sizes}))
         return 0
     print(f"{'size':6} {'solver':6} {'scans':>6} {'scan p50 ms':>12} {'scan p99 ms':>12} {'solve p50 ms':>13} "
-          f"{'ratio':>6} {'max |Δu|':>9} {'≤1e-4':>7} {'fallbacks':>9} {'iter p99':>8} {'active':>7}")
+          f"{'ratio':>6} {'max |Δu|':>9} {'≤1e-4':>7} {'fallbacks':>9} {'iter p99':>8} {'active':>7} "
+          f"{'opt p50 ms':>10} {'opt p99 ms':>10} {'ranked':>6}")
     for s in sizes:
         print(f"{s['name']:6} {s['solver']:6} {s['scans']:>6} {s['scan_p50_ms']:>12.4f} {s['scan_p99_ms']:>12.4f} "
               f"{s['solve_p50_ms']:>13.4f} {s['ratio']:>6.3f} {s['max_move_error']:>9.2g} "
               f"{s['frac_within_1e-4']:>7.4f} {s['fallbacks']:>9} {s['iterations_p99']:>8} "
-              f"{s['active_fraction']:>7.3f}")
+              f"{s['active_fraction']:>7.3f} {s['optimizer_p50_ms']:>10.4f} {s['optimizer_p99_ms']:>10.4f} "
+              f"{s['optimizer_ranked_fraction']:>6.3f}")
     print("ratio = scan p50 / bare solve p50; max |Δu| and ≤1e-4 against an exact reference solve of the same QPs;"
-          " active = share of scans with a limit active")
+          " active = share of scans with a limit active; opt = the steady-state layer's step in the same loop "
+          "(ranked: share of scans that gave a constraint up)")
     return 0

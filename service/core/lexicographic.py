@@ -90,6 +90,8 @@ class LexicographicSolver:
                          self._lower.copy(), np.zeros(m + r, dtype=np.int32))
         # H is positive definite: no proximal iterations, the answer is exact.
         self._econ.settings = _SETTINGS | {"eps_prox": 0.0}
+        self._none_relaxed = np.zeros((r, 3))
+        self._none_relaxed.flags.writeable = False  # shared by every solution that relaxed nothing
 
     def solve(self, p: RankedProblem) -> RankedSolution:
         """The lexicographic optimum of `p` (see the module docstring)."""
@@ -97,7 +99,7 @@ class LexicographicSolver:
         out = self._economic_within(p, np.fmax(p.y_low, p.setpoint) - p.offset,
                                     np.fmin(p.y_high, p.setpoint) - p.offset)
         if out is not None:
-            return self._solution(p, np.zeros((self.r, 3)), out, 1)
+            return self._solution(p, self._none_relaxed, out, 1)
         by_rank: dict[int, list[tuple[int, int]]] = {}
         for i, kind, rank in p.constraints():
             by_rank.setdefault(rank, []).append((i, kind))

@@ -161,6 +161,7 @@ class EconomicLayer:
         self._w_rest, self._w_prev = w_rest, config.previous_weight / self.span**2
         self._solver = LexicographicSolver(g, np.diag(2.0 * (self._w_rest + self._w_prev)))
         self.zone_mask = np.array([n in config.zone for n in outputs])
+        self._has_zone = bool(self.zone_mask.any())
         self._concern = np.array([config.concern.get(n, 1.0) for n in outputs])
         self.enabled = config.enabled
         self.set_costs(config.costs)
@@ -217,9 +218,13 @@ class EconomicLayer:
         actuator compensation; `u_now`, `y_now` the last command and the compensated outputs."""
         self._bu, self._now = bu, (u_now + self.u0, y_now + self.y0)
         previous = self.published if self.published is not None else u_now + bu
-        off = ~cv_on
-        p = RankedProblem(offset, u_low, u_high, np.where(off, -np.inf, y_low), np.where(off, np.inf, y_high),
-                          np.where(off | self.zone_mask, np.nan, setpoint), self._ranks, self._concern,
+        if not cv_on.all():  # a CV out of the controller: none of its constraints
+            off = ~cv_on
+            y_low, y_high, setpoint = np.where(off, -np.inf, y_low), np.where(off, np.inf, y_high), \
+                np.where(off, np.nan, setpoint)
+        if self._has_zone:
+            setpoint = np.where(self.zone_mask, np.nan, setpoint)
+        p = RankedProblem(offset, u_low, u_high, y_low, y_high, setpoint, self._ranks, self._concern,
                           self._linear_fixed - 2.0 * self._w_prev * previous)
         sol = self._solver.solve(p)
         if not sol.ok:
@@ -239,6 +244,8 @@ class EconomicLayer:
     def relaxation_events(self, t_s: float, scan: int, end_all: bool = False) -> list[Any]:
         """The relaxations that started or ended with the last step (`end_all`: every one in force ends: the
         layer was switched off)."""
+        if not self._relaxations and (self.last is None or not self.last.relaxed.any()):
+            return []  # nothing given up, before or now: the usual scan
         events: list[Any] = []
         amounts = {} if end_all or self.last is None else {
             f"{self.outputs[i]}:{KINDS[k]}": float(self.last.relaxed[i, k])
