@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.optimize import linprog
+from scipy.optimize import linprog, lsq_linear
 
 from apc_common import model as model_io
 from plant_emulator.scenario import ScenarioPlant, load_scenario, parse_scenario
@@ -277,3 +277,39 @@ def test_a_conflict_relaxes_the_lower_rank_and_its_end_is_announced() -> None:
     assert step([0.5, 0.5], 2) == []
     quiet = [step([0.5, 1.0], k) for k in range(3, 3 + RELAXATION_RETURN_SCANS)]
     assert all(e == [] for e in quiet[:-1]) and [e.kind for e in quiet[-1]] == ["relaxation_ended"]
+
+
+def _kkt_bound(qp, x: np.ndarray, tol: float = 1e-7) -> tuple[float, float]:
+    """(largest violation, bound on ‖x − x*‖) for the QP min ½xᵀHx + fᵀx within its bounds and rows, from its
+    KKT conditions alone: multipliers of the active rows by bounded least squares, ‖ρ‖ / λmin(H)."""
+    a = np.vstack([np.eye(x.size), qp.a])
+    lo, hi = np.concatenate([qp.x_low, qp.a_low]), np.concatenate([qp.x_high, qp.a_high])
+    ax = a @ x
+    scale = np.maximum(1.0, np.abs(ax))
+    at_hi, at_lo = ax >= hi - tol * scale, ax <= lo + tol * scale
+    act = np.flatnonzero(at_hi | at_lo)
+    grad = qp.h @ x + qp.f
+    sign = (np.where(at_hi[act] & ~at_lo[act], 0.0, -np.inf), np.where(at_lo[act] & ~at_hi[act], 0.0, np.inf))
+    rho = grad + a[act].T @ lsq_linear(-a[act].T, grad, bounds=sign).x if act.size else grad
+    return float(np.max(np.maximum(lo - ax, 0) + np.maximum(ax - hi, 0))), \
+        float(np.linalg.norm(rho) / np.linalg.eigvalsh(qp.h)[0])
+
+
+def test_the_mpc_tracking_the_targets_still_moves_by_the_exact_optimum_of_its_qp() -> None:
+    """With the layer the MPC's QP has the same form (only its setpoint and input-target vectors come from the
+    layer): every move of 120 SCP case-1 scans is its exact optimum by the KKT conditions (no second solver),
+    and a move 1e-3 off is not."""
+    cfg = load_config(SCP)
+    model = model_io.load(cfg.model)
+    sup = Supervisor(cfg, model)
+    sp = ScenarioPlant(load_scenario(SCENARIOS_DIR / "scp-case1.toml"), seed=1)
+    s, worst = sp.sample(), (0.0, 0.0)
+    for _ in range(120):
+        out = sup.scan([sample_message(sup.config.plant_id, s)])
+        violation, bound = _kkt_bound(sup.core.mpc.last_qp(), sup.core.mpc.last_solution)
+        worst = (max(worst[0], violation), max(worst[1], bound))
+        s = sp.apply(np.array([out.command[n] for n in sup.inputs]))
+    assert sup.status()["optimizer"]["targets"] and worst[0] < 1e-9 and worst[1] < 1e-8
+    off = sup.core.mpc.last_solution.copy()
+    off[2] += 1e-3
+    assert _kkt_bound(sup.core.mpc.last_qp(), off)[1] > 1e-6 or _kkt_bound(sup.core.mpc.last_qp(), off)[0] > 1e-9
