@@ -42,13 +42,17 @@ def random_problem(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, Ra
 
 
 def _osqp(p: np.ndarray, q: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, bool]:
-    solver = osqp.OSQP()
-    solver.setup(sp.csc_matrix(p), q, sp.csc_matrix(a), np.clip(lo, -1e20, 1e20), np.clip(hi, -1e20, 1e20),
-                 verbose=False, eps_abs=1e-10, eps_rel=1e-10, eps_prim_inf=1e-16, eps_dual_inf=1e-16,
-                 max_iter=2_000_000, polishing=True, polish_refine_iter=10)
-    res = solver.solve(raise_error=False)
-    # Converged, or polished: the polish solves the KKT system of the active set it found, exactly.
-    return res.x, res.info.status == "solved" or res.info.status_polish == 1
+    """OSQP at 1e-10, then looser if it did not get there (its polish then finds the active set and solves
+    its KKT system exactly); whether it converged or polished."""
+    for eps in (1e-10, 1e-9, 1e-8):
+        solver = osqp.OSQP()
+        solver.setup(sp.csc_matrix(p), q, sp.csc_matrix(a), np.clip(lo, -1e20, 1e20), np.clip(hi, -1e20, 1e20),
+                     verbose=False, eps_abs=eps, eps_rel=eps, eps_prim_inf=1e-16, eps_dual_inf=1e-16,
+                     max_iter=1_000_000, polishing=True, polish_refine_iter=10)
+        res = solver.solve(raise_error=False)
+        if res.info.status == "solved" or res.info.status_polish == 1:
+            return res.x, True
+    return res.x, False
 
 
 class Reference:
@@ -60,7 +64,8 @@ class Reference:
         bounds = (p.y_low, p.y_high, p.setpoint)
         self.constraints = [(i, k, int(p.ranks[i, k])) for i in range(self.r) for k in range(3)
                             if (np.isfinite(bounds[k][i]) if k < 2 else not np.isnan(bounds[k][i]))]
-        self.fixed: dict[tuple[int, int], tuple[float, float]] = {}  # (i, kind) → (relaxation, side)
+        # (i, kind) → (relaxation, side); negative: relaxed, on a CV an earlier relaxation holds at its value
+        self.fixed: dict[tuple[int, int], tuple[float, float]] = {}
         self.per_rank: dict[int, float] = {}
 
     def _rows(self, level: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -80,6 +85,8 @@ class Reference:
         for i in range(r):  # y_i − G_i u = c_i
             add({m + i: 1.0, **{j: -self.g[i, j] for j in range(m)}}, p.offset[i], p.offset[i])
         for (i, k), (s, side) in self.fixed.items():
+            if s < 0.0:  # relaxed, on a CV another relaxation holds already
+                continue
             if s == 0.0:
                 low, high = ((p.y_low[i], np.inf), (-np.inf, p.y_high[i]), (p.setpoint[i], p.setpoint[i]))[k]
             else:  # a relaxed constraint binds at its relaxation
@@ -111,7 +118,11 @@ class Reference:
             self.per_rank[rank] = float(np.sum((s / p.concern[[i for i, _ in level]]) ** 2))
             for c, (i, k) in enumerate(level):
                 side = float(np.sign(x[m + i] - p.setpoint[i])) if k == 2 else 0.0
-                self.fixed[(i, k)] = (s[c] if s[c] > 1e-9 * p.concern[i] else 0.0, side)
+                # Below 1e-7 it is the solver's tolerance, not a relaxation. A second relaxation of one CV (its
+                # setpoint and a limit) binds at the same value: the first one holds it there already.
+                pinned = any(j == i and v[0] > 0 for (j, _), v in self.fixed.items())
+                relaxed = s[c] if s[c] > 1e-7 * p.concern[i] else 0.0
+                self.fixed[(i, k)] = (relaxed, side) if not (relaxed and pinned) else (-relaxed, side)
         a, lo, hi = self._rows([])
         hess = np.zeros((m + r, m + r))
         hess[:m, :m] = self.h
@@ -143,7 +154,7 @@ def _check(g: np.ndarray, h: np.ndarray, p: RankedProblem) -> dict[str, float]:
     # Each constraint relaxed by what the reference's rank-by-rank solution needed: in particular no rank is
     # relaxed more than it must be with every lower rank ignored (given up entirely).
     for (i, k), (s, _) in ref.fixed.items():
-        assert abs(sol.relaxed[i, k] - s) <= TOL, f"constraint {(i, k)}: {sol.relaxed[i, k]} against {s}"
+        assert abs(sol.relaxed[i, k] - abs(s)) <= TOL, f"constraint {(i, k)}: {sol.relaxed[i, k]} against {s}"
     for rank, least in ref.per_rank.items():
         mine = sum((sol.relaxed[i, k] / p.concern[i]) ** 2 for i, k, rk in ref.constraints if rk == rank)
         assert mine <= least + TOL, f"rank {rank} relaxed {mine} where {least} would do"
