@@ -85,13 +85,19 @@ class LexicographicSolver:
         self.r, self.m = r, m
         self._upper = np.zeros(m + r)
         self._lower = np.zeros(m + r)
-        self._econ = daqp.Model()
-        self._econ.setup(np.ascontiguousarray(hessian, dtype=float), np.zeros(m), self.g, self._upper.copy(),
-                         self._lower.copy(), np.zeros(m + r, dtype=np.int32))
-        # H is positive definite: no proximal iterations, the answer is exact.
-        self._econ.settings = _SETTINGS | {"eps_prox": 0.0}
+        self._hessian = np.ascontiguousarray(hessian, dtype=float)
+        self._set_up_economic()
         self._none_relaxed = np.zeros((r, 3))
         self._none_relaxed.flags.writeable = False  # shared by every solution that relaxed nothing
+
+    def _set_up_economic(self) -> None:
+        """The economic QP's DAQP workspace, cold. H is positive definite: no proximal iterations, the answer
+        is exact."""
+        m = self.m
+        self._econ = daqp.Model()
+        free = np.full(m + self.r, np.inf)  # set up unconstrained: each solve brings its bounds
+        self._econ.setup(self._hessian, np.zeros(m), self.g, free, -free, np.zeros(m + self.r, dtype=np.int32))
+        self._econ.settings = _SETTINGS | {"eps_prox": 0.0}
 
     def solve(self, p: RankedProblem) -> RankedSolution:
         """The lexicographic optimum of `p` (see the module docstring)."""
@@ -149,6 +155,9 @@ class LexicographicSolver:
         self._econ.update(f=p.linear, bupper=self._upper, blower=self._lower)
         x, _, flag, info = self._econ.solve()
         if flag not in _OPTIMAL:
+            # The workspace keeps the active set it ended with, and a solve warm-started from an infeasible
+            # one answered "optimal" with NaN: start the next one cold.
+            self._set_up_economic()
             return None
         return np.array(x), np.array(info["lam"])
 
