@@ -159,6 +159,8 @@ class EconomicLayer:
         self._rest = np.nan_to_num(rest)
         w_rest = np.where(np.isnan(rest), 0.0, config.resting_weight) / self.span**2
         self._w_rest, self._w_prev = w_rest, config.previous_weight / self.span**2
+        self._two_w_prev = 2.0 * self._w_prev
+        self._band, self._tol = config.deadband * self.span, 1e-9 * self.span
         self._solver = LexicographicSolver(g, np.diag(2.0 * (self._w_rest + self._w_prev)))
         self.zone_mask = np.array([n in config.zone for n in outputs])
         self._has_zone = bool(self.zone_mask.any())
@@ -169,7 +171,7 @@ class EconomicLayer:
         self.published: np.ndarray | None = None  # the MV targets the MPC tracks (true inputs, deviation)
         self.last: RankedSolution | None = None
         self._last_problem: RankedProblem | None = None
-        self._now: tuple[np.ndarray, np.ndarray] | None = None  # last command and compensated outputs (absolute)
+        self._raw_now: tuple[np.ndarray, np.ndarray] | None = None  # last command, compensated outputs (deviation)
         self._bu = np.zeros(len(inputs))
         self.deadband_held = False
         self.failures = 0
@@ -216,7 +218,7 @@ class EconomicLayer:
         failed and there is no earlier target. `offset` = c; `u_low`, `u_high` the inputs' bounds in force
         (low = high: held); the CV limits and setpoints in force, `cv_on` the CVs in the controller; `bu` the
         actuator compensation; `u_now`, `y_now` the last command and the compensated outputs."""
-        self._bu, self._now = bu, (u_now + self.u0, y_now + self.y0)
+        self._bu, self._raw_now = bu, (u_now, y_now)
         previous = self.published if self.published is not None else u_now + bu
         if not cv_on.all():  # a CV out of the controller: none of its constraints
             off = ~cv_on
@@ -225,18 +227,17 @@ class EconomicLayer:
         if self._has_zone:
             setpoint = np.where(self.zone_mask, np.nan, setpoint)
         p = RankedProblem(offset, u_low, u_high, y_low, y_high, setpoint, self._ranks, self._concern,
-                          self._linear_fixed - 2.0 * self._w_prev * previous)
+                          self._linear_fixed - self._two_w_prev * previous)
         sol = self._solver.solve(p)
         if not sol.ok:
             self.failures += 1
             return None if self.published is None else (self.published, self.last.y if self.last else offset)
         self.last, self._last_problem = sol, p
-        tol = 1e-9 * self.span
-        moved = np.abs(sol.u - self.published) > self.config.deadband * self.span if self.published is not None \
-            else np.ones(1, dtype=bool)
-        outside = self.published is not None and bool(np.any((self.published < u_low - tol) |
-                                                              (self.published > u_high + tol)))
-        self.deadband_held = not (moved.any() or outside)
+        pub = self.published
+        # Held while the optimum moves less than the deadband and the held target stays within the MV limits.
+        self.deadband_held = pub is not None and bool(
+            np.all(np.abs(sol.u - pub) <= self._band) and np.all(pub >= u_low - self._tol)
+            and np.all(pub <= u_high + self._tol))
         if not self.deadband_held:
             self.published = sol.u.copy()
         return self.published, sol.y
@@ -268,6 +269,11 @@ class EconomicLayer:
         return events
 
     # -- what people see -----------------------------------------------------------------------------
+
+    @property
+    def _now(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The last command and compensated outputs, absolute (made when asked: the scan only keeps them)."""
+        return None if self._raw_now is None else (self._raw_now[0] + self.u0, self._raw_now[1] + self.y0)
 
     def targets(self) -> tuple[np.ndarray, np.ndarray, float | None] | None:
         """The targets of the last step (MV commands, CVs; absolute) and objective_now; None before the first.
