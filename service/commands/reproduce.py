@@ -24,6 +24,7 @@ from apc_common import model as model_io
 from apc_common.model import InnovationsModel
 from plant_emulator.csth import level_ma_to_cm, temperature_ma_to_c
 from plant_emulator.scenario import Scenario, load_scenario, parse_scenario
+from service.commands import economics
 from service.commands import simulate as sim
 from service.config.paths import PROJECT_ROOT, SCENARIOS_DIR
 from service.core.estimator import Formulation
@@ -369,7 +370,8 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
         body = ["## Shell control problem", "", *scp_controllers(st), "", *scp_ftcs(st), "", "## CSTH", "",
-                *csth(st), "", "## Beyond the paper", "", *ssmpc_tuning(st), "", *model_error(st)]
+                *csth(st), "", "## Beyond the paper", "", *ssmpc_tuning(st), "", *model_error(st), "",
+                *economics.section()]
     finally:
         st.close()
     elapsed = time.perf_counter() - start
