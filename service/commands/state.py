@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from service.runtime.eventlog import read_all
-from service.runtime.retain import RetainedStore
+from service.runtime.retain import RetainedStore, slot_path
 
 STATE_FILE = "retained.json"
 
@@ -43,13 +43,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"apc state: {err}", file=sys.stderr)
             return 2
     if args.action == "reset":
-        if not path.exists():
-            print(f"apc state: {path}: no retained state; nothing to reset")
-            return 0
-        aside = path.with_name(f"{STATE_FILE}.reset-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}")
-        os.replace(path, aside)
-        print(f"apc state: {path} moved to {aside}; the next start uses the config")
-        return 0
+        return _reset(path)
     if state is None:
         print(f"apc state: {path}: no retained state (a start uses the config)")
         return 0
@@ -74,4 +68,18 @@ def run(args: argparse.Namespace) -> int:
         pair = RetainedStore.read(epoch_path) or {}
         seen = pair.get("seen", pair.get("epoch"))
         print(f"  pair: last commanded with epoch {pair.get('epoch')}, highest seen {seen}")
+    return 0
+
+
+def _reset(path: Path) -> int:
+    """Set the retained document and its scan slot (service.runtime.retain: the newest scan's copy) aside."""
+    present = [p for p in (path, slot_path(path)) if p.exists()]
+    if not present:
+        print(f"apc state: {path}: no retained state; nothing to reset")
+        return 0
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    for p in present:
+        aside = p.with_name(f"{p.name}.reset-{stamp}")
+        os.replace(p, aside)
+        print(f"apc state: {p} moved to {aside}; the next start uses the config")
     return 0

@@ -115,5 +115,6 @@ class StateWriter:
             self._cond.notify()
         self._thread.join(timeout=10)
         self.log.close()
+        self.store.close()
 
 

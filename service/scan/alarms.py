@@ -282,10 +282,12 @@ class AlarmBook:
                          self._text(a)) for a in shown]
 
     def retained_state(self) -> dict[str, Any]:
-        return RetainedAlarms(clock_s=self.clock_s, alarms=[
-            RetainedAlarm(alarm=a.alarm, condition=a.condition, state=a.state, since_s=a.since_s,
-                          shelved_until_s=a.shelved_until_s, shelve_reason=a.shelve_reason, text=a.text,
-                          clean_scans=a.clean_scans) for a in self._alarms.values()]).model_dump()
+        """`RetainedAlarms` as a dict, built directly: it is written every scan, and a restore validates it
+        (`check_retained`); tests/test_alarms.py checks it is what the model dumps."""
+        return {"clock_s": self.clock_s, "alarms": [
+            {"alarm": a.alarm, "condition": a.condition, "state": a.state, "since_s": a.since_s,
+             "shelved_until_s": a.shelved_until_s, "shelve_reason": a.shelve_reason, "text": a.text,
+             "clean_scans": a.clean_scans} for a in self._alarms.values()]}
 
     @staticmethod
     def check_retained(state: dict[str, Any]) -> RetainedAlarms:

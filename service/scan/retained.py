@@ -135,15 +135,18 @@ def check_retained(state: dict[str, Any], sup: Supervisor, source: str, state_di
 
 
 def retained_state(sup: Supervisor) -> dict[str, Any]:
-    """What `sup` retains (written every scan, fsynced when it changed)."""
-    return RetainedSupervisor(
-        format="apc-retained/1", plant_id=sup.config.plant_id, mode=sup.mode,
-        setpoints=sup.setpoints.tolist(), manual_outputs=sup.manual_outputs.tolist(),
-        last_command=sup.last_command.tolist(), has_command=sup.has_command,
-        ftcs_enabled=sup.core.ftcs_enabled, fingerprint=sup.fingerprint, core=sup.core.retained_state(),
-        alarms=sup.alarms.retained_state(), limits=sup.limits.retained(), cv_enabled=sup.limits.cv_enabled.tolist(),
-        mv_in_service=sup.limits.mv_in_service.tolist(), last_seq=sup.last_seq, last_t_s=sup.last_t_s,
-    ).model_dump()
+    """What `sup` retains (written every scan, fsynced when it changed): `RetainedSupervisor`'s fields as a
+    dict, built directly rather than validated on the way out (every scan of every controller of a fleet
+    pays for it); a restore validates it. tests/test_supervisor.py checks it is what the model dumps."""
+    return {
+        "format": "apc-retained/1", "plant_id": sup.config.plant_id, "mode": sup.mode,
+        "setpoints": sup.setpoints.tolist(), "manual_outputs": sup.manual_outputs.tolist(),
+        "last_command": sup.last_command.tolist(), "has_command": sup.has_command,
+        "ftcs_enabled": sup.core.ftcs_enabled, "fingerprint": dict(sup.fingerprint),
+        "limits": sup.limits.retained(), "cv_enabled": sup.limits.cv_enabled.tolist(),
+        "mv_in_service": sup.limits.mv_in_service.tolist(), "core": sup.core.retained_state(),
+        "alarms": sup.alarms.retained_state(), "last_seq": sup.last_seq, "last_t_s": sup.last_t_s,
+    }
 
 
 def restore(sup: Supervisor, state: dict[str, Any], source: str, state_dir: str) -> RetainedSupervisor:
