@@ -105,14 +105,19 @@ class Scope:
         source info states it (`query(..., identify=True)` sends it), or None when it states none.
         The router does not check it: it is what the querier says it is."""
 
+        # A query on a wildcard (`plant/*/status`) is answered with this queryable's own key, so that
+        # the querier can tell the replies apart (`query_keyed`); a wildcard queryable answers the query's.
+        concrete = not any(c in key for c in "*$")
+
         def answer(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
+            reply_key = key if concrete else query.key_expr
             if with_requester:
                 source = query.source_info
                 requester = str(source.source_id.zid) if source is not None else None
-                query.reply(query.key_expr, handler(payload, requester))
+                query.reply(reply_key, handler(payload, requester))
             else:
-                query.reply(query.key_expr, handler(payload))
+                query.reply(reply_key, handler(payload))
 
         self._keep(self._session.declare_queryable(key, answer))
 
@@ -122,6 +127,18 @@ class Scope:
         source = zenoh.SourceInfo(self._session.id, 0) if identify else None
         replies = self._session.get(key, payload=payload, timeout=timeout, source_info=source)
         return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+    def query_keyed(self, key: str, payload: bytes = b"", timeout: float = 2.0) -> list[tuple[str, bytes]]:
+        """(key, payload) of every successful reply to a query on `key` (a wildcard: one reply per
+        queryable it reaches, none merged)."""
+        replies = self._session.get(key, payload=payload, timeout=timeout,
+                                    consolidation=zenoh.ConsolidationMode.NONE)
+        return [(str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+
+    def scope(self) -> Scope:
+        """A new scope of declarations on this scope's session, undeclared on its own (a pair's role
+        keys inside a controller's scope, a controller's inside a fleet's session)."""
+        return Scope(self._session)
 
     @property
     def zid(self) -> str:
@@ -160,10 +177,6 @@ class Bus(Scope):
 
     def __enter__(self) -> Bus:
         return self
-
-    def scope(self) -> Scope:
-        """A new scope of declarations on this session."""
-        return Scope(self._session)
 
     def wait_for_token(self, key: str, timeout: float) -> bool:
         """Whether a liveliness token matching `key` is (or becomes) alive within `timeout` s."""

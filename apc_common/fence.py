@@ -34,6 +34,10 @@ class EpochFence:
     # Per epoch: the plant steps of its first and last applied command (the takeover's figure).
     steps_by_epoch: dict[int, list[int]] = field(default_factory=dict)
     step: int = 0  # the plant step the commands taken now are applied at
+    # The longest run of plant steps in which no command was applied, since the first one (a takeover's
+    # gap as the plant lives it, whatever the epochs say).
+    silent_steps_max: int = 0
+    _silent_run: int = 0
     _owner: dict[int, str] = field(default_factory=dict)  # epoch → the instance first seen with it
     _this_step: set[int] = field(default_factory=set)
     _two_commanders: bool = False
@@ -53,6 +57,11 @@ class EpochFence:
         return True
 
     def end_step(self, in_force: Iterable[int]) -> None:
+        if self._this_step:
+            self._silent_run = 0
+        elif self.applied_by_epoch:
+            self._silent_run += 1
+            self.silent_steps_max = max(self.silent_steps_max, self._silent_run)
         self.steps_with_two_epochs += len(set(in_force)) > 1
         self.handover_steps += len(self._this_step) > 1
         self.steps_with_two_commanders += self._two_commanders
@@ -63,6 +72,7 @@ class EpochFence:
         return {"epoch": self.newest, "stale_commands": self.stale,
                 "steps_with_two_epochs": self.steps_with_two_epochs, "handover_steps": self.handover_steps,
                 "steps_with_two_commanders": self.steps_with_two_commanders,
+                "silent_steps_max": self.silent_steps_max,
                 "applied_by_epoch": {str(k): v for k, v in sorted(self.applied_by_epoch.items())},
                 "steps_by_epoch": {str(k): v for k, v in sorted(self.steps_by_epoch.items())}}
 

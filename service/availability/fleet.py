@@ -50,6 +50,8 @@ from apc_common.bus import Bus
 from apc_common.errors import clip, describe
 from apc_common.wire import FleetKeys, Name
 from apc_common.zenoh_settings import ZenohSettings
+from service.availability.plant_watch import PlantWatch
+from service.availability.standby import Pair
 from service.config import ConfigError, ServiceConfig
 from service.runtime.eventlog import EventLog
 from service.runtime.host import Controller, would_start
@@ -64,6 +66,8 @@ STOP_WAIT_S = 2.0
 OPS_ROLE: Role = "engineer"
 # What a fleet request changes of a controller, as its audit record shows it.
 AUDITED = ("state", "error", "starts")
+# Members attached at once at the fleet's start (each a thread that may listen for its pair's other instance).
+ATTACH_AT_ONCE = 64
 
 
 class FleetSection(BaseModel):
@@ -133,9 +137,10 @@ class Fleet:
     """The controllers of one process on one session and one scheduler."""
 
     def __init__(self, plan: FleetPlan, time_scale: float = 1.0, quiet: bool = False,
-                 make_controller: Callable[[ServiceConfig, float, bool], Controller] = Controller) -> None:
+                 make_controller: Callable[[ServiceConfig, float, bool], Controller] | None = None) -> None:
         self.plan, self.time_scale, self.quiet = plan, time_scale, quiet
-        self.make_controller = make_controller
+        self.make_controller = make_controller or self._controller
+        self.plant_watch: PlantWatch | None = None  # the pairs' one poller of their plants (opened by `run`)
         self.keys = FleetKeys(plan.name)
         self.members = {m.name: m for m in plan.members}
         self.stop_event = threading.Event()
@@ -159,11 +164,12 @@ class Fleet:
         self.scheduler = Scheduler(self.plan.workers, replace_after_s=0.1 * shortest / self.time_scale)
         try:
             self.scope = self.bus.scope()
+            self.plant_watch = PlantWatch(self.scope)
+            self.plant_watch.start()
             self.scope.queryable(self.keys.status, lambda _payload: json.dumps(self.status()).encode())
             self.scope.queryable(self.keys.ops, self._on_ops, with_requester=True)
             self.scope.token(self.keys.alive)
-            for member in self.members.values():
-                self._start(member)
+            self._start_all()
             if not any(m.state == "running" for m in self.members.values()):
                 print("apc serve: no controller could start", file=sys.stderr)
                 return 2
@@ -171,6 +177,7 @@ class Fleet:
         finally:
             for member in self.members.values():
                 self._stop(member)
+            self.plant_watch.close()
             self.scope.close()
             self.bus.close()
             with self._ops_lock:  # a request still in flight is answered, not recorded (said on stderr)
@@ -188,25 +195,62 @@ class Fleet:
 
     # -- one controller ----------------------------------------------------------------------------
 
+    def _controller(self, cfg: ServiceConfig, time_scale: float, quiet: bool) -> Controller:
+        """A member: a single controller, or with `[redundancy] mode = "auto"` one instance of its pair, whose
+        plant the fleet's `PlantWatch` polls (docs/availability.md: a fleet primary for some controllers and
+        standby for others)."""
+        watch = self.plant_watch
+        pairing = None if cfg.redundancy.mode != "auto" else (lambda ctl: Pair(ctl, watch))
+        return Controller(cfg, time_scale, quiet, pairing=pairing)
+
+    def _start_all(self) -> None:
+        """Every member: built one after another (CPU bound), then attached ATTACH_AT_ONCE at a time (a pair's
+        attach listens up to `startup_wait_s` for the other instance's token: 500 of them one after another
+        would take 500 times as long)."""
+        built = [(m, c) for m in self.members.values() if (c := self._build(m)) is not None]
+        for i in range(0, len(built), ATTACH_AT_ONCE):
+            threads = [threading.Thread(target=self._attach, args=pair, name=f"apc-attach-{pair[0].name}")
+                       for pair in built[i:i + ATTACH_AT_ONCE]]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+
     def _start(self, member: Member) -> tuple[bool, str]:
         if member.state in ("running", "stuck"):
             return False, f"{member.name}: already {member.state}"
+        controller = self._build(member)
+        return (False, member.error or "") if controller is None else self._attach(member, controller)
+
+    def _build(self, member: Member) -> Controller | None:
+        """The member's controller, built from its configuration (None: it failed, said on stderr)."""
         try:
             cfg = member.load()
             if cfg.plant_id != member.name:
                 raise ValueError(f"plant_id: the configuration now says {cfg.plant_id!r}; stop the fleet to rename")
             controller = self.make_controller(cfg, self.time_scale, self.quiet)
             controller.max_scans = self.max_scans
-            controller.attach(self.bus.scope())
         except Exception as err:  # a bad model or configuration fails this controller, not the fleet
-            member.state, member.error = "failed", clip(f"{type(err).__name__}: {err}")
-            print(f"apc serve: {member.name}: {member.error}", file=sys.stderr)
-            return False, member.error
+            self._failed(member, err)
+            return None
+        return controller
+
+    def _attach(self, member: Member, controller: Controller) -> tuple[bool, str]:
+        try:
+            controller.attach(self.bus.scope())
+        except Exception as err:  # another instance of this name, a session that refuses a key …
+            self._failed(member, err)
+            return False, member.error or ""
         member.phase_s = member.index * controller.period_wall / len(self.members)
         member.controller, member.state, member.error = controller, "running", None
         member.starts += 1
         self.scheduler.add(controller, member.phase_s)
         return True, f"{member.name} started"
+
+    @staticmethod
+    def _failed(member: Member, err: Exception) -> None:
+        member.state, member.error = "failed", clip(f"{type(err).__name__}: {err}")
+        print(f"apc serve: {member.name}: {member.error}", file=sys.stderr)
 
     def _stop(self, member: Member) -> tuple[bool, str]:
         controller = member.controller
@@ -296,7 +340,10 @@ class Fleet:
             c = member.controller
             if c is not None:
                 stats = c.clock.stats
-                entry |= {"mode": c.sup.mode, "scans": stats.scans, "overruns": stats.overruns,
+                role = c.pairing.status()
+                entry |= {"role": role["role"], "epoch": role["epoch"], "replica_age_s": role.get("replica_age_s"),
+                          "mode": c.sup.mode, "scans": stats.scans,
+                          "overruns": stats.overruns,
                           "scan_errors": c.scan_errors, "late_samples": c.sup.counters.late_samples,
                           "avg_scan_ms": round(stats.sum_scan_ms / max(stats.scans, 1), 4),
                           "max_scan_ms": round(stats.max_scan_ms, 4)}

@@ -21,7 +21,7 @@ from service.scan.events import StandbyUnsynced
 from service.scan.retained import Replica
 
 if TYPE_CHECKING:
-    from apc_common.bus import Bus
+    from apc_common.bus import Scope
 
 # A replica carries the retained state and the events just logged: a few kB; refused beyond this.
 MAX_REPLICA_BYTES = 1 << 20
@@ -36,7 +36,7 @@ class PairLink:
     """The bus side of a `Pair` (its state is set up by the Pair)."""
 
     policy: RolePolicy
-    bus: Bus
+    bus: Scope
     _cond: threading.Condition
 
     # -- Zenoh's callbacks (quick, never block) ------------------------------------------------
@@ -69,14 +69,23 @@ class PairLink:
     # -- the plant's view (a thread of its own: a query may wait) ----------------------------------
 
     def _poll_plant(self) -> None:
-        """Ask the plant its newest epoch applied and that epoch's last step: the epoch counts as
-        seen, and a step that moved is a sign of a live commander (a deposed instance waits)."""
+        """Ask the plant its counters (`take_plant_counters`)."""
         try:
             replies = self.bus.query(self.ctl.keys.plant_status, timeout=PLANT_POLL_S)
-            counters = json.loads(replies[0]) if replies else None
+        except BusError:
+            return
+        if replies:
+            self.take_plant_counters(replies[0])
+
+    def take_plant_counters(self, payload: bytes) -> None:
+        """The plant's answer on plant/<id>/status (its own poll, or a fleet's `PlantWatch`): its newest epoch
+        applied and that epoch's last step. The epoch counts as seen, and a step that moved is a sign of a
+        live commander (a deposed instance waits)."""
+        try:
+            counters = json.loads(payload)
             newest = int(counters["epoch"])
             last = int(counters.get("steps_by_epoch", {}).get(str(newest), [0, 0])[1])
-        except (BusError, ValueError, KeyError, TypeError, IndexError):
+        except (ValueError, KeyError, TypeError, IndexError, AttributeError):
             return  # a plant adapter without the queryable: the epochs of commands and notices still count
         with self._cond:
             self.policy.see(newest)

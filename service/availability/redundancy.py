@@ -147,3 +147,20 @@ def may_take_over(others_alive: bool, quiet_since: float | None, now: float, wai
     if others_alive:
         return False
     return quiet_since is None or now - quiet_since >= wait_s
+
+
+# A standby's view of its plant is broken by a silence longer than this many periods (a split, its own
+# host cut off): afterwards it listens for a primary before it may take over (`plant_in_view`) for
+# REJOIN_WAIT_S: a Zenoh router retries a lost link every 4 s at most (connect/retry), and the other
+# hosts' liveliness tokens come back with that link.
+PLANT_GAP_PERIODS = 3.0
+REJOIN_WAIT_S = 6.0
+
+
+def plant_in_view(samples_since: float | None, now: float, wait_s: float) -> bool:
+    """Whether a standby has seen its plant's samples long enough to take over: for `wait_s` since they
+    began to come without a gap (`samples_since`). A standby whose host comes back from a split sees the
+    plant again before the other hosts' liveliness tokens (the routers reconnect after the plant's link):
+    taking over at once would depose a live primary. So it listens first, as a starting instance does;
+    a standby that saw the plant all along (a primary killed) takes over at once."""
+    return samples_since is not None and now - samples_since >= wait_s

@@ -41,10 +41,13 @@ from apc_common.bus import BusError
 from apc_common.wire import Keys, Measurement
 from service.availability.pair_link import PairLink
 from service.availability.redundancy import (
+    PLANT_GAP_PERIODS,
+    REJOIN_WAIT_S,
     RolePolicy,
     clock_offset,
     may_take_over,
     pair_digest,
+    plant_in_view,
 )
 from service.config import ServiceConfig
 from service.runtime.eventlog import EventLog
@@ -56,7 +59,8 @@ from service.scan.retained import Replica
 from service.scan.supervisor import Supervisor
 
 if TYPE_CHECKING:
-    from apc_common.bus import Bus, Scope
+    from apc_common.bus import Scope
+    from service.availability.plant_watch import PlantWatch
 
 # Samples a standby keeps beyond the state it follows (more: the state is old, the takeover a restart).
 BUFFER_SAMPLES = 64
@@ -89,8 +93,10 @@ class Pair(PairLink):
     """The redundancy edge of one controller (see the module docstring): its `Pairing`
     (service.runtime.pairing) when `[redundancy] mode = "auto"`."""
 
-    def __init__(self, ctl: Host) -> None:
+    def __init__(self, ctl: Host, plant_watch: PlantWatch | None = None) -> None:
+        """`plant_watch`: a fleet's one poller of its plants' counters (None: this pair polls its own)."""
         self.ctl = ctl
+        self.plant_watch = plant_watch
         self.settings = ctl.config.redundancy
         self.epoch_store = RetainedStore(ctl.config.state_dir, "epoch.json")
         persisted = self.epoch_store.load() or {}
@@ -140,6 +146,9 @@ class Pair(PairLink):
         self.step_downs = 0
         self.last_refusal: str | None = None
         self._scope: Scope | None = None
+        # The plant's samples, seen by this standby: since when they come without a gap, and the last one.
+        self._samples_since: float | None = None
+        self._last_sample_wall: float | None = None
 
     # -- start ------------------------------------------------------------------------------
 
@@ -151,10 +160,9 @@ class Pair(PairLink):
     def instance(self) -> str:
         return self.policy.instance
 
-    def attach(self, bus: Bus) -> None:
-        """Subscribe, listen for a primary (`startup_wait_s`), then take the role the pair leaves."""
-        if not hasattr(bus, "scope"):
-            raise ValueError("[redundancy] mode = \"auto\": one controller per process (not in a fleet)")
+    def attach(self, bus: Scope) -> None:
+        """Subscribe, listen for a primary (`startup_wait_s`), then take the role the pair leaves. `bus`: the
+        controller's scope (its own session, or its part of a fleet's)."""
         self.bus = bus
         self._zid = bus.zid  # before the callbacks that compare with it
         keys = self.ctl.keys
@@ -168,7 +176,8 @@ class Pair(PairLink):
         bus.on_liveliness(f"{keys.instance}/*", self._on_instance_token)
         bus.on_liveliness(f"{keys.primary}/*", self._on_primary_token)
         with self._cond:
-            self._cond.wait_for(lambda: bool(self._others) or self._name_taken, timeout=self.settings.startup_wait_s)
+            self._cond.wait_for(lambda: bool(self._others) or self._name_taken,
+                                timeout=self.settings.startup_wait_s + self.settings.defer_start_s)
             other = sorted(self._others)
             taken, self._name_taken = self._name_taken, None
         if taken:
@@ -178,7 +187,10 @@ class Pair(PairLink):
                 "(with the systemd drop-in: %H, so each host must have a unique host name)")
         bus.token(name_key)
         self._poll_plant()  # the plant's newest epoch counts in a takeover's `seen + 1`
-        threading.Thread(target=self._watch_plant, name="apc-pair-plant", daemon=True).start()
+        if self.plant_watch is not None:  # a fleet's: one query for all its plants
+            self.plant_watch.add(self.ctl.keys, self.take_plant_counters)
+        else:
+            threading.Thread(target=self._watch_plant, name="apc-pair-plant", daemon=True).start()
         if other:
             self._enter_standby("single", f"primary {other[0]} is running")
         else:
@@ -186,6 +198,8 @@ class Pair(PairLink):
 
     def close(self) -> None:
         self._closed.set()
+        if self.plant_watch is not None:
+            self.plant_watch.remove(self.ctl.keys)
         if self._scope is not None:
             self._scope.close()
         self.role_log.close()
@@ -207,8 +221,11 @@ class Pair(PairLink):
         self._check_clock(samples)
         self._follow()
         self._persist_seen()
+        now = time.time()
+        self._watch_samples(bool(samples), now)
         with self._cond:
-            waits = not may_take_over(bool(self._others), self._quiet_since, time.time(), self.settings.startup_wait_s)
+            waits = not (may_take_over(bool(self._others), self._quiet_since, now, self.settings.startup_wait_s)
+                         and plant_in_view(self._samples_since, now, max(self.settings.startup_wait_s, REJOIN_WAIT_S)))
         fresh = [s for s in self.buffer if s.seq > self.ctl.sup.last_seq]
         if waits or not fresh:  # a primary commands, or there is no plant data to command from
             return None
@@ -241,6 +258,14 @@ class Pair(PairLink):
         last = self.ctl.sup.last_seq
         while self.buffer and self.buffer[0].seq <= last:
             self.buffer.popleft()
+
+    def _watch_samples(self, sampled: bool, now: float) -> None:
+        """Since when the plant's samples have come without a gap of PLANT_GAP_PERIODS (`plant_in_view`)."""
+        if not sampled:
+            return
+        if self._last_sample_wall is None or now - self._last_sample_wall > PLANT_GAP_PERIODS * self.ctl.period_wall:
+            self._samples_since = now
+        self._last_sample_wall = now
 
     def _check_clock(self, samples: list[Measurement]) -> None:
         """While following: warn (once per episode, `clock_skew`) when the plant's samples fall outside
@@ -323,7 +348,8 @@ class Pair(PairLink):
         else:
             self.role_event(ev)
         if not self.ctl.quiet:
-            print(f"apc serve: {ev.instance}: {ev.previous} -> {ev.role} (epoch {ev.epoch}): {ev.reason}", flush=True)
+            print(f"apc serve: {self.ctl.config.plant_id} {ev.instance}: {ev.previous} -> {ev.role} "
+                  f"(epoch {ev.epoch}): {ev.reason}", flush=True)
 
     def role_event(self, ev: Any) -> None:
         """An event of this instance while it is not the primary: its own log, not the pair's numbering."""
@@ -354,6 +380,9 @@ class Pair(PairLink):
             "events_refused": self.events_refused, "standby_in_sync": self.standby_in_sync,
             "in_sync": self._in_sync, "last_refusal": self.last_refusal,
             "twins_seen": self.twins_seen, "clock_offset_s": self.clock_offset_s,
+            # How old the state this standby follows is (None: it follows none): a site's drill waits for it.
+            "replica_age_s": None if self._followed_wall is None or self.policy.role != "standby"
+            else round(time.time() - self._followed_wall, 3),
             "seen_epoch": self.policy.seen}
 
 

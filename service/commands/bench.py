@@ -25,6 +25,7 @@ import numpy as np
 
 from apc_common.model import InnovationsModel
 from service.commands.fleet_bench import run_fleet_bench
+from service.commands.site_bench import run_site_bench
 from service.core.controller import ControlCore
 from service.core.mpc import Mpc, MpcConfig, MpcStatus
 from service.core.qpsolvers import PRIMAL_TOL, SOLVERS
@@ -93,9 +94,10 @@ def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["core", "fleet", "bridge"], help="what to benchmark: 'core' = estimator "
-                        "+ MPC scan; 'fleet' = N controllers against N plants through one router, in real time; "
-                        "'bridge' = the OPC UA gateway's added latency each way (= apc bridge bench; needs [opcua])")
+    parser.add_argument("what", choices=["core", "fleet", "bridge", "site"], help="what to benchmark: 'core' = "
+                        "estimator + MPC scan; 'fleet' = N controllers against N plants through one router, in real "
+                        "time; 'bridge' = the OPC UA gateway's added latency each way (= apc bridge bench; needs "
+                        "[opcua]); 'site' = the site drill: hosts killed and the network split (docs/deploy.md)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     parser.add_argument("--scans", type=int, default=None, help="core: scans per size (default 3000; at least "
                         "2000); fleet: scans per controller (default 60)")
@@ -105,11 +107,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="fleet: the scheduler's scan workers (default 2)")
     parser.add_argument("--tags", type=int, default=100, help="bridge: outputs and inputs each (default 100)")
     parser.add_argument("--samples", type=int, default=60, help="bridge: 1 s samples to measure (default 60)")
+    parser.add_argument("--hosts", type=int, default=2, help="site: hosts, each a router and a fleet (default 2)")
+    parser.add_argument("--kills", type=int, default=5, help="site: kill -9 of a host's fleet and router (default 5)")
+    parser.add_argument("--splits", type=int, default=3, help="site: network splits, healed (default 3; "
+                        "network namespaces only)")
+    parser.add_argument("--lease-s", type=float, default=None, help="site: the Zenoh link lease of every session "
+                        "(what tells a lost link; Zenoh's default 10 s)")
+    parser.add_argument("--loopback", action="store_true", help="site: all hosts on loopback (no splits) even "
+                        "where network namespaces are allowed")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.what == "fleet":
         return run_fleet_bench(args)
+    if args.what == "site":
+        return run_site_bench(args)
     if args.what == "bridge":
         from service.commands.opcua_bench import run_bench  # the optional [opcua] extra, only here
 

@@ -13,6 +13,7 @@ measured inside the same scans; resident memory per controller. Prints figures; 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -21,6 +22,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -149,41 +151,25 @@ def _percentiles(values: list[float]) -> tuple[float, float, float]:
     return round(float(p50), 4), round(float(p99), 4), round(float(np.max(values)), 4)
 
 
-def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    client = ZenohSettings(mode="client", connect=[endpoint], multicast_scouting=False)
-    tmp = Path(tempfile.mkdtemp(prefix="apc-bench-fleet-"))
+@contextlib.contextmanager
+def plant_processes(controllers: int, scans: int, endpoint: str, command_log: Path) -> Iterator[dict[str, int]]:
+    """A router on `endpoint` and one `apc emulate --count N` process of N CSTH plants (csth-0 … csth-N−1)
+    logging each command's receipt to `command_log`; yields their pids once every plant is up."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     router = subprocess.Popen([sys.executable, "-c", ROUTER, endpoint], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     emulator = None
     try:
         assert router.stdout is not None and router.stdout.readline().strip() == "ready", "router did not start"
-        command_log = tmp / "commands.json"
         emulator = subprocess.Popen(
             [sys.executable, "-m", "plant_emulator.process", "--scenario", str(SCENARIO), "--count", str(controllers),
              "--id", "csth", "--duration-s", str(scans + 120), "--mode", "client", "--connect", endpoint,
              "--no-multicast", "--quiet", "--command-log", str(command_log)], cwd=ROOT, env=env,
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        with Bus(client) as probe:
+        with Bus(ZenohSettings(mode="client", connect=[endpoint], multicast_scouting=False)) as probe:
             if not probe.wait_for_token(Keys(f"csth-{controllers - 1}").plant_alive, timeout=120):
                 raise RuntimeError("the emulator's plants did not come up")
-        base = ServiceConfig.builtin_csth()
-        configs = [base.model_copy(update={"plant_id": f"csth-{i}", "state_dir": tmp / f"csth-{i}", "zenoh": client})
-                   for i in range(controllers)]
-        members = [Member(cfg.plant_id, i, lambda cfg=cfg: cfg) for i, cfg in enumerate(configs)]
-        window = Window(controllers, {"router": router.pid, "emulator": emulator.pid})
-        made: list[TimedController] = []
-
-        def make(cfg: ServiceConfig, _time_scale: float, _quiet: bool) -> TimedController:
-            made.append(TimedController(cfg, window, scans))
-            return made[-1]
-
-        fleet = Fleet(FleetPlan("bench", workers, client, members, state_dir=tmp), quiet=True, make_controller=make)
-        rss_before = rss_mb()
-        fleet.run(max_scans=scans)
-        timed = [c.records for c in made]
-        errors = sum(c.scan_errors for c in made)
+        yield {"router": router.pid, "emulator": emulator.pid}
     finally:
         if emulator is not None and emulator.poll() is None:
             emulator.terminate()
@@ -192,12 +178,48 @@ def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any
         if router.stdin is not None:
             router.stdin.close()
         router.wait(timeout=30)
+
+
+def _run_fleet(controllers: int, scans: int, workers: int, client: ZenohSettings, tmp: Path,
+               window: Window) -> tuple[list[TimedController], float]:
+    """The fleet `apc serve` runs, of N built-in CSTH controllers, for `scans` scans each; (them, RSS before)."""
+    base = ServiceConfig.builtin_csth()
+    configs = [base.model_copy(update={"plant_id": f"csth-{i}", "state_dir": tmp / f"csth-{i}", "zenoh": client})
+               for i in range(controllers)]
+    members = [Member(cfg.plant_id, i, lambda cfg=cfg: cfg) for i, cfg in enumerate(configs)]
+    made: list[TimedController] = []
+
+    def make(cfg: ServiceConfig, _time_scale: float, _quiet: bool) -> TimedController:
+        made.append(TimedController(cfg, window, scans))
+        return made[-1]
+
+    fleet = Fleet(FleetPlan("bench", workers, client, members, state_dir=tmp), quiet=True, make_controller=make)
+    rss_before = rss_mb()
+    fleet.run(max_scans=scans)
+    return made, rss_before
+
+
+def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any]:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    client = ZenohSettings(mode="client", connect=[endpoint], multicast_scouting=False)
+    tmp = Path(tempfile.mkdtemp(prefix="apc-bench-fleet-"))
+    command_log = tmp / "commands.json"
+    with plant_processes(controllers, scans, endpoint, command_log) as pids:
+        window = Window(controllers, pids)
+        made, rss_before = _run_fleet(controllers, scans, workers, client, tmp, window)
     receipts = {plant: _first_receipts(pairs) for plant, pairs in json.loads(command_log.read_text()).items()}
+    return _figures(made, receipts, window, rss_before, workers)
+
+
+def _figures(made: list[TimedController], receipts: dict[str, dict[int, float]], window: Window,
+             rss_before: float, workers: int) -> dict[str, Any]:
+    """The figures of the scans after the warm-up (docs/fleet.md says what each is)."""
+    controllers, scans = len(made), made[0].scans if made else 0
     jitter, latency, scan_ms, core_ms = [], [], [], []
     late = 0
-    for i, records in enumerate(timed):
+    for i, c in enumerate(made):
         firsts = receipts.get(f"csth-{i}", {})
-        for started, jitter_ms, whole_ms, inside_ms, seq in records[WARMUP_SCANS:]:
+        for started, jitter_ms, whole_ms, inside_ms, seq in c.records[WARMUP_SCANS:]:
             jitter.append(abs(jitter_ms))
             scan_ms.append(whole_ms)
             if seq is None:
@@ -209,10 +231,8 @@ def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any
     start, end = window.start, window.end
     assert start is not None and end is not None, "the fleet did not complete its scans"
     wall = end["t"] - start["t"]
-    j50, j99, jmax = _percentiles(jitter)
-    l50, l99, lmax = _percentiles(latency)
-    s50, s99, _ = _percentiles(scan_ms)
-    c50, _, _ = _percentiles(core_ms)
+    (j50, j99, jmax), (l50, l99, lmax) = _percentiles(jitter), _percentiles(latency)
+    (s50, s99, _), (c50, _, _) = _percentiles(scan_ms), _percentiles(core_ms)
     return {
         "controllers": controllers, "scans": scans, "workers": workers, "period_s": 1.0, "wall_s": round(wall, 2),
         "cpu_core_share": round((end["cpu"] - start["cpu"]) / wall, 4),
@@ -227,7 +247,7 @@ def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any
         "shell_ratio": round(s50 / c50, 2) if c50 else None,
         "rss_mb_process": round(end["rss"], 1), "rss_mb_before": round(rss_before, 1),
         "rss_mb_per_controller": round((end["rss"] - rss_before) / controllers, 3),
-        "late_samples": late, "scan_errors": errors,
+        "late_samples": late, "scan_errors": sum(c.scan_errors for c in made),
     }
 
 

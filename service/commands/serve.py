@@ -22,6 +22,7 @@ from apc_common.errors import describe
 from apc_common.wire import FleetKeys, Keys
 from apc_common.zenoh_settings import ZenohSettings
 from service.availability.fleet import Fleet, FleetFile, FleetPlan, Member
+from service.availability.site import site_plan
 from service.availability.standby import Pair
 from service.commands.check import check_service
 from service.config import ConfigError, ServiceConfig, load_config
@@ -100,10 +101,16 @@ def run_one(args: argparse.Namespace) -> int:
 # -- a fleet -------------------------------------------------------------------------------------
 
 def _member_loader(path: Path | None, plant_id: str | None, state_dir: Path | None,
-                   state_root: Path | None) -> Callable[[], ServiceConfig]:
+                   state_root: Path | None, redundancy: dict[str, str]) -> Callable[[], ServiceConfig]:
     def load() -> ServiceConfig:
         cfg = load_config(path)
         updates: dict[str, Any] = {}
+        if redundancy:  # --redundancy auto / --instance: every member one of a pair (docs/fleet.md)
+            given = cfg.redundancy.model_dump(exclude_unset=True) | redundancy
+            try:
+                updates["redundancy"] = RedundancySettings.model_validate(given)
+            except ValidationError as err:
+                raise ConfigError(f"--redundancy/--instance: redundancy.{describe(err)}") from None
         if plant_id is not None:
             updates["plant_id"] = plant_id
         name = plant_id or cfg.plant_id
@@ -145,8 +152,9 @@ def plan_from_args(args: argparse.Namespace, env: dict[str, str] | None = None) 
     if args.fleet_name is not None:
         name = args.fleet_name
     members = []
+    redundancy = {k: v for k, v in (("mode", args.redundancy), ("instance", args.instance)) if v is not None}
     for i, (path, plant_id, state_dir) in enumerate(entries):
-        load = _member_loader(path, plant_id, state_dir, state_root)
+        load = _member_loader(path, plant_id, state_dir, state_root, redundancy)
         try:
             member_name = load().plant_id
         except ConfigError:  # reported as this controller's failure; the file names it meanwhile
@@ -169,15 +177,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fleet", type=Path, help="fleet TOML file: several controllers in this process")
     parser.add_argument("--workers", type=int, help="fleet: scan worker threads (default 2)")
     parser.add_argument("--fleet-name", help="fleet: the process's name, keys apc-fleet/<name>/... (default fleet)")
+    parser.add_argument("--site", type=Path, help="site TOML file: this host's fleet of hot-standby pairs, primary "
+                        "for the controllers it prefers and standby for the others' (docs/deploy.md, A site)")
+    parser.add_argument("--host", help="site: the host this fleet runs on (one of the site file's [[hosts]])")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.fleet is None and len(args.configs) <= 1:
+    if args.fleet is None and args.site is None and len(args.configs) <= 1:
         return run_one(args)
     try:
-        if args.redundancy == "auto":  # a pair's instance owns its session and its role keys
-            raise ConfigError("--redundancy auto: one controller per process (not with a fleet)")
-        plan = plan_from_args(args)
+        if args.site is not None:
+            if args.host is None or args.fleet is not None or args.configs:
+                raise ConfigError("--site: give --host NAME (the host this fleet runs on), and no --fleet or --config")
+            plan = site_plan(args.site, args.host)
+        else:
+            plan = plan_from_args(args)
         if args.workers is not None and args.workers < 1:
             raise ConfigError("--workers: need at least 1")
         if args.check:

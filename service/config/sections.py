@@ -102,6 +102,9 @@ class RedundancySettings(BaseModel):
                                      "with every sample since it in hand)")
     sync_wait_s: float = Field(0.5, gt=0, description="how long an accepted operator request waits for the "
                                "standby's acknowledgement before it is answered")
+    defer_start_s: float = Field(0.0, ge=0, description="at start, how much longer than startup_wait_s to listen "
+                                 "for a primary: a site's host that the controller does not prefer defers to the one "
+                                 "it does (docs/deploy.md, A site)")
 
 
 def _host_name() -> str:
