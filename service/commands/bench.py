@@ -42,18 +42,20 @@ SIZES = {"csth": _csth_bench, "scp": lambda: scp_like(0)}
 SETPOINT_SPAN = {"csth": 0.3, "scp": 0.65}  # setpoints uniform in ±span: limits active about a third of scans
 
 
-def exact_move(mpc: Mpc) -> tuple[np.ndarray, bool]:
-    """The first move of the last solved QP, solved again by DAQP from scratch; and whether a limit is active."""
+def exact_move(mpc: Mpc) -> tuple[np.ndarray, bool, float]:
+    """The first move of the last solved QP, solved again by DAQP from scratch; whether a limit is active; and
+    the seconds of that bare solve (`daqp.solve` on the QP as it stands: the yardstick of the core's scan)."""
     qp = mpc.last_qp()
     n = qp.h.shape[0]
-    x, _, flag, info = daqp.solve(qp.h, qp.f, qp.a, np.concatenate([qp.x_high, qp.a_high]),
-                                  np.concatenate([qp.x_low, qp.a_low]), eps_prox=0.0,
-                                  primal_tol=PRIMAL_TOL)
+    upper, lower = np.concatenate([qp.x_high, qp.a_high]), np.concatenate([qp.x_low, qp.a_low])
+    t0 = time.perf_counter()
+    x, _, flag, info = daqp.solve(qp.h, qp.f, qp.a, upper, lower, eps_prox=0.0, primal_tol=PRIMAL_TOL)
+    bare_s = time.perf_counter() - t0
     if flag not in (1, 2):
         raise RuntimeError(f"the reference solve failed (DAQP exit flag {flag})")
     lam = np.asarray(info["lam"])
     active = bool(np.any(np.abs(lam[: mpc.q * mpc.m]) > 1e-9) or np.any(np.abs(lam[n:]) > 1e-9))
-    return np.asarray(x)[: mpc.m], active
+    return np.asarray(x)[: mpc.m], active, bare_s
 
 
 def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp") -> dict[str, float | str | int]:
@@ -63,7 +65,7 @@ def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp"
     x = np.zeros(model.n)
     r = np.zeros(model.r)
     span = SETPOINT_SPAN[name]
-    scan_s, solve_s = np.empty(scans), np.empty(scans)
+    scan_s, solve_s, bare_s = np.empty(scans), np.empty(scans), np.empty(scans)
     errors, iterations = np.empty(scans), np.empty(scans, dtype=int)
     fallbacks = active = 0
     for k in range(scans):
@@ -78,7 +80,7 @@ def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp"
         solve_s[k] = core.mpc.last_solve_s
         fallbacks += res.mpc.status is MpcStatus.FALLBACK
         iterations[k] = res.mpc.iterations
-        u_exact, is_active = exact_move(core.mpc)
+        u_exact, is_active, bare_s[k] = exact_move(core.mpc)
         lo, hi = core.mpc.move_box(u_prev)
         errors[k] = float(np.max(np.abs((res.u - model.u0) - np.clip(u_exact, lo, hi))))
         active += is_active
@@ -86,9 +88,11 @@ def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp"
     warm = slice(100, None)  # first scans include the cold start of the solver
     p50, p99 = np.percentile(scan_s[warm], [50, 99]) * 1e3
     solve_p50 = float(np.percentile(solve_s[warm], 50) * 1e3)
+    bare_p50 = float(np.percentile(bare_s[warm], 50) * 1e3)
     return {"name": name, "solver": solver, "scans": scans, "scan_p50_ms": round(float(p50), 4),
             "scan_p99_ms": round(float(p99), 4), "solve_p50_ms": round(solve_p50, 4),
-            "ratio": round(float(p50) / solve_p50, 3), "max_move_error": float(f"{errors.max():.3g}"),
+            "ratio": round(float(p50) / solve_p50, 3), "bare_daqp_p50_ms": round(bare_p50, 4),
+            "scan_vs_bare_daqp": round(float(p50) / bare_p50, 3), "max_move_error": float(f"{errors.max():.3g}"),
             "frac_within_1e-4": round(float(np.mean(errors <= 1e-4)), 4), "fallbacks": int(fallbacks),
             "iterations_p99": int(np.percentile(iterations, 99)), "active_fraction": round(active / scans, 3)}
 
@@ -131,12 +135,14 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"sizes": sizes}))
         return 0
     print(f"{'size':6} {'solver':6} {'scans':>6} {'scan p50 ms':>12} {'scan p99 ms':>12} {'solve p50 ms':>13} "
-          f"{'ratio':>6} {'max |Δu|':>9} {'≤1e-4':>7} {'fallbacks':>9} {'iter p99':>8} {'active':>7}")
+          f"{'ratio':>6} {'daqp p50 ms':>12} {'vs daqp':>8} {'max |Δu|':>9} {'≤1e-4':>7} {'fallbacks':>9} "
+          f"{'iter p99':>8} {'active':>7}")
     for s in sizes:
         print(f"{s['name']:6} {s['solver']:6} {s['scans']:>6} {s['scan_p50_ms']:>12.4f} {s['scan_p99_ms']:>12.4f} "
-              f"{s['solve_p50_ms']:>13.4f} {s['ratio']:>6.3f} {s['max_move_error']:>9.2g} "
-              f"{s['frac_within_1e-4']:>7.4f} {s['fallbacks']:>9} {s['iterations_p99']:>8} "
-              f"{s['active_fraction']:>7.3f}")
-    print("ratio = scan p50 / bare solve p50; max |Δu| and ≤1e-4 against an exact reference solve of the same QPs;"
-          " active = share of scans with a limit active")
+              f"{s['solve_p50_ms']:>13.4f} {s['ratio']:>6.3f} {s['bare_daqp_p50_ms']:>12.4f} "
+              f"{s['scan_vs_bare_daqp']:>8.3f} {s['max_move_error']:>9.2g} {s['frac_within_1e-4']:>7.4f} "
+              f"{s['fallbacks']:>9} {s['iterations_p99']:>8} {s['active_fraction']:>7.3f}")
+    print("ratio = scan p50 / the product's warm solve p50; vs daqp = scan p50 / a bare daqp.solve of the same QP "
+          "(cold, from Python) timed in the same loop; max |Δu| and ≤1e-4 against that solve; active = share of "
+          "scans with a limit active")
     return 0

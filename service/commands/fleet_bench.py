@@ -39,6 +39,9 @@ ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "scenarios" / "csth-regulatory.toml"
 # Scans left out of the figures at the start of each controller (the plants' first samples).
 WARMUP_SCANS = 5
+# Plant seconds the emulator runs beyond the scans: the fleet's start (500 controllers built on a busy
+# machine took over 3 minutes) comes first; the bench ends the emulator when the scans are done.
+PLANT_MARGIN_S = 3600
 ROUTER = """
 import sys
 from apc_common.bus import Bus
@@ -163,7 +166,7 @@ def plant_processes(controllers: int, scans: int, endpoint: str, command_log: Pa
         assert router.stdout is not None and router.stdout.readline().strip() == "ready", "router did not start"
         emulator = subprocess.Popen(
             [sys.executable, "-m", "plant_emulator.process", "--scenario", str(SCENARIO), "--count", str(controllers),
-             "--id", "csth", "--duration-s", str(scans + 120), "--mode", "client", "--connect", endpoint,
+             "--id", "csth", "--duration-s", str(scans + PLANT_MARGIN_S), "--mode", "client", "--connect", endpoint,
              "--no-multicast", "--quiet", "--command-log", str(command_log)], cwd=ROOT, env=env,
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         with Bus(ZenohSettings(mode="client", connect=[endpoint], multicast_scouting=False)) as probe:

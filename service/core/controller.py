@@ -68,6 +68,7 @@ class ControlCore(Guarding):
         # The input bounds in force (deviation): the configured limits until `set_limits`.
         self._u_low, self._u_high = self.problem.u_low.copy(), self.problem.u_high.copy()
         self._bu = np.zeros(model.m)  # actuator compensation in force in the MPC
+        self._bu_any = False  # whether any of it is non-zero (asked every scan; set where _bu is)
         self.ftcs_settle_scans = ftcs_settle_scans
         self.settling = ftcs_settle_scans  # scans left in which the FDI predictor only tracks
 
@@ -126,7 +127,7 @@ class ControlCore(Guarding):
     def _sync_input_offset(self) -> None:
         bu = self._actuator_compensation()
         if not np.array_equal(bu, self._bu):
-            self._bu = bu
+            self._bu, self._bu_any = bu, bool(bu.any())
             for _, mpc in self._controllers:
                 mpc.set_input_offset(bu)
 
@@ -175,7 +176,7 @@ class ControlCore(Guarding):
         e = self.predictor.last_innovation
         # The MPC and the predictor work with true inputs (command + actuator compensation);
         # without compensation in force the two are the same array and no adds are spent.
-        bu = self._bu if self._bu.any() else None
+        bu = self._bu if self._bu_any else None
         # The guard judges the controller, in auto only, on the scans whose move goes out.
         guarded = manual_u is None and self.holding is None and input_in_force is None
         if input_in_force is not None:

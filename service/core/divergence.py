@@ -131,7 +131,7 @@ class DivergenceGuard:
         if self.tripped:
             return None
         s = self.last_score = self.score(e)
-        self.energy += s if np.isfinite(s) else np.inf
+        self.energy += s if math.isfinite(s) else math.inf  # a Python float: math's test, not numpy's
         self._u_sum += u
         self.scans_in_window += 1
         if self.scans_in_window < self.config.window_scans:

@@ -202,6 +202,8 @@ class Mpc:
         self._y_high_rows, self._y_low_rows = qp.y_high_rows.copy(), qp.y_low_rows.copy()
         self._plan: np.ndarray | None = None  # previous solution's moves, deviation variables (q × m)
         self._warm = np.zeros(nm + qp.soft.size)  # the previous solution shifted one scan (OSQP's start)
+        self._scaled_x_bounds: tuple[np.ndarray, np.ndarray] | None = None  # (x_low, x_high) / the scale
+        self._scaled = (np.empty_like(self._f), np.empty_like(self._a_low), np.empty_like(self._a_high))
         # Steady-state target data (only used when WS ≠ 0).
         self._use_target = bool(np.any(prob.ws > 0))
         if self._use_target:
@@ -225,6 +227,7 @@ class Mpc:
         variant = self._variants[key]
         self._qp, self._scale, self._solver = variant.qp, variant.scale, variant.solver
         self._warm_start = SOLVERS[self.prob.solver].warm_start
+        self._scaled_x_bounds = None  # the variable bounds as the solver takes them: this variant's scale
 
     @property
     def outputs_enabled(self) -> np.ndarray:
@@ -267,6 +270,7 @@ class Mpc:
         nm = self._qp.n_moves
         self._x_low[:nm] = np.tile(self._u_low, self.q)
         self._x_high[:nm] = np.tile(self._u_high, self.q)
+        self._scaled_x_bounds = None  # scaled again at the next solve (they change with limits only)
 
     def _apply_output_limits(self) -> None:
         qp = self._qp
@@ -309,8 +313,9 @@ class Mpc:
         # A previous input outside the limits (the limits or the offset just changed) may make
         # the box empty; the hard input limits win over the rate limit.
         bad = lo > hi
-        lo[bad] = np.clip(u_prev[bad], self._u_low[bad], self._u_high[bad])
-        hi[bad] = lo[bad]
+        if bad.any():  # seldom: the boolean indexing costs more than the rest of the box
+            lo[bad] = np.clip(u_prev[bad], self._u_low[bad], self._u_high[bad])
+            hi[bad] = lo[bad]
         return lo, hi
 
     def fallback(self, u_prev: np.ndarray) -> np.ndarray:
@@ -344,8 +349,13 @@ class Mpc:
         warm = None
         if self._plan is not None and self._warm_start:
             warm = self._warm / var
-        out = self._solver.solve(self._f * var, self._x_low / var, self._x_high / var,
-                                 self._a_low * row, self._a_high * row, warm)
+        if self._scaled_x_bounds is None:
+            self._scaled_x_bounds = (self._x_low / var, self._x_high / var)
+        f_s, a_low_s, a_high_s = self._scaled  # this scan's scaled vectors, into buffers kept across scans
+        np.multiply(self._f, var, out=f_s)
+        np.multiply(self._a_low, row, out=a_low_s)
+        np.multiply(self._a_high, row, out=a_high_s)
+        out = self._solver.solve(f_s, *self._scaled_x_bounds, a_low_s, a_high_s, warm)
         self.last_solve_s = out.solve_s
         if out.x is not None:
             x = out.x * var
