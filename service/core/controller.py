@@ -255,6 +255,12 @@ class ControlCore(Guarding):
         """ŷ(k+j|k) of the last plan, absolute (p × r); for traces."""
         return self.mpc.predicted_outputs(self.predictor.x - self.aug.gamma @ (self.u_prev + self._bu)) + self.model.y0
 
+    def planned_input(self) -> np.ndarray | None:
+        """The command the last plan settles at (its last move, held to the horizon's end), absolute and
+        within the limits in force; None without a plan (manual, a hold). For traces."""
+        end = self.mpc.plan_end()
+        return None if end is None else self.clip_command(end - self._bu + self.model.u0)
+
     # -- restart survival -----------------------------------------------------------------
 
     def retained_state(self) -> dict[str, Any]:

@@ -113,10 +113,23 @@ class Guarding:
         """The formulation in control: the configured one, or CMPC after the guard switched."""
         return Formulation.CMPC if self.aug.formulation is None else self.aug.formulation
 
-    def _watched(self) -> _Tracked:
+    def _watched(self) -> _Tracked | None:
         """The predictor the guard watches: the controller's own when it has a Kalman Ve, else the monitor."""
         active = self._controllers[self._active][0]
         return active if active.aug.ve is not None else self._monitor
+
+    def watched(self) -> tuple[AugmentedModel, Predictor] | None:
+        """The predictor the guard watches (the controller's own with a Kalman Ve, else the monitor) and its
+        augmented model, or None when there is none (a CMPC without the guard: `ensure_monitor`)."""
+        tracked = self._watched()
+        return None if tracked is None else (tracked.aug, tracked.predictor)
+
+    def ensure_monitor(self) -> None:
+        """Step a monitor (a predictor with a Kalman Ve, corrected by the FTCS as the others) when the
+        controller in control has none and nothing else built one: the model-quality watch reads it."""
+        if self._watched() is None:
+            self._monitor = _Tracked(_monitor(self.model), self.ftcs)
+            self._stepped = self._stepping_order()
 
     @property
     def held_command(self) -> np.ndarray | None:

@@ -377,6 +377,11 @@ class Mpc:
             return (qp.psi @ z).reshape(self.prob.p, self.r)
         return (qp.psi @ z + qp.theta @ self._plan.reshape(-1)).reshape(self.prob.p, self.r)
 
+    def plan_end(self) -> np.ndarray | None:
+        """The last move of the last plan (held to the horizon's end: where the plan settles), deviation
+        and true-input space; None without a plan."""
+        return None if self._plan is None else self._plan[-1].copy()
+
     def reset_plan(self) -> None:
         """Forget the previous plan (after manual mode: the operator's moves replaced it)."""
         self._plan = None
