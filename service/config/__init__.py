@@ -31,6 +31,7 @@ from service.config.sections import (
     AlarmsConfig,
     EventLogSettings,
     FallbackPolicy,
+    KpiSection,
     LimitsSection,
     RedundancySettings,
     RerunSettings,
@@ -88,6 +89,8 @@ class ServiceConfig(BaseModel):
                                  "suppression (docs/alarms.md)")
     limits: LimitsSection = Field(default_factory=LimitsSection)
     redundancy: RedundancySettings = Field(default_factory=RedundancySettings)  # a hot-standby pair
+    kpi: KpiSection = Field(default_factory=KpiSection, description="performance KPIs and the model-quality "
+                            "watch (docs/kpi.md)")
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 

@@ -146,3 +146,52 @@ class RerunSettings(BaseModel):
         """These settings with the file sink (also) writing `file`; the other sinks unchanged."""
         return RerunSettings.model_validate(self.model_dump(exclude_unset=True) | {"file": file})
 
+
+
+class ModelQualitySection(BaseModel):
+    """`[kpi.model_quality]`: the model-quality watch (service.scan.kpi.watch, docs/kpi.md)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    enabled: bool = True
+    block_scans: int | None = Field(None, ge=10, description="samples per block: the tests run at each block's "
+                                    "end (None: 2 settling times of the model, ln 0.05 / ln ρ(Φ) samples each)")
+    window_blocks: int = Field(16, ge=2, description="blocks the tests look back over")
+    min_blocks: int = Field(4, ge=2, description="blocks with usable samples before the tests judge at all")
+    settle_scans: int | None = Field(None, ge=0, description="samples left out after a fault, a compensation "
+                                     "reset, a fallback, a guard trip or a gap in the data (None: 2 settling "
+                                     "times)")
+    tolerance: float = Field(0.15, gt=0, description="a hypothesis is degraded when its gain is off by more "
+                             "than this fraction of the model's, with confidence `alpha`")
+    alpha: float = Field(0.01, gt=0, lt=0.5, description="false-alarm probability of one evaluation over "
+                         "every hypothesis (Bonferroni)")
+    confirm: int = Field(2, ge=1, description="evaluations in a row that must agree before the alarm is "
+                         "raised or returns")
+    whiteness_lags: int = Field(20, ge=1, description="lags of the Ljung–Box and cross-correlation diagnostics")
+
+
+class KpiSection(BaseModel):
+    """`[kpi]`: the performance figures over rolling windows (service.scan.kpi, docs/kpi.md)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    enabled: bool = True
+    bucket_s: float = Field(60.0, gt=0, le=3600.0, description="the windows move in steps of this many seconds (at "
+                            "least one scan); a `kpi_snapshot` event summarises each step")
+    snapshots: bool = Field(True, description="log a kpi_snapshot event per bucket (the shift report's data)")
+    limit_on_fraction: float = Field(0.001, ge=0, description="at a limit: within this fraction of the "
+                                     "variable's span of it (or beyond)")
+    limit_off_fraction: float = Field(0.01, ge=0, description="and no longer once this fraction of the span "
+                                      "inside it (hysteresis)")
+    delays: dict[str, int] = Field(default_factory=dict, description="an output's delay in samples for its "
+                                   "Harris index, over the one read from the model")
+    model_quality: ModelQualitySection = Field(default_factory=ModelQualitySection)
+
+    @model_validator(mode="after")
+    def _check(self) -> KpiSection:
+        if self.limit_off_fraction < self.limit_on_fraction:
+            raise ValueError("limit_off_fraction: must be at least limit_on_fraction (hysteresis)")
+        bad = [name for name, d in self.delays.items() if d < 1]
+        if bad:
+            raise ValueError(f"delays.{bad[0]}: a delay is at least 1 sample")
+        return self

@@ -260,6 +260,7 @@ class Controller:
             if paired is None:
                 return
             out = self.sup.scan(paired.samples, self._freshness(time.time()), answered=paired.answered)
+            self.sup.kpi.note_overruns(self.clock.stats.overruns)  # scan overruns per KPI window
             if out.command is not None and self.pairing.may_command():
                 # answers the sample it was computed from, or the last one
                 seq, t_s = (out.measurement.seq, out.measurement.t_s) if out.measurement is not None \
@@ -294,7 +295,7 @@ class Controller:
                           truth=truth, setpoint=sup.setpoints, command=sup.last_command, mode=sup.mode,
                           scan_ms=self.clock.stats.last_scan_ms, jitter_ms=jitter_ms,
                           overruns=self.clock.stats.overruns, limits=sup.limits,
-                          alarms=tuple(sup.alarms.rows()))
+                          alarms=tuple(sup.alarms.rows()), kpi=sup.kpi.summary())
 
     def close(self) -> None:
         with self.lock:

@@ -121,6 +121,14 @@ SOURCES: dict[str, AlarmSource] = {s.name: s for s in (
         returned_by={"op_applied": lambda ev: (None, "divergence guard re-armed by an operator (set_mode auto)")
                      if _request(ev, "set_mode", mode="auto") else None},
         in_manual=True),
+    AlarmSource(
+        "model_quality", 3, "the controller keeps running on a model that predicts these pairs worse: schedule "
+        "their re-identification (an engineer's task, no operator action now)",
+        "model quality: every input–output pair predicted within tolerance",
+        raised_by={"model_quality": lambda ev: (None, "model quality: " + ", ".join(
+            f"{p.output} <- {p.input} gain {p.gain_error:+.0%} ± {p.sd:.0%}" for p in ev.pairs)
+            + " (beyond ±" + f"{ev.tolerance:.0%}); re-identify these pairs (apc excite, apc identify)")},
+        returned_by={"model_quality_restored": lambda ev: (None, "model quality: no pair degraded any more")}),
 )}
 
 

@@ -194,10 +194,57 @@ class ClockSkew(_ServiceEvent):
     allowance_s: float = Field(description="how far ahead (or, beyond a period, behind) a sample may be")
 
 
+class PairError(BaseModel):
+    """One input–output pair's gain error as the model-quality watch estimates it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    output: str
+    input: str
+    gain_error: float = Field(description="the plant's gain relative to the model's, minus 1")
+    sd: float = Field(description="its standard deviation")
+    test: Literal["pair", "input", "output"] = Field("pair", description="what named it: the pair's own test, "
+                                                     "its input's (all its pairs scaled together) or its output's")
+
+
+class ModelQuality(_ServiceEvent):
+    """The model-quality watch finds pairs the model no longer predicts (docs/kpi.md): re-identify them."""
+
+    kind: Literal["model_quality"] = "model_quality"
+    level: Literal["WARN"] = "WARN"
+    pairs: list[PairError]
+    tolerance: float = Field(description="a pair is degraded when its gain is off by more than this, with "
+                             "confidence")
+    samples: int = Field(description="samples the evaluation used")
+
+
+class ModelQualityRestored(_ServiceEvent):
+    """The model-quality watch finds no degraded pair any more."""
+
+    kind: Literal["model_quality_restored"] = "model_quality_restored"
+    level: Literal["INFO"] = "INFO"
+    samples: int
+
+
+class KpiSnapshot(_ServiceEvent):
+    """One bucket of the KPIs (docs/kpi.md), logged for the shift report (`apc report`): each CV's and MV's
+    mean, min and max with its setpoint and limits at the bucket's end, and the figures of the last hour."""
+
+    kind: Literal["kpi_snapshot"] = "kpi_snapshot"
+    level: Literal["DEBUG"] = "DEBUG"
+    bucket_s: float
+    mode: str
+    cv: dict[str, list[float | None]] = Field(description="per CV: [mean, min, max, setpoint, low, high] "
+                                              "(null: no limit, or no sample in the bucket)")
+    mv: dict[str, list[float | None]] = Field(description="per MV: [mean, min, max, low, high]")
+    hour: dict[str, Any] = Field(description="the last hour's figures: service_factor, interventions_per_hour, "
+                                 "energy_ratio, and per CV harris / innovation_ratio, per MV utilisation")
+
+
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
     | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged \
-    | StandbyUnsynced | ClockSkew | EstimatorDiverged
+    | StandbyUnsynced | ClockSkew | EstimatorDiverged | ModelQuality | ModelQualityRestored | KpiSnapshot
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

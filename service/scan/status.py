@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from apc_common.wire import Name
 from service.core.divergence import GuardStatus
 from service.scan.alarms import AlarmStatus
+from service.scan.kpi.status import KpiStatus
 
 
 class RedundancyStatus(BaseModel):
@@ -63,6 +64,8 @@ class ScanStatus(BaseModel):
     mv_in_service: dict[str, bool] = Field(description="per manipulated input: in service (false: held)")
     guard: GuardStatus | None = Field(None, description="the divergence guard (docs/mpc.md); null: off (absent "
                                       "from older services)")
+    kpi: KpiStatus | None = Field(None, description="performance KPIs per window and the model-quality watch "
+                                  "(docs/kpi.md); null: [kpi] enabled = false (absent from older services)")
 
 
 class RuntimeStatus(BaseModel):

@@ -30,6 +30,7 @@ from service.scan.build import build_core
 from service.scan.checks import check_against_model
 from service.scan.events import CommandRejected, ScanError, SolverFallback, VariableTakenOut, WatchdogStall
 from service.scan.intake import Freshness
+from service.scan.kpi import NoPerformance, Performance
 from service.scan.limits import LimitBook
 from service.scan.modes import Mode, ModeArbiter
 from service.scan.operations import Operations, Reply
@@ -94,6 +95,8 @@ class Supervisor:
         self._waited: list[np.ndarray] = []
         self._undelivered: list[Any] = []  # events made between scans (a raising scan's alarms, a takeover's)
         self.operations = Operations(self)
+        self.kpi = Performance(config.kpi, model, self.core, config.period_s) if config.kpi.enabled \
+            else NoPerformance()
 
     @property
     def mode(self) -> Mode:
@@ -172,6 +175,9 @@ class Supervisor:
             command = self.last_command.copy()
         cmd = self._publish(self.core.clip_command(command), msg is not None, result is not None)
         events += [e for e in (self._auto_take_out(ev, t_s, scan_no) for ev in beyond) if e is not None]
+        events += self.kpi.scan(result, len(accepted), self.mode, self.setpoints, self.last_command, self.limits,
+                                t_s, scan_no)  # KPIs and the model-quality watch (docs/kpi.md)
+        self.kpi.note(events)
         alarm_events = self._alarm_scan(events, result, t_s, scan_no)
         retain = bool(alarm_events) or any(e.kind in RETAINED_KINDS for e in events)
         return ScanOutcome(cmd, events + alarm_events, result, msg, retain)
@@ -311,11 +317,13 @@ class Supervisor:
 
     def handle_op(self, payload: bytes, role: Role = "operator", requester: str | None = None) -> Reply:
         """Parse and apply one request (the host parses outside its lock: `parse_op`, then `apply_op`)."""
-        return self.operations.apply(parse_op(payload, role, requester))
+        return self.apply_op(parse_op(payload, role, requester))
 
     def apply_op(self, parsed: Any) -> Reply:
         """Apply a parsed request (service.scan.operations); (reply, events, retain)."""
-        return self.operations.apply(parsed)
+        reply = self.operations.apply(parsed)
+        self.kpi.note(reply[1])  # an intervention, and an operator move the model-quality watch learns from
+        return reply
 
     # -- a standby's takeover ------------------------------------------------------------------------
 
@@ -342,7 +350,7 @@ class Supervisor:
         def per(names: tuple[str, ...], values: Any, kind: type = float) -> dict[str, Any]:
             return dict(zip(names, map(kind, values), strict=True))
 
-        return ScanStatus(
+        out = ScanStatus(
             plant_id=self.config.plant_id, mode=self.mode, ftcs=self.core.ftcs_enabled,
             setpoints=per(self.outputs, self.setpoints), manual_outputs=per(self.inputs, self.manual_outputs),
             last_command=per(self.inputs, self.last_command),
@@ -357,6 +365,8 @@ class Supervisor:
             cv_enabled=per(self.outputs, self.limits.cv_enabled, bool),
             mv_in_service=per(self.inputs, self.limits.mv_in_service, bool), guard=self.core.guard_status(),
         ).model_dump()
+        out["kpi"] = self.kpi.status(out.get("optimizer"))  # the optimizer's objective, once it has one
+        return out
 
     def retained_state(self) -> dict[str, Any]:
         return retained_state(self)

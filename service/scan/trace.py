@@ -64,6 +64,10 @@ class ScanTrace:
     # completed window must exceed; None: the guard is off.
     guard_energy: float | None = None
     guard_threshold: float | None = None
+    # Per input: the command the controller's plan settles at (None: no plan this scan).
+    input_target: np.ndarray | None = None
+    # The last hour's KPIs and the model-quality watch (service.scan.kpi: `Performance.summary`); None: none.
+    kpi: dict | None = None
 
     def at_limit(self) -> dict[str, str | None]:
         """Per variable, "low" or "high" when it is at (or beyond) a limit in force, else None: an output's
@@ -112,11 +116,13 @@ def scan_trace(
     overruns: int = 0,
     limits: LimitBook | None = None,
     alarms: tuple[AlarmRow, ...] = (),
+    kpi: dict | None = None,
 ) -> ScanTrace:
     """The trace of the scan `core` has just run; `result` is None when it held the command
     (no usable measurement, fallback). Call it before the next scan: the predictions are
     those of the core's current plan. `limits`: the service's run-time limits (in force, CVs in,
-    MVs in service); without it, the core's limits in force and every MV in service."""
+    MVs in service); without it, the core's limits in force and every MV in service. `kpi`: the KPI summary
+    to show (`Performance.summary()`)."""
     model = core.model
     step = result.ftcs if result is not None else None
     yc = None if result is None else result.y_compensated
@@ -141,6 +147,7 @@ def scan_trace(
         compensation_interval_95=core.ftcs.compensation_interval_95 if core.ftcs is not None else None,
         guard_energy=None if core.guard is None else core.guard.energy,
         guard_threshold=None if core.guard is None else core.guard.threshold,
+        input_target=core.planned_input() if result is not None and result.mpc is not None else None, kpi=kpi,
     )
 
 

@@ -16,6 +16,7 @@ scan without its I/O.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,6 +50,7 @@ class ClosedLoopRun:
     guard_statistic: np.ndarray | None = None
     guard_threshold: float | None = None
     formulation_final: str | None = None
+    kpi_final: dict[str, Any] | None = None  # status.kpi at the end of the run (docs/kpi.md)
 
 
 def sample_message(plant_id: str, s: Sample) -> Measurement:
@@ -57,9 +59,12 @@ def sample_message(plant_id: str, s: Sample) -> Measurement:
                                        inputs=s.commands)
 
 
-def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) -> ClosedLoopRun:
+def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False,
+             requests: dict[int, list[dict[str, Any]]] | None = None) -> ClosedLoopRun:
     """Run the scenario once in closed loop with plant seed `seed`. `record` also keeps the
-    operator traces and event lines of the computed scans (for recordings)."""
+    operator traces and event lines of the computed scans (for recordings). `requests`: operator
+    requests (as sent on the ops key) applied before the scan of each index, as an operator would between
+    two scans; their events (op_applied / op_rejected) are among the run's."""
     model = setup.model
     sp = ScenarioPlant(setup.scenario, seed=seed)
     check_fit(model, sp)
@@ -76,6 +81,9 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
         run.guard_threshold = guard.threshold
     s = sp.sample()
     for k in range(n):
+        for request in (requests or {}).get(k, []):
+            _, applied, _ = sup.handle_op(json.dumps(request).encode())
+            run.events.extend(e.model_dump(mode="json") for e in applied)
         out = sup.scan([sample_message(config.plant_id, s)])
         u = sup.last_command if out.command is None else np.array([out.command[i] for i in sup.inputs])
         res = out.result
@@ -89,11 +97,12 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
             truth = np.array([s.true_outputs[name] for name in names])
             run.traces.append(scan_trace(core, res, scan=k, t_s=s.t_s, measured=y, truth=truth,
                                          setpoint=sup.setpoints, command=u, mode=sup.mode, limits=sup.limits,
-                                         alarms=tuple(sup.alarms.rows())))
+                                         alarms=tuple(sup.alarms.rows()), kpi=sup.kpi.summary()))
             run.trace_events.extend(trace_event(e, k, s.t_s) for e in out.events)
         if guard is not None:
             run.guard_statistic[k] = guard.statistic
         run.t_s[k] = s.t_s
+        run.setpoint[k] = sup.setpoints
         run.y_true[k] = [s.true_outputs[name] for name in names]
         run.u[k] = u
         if k < n - 1:
@@ -101,4 +110,5 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
     run.clipped = sp.clipped
     run.compensation_final = dict(core.ftcs.compensation) if core.ftcs_enabled else {}
     run.formulation_final = core.formulation.value
+    run.kpi_final = sup.kpi.status()
     return run
