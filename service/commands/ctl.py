@@ -10,6 +10,7 @@
   apc ctl cv NAME enable|disable                   set_cv
   apc ctl mv NAME in|out                           set_mv
   apc ctl alarms list | ack ID | shelve ID --for S --reason TEXT | unshelve ID
+  apc ctl kpi [--window 1h|8h|24h|since_start]     the KPIs and the model-quality watch (docs/kpi.md)
 
 Every subcommand takes --config (the service TOML: plant id, namespace, its [zenoh] endpoints),
 --id, the Zenoh flags (--zenoh-config: the identity's profile, e.g. docker/zenoh/zenoh-engineer.json5),
@@ -114,6 +115,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="without --follow: listen this many seconds (default 5)")
     for console in CONSOLE.values():  # one action per request kind (service.scan.requests.REQUESTS)
         console.arguments(action(console.action, console.help))
+    from service.commands import kpi_view  # formatting only (it imports this module's helpers)
+
+    kpi_view.add_arguments(action("kpi", "the KPIs of a rolling window and the model-quality watch (docs/kpi.md)"))
 
 
 def request_of(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -337,6 +341,10 @@ def execute(args: argparse.Namespace, link: Link, keys: Keys) -> int:
     status = fetch_status(link, keys, args.timeout)
     if isinstance(status, int):
         return status
+    if args.action == "kpi":
+        from service.commands import kpi_view
+
+        return kpi_view.show(status, args.window, args.json)
     if args.action == "alarms":  # list
         if "alarms" not in status:
             print("apc ctl: this service reports no alarms (its status has no `alarms` field)", file=sys.stderr)
