@@ -28,6 +28,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ctl": ("service.commands.ctl", "the operators' and engineers' console of a running service: status, events, "
             "setpoints, modes, limits, CV/MV, alarms, FTCS (apc ctl ACTION --help)"),
     "bridge": ("service.commands.bridge", "gateway to a plant's OPC UA server (apc bridge opcua --config FILE)"),
+    "report": ("service.commands.report", "a shift report with plots from a service's event log (apc report "
+               "--state-dir DIR --out report.html)"),
 }
 
 DESCRIPTION = "Model predictive control with GLR fault tolerant control: service, plant emulator, tools."
