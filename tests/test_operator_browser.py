@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 from rerun.chunk import RrdReader
-from test_traces import CONFIRM_SCAN, EVENTS, HYP, INP, OUT, read_rrd, synthetic
+from test_traces import CONFIRM_SCAN, EVENTS, HYP, INP, OUT, blueprint_tabs, read_rrd, synthetic
 
 from service.edge.traces import RerunSettings, TraceSink, web_viewer_url
 
@@ -34,8 +34,9 @@ CHROMIUM_ARGS = [
     "--disable-quic",
     "--no-first-run",
 ]
-# Every panel title the operator blueprint sets (an automatic layout has none of them).
-TITLES = {
+# Every panel title the operator blueprint sets (an automatic layout has none of them), by tab.
+OVERVIEW = {*(f"CV {y}" for y in OUT), *(f"MV {u}" for u in INP), "Mode and alarms to act on", "KPIs (last hour)"}
+ENGINEERING = {
     *(f"Output {y}" for y in OUT),
     *(f"Input {u}" for u in INP),
     "Predicted outputs",
@@ -50,6 +51,7 @@ TITLES = {
     "Compensation in force",
     "Scan health",
 }
+TITLES = OVERVIEW | ENGINEERING
 # Reads one of the handle's .rrd exports as base64 (bytes do not cross evaluate() well).
 EXPORT_JS = """(what) => {
     const h = window._handle;
@@ -120,16 +122,24 @@ def live_scans(page, tmp_path: Path, entity: str = "/outputs/temperature/truth")
     return [s for s, _, _ in rows_of(held(page, tmp_path), entity)]
 
 
-def wait_for_blueprint(page, tmp_path: Path, titles: set[str]) -> None:
-    """Until the page's active blueprint has exactly these panel titles."""
-    seen: list[set[str]] = [set()]
+def wait_for_blueprint(page, tmp_path: Path, titles: set[str]) -> Path:
+    """Until the page's active blueprint has exactly these panel titles; the exported blueprint."""
+    seen: list = [set(), None]
 
     def operator_view() -> bool:
         path = export(page, "blueprint", tmp_path)
-        seen[0] = set(read_rrd(path)[2]) if path else set()
+        seen[0], seen[1] = (set(read_rrd(path)[2]), path) if path else (set(), None)
         return seen[0] == titles
 
     poll(operator_view, 90.0, lambda: f"the operator blueprint (last panels seen: {seen[0]})")
+    return seen[1]
+
+
+def check_tabs(blueprint: Path, overview: set[str], engineering: set[str]) -> None:
+    """The viewer opens on the overview tab; each tab holds its panels."""
+    tabs, active = blueprint_tabs(blueprint)
+    assert active == "Overview"
+    assert tabs == {"Overview": overview, "Engineering": engineering}
 
 
 def test_web_viewer_opens_on_operator_view(free_port, tmp_path: Path) -> None:
@@ -161,7 +171,7 @@ def test_web_viewer_opens_on_operator_view(free_port, tmp_path: Path) -> None:
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
             page.goto(web_viewer_url(settings))
-            wait_for_blueprint(page, tmp_path, TITLES)
+            check_tabs(wait_for_blueprint(page, tmp_path, TITLES), OVERVIEW, ENGINEERING)
 
             # Live: scans keep arriving while the page is open.
             first = poll(lambda: live_scans(page, tmp_path), 60.0, "output data")
@@ -203,6 +213,11 @@ def test_web_viewer_opens_on_operator_view(free_port, tmp_path: Path) -> None:
             assert "| 2 | fault_isolated | active unacknowledged |" in alarms[CONFIRM_SCAN]
             variables = temporal["/status/variables"]["TextDocument:text"]
             assert "| level | CV | enabled |" in variables[0][2][0]
+            # The overview's own panels: the mode with the alarms to act on, the KPIs.
+            overview = {s: v[0] for s, _, v in temporal["/overview/status"]["TextDocument:text"]}
+            assert overview[0].startswith("# AUTO") and "No alarm needs action." in overview[0]
+            assert "| 2 | fault_isolated | active unacknowledged |" in overview[CONFIRM_SCAN]
+            assert rows_of(temporal, "/kpi", "TextDocument:text")
 
             time.sleep(3.0)  # the plots draw the last data a few frames later
             ARTIFACT.parent.mkdir(exist_ok=True)
@@ -238,14 +253,17 @@ def test_running_service_serves_the_operator_view(free_port, tmp_path: Path) -> 
     poll(lambda: accepts_connections(web) and accepts_connections(grpc), 90.0, "the service's web server")
     emulator = subprocess.Popen([*apc, "emulate", "--scenario", str(root / "scenarios" / "csth-temperature-bias.toml"),
                                  "--time-scale", "10", "--quiet", "--connect", endpoint, "--no-multicast"], cwd=root)
-    titles = {"Output level", "Output temperature", "Input level_setpoint", "Input steam_valve"} | {
-        t for t in TITLES if not t.startswith(("Output ", "Input "))}
+    engineering = {"Output level", "Output temperature", "Input level_setpoint", "Input steam_valve"} | {
+        t for t in ENGINEERING if not t.startswith(("Output ", "Input "))}
+    overview = {"CV level", "CV temperature", "MV level_setpoint", "MV steam_valve", "Mode and alarms to act on",
+                "KPIs (last hour)"}
+    titles = overview | engineering
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
             page.goto(web_viewer_url(RerunSettings(serve_web=True, web_port=web, grpc_port=grpc)))
-            wait_for_blueprint(page, tmp_path, titles)
+            check_tabs(wait_for_blueprint(page, tmp_path, titles), overview, engineering)
 
             def measured_scans() -> list[int]:
                 return live_scans(page, tmp_path, "/outputs/temperature/measured")
@@ -271,3 +289,44 @@ def test_running_service_serves_the_operator_view(free_port, tmp_path: Path) -> 
         emulator.wait(timeout=20)
         service.terminate()
         service.wait(timeout=30)
+
+
+def test_the_shift_report_opens_and_its_plots_render(tmp_path: Path) -> None:
+    """`apc report` on an event log the service's scan wrote (600 scans of the CSTH, a setpoint move, a
+    silence into fallback): Chromium opens the file offline, every chart's SVG draws its series with a
+    real size on the page, and nothing on the page errs."""
+    from kpi_helpers import csth_supervisor, run
+    from playwright.sync_api import sync_playwright
+
+    from service.cli import main
+
+    sup = csth_supervisor(bucket_s=60.0)
+    run(sup, {"kind": "csth", "seed": 5, "duration_s": 700}, 600,
+        {200: [{"op": "set_setpoint", "signal": "temperature", "value": 11.4}]}, drop=range(400, 406),
+        log=tmp_path / "state")
+    report = tmp_path / "report.html"
+    assert main(["report", "--state-dir", str(tmp_path / "state"), "--out", str(report)]) == 0
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1000, "height": 1400})
+        errors: list[str] = []
+        page.on("pageerror", lambda err: errors.append(str(err)))
+        page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
+        page.goto(report.as_uri())
+        figures = page.evaluate("""() => [...document.querySelectorAll('figure')].map(f => {
+            const svg = f.querySelector('svg').getBoundingClientRect();
+            const drawn = [...f.querySelectorAll('path.series, rect.bar, polygon.band')]
+                .map(e => e.getBoundingClientRect()).filter(b => b.width > 0 || b.height > 0);
+            return {title: f.querySelector('figcaption').textContent, width: svg.width, height: svg.height,
+                    drawn: drawn.length, widest: Math.max(0, ...drawn.map(b => b.width))};
+        })""")
+        ARTIFACT.parent.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACT.with_name("shift-report.png")), full_page=True)
+        browser.close()
+    titles = [f["title"] for f in figures]
+    assert {"CV level", "CV temperature", "MV level_setpoint", "MV steam_valve", "Timeline"} <= set(titles), titles
+    assert len(figures) == 9, titles  # 2 CVs, 2 MVs, 4 KPI charts, the timeline
+    for f in figures:
+        assert f["width"] > 800 and f["height"] > 100, f
+        assert f["drawn"] >= 2 and f["widest"] > 400, f  # series across the plot, not a dot
+    assert errors == []

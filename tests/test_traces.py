@@ -124,6 +124,34 @@ def read_rrd(path: Path) -> tuple[dict, dict, list[str]]:
     return temporal, static, views
 
 
+def blueprint_tabs(path: Path) -> tuple[dict[str, set[str]], str | None]:
+    """The tabs of a recording's blueprint: {tab name: the view titles under it}, and the active tab's name."""
+    reader = RrdReader(path)
+    fields: dict[str, dict[str, list]] = defaultdict(dict)
+    for bp in reader.blueprints():
+        for chunk in reader.stream(store=bp):
+            batch = chunk.to_record_batch()
+            for name in ("ContainerBlueprint:display_name", "ContainerBlueprint:contents",
+                         "ContainerBlueprint:container_kind", "ContainerBlueprint:active_tab",
+                         "ViewBlueprint:display_name"):
+                if name in batch.schema.names:
+                    values = [v for v in batch.column(name).to_pylist() if v]
+                    if values:
+                        fields[chunk.entity_path.lstrip("/")][name.split(":")[1]] = values[-1]
+
+    def views_under(entity: str) -> set[str]:
+        f = fields.get(entity, {})
+        if "contents" not in f:
+            return set(f.get("display_name", []))
+        return set().union(*(views_under(child) for child in f["contents"]))
+
+    tabs = [f for f in fields.values() if f.get("container_kind") == [1]]
+    assert len(tabs) == 1, f"expected one Tabs container, found {len(tabs)}"
+    names = {child: fields[child]["display_name"][0] for child in tabs[0]["contents"]}
+    active = tabs[0].get("active_tab", [None])[0]
+    return {names[c]: views_under(c) for c in tabs[0]["contents"]}, names.get(active)
+
+
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict, list[str]]:
     path = tmp_path_factory.mktemp("rrd") / "run.rrd"
@@ -155,6 +183,8 @@ def test_entity_layout(recording: tuple) -> None:
         "/health/jitter_ms",
         "/health/overruns",
         "/health/mode",
+        "/overview/status",
+        "/kpi",
     }
     assert set(temporal) == expected  # FCT was None throughout: nothing logged for it
     assert static["/outputs/temperature/measured"]["SeriesPoints:names"] == ["temperature measured"]
@@ -438,3 +468,33 @@ def test_settings_and_null_sink() -> None:
     null.submit(synthetic(1)[0])
     null.close()
     assert null.dropped == 0
+
+
+def test_the_viewer_opens_on_the_overview_tab(tmp_path: Path) -> None:
+    """Two tabs, the overview first: each CV and MV (against its limits, setpoint and where the plan takes
+    it), the mode with the alarms to act on, the KPIs; the engineering panels on the second."""
+    import dataclasses
+
+    kpi = {"service_factor": 0.97, "interventions_per_hour": 2.0, "energy_ratio": 0.8,
+           "harris": {"temperature": 0.45, "level": 0.6}, "innovation_ratio": {"temperature": 1.1, "level": 0.9},
+           "utilisation": {"steam valve": 0.9, "flow": 0.5}, "model_quality": {"state": "degraded",
+                                                                              "alarmed": ["temperature<-flow"]}}
+    traces = [dataclasses.replace(tr, input_target=tr.command + 0.01, kpi=kpi if tr.scan >= 10 else None)
+              for tr in synthetic(50)]
+    path = write_recording(tmp_path / "run.rrd", traces, EVENTS, OUT, INP, HYP)
+    tabs, active = blueprint_tabs(path)
+    assert active == "Overview"
+    assert tabs["Overview"] == {"CV temperature", "CV level", r"MV steam valve", "MV flow",
+                                "Mode and alarms to act on", "KPIs (last hour)"}
+    assert {"Output temperature", "FDT statistic vs threshold", "Predicted outputs", "Scan health"} <= tabs[
+        "Engineering"] and len(tabs["Engineering"]) == 15  # 2 outputs, 2 inputs, predictions, 5 FDI, 5 health
+    temporal, _, _ = read_rrd(path)
+    assert len(temporal[r"/inputs/steam\ valve/target"]["Scalars:scalars"]) == 50
+    status = {s: v[0] for s, _, v in temporal["/overview/status"]["TextDocument:text"]}
+    assert status[0].startswith("# AUTO") and "No alarm needs action." in status[0]
+    # The acknowledged, shelved fault alarm needs no action; the returned, unacknowledged one does.
+    assert "solver_fallback | returned unacknowledged" in status[ACK_SCAN]
+    assert "fault_isolated" not in status[ACK_SCAN] and "fault_isolated" in status[CONFIRM_SCAN]
+    panel = {s: v[0] for s, _, v in temporal["/kpi"]["TextDocument:text"]}
+    assert panel[0] == "KPIs after the first bucket."
+    assert "**Service factor** 97 %" in panel[10] and "re-identify temperature<-flow" in panel[10]

@@ -19,7 +19,9 @@ from dashboards.operator import (
     EVENTS,
     HEALTH,
     INTERVAL_SIDES,
+    KPI,
     MODE,
+    OVERVIEW_STATUS,
     PLANT_TIMELINE,
     SCAN_TIMELINE,
     VARIABLES,
@@ -58,7 +60,8 @@ _OUTPUT_STYLE = {
 }
 _LIMIT_COLOR = [214, 39, 40]
 _LIMIT_ROLES = ("limit_low", "limit_high")
-_INPUT_STYLE = {"command": ("line", [31, 119, 180]), "true": ("line", [255, 127, 14])}
+_INPUT_STYLE = {"command": ("line", [31, 119, 180]), "true": ("line", [255, 127, 14]),
+                "target": ("line", [158, 202, 225])}  # where the plan settles, as predicted_end for an output
 _STAT = [31, 119, 180]
 _THRESHOLD = [214, 39, 40]
 
@@ -169,6 +172,7 @@ class TraceLogger:
             self._vector(self.output_names, values, output_path, role)
         self._vector(self.input_names, tr.command, input_path, "command")
         self._vector(self.input_names, tr.input_true, input_path, "true")
+        self._vector(self.input_names, tr.input_target, input_path, "target")
         self._vector(self.output_names, tr.innovation, lambda name, _: innovation_path(name), "innovation")
         if tr.predicted is not None:
             pred = np.asarray(tr.predicted, dtype=float)
@@ -211,6 +215,8 @@ class TraceLogger:
             rec.log(MODE, rr.TextLog(f"mode: {tr.mode}", level=rr.TextLogLevel.INFO))
         self._document(VARIABLES, variables_markdown(tr))
         self._document(ALARMS, alarms_markdown(tr.alarms))
+        self._document(OVERVIEW_STATUS, overview_markdown(tr))
+        self._document(KPI, kpi_markdown(tr.kpi))
 
     def _document(self, path: str, text: str) -> None:
         if self._documents.get(path) != text:
@@ -260,6 +266,50 @@ def alarms_markdown(rows: Sequence[AlarmRow]) -> str:
     for row in sorted(rows, key=lambda a: (a.priority, a.alarm)):
         lines.append(f"| {row.priority} | {row.alarm} | {row.state.replace('_', ' ')} | "
                      f"{'shelved' if row.shelved else ''} | {row.text.replace('|', '/')} |")
+    return "\n".join(lines)
+
+
+def overview_markdown(tr: ScanTrace) -> str:
+    """The overview's status: the mode, large, and only the alarms that need action (not normal, not
+    shelved), highest priority first; the CVs out and MVs held."""
+    act = [a for a in tr.alarms if not a.shelved and a.state != "normal"]
+    lines = [f"# {tr.mode.upper()}", ""]
+    out = [n for n, on in zip(tr.output_names, tr.cv_enabled or (), strict=False) if not on]
+    held = [n for n, on in zip(tr.input_names, tr.mv_in_service or (), strict=False) if not on]
+    if out or held:
+        lines += [f"CVs out: {', '.join(out) or '–'}; MVs held: {', '.join(held) or '–'}", ""]
+    if not act:
+        return "\n".join([*lines, "No alarm needs action."])
+    lines += ["| priority | alarm | state |", "|---|---|---|"]
+    for a in sorted(act, key=lambda a: (a.priority, a.state != "active_unacknowledged", a.alarm)):
+        lines.append(f"| {a.priority} | {a.alarm} | {a.state.replace('_', ' ')} |")
+    return "\n".join(lines)
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.0f} %"
+
+
+def _val(x: float | None) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
+def kpi_markdown(kpi: dict | None) -> str:
+    """The KPI panel: the last hour's service factor, interventions, innovation energy, each CV's Harris
+    index and innovation ratio, each MV's utilisation, and the model-quality watch."""
+    if kpi is None:
+        return "KPIs after the first bucket."
+    lines = [f"**Service factor** {_pct(kpi.get('service_factor'))} · **interventions** "
+             f"{_val(kpi.get('interventions_per_hour'))} /h · **innovation energy / threshold** "
+             f"{_val(kpi.get('energy_ratio'))}", "", "| CV | Harris | innovation / model |", "|---|---|---|"]
+    lines += [f"| {n} | {_val(h)} | {_val(kpi.get('innovation_ratio', {}).get(n))} |"
+              for n, h in kpi.get("harris", {}).items()]
+    lines += ["", "| MV | utilisation |", "|---|---|"]
+    lines += [f"| {n} | {_pct(u)} |" for n, u in kpi.get("utilisation", {}).items()]
+    quality = kpi.get("model_quality")
+    if quality is not None:
+        named = f": re-identify {', '.join(quality['alarmed'])}" if quality["alarmed"] else ""
+        lines += ["", f"**Model quality** {quality['state']}{named}"]
     return "\n".join(lines)
 
 
