@@ -177,7 +177,7 @@ def test_the_watch_in_the_scan(tmp_path: Path, ratio: float, alarm: bool) -> Non
     out = run_watch(tmp_path, ratio, seed=3)
     raised = [e for e in out["events"] if e["kind"] == "model_quality"]
     quality = out["kpi"]["model_quality"]
-    assert quality["blocks"] == 16 and quality["state"] == ("degraded" if alarm else "ok"), json.dumps(quality)
+    assert quality["blocks"] == 32 and quality["state"] == ("degraded" if alarm else "ok"), json.dumps(quality)
     assert bool(raised) is alarm
     if alarm:
         named = {(p["output"], p["input"]) for p in raised[0]["pairs"]}

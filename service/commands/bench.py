@@ -93,9 +93,10 @@ def bench_size(name: str, scans: int = 3000, seed: int = 0, solver: str = "daqp"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["core", "fleet", "bridge"], help="what to benchmark: 'core' = estimator "
-                        "+ MPC scan; 'fleet' = N controllers against N plants through one router, in real time; "
-                        "'bridge' = the OPC UA gateway's added latency each way (= apc bridge bench; needs [opcua])")
+    parser.add_argument("what", choices=["core", "fleet", "bridge", "kpi"], help="what to benchmark: 'core' = "
+                        "estimator + MPC scan; 'fleet' = N controllers against N plants through one router, in real "
+                        "time; 'bridge' = the OPC UA gateway's added latency each way (= apc bridge bench; needs "
+                        "[opcua]); 'kpi' = the KPIs and the model-quality watch per scan (service.commands.kpi_bench)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     parser.add_argument("--scans", type=int, default=None, help="core: scans per size (default 3000; at least "
                         "2000); fleet: scans per controller (default 60)")
@@ -110,6 +111,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.what == "fleet":
         return run_fleet_bench(args)
+    if args.what == "kpi":
+        from service.commands.kpi_bench import run_kpi_bench
+
+        return run_kpi_bench(args.scans, args.json)
     if args.what == "bridge":
         from service.commands.opcua_bench import run_bench  # the optional [opcua] extra, only here
 

@@ -155,8 +155,8 @@ class ModelQualitySection(BaseModel):
 
     enabled: bool = True
     block_scans: int | None = Field(None, ge=10, description="samples per block: the tests run at each block's "
-                                    "end (None: 2 settling times of the model, ln 0.05 / ln ρ(Φ) samples each)")
-    window_blocks: int = Field(16, ge=2, description="blocks the tests look back over")
+                                    "end (None: one settling time of the model, ln 0.05 / ln ρ(Φ) samples)")
+    window_blocks: int = Field(32, ge=2, description="blocks the tests look back over")
     min_blocks: int = Field(4, ge=2, description="blocks with usable samples before the tests judge at all")
     settle_scans: int | None = Field(None, ge=0, description="samples left out after a fault, a compensation "
                                      "reset, a fallback, a guard trip or a gap in the data (None: 2 settling "
@@ -176,7 +176,7 @@ class KpiSection(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     enabled: bool = True
-    bucket_s: float = Field(60.0, gt=0, le=3600.0, description="the windows move in steps of this many seconds (at "
+    bucket_s: float = Field(300.0, gt=0, le=3600.0, description="the windows move in steps of this many seconds (at "
                             "least one scan); a `kpi_snapshot` event summarises each step")
     snapshots: bool = Field(True, description="log a kpi_snapshot event per bucket (the shift report's data)")
     limit_on_fraction: float = Field(0.001, ge=0, description="at a limit: within this fraction of the "

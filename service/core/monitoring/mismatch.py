@@ -66,14 +66,28 @@ def pair_impulse_responses(model: InnovationsModel, phi_a: np.ndarray, k_a: np.n
     return np.array(out)
 
 
+class Signatures:
+    """Ψ[k, :, p] = Σ_τ h[τ, :, p] u[k − τ, inputs[p]] for k = 0 … N−1 of `u` (N, m) (inputs before k = 0
+    taken as zero: pass enough history before the rows you use), by one FFT convolution; the impulse
+    responses' transform is kept per length (it is the same every block)."""
+
+    def __init__(self, h: np.ndarray, inputs: np.ndarray) -> None:
+        self.h, self.inputs = h, inputs
+        self._spectra: dict[int, np.ndarray] = {}
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        n, taps = u.shape[0], self.h.shape[0]
+        size = 1 << int(np.ceil(np.log2(max(n + taps, 2))))
+        hf = self._spectra.get(size)
+        if hf is None:
+            hf = self._spectra[size] = np.fft.rfft(self.h, size, axis=0)  # (F, r, P)
+        uf = np.fft.rfft(u, size, axis=0)  # (F, m)
+        return np.fft.irfft(hf * uf[:, None, self.inputs], size, axis=0)[:n]
+
+
 def signatures(h: np.ndarray, u: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-    """Ψ[k, :, p] = Σ_τ h[τ, :, p] u[k − τ, inputs[p]], for k = 0 … N−1 of `u` (N, m) (inputs before k = 0
-    taken as zero: pass enough history before the rows you use), via one FFT convolution."""
-    n, taps = u.shape[0], h.shape[0]
-    size = 1 << int(np.ceil(np.log2(max(n + taps, 2))))
-    uf = np.fft.rfft(u, size, axis=0)  # (F, m)
-    hf = np.fft.rfft(h, size, axis=0)  # (F, r, P)
-    return np.fft.irfft(hf * uf[:, None, inputs], size, axis=0)[:n]
+    """`Signatures(h, inputs)(u)`, once."""
+    return Signatures(h, inputs)(u)
 
 
 @dataclass(frozen=True)
@@ -106,10 +120,10 @@ class BlockSums:
 
 def block_sums(e: np.ndarray, psi: np.ndarray, instruments: np.ndarray, weight: np.ndarray) -> BlockSums:
     """One block's sums for e (N, r) = Σ δ_h ψ_h + noise, instruments Z shaped as psi (N, r, H), weight Ve⁻¹."""
-    z = instruments
-    return BlockSums(np.einsum("kip,ij,kjq->pq", z, weight, psi), np.einsum("kip,ij,kj->p", z, weight, e),
-                     np.einsum("kip,ij,kjp->p", z, weight, z), np.einsum("kip,ij,kjp->p", psi, weight, psi),
-                     e.shape[0])
+    zw = np.einsum("kip,ij->kjp", instruments, weight)  # Zᵀ W per sample, then contractions over (k, j)
+    pw = np.einsum("kip,ij->kjp", psi, weight)
+    return BlockSums(np.tensordot(zw, psi, axes=([0, 1], [0, 1])), np.tensordot(zw, e, axes=([0, 1], [0, 1])),
+                     np.einsum("kjp,kjp->p", zw, instruments), np.einsum("kjp,kjp->p", pw, psi), e.shape[0])
 
 
 def pooled_fit(blocks: list[BlockSums]) -> MismatchFit:
@@ -120,14 +134,14 @@ def pooled_fit(blocks: list[BlockSums]) -> MismatchFit:
     innovations that are not white with covariance Ve (an identified model's) do not inflate the tests. A
     hypothesis the instruments do not identify (no move reached it, or it cannot be told from another)
     gets δ̂ = 0 and sd = inf."""
-    a = sum(b.a for b in blocks)
-    d = sum(b.d for b in blocks)
+    a_b, d_b = np.array([b.a for b in blocks]), np.array([b.d for b in blocks])
+    a, d = a_b.sum(axis=0), d_b.sum(axis=0)
     zz, pp = sum(b.zz for b in blocks), sum(b.pp for b in blocks)
     sz, sp = np.sqrt(np.maximum(zz, 1e-300)), np.sqrt(np.maximum(pp, 1e-300))
     # Unit scales on both sides: the pseudo-inverse's cut-off is relative to each column's own size.
     inv = np.linalg.pinv(a / np.outer(sz, sp), rcond=1e-9) / np.outer(sp, sz)
     delta = inv @ d
-    scores = np.array([b.d - b.a @ delta for b in blocks])
+    scores = d_b - a_b @ delta
     n = len(blocks)
     s = scores.T @ scores
     if n > 2:  # neighbouring blocks share a signature's memory: one Bartlett lag between them

@@ -18,7 +18,7 @@ from service.config.sections import KpiSection
 from service.core.monitoring.harris import minimum_variance, output_delays
 from service.scan.events import KpiSnapshot
 from service.scan.kpi.recorder import Recorder
-from service.scan.kpi.status import WINDOWS, KpiStatus, ObjectiveKpi, window_figures
+from service.scan.kpi.status import WINDOWS, KpiStatus, ObjectiveKpi, hour_summary, window_figures
 from service.scan.kpi.watch import ModelQualityWatch
 
 if TYPE_CHECKING:
@@ -47,7 +47,9 @@ class Performance:
                                  section.limit_on_fraction, section.limit_off_fraction)
         self._last_y = model.y0.copy()
         self._zeros = np.zeros(model.r)
-        self._hour: dict[str, Any] | None = None  # the last hour's figures at the last bucket's end
+        self._hour: tuple[int, dict[str, Any]] | None = None  # (closed buckets, the last hour's figures then)
+        self._status_key: tuple | None = None
+        self._status: dict[str, Any] = {}
 
     def _new_watch(self, start_row: int) -> ModelQualityWatch | None:
         if not self.section.model_quality.enabled or self._aug is None:
@@ -79,10 +81,8 @@ class Performance:
         if watch is not None and watch.due(rec.count):
             rows = rec.last(watch.history)
             events += watch.close_block(rows, rec.row, rec.count - rows.shape[0], t_s, scan)
-        if closed is not None:
-            self._hour = self._hour_summary()
-            if self.section.snapshots:
-                events.append(self._snapshot(mode, t_s, scan))
+        if closed is not None and self.section.snapshots:
+            events.append(self._snapshot(mode, t_s, scan))
         return events
 
     def note(self, events: list[Any]) -> None:
@@ -102,7 +102,15 @@ class Performance:
                               self.sigma2_mv)
 
     def status(self, optimizer: dict[str, Any] | None = None) -> dict[str, Any]:
-        """`status.kpi`: every window's figures, the watch, and (with an optimizer) its objective."""
+        """`status.kpi`: every window's figures, the watch, and (with an optimizer) its objective. Built once
+        per scan (an operator request's audit reads the status twice, a status query once more)."""
+        key = (self.recorder.count, self.recorder.noted, len(self.watch.blocks) if self.watch else 0,
+               None if not optimizer else (optimizer.get("objective_now"), optimizer.get("objective_at_target")))
+        if key != self._status_key:
+            self._status_key, self._status = key, self._build_status(optimizer)
+        return self._status
+
+    def _build_status(self, optimizer: dict[str, Any] | None) -> dict[str, Any]:
         m = self.model
         objective = None
         if optimizer and optimizer.get("objective_now") is not None and optimizer.get("objective_at_target") \
@@ -131,24 +139,25 @@ class Performance:
         return KpiSnapshot(
             t_s=t_s, scan=scan, bucket_s=rec.bucket_s, mode=mode,
             cv=dict(zip(m.output_names, cv, strict=True)), mv=dict(zip(m.input_names, mv, strict=True)),
-            hour=self._hour or {})
+            hour=self._last_hour())
 
-    def _hour_summary(self) -> dict[str, Any]:
-        hour = self.figures(3600.0)
-        return {"service_factor": hour.service_factor, "interventions_per_hour": hour.interventions_per_hour,
-                "energy_ratio": hour.energy_ratio, "harris": {n: c.harris for n, c in hour.cv.items()},
-                "innovation_ratio": {n: c.innovation_ratio for n, c in hour.cv.items()},
-                "utilisation": {n: v.utilisation for n, v in hour.mv.items()},
-                "solver_fallbacks": hour.solver_fallbacks, "fallbacks": hour.fallbacks}
+    def _last_hour(self) -> dict[str, Any]:
+        """The last hour's figures at the last bucket's end (computed once per bucket)."""
+        rec, m = self.recorder, self.model
+        if self._hour is None or self._hour[0] != rec.closed:
+            t = rec.window(3600.0) - (rec.window(None) - rec.total)  # through the last closed bucket only
+            self._hour = (rec.closed, hour_summary(t, rec.tally, m.output_names, m.input_names, self.model_std,
+                                                   self.sigma2_mv))
+        return self._hour[1]
 
     def summary(self) -> dict[str, Any] | None:
         """What the operator view's KPI panel shows: the last hour's figures at the last bucket's end and the
         model-quality watch's state (None before the first bucket has ended)."""
-        if self._hour is None:
+        if self.recorder.closed == 0:
             return None
         watch = self.watch
         quality = None if watch is None else {"state": watch.status_now.state, "alarmed": watch.status_now.alarmed}
-        return self._hour | {"model_quality": quality}
+        return self._last_hour() | {"model_quality": quality}
 
 
 def _finite(x: float) -> float | None:

@@ -38,6 +38,7 @@ class Recorder:
         self.total = np.zeros(self.tally.width)  # through the last closed bucket
         self.open_events = np.zeros(self.tally.width)
         self.overruns_seen: int | None = None
+        self.noted = 0  # what `note` and `note_overruns` have counted (the status changes with it)
         self.clock_s = 0.0
 
     def write(self, values: np.ndarray) -> np.ndarray | None:
@@ -92,11 +93,14 @@ class Recorder:
                 what = INTERVENTIONS.get(ev.request.get("op"))
                 if what is not None:
                     self.open_events[t.index(f"ops_{what}")] += 1
+                    self.noted += 1
             elif kind in COUNTED_EVENTS:
                 self.open_events[t.index(kind)] += 1
+                self.noted += 1
 
     def note_overruns(self, total: int) -> None:
         """The host's overrun counter (cumulative): what it grew by goes to the open bucket."""
         if self.overruns_seen is not None and total > self.overruns_seen:
             self.open_events[self.tally.index("overruns")] += total - self.overruns_seen
+            self.noted += 1
         self.overruns_seen = total

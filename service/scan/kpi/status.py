@@ -4,10 +4,11 @@ function that turns a window's tally into its figures."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from service.core.monitoring.harris import harris_index
 from service.scan.kpi.layout import INTERVENTION_KINDS, Tally
@@ -121,6 +122,11 @@ class KpiStatus(_Strict):
     objective: ObjectiveKpi | None = Field(None, description="from status.optimizer when an optimizer runs")
 
 
+def chi2_quantile(dof: float) -> float:
+    """The χ²(dof) quantile at ENERGY_LEVEL (the inverse survival function: a ufunc, not the slower stats object)."""
+    return float(chdtri(dof, 1.0 - ENERGY_LEVEL))
+
+
 def _num(x: float) -> Num:
     return float(x) if math.isfinite(x) else None
 
@@ -142,7 +148,7 @@ def window_figures(t: np.ndarray, tally: Tally, outputs: tuple[str, ...], inputs
     r = len(outputs)
     dof = r * en
     energy = float(f("energy")[0]) / dof if dof > 0 else math.nan
-    threshold = float(chi2.ppf(ENERGY_LEVEL, dof)) / dof if dof > 0 else math.nan
+    threshold = chi2_quantile(dof) / dof if dof > 0 else math.nan
     ops = {k: int(f(f"ops_{k}")[0]) for k in INTERVENTION_KINDS}
     cv = {n: CvKpi(at_low=_frac(f("cv_low_s")[i], seconds), at_high=_frac(f("cv_high_s")[i], seconds),
                    low_entries=int(f("cv_low_entries")[i]), high_entries=int(f("cv_high_entries")[i]),
@@ -160,3 +166,23 @@ def window_figures(t: np.ndarray, tally: Tally, outputs: tuple[str, ...], inputs
         fallbacks=int(f("fallback_entered")[0]), solver_fallbacks=int(f("solver_fallback")[0]),
         overruns=int(f("overruns")[0]), innovation_energy=_num(energy), energy_threshold=_num(threshold),
         energy_ratio=_num(energy / threshold) if math.isfinite(energy) and threshold > 0 else None, cv=cv, mv=mv)
+
+
+def hour_summary(t: np.ndarray, tally: Tally, outputs: tuple[str, ...], inputs: tuple[str, ...],
+                 model_std: np.ndarray, sigma2_mv: np.ndarray) -> dict[str, Any]:
+    """The few figures a bucket's snapshot and the operator view's KPI panel show, from a window's tally: the
+    same as `window_figures`, without building the whole status (this runs at every bucket's end)."""
+    f = lambda name: t[tally[name]]  # noqa: E731
+    seconds, en, dn = float(f("seconds")[0]), float(f("e_n")[0]), float(f("dev_n")[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        std = np.sqrt(np.maximum(f("e_sq") / en - (f("e_sum") / en) ** 2, 0.0)) if en > 1 else np.full(len(outputs),
+                                                                                                     np.nan)
+        harris = harris_index(sigma2_mv, f("dev_sq") / dn if dn > 0 else np.full(len(outputs), np.nan))
+    dof = len(outputs) * en
+    energy = float(f("energy")[0]) / chi2_quantile(dof) if dof > 0 else math.nan
+    ops = sum(float(f(f"ops_{k}")[0]) for k in INTERVENTION_KINDS)
+    return {"service_factor": _frac(f("auto_s")[0], seconds), "interventions_per_hour": _frac(3600.0 * ops, seconds),
+            "energy_ratio": _num(energy), "harris": {n: _num(harris[i]) for i, n in enumerate(outputs)},
+            "innovation_ratio": {n: _num(std[i] / model_std[i]) for i, n in enumerate(outputs)},
+            "utilisation": {n: _frac(f("mv_free_s")[j], seconds) for j, n in enumerate(inputs)},
+            "fallbacks": int(f("fallback_entered")[0]), "solver_fallbacks": int(f("solver_fallback")[0])}

@@ -30,12 +30,13 @@ from typing import Any
 
 import numpy as np
 from scipy.signal import lfilter
-from scipy.stats import t as student_t
+from scipy.special import stdtrit
 
 from apc_common.model import InnovationsModel, spectral_radius
 from service.config.sections import ModelQualitySection
 from service.core.monitoring.mismatch import (
     BlockSums,
+    Signatures,
     Verdict,
     family_sums,
     hypotheses,
@@ -43,7 +44,6 @@ from service.core.monitoring.mismatch import (
     pair_impulse_responses,
     pair_list,
     pair_weights,
-    signatures,
 )
 from service.core.monitoring.whiteness import BOUND_99, cross_correlation, ljung_box
 from service.scan.events import ModelQuality, ModelQualityRestored, PairError
@@ -72,10 +72,11 @@ class ModelQualityWatch:
         self.pairs = pair_list(model)
         self.inputs = np.array([j for _, j in self.pairs])
         self.h = pair_impulse_responses(model, phi_a, k_a, c_a)
+        self.signatures = Signatures(self.h, self.inputs)
         self.weights = pair_weights(model, self.pairs)
         self.weight = np.linalg.inv(ve_a)
         settling = settling_samples(model)
-        self.block = section.block_scans or 2 * settling
+        self.block = section.block_scans or settling
         self.settle = 2 * settling if section.settle_scans is None else section.settle_scans
         self.history = self.block + self.h.shape[0]  # a block and the signatures' warm-up before it
         # The instruments' input: the steady-state inputs that would put the outputs at their setpoints,
@@ -91,7 +92,10 @@ class ModelQualityWatch:
         self.streak = 0  # evaluations in a row that disagree with the alarm's state
         self.verdict: Verdict | None = None
         self.z = math.inf
-        self.status_now = self._status({}, {})
+        # What the last block's end found, turned into its status only when the status is asked for.
+        self._last: int | None = None
+        self._diagnosed: tuple[np.ndarray, np.ndarray] | None = None  # the last block's innovations and moves
+        self._shown: ModelQualityStatus | None = None
 
     # -- what the scan tells it -----------------------------------------------------------------------
 
@@ -124,30 +128,41 @@ class ModelQualityWatch:
         v = (rows[:, layout["sp"]] - rows[0, layout["sp"]]) @ self.inverse_gain.T
         u_hat = lfilter([1.0 - self.lag], [1.0, -self.lag], v, axis=0)
         m, sec = self.model, self.section
-        white: dict[str, float] = {}
-        cross: dict[str, dict[str, float]] = {}
-        psi = signatures(self.h, u, self.inputs)
+        psi = self.signatures(u)
         # In auto the instruments are what the setpoints ask for; in manual the operator's outputs are
         # themselves exogenous, so they are their own instruments (a step test in manual counts).
         auto = rows[:, layout.index("auto")] > 0
-        z = np.where(auto[:, None, None], signatures(self.h, u_hat, self.inputs), psi)[usable]
+        z = np.where(auto[:, None, None], self.signatures(u_hat), psi)[usable]
         if usable.sum() > 2 * sec.whiteness_lags and np.any(z != 0.0):  # something moved: something to learn
             self.blocks.append(family_sums(e[usable], psi[usable], z, self.weight, self.pairs, m.r, m.m))
             self.excluded.append(int((valid & ~usable)[-self.block:].sum()))
-            _, p = ljung_box(e[usable], sec.whiteness_lags)
-            xc = cross_correlation(e[usable], du[usable], sec.whiteness_lags)
-            white = {name: float(p[i]) for i, name in enumerate(m.output_names)}
-            cross = {name: {inp: float(xc[i, j]) for j, inp in enumerate(m.input_names)}
-                     for i, name in enumerate(m.output_names)}
+            self._diagnosed = (e[usable], du[usable])  # whiteness and correlations: worked out when shown
+        self._last, self._shown = first + n, None
         if len(self.blocks) < sec.min_blocks:
-            self.status_now = self._status(white, cross, first + n)
             return []
         # Student's t with (blocks − 1) degrees of freedom: the batch-means variance is estimated from them.
-        self.z = float(student_t.ppf(1 - sec.alpha / (2 * hypotheses(m.r, m.m)), len(self.blocks) - 1))
+        self.z = float(stdtrit(len(self.blocks) - 1, 1 - sec.alpha / (2 * hypotheses(m.r, m.m))))
         self.verdict = judge(list(self.blocks), self.pairs, sec.tolerance, self.z, self.weights)
-        events = self._decide(t_s, scan)
-        self.status_now = self._status(white, cross, first + n)
-        return events
+        return self._decide(t_s, scan)
+
+    @property
+    def status_now(self) -> ModelQualityStatus:
+        """The watch as the status shows it (built once per block's end)."""
+        if self._shown is None:
+            self._shown = self._status(*self._diagnostics(), self._last)
+        return self._shown
+
+    def _diagnostics(self) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+        """The last block's Ljung–Box p per CV and max |ρ(e, Δu)| per CV and MV ({} before a block)."""
+        if self._diagnosed is None:
+            return {}, {}
+        e, du = self._diagnosed
+        m, lags = self.model, self.section.whiteness_lags
+        _, p = ljung_box(e, lags)
+        xc = cross_correlation(e, du, lags)
+        return ({name: float(p[i]) for i, name in enumerate(m.output_names)},
+                {name: {inp: float(xc[i, j]) for j, inp in enumerate(m.input_names)}
+                 for i, name in enumerate(m.output_names)})
 
     def _left_out(self, valid: np.ndarray, first: int, n: int) -> np.ndarray:
         """Rows not to learn from: the marks (a fault from its onset, a compensation reset, a fallback, a trip,
