@@ -31,6 +31,7 @@ from service.config.sections import (
     AlarmsConfig,
     EventLogSettings,
     FallbackPolicy,
+    KpiSection,
     LimitsSection,
     RedundancySettings,
     RerunSettings,
@@ -91,6 +92,8 @@ class ServiceConfig(BaseModel):
     redundancy: RedundancySettings = Field(default_factory=RedundancySettings)  # a hot-standby pair
     optimizer: OptimizerConfig | None = Field(None, description="the steady-state economic layer "
                                               "(docs/optimizer.md); absent: none, the MPC as before")
+    kpi: KpiSection = Field(default_factory=KpiSection, description="performance KPIs and the model-quality "
+                            "watch (docs/kpi.md)")
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 

@@ -142,6 +142,14 @@ SOURCES: dict[str, AlarmSource] = {s.name: s for s in (
         returned_by={"relaxation_ended": lambda ev: (ev.constraint, f"{ev.constraint} held again (largest "
                                                                    f"relaxation {ev.largest:.4g})")},
         subject="constraint", event_priority=lambda ev: min(ev.rank, 3)),
+    AlarmSource(
+        "model_quality", 3, "the controller keeps running on a model that predicts these pairs worse: schedule "
+        "their re-identification (an engineer's task, no operator action now)",
+        "model quality: every input–output pair predicted within tolerance",
+        raised_by={"model_quality": lambda ev: (None, "model quality: " + ", ".join(
+            f"{p.output} <- {p.input} gain {p.gain_error:+.0%} ± {p.sd:.0%}" for p in ev.pairs)
+            + " (beyond ±" + f"{ev.tolerance:.0%}); re-identify these pairs (apc excite, apc identify)")},
+        returned_by={"model_quality_restored": lambda ev: (None, "model quality: no pair degraded any more")}),
 )}
 
 

@@ -13,6 +13,7 @@ from apc_common.wire import Name
 from service.core.divergence import GuardStatus
 from service.core.optimizer import OptimizerStatus
 from service.scan.alarms import AlarmStatus
+from service.scan.kpi.status import KpiStatus
 
 
 class RedundancyStatus(BaseModel):
@@ -69,6 +70,8 @@ class ScanStatus(BaseModel):
                                       "from older services)")
     optimizer: OptimizerStatus | None = Field(None, description="the steady-state economic layer "
                                               "(docs/optimizer.md); null: none configured (absent from older services)")
+    kpi: KpiStatus | None = Field(None, description="performance KPIs per window and the model-quality watch "
+                                  "(docs/kpi.md); null: [kpi] enabled = false (absent from older services)")
 
 
 class RuntimeStatus(BaseModel):

@@ -16,6 +16,7 @@ scan without its I/O.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -64,6 +65,7 @@ class ClosedLoopRun:
         if ran.size == 0:
             return None
         return dict(zip((*input_names, *output_names), map(float, self.ss_targets[ran[-1]]), strict=True))
+    kpi_final: dict[str, Any] | None = None  # status.kpi at the end of the run (docs/kpi.md)
 
 
 def sample_message(plant_id: str, s: Sample) -> Measurement:
@@ -72,9 +74,12 @@ def sample_message(plant_id: str, s: Sample) -> Measurement:
                                        inputs=s.commands)
 
 
-def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) -> ClosedLoopRun:
+def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False,
+             requests: dict[int, list[dict[str, Any]]] | None = None) -> ClosedLoopRun:
     """Run the scenario once in closed loop with plant seed `seed`. `record` also keeps the
-    operator traces and event lines of the computed scans (for recordings)."""
+    operator traces and event lines of the computed scans (for recordings). `requests`: operator
+    requests (as sent on the ops key) applied before the scan of each index, as an operator would between
+    two scans; their events (op_applied / op_rejected) are among the run's."""
     model = setup.model
     sp = ScenarioPlant(setup.scenario, seed=seed)
     check_fit(model, sp)
@@ -94,6 +99,9 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
         run.ss_targets, run.optimizer_objective = np.full((n, model.m + model.r), np.nan), np.full(n, np.nan)
     s = sp.sample()
     for k in range(n):
+        for request in (requests or {}).get(k, []):
+            _, applied, _ = sup.handle_op(json.dumps(request).encode())
+            run.events.extend(e.model_dump(mode="json") for e in applied)
         out = sup.scan([sample_message(config.plant_id, s)])
         u = sup.last_command if out.command is None else np.array([out.command[i] for i in sup.inputs])
         res = out.result
@@ -107,7 +115,7 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
             truth = np.array([s.true_outputs[name] for name in names])
             run.traces.append(scan_trace(core, res, scan=k, t_s=s.t_s, measured=y, truth=truth,
                                          setpoint=sup.setpoints, command=u, mode=sup.mode, limits=sup.limits,
-                                         alarms=tuple(sup.alarms.rows())))
+                                         alarms=tuple(sup.alarms.rows()), kpi=sup.kpi.summary()))
             run.trace_events.extend(trace_event(e, k, s.t_s) for e in out.events)
         if guard is not None:
             run.guard_statistic[k] = guard.statistic
@@ -115,6 +123,7 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
             run.ss_targets[k] = np.concatenate(now[:2])
             run.optimizer_objective[k] = np.nan if now[2] is None else now[2]
         run.t_s[k] = s.t_s
+        run.setpoint[k] = sup.setpoints
         run.y_true[k] = [s.true_outputs[name] for name in names]
         run.u[k] = u
         if k < n - 1:
@@ -124,4 +133,5 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
     run.compensation_interval_95 = dict(core.ftcs.compensation_interval_95) if core.ftcs_enabled else {}
     run.formulation_final = core.formulation.value
     run.optimizer_final = core.optimizer_status()
+    run.kpi_final = sup.kpi.status()
     return run
