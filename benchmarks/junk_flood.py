@@ -91,7 +91,10 @@ def measure(args: argparse.Namespace, work: Path) -> dict[str, object]:
     router = {"mode": "router", "listen": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}}
     if args.router_buffers and BATCH_BYTES:  # as docker/zenoh/zenoh-router.json5 (docs/reliability.md)
         router["transport"] = {"link": {"tcp": {"so_sndbuf": args.router_buffers, "so_rcvbuf": args.router_buffers},
-                                        "tx": {"batch_size": BATCH_BYTES}}}
+                                        "tx": {"batch_size": args.router_batch or BATCH_BYTES}}}
+    if args.router_downsample:  # the router's own defence per key: at most this rate of puts on any meas key
+        router["downsampling"] = [{"id": "meas", "flows": ["egress"], "messages": ["put"],
+                                   "rules": [{"key_expr": "plant/*/meas", "freq": args.router_downsample}]}]
     router_conf.write_text(json.dumps(router))
     procs = [start([sys.executable, str(ROOT / "docker" / "zenoh_router.py"), "--config", str(router_conf)],
                    stdout=subprocess.DEVNULL)]
@@ -169,6 +172,9 @@ def main() -> None:
     parser.add_argument("--router-buffers", type=int, default=TCP_BUFFER_BYTES,
                         help="the router's TCP socket buffers, bytes, with batches of BATCH_BYTES (0: Zenoh's and "
                              "the kernel's defaults, as zenohd's)")
+    parser.add_argument("--router-batch", type=int, default=0, help="the router's batch size, bytes (0: BATCH_BYTES)")
+    parser.add_argument("--router-downsample", type=float, default=0.0, metavar="HZ",
+                        help="the router forwards at most HZ puts per second on plant/*/meas (0: no downsampling)")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="apc-flood-"))
     try:
