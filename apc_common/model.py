@@ -1,9 +1,11 @@
 """Innovations-form state-space model: the file schema, its checks, load and save.
 
-    x(k+1) = Φ x(k) + Γ u(k) + K e(k)
+    x(k+1) = Φ x(k) + Γ u(k) + Γd v(k) + K e(k)
     y(k)   = C x(k) + e(k),          e white, covariance Ve
 
-Everything is in deviation variables about the operating point (u0, y0). The model
+u are the manipulated inputs; v, optional, the measured disturbances (feedforward: known, like u, but
+not manipulated; `gamma_d`, `d0`, `disturbance_names`, all three or none, so files without them load
+as before). Everything is in deviation variables about the operating point (u0, d0, y0). The model
 file is JSON; `ModelFile` is its pydantic schema and `InnovationsModel` the immutable
 array form the numeric core uses. This module owns no I/O beyond `load`/`save`.
 """
@@ -11,7 +13,7 @@ array form the numeric core uses. This module owns no I/O beyond `load`/`save`.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,10 @@ from apc_common.errors import describe
 
 # Spectral radius at or above this is "not stable" for the checks below.
 STABILITY_MARGIN = 1.0 - 1e-9
+
+
+# The optional fields of a model with measured disturbances (feedforward).
+DISTURBANCE_FIELDS = ("gamma_d", "d0", "disturbance_names", "disturbance_units")
 
 
 class ModelFileError(ValueError):
@@ -51,6 +57,42 @@ class ModelFile(BaseModel):
     input_units: list[str] | None = None
     output_units: list[str] | None = None
     provenance: dict[str, Any] = Field(default_factory=dict)
+    # Measured disturbances (optional; all three or none): Γd (n × nv), the operating point d0, the names.
+    gamma_d: list[list[float]] | None = None
+    d0: list[float] | None = None
+    disturbance_names: list[str] | None = None
+    disturbance_units: list[str] | None = None
+
+    def plain(self) -> dict[str, Any]:
+        """The file's fields, without the measured-disturbance ones when it has none (a model without
+        measured disturbances is written, and fingerprinted, exactly as before they existed)."""
+        return self.model_dump(exclude=set(DISTURBANCE_FIELDS) if self.gamma_d is None else None)
+
+    @model_validator(mode="after")
+    def _check_disturbances(self) -> ModelFile:
+        given = [name for name in DISTURBANCE_FIELDS[:3] if getattr(self, name) is not None]
+        if not given:
+            if self.disturbance_units is not None:
+                raise ValueError("disturbance_units: given without gamma_d, d0 and disturbance_names")
+            return self
+        if len(given) < 3:
+            missing = [n for n in DISTURBANCE_FIELDS[:3] if n not in given]
+            raise ValueError(f"{', '.join(missing)}: required with {', '.join(given)} (measured disturbances)")
+        rows = self.gamma_d or []
+        if any(len(row) != len(rows[0]) for row in rows):
+            raise ValueError("gamma_d: must be a rectangular matrix (list of equal-length rows)")
+        gd = np.asarray(rows, dtype=float).reshape(len(rows), len(rows[0]) if rows else 0)
+        n, nv = len(self.phi), len(self.disturbance_names or [])
+        if gd.shape != (n, nv) or nv == 0:
+            raise ValueError(f"gamma_d: shape {gd.shape}, expected ({n}, {nv}) (n states × disturbance_names)")
+        if not np.all(np.isfinite(gd)) or len(self.d0 or []) != nv or not np.all(np.isfinite(self.d0 or [])):
+            raise ValueError(f"gamma_d/d0: must be finite, d0 {nv} numbers")
+        names = self.disturbance_names or []
+        if len(set(names)) != nv or set(names) & set(self.input_names + self.output_names):
+            raise ValueError("disturbance_names: names must be unique and differ from the inputs and outputs")
+        if self.disturbance_units is not None and len(self.disturbance_units) != nv:
+            raise ValueError(f"disturbance_units: {len(self.disturbance_units)} entries, expected {nv}")
+        return self
 
     @model_validator(mode="after")
     def _check(self) -> ModelFile:
@@ -117,6 +159,36 @@ class InnovationsModel:
     input_units: tuple[str, ...] | None = None
     output_units: tuple[str, ...] | None = None
     provenance: dict[str, Any] = field(default_factory=dict)
+    gamma_d: np.ndarray | None = None  # None: no measured disturbances (an (n × 0) Γd in `disturbance_gain`)
+    d0: np.ndarray | None = None
+    disturbance_names: tuple[str, ...] = ()
+    disturbance_units: tuple[str, ...] | None = None
+
+    @property
+    def nv(self) -> int:
+        """Measured disturbances (feedforward inputs)."""
+        return len(self.disturbance_names)
+
+    @property
+    def disturbance_gain(self) -> np.ndarray:
+        """Γd (n × nv; n × 0 without measured disturbances)."""
+        return np.zeros((self.n, 0)) if self.gamma_d is None else self.gamma_d
+
+    @property
+    def disturbance_point(self) -> np.ndarray:
+        """d0, the measured disturbances' operating point (empty without them)."""
+        return np.zeros(0) if self.d0 is None else self.d0
+
+    def with_disturbances_as_inputs(self) -> InnovationsModel:
+        """The same system with the measured disturbances as further inputs after the manipulated ones
+        (Γ ← [Γ Γd], u0 ← [u0; d0]): what a predictor that knows them, like the FDI's, runs on."""
+        if not self.nv:
+            return self
+        units = self.input_units + (self.disturbance_units or ("",) * self.nv) if self.input_units else None
+        return replace(self, gamma=np.hstack([self.gamma, self.disturbance_gain]),
+                       u0=np.concatenate([self.u0, self.disturbance_point]),
+                       input_names=self.input_names + self.disturbance_names, input_units=units,
+                       gamma_d=None, d0=None, disturbance_names=(), disturbance_units=None)
 
     @property
     def n(self) -> int:
@@ -140,6 +212,9 @@ class InnovationsModel:
             input_units=tuple(f.input_units) if f.input_units else None,
             output_units=tuple(f.output_units) if f.output_units else None,
             provenance=dict(f.provenance),
+            gamma_d=None if f.gamma_d is None else arr(f.gamma_d), d0=None if f.d0 is None else arr(f.d0),
+            disturbance_names=tuple(f.disturbance_names or ()),
+            disturbance_units=tuple(f.disturbance_units) if f.disturbance_units else None,
         )
 
     @classmethod
@@ -179,6 +254,10 @@ class InnovationsModel:
             input_units=list(self.input_units) if self.input_units else None,
             output_units=list(self.output_units) if self.output_units else None,
             provenance=self.provenance,
+            gamma_d=None if self.gamma_d is None else self.gamma_d.tolist(),
+            d0=None if self.d0 is None else self.d0.tolist(),
+            disturbance_names=list(self.disturbance_names) if self.nv else None,
+            disturbance_units=list(self.disturbance_units) if self.disturbance_units else None,
         )
 
 
@@ -206,4 +285,4 @@ def load(path: str | Path) -> InnovationsModel:
 
 def save(model: InnovationsModel, path: str | Path) -> None:
     """Write the model as JSON; floats are written with repr, so load(save(m)) == m exactly."""
-    Path(path).write_text(json.dumps(model.to_file().model_dump(), indent=1) + "\n")
+    Path(path).write_text(json.dumps(model.to_file().plain(), indent=1) + "\n")

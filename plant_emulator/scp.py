@@ -31,6 +31,7 @@ from plant_emulator.base import PlantSpec, Signal
 INPUT_NAMES = ("top_draw", "side_draw", "bottoms_reflux_duty")
 OUTPUT_NAMES = ("top_end_point", "side_end_point", "bottoms_reflux_temp")
 DISTURBANCE_NAMES = ("intermediate_reflux_duty", "upper_reflux_duty")
+MEASURED_DISTURBANCE = DISTURBANCE_NAMES[0]  # d1, published as a measurement too
 
 # Columns: u1 u2 u3 d1 d2; rows y1 y2 y3 (SCP.md). Minutes.
 NOMINAL_GAIN = np.array(
@@ -175,7 +176,9 @@ def measurement_noise_std(sample_time_min: float) -> np.ndarray:
 
 def scp_spec(sample_time_min: float = DEFAULT_SAMPLE_TIME_MIN) -> PlantSpec:
     """Signals of the SCP. Inputs ±0.5 (the problem's constraints); output and disturbance
-    ranges are nominal spans of the scaled variables (the problem defines no transmitters)."""
+    ranges are nominal spans of the scaled variables (the problem defines no transmitters). The
+    intermediate reflux duty d1 is also a measurement (the problem statement treats it as measured):
+    a feedforward model can use it, the others ignore it."""
 
     def sig(name: str, span: float) -> Signal:
         return Signal(name=name, unit="", low=-span, high=span, nominal=0.0)
@@ -185,7 +188,7 @@ def scp_spec(sample_time_min: float = DEFAULT_SAMPLE_TIME_MIN) -> PlantSpec:
         sample_time_s=60.0 * sample_time_min,
         inputs=tuple(sig(n, 0.5) for n in INPUT_NAMES),
         outputs=tuple(sig(n, 1.0) for n in OUTPUT_NAMES),
-        extras=(),
+        extras=(sig(MEASURED_DISTURBANCE, 0.5),),
         disturbances=tuple(sig(n, 0.5) for n in DISTURBANCE_NAMES),
     )
 
@@ -221,17 +224,22 @@ class ScpPlant:
         n_d = len(DISTURBANCE_NAMES)
         self._d_stoch = np.zeros(n_d)
         self._d_last = np.zeros(n_d)
+        self._d_offset = np.zeros(n_d)  # a scenario's offset of the last step (its steps: d_offset)
         self._noise = self._draw_noise()
 
     def _draw_noise(self) -> np.ndarray:
         return self._noise_std * self._noise_rng.standard_normal(len(OUTPUT_NAMES))
 
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs (with noise), then d1 as measured now: its stochastic part for the coming step and the
+        scenario's offset of the last one (a step in d1 shows one sample after it began to act)."""
         y = self._bank.output()
-        return y + self._noise, y.copy()
+        d1 = self._d_stoch[0] + self._d_offset[0]
+        return np.append(y + self._noise, d1), np.append(y, d1)
 
     def step(self, u: np.ndarray, d_offset: np.ndarray) -> None:
-        d = self._d_stoch + np.asarray(d_offset, dtype=float)
+        self._d_offset = np.asarray(d_offset, dtype=float)
+        d = self._d_stoch + self._d_offset
         self._bank.step(np.concatenate([np.asarray(u, dtype=float), d]))
         self._d_last = d
         self._d_stoch = self._phi * self._d_stoch + self._drive * self._dist_rng.standard_normal(len(d))

@@ -29,7 +29,7 @@ def unit_step_response(plant: ScpPlant, column: int, n: int) -> np.ndarray:
         d[column - 3] = 1.0
     ys = []
     for _ in range(n):
-        ys.append(plant.measure()[1])
+        ys.append(plant.measure()[1][:3])  # the outputs (d1, measured, follows)
         plant.step(u, d)
     return np.array(ys)
 
@@ -57,7 +57,7 @@ def test_superposition_of_input_and_disturbance_columns() -> None:
     plant = ScpPlant(ScpConfig(noise="off"))
     ys = []
     for _ in range(n):
-        ys.append(plant.measure()[1])
+        ys.append(plant.measure()[1][:3])  # the outputs (d1, measured, follows)
         plant.step(np.full(3, 0.1), np.full(2, -0.2))
     scale = np.array([0.1, 0.1, 0.1, -0.2, -0.2])
     expected = sum(
@@ -98,7 +98,7 @@ def open_loop() -> tuple[np.ndarray, np.ndarray]:
     n, burn = 40_000, 200
     measured, true = np.empty((n, 3)), np.empty((n, 3))
     for k in range(n):
-        measured[k], true[k] = plant.measure()
+        (measured[k], true[k]) = (v[:3] for v in plant.measure())
         plant.step(np.zeros(3), np.zeros(2))
     return measured[burn:], true[burn:]
 
@@ -122,5 +122,5 @@ def test_same_seed_same_realisation_and_noise_off_is_deterministic() -> None:
     assert not np.array_equal(a.measure()[0], c.measure()[0])
     quiet = ScpPlant(ScpConfig(noise="off"), seed=5)
     quiet.step(np.zeros(3), np.zeros(2))
-    assert np.array_equal(quiet.measure()[0], np.zeros(3))
+    assert np.array_equal(quiet.measure()[0], np.zeros(4))
     assert np.array_equal(quiet.disturbances(), np.zeros(2))

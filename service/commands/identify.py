@@ -46,11 +46,15 @@ class MethodSpec(BaseModel):
 
 
 def identify_dataset(data: data_io.Dataset, spec: MethodSpec, u0: np.ndarray | None = None,
-                     provenance: dict[str, Any] | None = None) -> tuple[InnovationsModel, list[Validation]]:
+                     provenance: dict[str, Any] | None = None,
+                     disturbances: int = 0) -> tuple[InnovationsModel, list[Validation]]:
     """Estimate on the first part of `data`, validate on both parts, build the checked model.
 
     u0 defaults to the mean input; y0 = ȳ − G(1)(ū − u0), the steady output at u0 of the
-    linear model. Raises DataError (data too short) or ModelFileError (unstable model).
+    linear model. The last `disturbances` inputs of `data` are measured disturbances: identified as
+    inputs (they are known like the commands), then the model's Γd, d0 (`split_disturbances`); the
+    validation figures are those of the model with them as inputs. Raises DataError (data too short)
+    or ModelFileError (unstable model).
     """
     if spec.validation_fraction:
         est_data, val_data = data.split(1.0 - spec.validation_fraction)
@@ -94,7 +98,19 @@ def identify_dataset(data: data_io.Dataset, spec: MethodSpec, u0: np.ndarray | N
     final = dict(model.provenance)
     final["validation"] = [v.as_dict() for v in results]
     final["dc_gain"] = dc_gain(model).tolist()
-    return dataclasses.replace(model, provenance=final), results
+    return split_disturbances(dataclasses.replace(model, provenance=final), disturbances), results
+
+
+def split_disturbances(model: InnovationsModel, disturbances: int) -> InnovationsModel:
+    """The model of inputs [u; v] with its last `disturbances` inputs made measured disturbances (Γd, d0)."""
+    if not disturbances:
+        return model
+    m = model.m - disturbances
+    units = model.input_units
+    return dataclasses.replace(
+        model, gamma=model.gamma[:, :m], u0=model.u0[:m], input_names=model.input_names[:m],
+        input_units=units[:m] if units else None, gamma_d=model.gamma[:, m:], d0=model.u0[m:],
+        disturbance_names=model.input_names[m:], disturbance_units=units[m:] if units else None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -109,6 +125,15 @@ class Recipe(BaseModel):
     plant_seed: int
     excitation: ExcitationSpec
     method: MethodSpec
+    # Measured disturbances: plant measurements recorded as feedforward inputs, and what else moves the
+    # plant's own disturbances during the test (an emulator lets a test move them; None: their own wander).
+    disturbances: list[str] = Field(default_factory=list)
+    disturbance_excitation: ExcitationSpec | None = None
+
+    def dump(self) -> str:
+        """The recipe as models/README.md shows it (a recipe without measured disturbances as before)."""
+        return self.model_dump_json(exclude=None if self.disturbances else {"disturbances",
+                                                                            "disturbance_excitation"})
 
 
 SHIPPED: dict[str, Recipe] = {
@@ -123,7 +148,20 @@ SHIPPED: dict[str, Recipe] = {
         excitation=ExcitationSpec(kind="gbn", samples=20000, amplitude=[1.5, 1.5], switch_time=150,
                                   warmup=200, seed=12),
         # CVA: it passes the residual–input tests here, the GOBF route (4 poles per input)
-        # does not (docs/identification.md has both sets of figures).
+        # does not (docs/identification.md has both sets of figures). The hot-water flow meter is a
+        # measured disturbance (feedforward); its setpoint gets GBN ±0.5 mA, mean hold 150 s, on top of
+        # its own wander, so that the meter's gains are estimated over the size of the regulatory step
+        # (docs/identification.md: ISE of level with the test's wander alone 0.51 × without, 0.48 × with it).
+        method=MethodSpec(method="subspace", horizon=30), disturbances=["hot_water_flow"],
+        disturbance_excitation=ExcitationSpec(kind="gbn", samples=20000, amplitude=[0.5], switch_time=150,
+                                              seed=13),
+    ),
+    # The paper's setting: the hot-water flow unmeasured (the paper's studies, `apc simulate` without
+    # --config and REPORT.md run it): the recipe that shipped as csth.json before feedforward.
+    "csth-unmeasured": Recipe(
+        plant="csth", plant_seed=11,
+        excitation=ExcitationSpec(kind="gbn", samples=20000, amplitude=[1.5, 1.5], switch_time=150,
+                                  warmup=200, seed=12),
         method=MethodSpec(method="subspace", horizon=30),
     ),
     # SCP at 4 min: mean hold 5 samples (20 min) against time constants of 19–60 min; poles
@@ -133,12 +171,24 @@ SHIPPED: dict[str, Recipe] = {
         excitation=ExcitationSpec(kind="gbn", samples=3000, amplitude=[0.1], switch_time=5, seed=22),
         method=MethodSpec(method="gobf", poles=[[0.0, 0.0, 0.3, 0.6 + 0.2j, 0.85]], noise_poles=[0.9, 0.3]),
     ),
+    # SCP with the intermediate reflux duty d1 measured (the problem statement treats it so): the same test,
+    # d1 recorded as a fourth input and moved by GBN ±0.1 (as the inputs) besides its own wander, d2 not.
+    "scp-d1": Recipe(
+        plant="scp", plant_seed=21,
+        excitation=ExcitationSpec(kind="gbn", samples=3000, amplitude=[0.1], switch_time=5, seed=22),
+        method=MethodSpec(method="gobf", poles=[[0.0, 0.0, 0.3, 0.6 + 0.2j, 0.85]], noise_poles=[0.9, 0.3]),
+        disturbances=["intermediate_reflux_duty"],
+        disturbance_excitation=ExcitationSpec(kind="gbn", samples=3000, amplitude=[0.1, 0.0], switch_time=5,
+                                              seed=23),
+    ),
 }
 
 
 def experiment(recipe: Recipe) -> data_io.Dataset:
     plant = build_plant(recipe.plant, recipe.plant_seed)
     exc = design(recipe.excitation, len(plant.spec.inputs))
+    d_spec = recipe.disturbance_excitation
+    d_exc = None if d_spec is None else design(d_spec, len(plant.spec.disturbances))
     step = max(1, recipe.excitation.samples // 10)
 
     def progress(done: int, total: int) -> None:
@@ -146,7 +196,7 @@ def experiment(recipe: Recipe) -> data_io.Dataset:
             _log(f"experiment {done}/{total} samples ({100 * done // total} %)")
 
     _log(f"{recipe.plant}: {recipe.excitation.kind} experiment, {recipe.excitation.samples} samples")
-    return run_experiment(plant, exc, recipe.excitation.warmup, progress)
+    return run_experiment(plant, exc, recipe.excitation.warmup, progress, recipe.disturbances, d_exc)
 
 
 def identify_recipe(recipe: Recipe, data: data_io.Dataset | None = None) -> tuple[InnovationsModel, list[Validation]]:
@@ -155,9 +205,17 @@ def identify_recipe(recipe: Recipe, data: data_io.Dataset | None = None) -> tupl
     spec = build_plant(recipe.plant, recipe.plant_seed).spec
     prov = {"tool": "apc identify", "plant": recipe.plant, "plant_seed": recipe.plant_seed,
             "experiment": recipe.excitation.model_dump()}
+    if recipe.disturbance_excitation is not None:
+        prov["disturbance_experiment"] = recipe.disturbance_excitation.model_dump()
     units = [s.unit for s in spec.inputs], [s.unit for s in spec.outputs]
-    model, results = identify_dataset(data, recipe.method, u0=spec.nominal_inputs, provenance=prov)
-    return dataclasses.replace(model, input_units=tuple(units[0]), output_units=tuple(units[1])), results
+    signal = {s.name: s for s in spec.outputs + spec.extras}
+    nv = len(recipe.disturbances)
+    # The disturbances' operating point: their mean over the test (they are not set, as the inputs are).
+    v0 = data.u[:, data.u.shape[1] - nv:].mean(axis=0)
+    model, results = identify_dataset(data, recipe.method, u0=np.concatenate([spec.nominal_inputs, v0]),
+                                      provenance=prov, disturbances=nv)
+    return dataclasses.replace(model, input_units=tuple(units[0]), output_units=tuple(units[1]),
+                               disturbance_units=tuple(signal[n].unit for n in recipe.disturbances) or None), results
 
 
 def regenerate_shipped(models_dir: Path) -> int:
@@ -172,7 +230,7 @@ def regenerate_shipped(models_dir: Path) -> int:
         path = models_dir / f"{name}.json"
         model_io.save(model, path)
         _log(f"wrote {path}")
-        readme += [f"## {name}.json", "", "Recipe: `" + recipe.model_dump_json() + "`", "", "```",
+        readme += [f"## {name}.json", "", "Recipe: `" + recipe.dump() + "`", "", "```",
                    summary(model, results), "```", ""]
     (models_dir / "README.md").write_text("\n".join(readme))
     return 0
@@ -198,6 +256,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--data", type=Path, help="recorded CSV or NPZ file (columns: time and the signals)")
     src.add_argument("--inputs", help="input column names, comma separated (with --data)")
     src.add_argument("--outputs", help="output column names, comma separated (with --data)")
+    src.add_argument("--disturbances", help="measured disturbances (feedforward), comma separated: columns of "
+                     "--data, or measurements of --plant (e.g. hot_water_flow); the model gets Γd for them")
     src.add_argument("--regenerate-shipped", action="store_true",
                      help="regenerate models/csth.json, models/scp.json and models/README.md")
     exp = parser.add_argument_group("experiment (with --plant)")
@@ -209,6 +269,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     exp.add_argument("--seed", type=int, default=0, help="excitation seed (GBN)")
     exp.add_argument("--plant-seed", type=int, default=0, help="seed of the plant's disturbances and noise")
     exp.add_argument("--save-data", type=Path, help="also write the experiment data (CSV or NPZ)")
+    exp.add_argument("--disturbance-amplitude", type=_floats, default=None,
+                     help="also move the emulator's own disturbances by GBN ± this (per disturbance, comma "
+                     "separated; the excitation's switch time, its seed + 1), so that the measured "
+                     "disturbances vary more than they do alone")
     met = parser.add_argument_group("method")
     met.add_argument("--method", choices=["gobf", "subspace"], default="gobf")
     met.add_argument("--order", type=int, help="fix the model order (default: AIC)")
@@ -233,6 +297,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("give exactly one of --plant, --data (or --regenerate-shipped)")
         if args.out is None:
             raise ValueError("--out: the model file to write is required")
+        dvs = args.disturbances.split(",") if args.disturbances else []
         spec = MethodSpec(
             method=args.method, order=args.order, horizon=args.horizon, refine_poles=not args.no_refine,
             validation_fraction=args.validation_fraction,
@@ -244,7 +309,10 @@ def run(args: argparse.Namespace) -> int:
             amp = args.amplitude or [0.05 * (s.high - s.low) for s in plant_spec.inputs]
             exc = ExcitationSpec(kind=args.excitation, samples=args.samples, amplitude=amp,
                                  switch_time=args.switch_time, warmup=args.warmup, seed=args.seed)
-            recipe = Recipe(plant=args.plant, plant_seed=args.plant_seed, method=spec, excitation=exc)
+            d_exc = None if args.disturbance_amplitude is None else exc.model_copy(
+                update={"kind": "gbn", "amplitude": args.disturbance_amplitude, "warmup": 0, "seed": args.seed + 1})
+            recipe = Recipe(plant=args.plant, plant_seed=args.plant_seed, method=spec, excitation=exc,
+                            disturbances=dvs, disturbance_excitation=d_exc)
             data = experiment(recipe)
             if args.save_data:
                 data_io.save(data, args.save_data)
@@ -252,8 +320,9 @@ def run(args: argparse.Namespace) -> int:
         else:
             if not args.inputs or not args.outputs:
                 raise ValueError("--data needs --inputs and --outputs (column names)")
-            data = data_io.load(args.data, args.inputs.split(","), args.outputs.split(","))
-            model, results = identify_dataset(data, spec, provenance={"tool": "apc identify"})
+            data = data_io.load(args.data, args.inputs.split(",") + dvs, args.outputs.split(","))
+            model, results = identify_dataset(data, spec, provenance={"tool": "apc identify"},
+                                              disturbances=len(dvs))
         model_io.save(model, args.out)
         print(summary(model, results))
         _log(f"wrote {args.out}")
@@ -261,7 +330,8 @@ def run(args: argparse.Namespace) -> int:
             from dashboards.identification import write_identification_recording  # Rerun, only when asked
 
             held_out = data.split(1.0 - spec.validation_fraction)[1] if spec.validation_fraction else data
-            write_identification_recording(args.rrd, validation_curves(model, held_out), summary(model, results))
+            write_identification_recording(args.rrd, validation_curves(model.with_disturbances_as_inputs(), held_out),
+                                           summary(model, results))
             _log(f"wrote {args.rrd} (open: rerun {args.rrd})")
         return 0
     except (data_io.DataError, ModelFileError, ValueError, ValidationError) as err:

@@ -23,3 +23,13 @@ def models_dir() -> Path:
 def shipped_model_path(plant_kind: str) -> Path:
     """The shipped innovations model of a plant kind ("csth", "scp")."""
     return models_dir() / f"{plant_kind}.json"
+
+
+# The paper's studies run the paper's setting, the CSTH's hot-water flow unmeasured (`apc simulate` without
+# --config or --model, `apc reproduce`); the built-in service runs the shipped csth.json, which measures it.
+PAPER_MODELS = {"csth": "csth-unmeasured"}
+
+
+def paper_model_path(plant_kind: str) -> Path:
+    """The model of a plant kind that the paper's studies use (the shipped one, or `PAPER_MODELS`')."""
+    return models_dir() / f"{PAPER_MODELS.get(plant_kind, plant_kind)}.json"

@@ -48,6 +48,8 @@ class RetainedSupervisor(BaseModel):
     # The stream position the state was computed at (a standby catches up from it; a restart ignores it).
     last_seq: int | None = None
     last_t_s: Annotated[float, Field(allow_inf_nan=False)] | None = None
+    # Scheduled or ramped setpoint changes under way: per CV [value, at_t_s, rate or None, from]; None: older.
+    setpoint_changes: dict[str, tuple[Finite, Finite, Annotated[float, Field(gt=0)] | None, Finite]] | None = None
 
 
 def _digest(data: Any) -> str:
@@ -59,7 +61,9 @@ def fingerprint(config: ServiceConfig, model: InnovationsModel) -> dict[str, str
     signal names and sample time), the plant id, the controller's estimator (formulation: the
     augmented state) and the FTCS's detection settings (window, hypotheses, bounds). Tuning that
     the state does not depend on (weights, limits, horizons) is not in it."""
-    m = model.to_file().model_dump(exclude={"provenance", "input_units", "output_units"})
+    # plain(): a model without measured disturbances has the fingerprint it had before they existed.
+    m = {k: v for k, v in model.to_file().plain().items()
+         if k not in ("provenance", "input_units", "output_units", "disturbance_units")}
     ftcs = None if config.ftcs is None else config.ftcs.model_dump(mode="json", exclude={"active", "settle_scans"})
     return {"model": _digest(m), "plant_id": config.plant_id,
             "controller": _digest({"formulation": str(config.controller.formulation),
@@ -143,17 +147,19 @@ def retained_state(sup: Supervisor) -> dict[str, Any]:
         ftcs_enabled=sup.core.ftcs_enabled, fingerprint=sup.fingerprint, core=sup.core.retained_state(),
         alarms=sup.alarms.retained_state(), limits=sup.limits.retained(), cv_enabled=sup.limits.cv_enabled.tolist(),
         mv_in_service=sup.limits.mv_in_service.tolist(), last_seq=sup.last_seq, last_t_s=sup.last_t_s,
+        setpoint_changes=sup.schedule.retained() or None,
     ).model_dump()
 
 
 def restore(sup: Supervisor, state: dict[str, Any], source: str, state_dir: str) -> RetainedSupervisor:
     """Restore after a restart. Raises ValueError, naming `source` (the file) and the fix, if the
     state does not fit this configuration (service.scan.retained.check_retained), changing nothing.
-    Returns the state as validated; the controller resumes in manual, or in fallback (no fresh data)."""
+    Returns the state as validated; the controller resumes in manual or commissioning, or in fallback (no
+    fresh data)."""
     kept = check_retained(state, sup, source, state_dir)
     sup.limits.restore(kept.limits or {})
     if kept.alarms is not None:
-        sup.alarms.restore(kept.alarms, "manual" if kept.mode == "manual" else "fallback")
+        sup.alarms.restore(kept.alarms, kept.mode if kept.mode in ("manual", "commissioning") else "fallback")
     sup.core.restore(kept.core)
     if kept.cv_enabled is not None:
         sup.limits.cv_enabled[:] = kept.cv_enabled
@@ -163,6 +169,7 @@ def restore(sup: Supervisor, state: dict[str, Any], source: str, state_dir: str)
     sup.limits.mv_held[:] = last  # an MV out of service was held at its last command
     sup.push_limits()
     sup.setpoints = np.asarray(kept.setpoints, dtype=float)
+    sup.schedule.restore(kept.setpoint_changes or {})
     sup.manual_outputs = sup.core.clip_command(np.asarray(kept.manual_outputs, dtype=float))
     sup.last_command = sup.core.clip_command(last)
     out = ~sup.limits.mv_in_service  # an MV out of service: its manual output is its held value

@@ -30,7 +30,7 @@ from service.commands.simulate.metrics import (
 )
 from service.commands.simulate.setup import Setup, SimulationSettings, make_setup, setup_from_settings
 from service.commands.simulate.study import run_metrics, run_trials, study, summarise, trial
-from service.config.paths import shipped_model_path as default_model_path  # the name callers use
+from service.config.paths import paper_model_path as default_model_path  # the name callers use
 
 __all__ = [
     "Classification",

@@ -16,7 +16,7 @@ from apc_common import model as model_io
 from apc_common.model import InnovationsModel
 from plant_emulator.scenario import Scenario, ScenarioPlant, load_scenario
 from service.config import FtcsSection, ServiceConfig, load_config
-from service.config.paths import shipped_model_path
+from service.config.paths import paper_model_path
 from service.config.sections import LimitsSection
 from service.core.estimator import Formulation
 from service.core.ftcs import FtcsConfig
@@ -100,7 +100,8 @@ def service_config(setup: Setup, ftcs_enabled: bool) -> ServiceConfig:
 
 
 def model_path(settings: SimulationSettings, scenario: Scenario, cfg: ServiceConfig | None) -> Path:
-    """--model, else the config's model, else the shipped model of the scenario's plant."""
+    """--model, else the config's model, else the model of the scenario's plant the paper's studies use
+    (service.config.paths.paper_model_path: the CSTH's hot-water flow unmeasured)."""
     if settings.model is not None:
         return settings.model
     if cfg is not None:
@@ -108,7 +109,7 @@ def model_path(settings: SimulationSettings, scenario: Scenario, cfg: ServiceCon
     if scenario.plant.kind not in ("csth", "scp"):
         raise ValueError(f"{settings.scenario}: a {scenario.plant.kind} plant has no shipped model or tuning: "
                          "give --config SERVICE.toml (its model, controller and FTCS)")
-    return shipped_model_path(scenario.plant.kind)
+    return paper_model_path(scenario.plant.kind)
 
 
 def setup_from_settings(settings: SimulationSettings) -> Setup:
@@ -134,10 +135,11 @@ def check_fit(model: InnovationsModel, sp: ScenarioPlant, path: Path | str = "mo
     if tuple(model.input_names) != spec.input_names:
         raise ValueError(f"{path}: model inputs {list(model.input_names)} are not the {spec.kind} plant's "
                          f"{list(spec.input_names)}")
-    missing = [n for n in model.output_names if n not in spec.measurement_names]
-    if missing:
-        raise ValueError(f"{path}: model outputs {missing} are not measurements of the {spec.kind} plant "
-                         f"({', '.join(spec.measurement_names)})")
+    for what, names in (("outputs", model.output_names), ("measured disturbances", model.disturbance_names)):
+        missing = [n for n in names if n not in spec.measurement_names]
+        if missing:
+            raise ValueError(f"{path}: model {what} {missing} are not measurements of the {spec.kind} plant "
+                             f"({', '.join(spec.measurement_names)})")
     if not math.isclose(model.sample_time_s, spec.sample_time_s):
         raise ValueError(f"{path}: model sample time {model.sample_time_s} s, the {spec.kind} plant's "
                          f"{spec.sample_time_s} s")

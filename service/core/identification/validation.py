@@ -183,15 +183,17 @@ def validate(model: InnovationsModel, data: Dataset, multi_steps: int = 10, lags
 
 
 def summary(model: InnovationsModel, results: list[Validation]) -> str:
-    """A plain-text report: model size, poles, DC gain and the figures of each data set."""
+    """A plain-text report: model size, poles, DC gain and the figures of each data set (a model with
+    measured disturbances: their gains after the inputs'; its figures are those with them as inputs)."""
+    measured = f", measured disturbances {list(model.disturbance_names)}" if model.nv else ""
     out = [
-        f"model: n={model.n} states, inputs {list(model.input_names)}, outputs {list(model.output_names)}, "
-        f"Ts={model.sample_time_s:g} s",
+        f"model: n={model.n} states, inputs {list(model.input_names)}{measured}, outputs "
+        f"{list(model.output_names)}, Ts={model.sample_time_s:g} s",
         f"  spectral radius Φ {np.max(np.abs(np.linalg.eigvals(model.phi))):.4f}, "
         f"predictor Φ−KC {np.max(np.abs(np.linalg.eigvals(model.phi - model.k @ model.c))):.4f}",
         "  DC gain C(I−Φ)⁻¹Γ (rows outputs, columns inputs):",
     ]
-    g = dc_gain(model)
+    g = dc_gain(model.with_disturbances_as_inputs())
     out += [f"    {name:>24s}: " + "  ".join(f"{v:+.5g}" for v in g[i])
             for i, name in enumerate(model.output_names)]
     out.append("  Ve diagonal: " + "  ".join(f"{v:.4g}" for v in np.diag(model.ve)))
