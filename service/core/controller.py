@@ -15,6 +15,12 @@ Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
  4. optimise: MPC (auto) or the operator's outputs (manual), always within limits.
  5. commit: x̂a(k+1|k) = z + Γa (u(k) + b̃u), so the estimator tracks the input
     actually applied in either mode (bumpless return to auto).
+ Measured disturbances (a model with Γd) are set on every predictor before 3 (`Known.disturbances`; a bad
+ reading holds the last good one) and are inputs of the FDI's model (service.core.fdi). A CV without a
+ good reading (NaN in y) rides on its prediction: it gives no innovation, and the MPC sees the
+ prediction; on such scans, and on those with a disturbance held, the FDI only tracks, and it settles a
+ window once every reading is back. `Known.setpoints` / `Known.forecast`: a setpoint trajectory and a
+ disturbance forecast the MPC sees over its horizon (service.core.preview).
  6. guard (auto only, `MpcConfig.guard`, service.core.divergence): the watched innovation's windowed
     energy. When it trips, the core walks to the mean command of the last healthy window, within the
     limits and at most du_max a scan, and holds it until `release_hold` or `rearm_guard` (the
@@ -31,9 +37,22 @@ from typing import Any
 import numpy as np
 
 from apc_common.model import InnovationsModel
-from service.core.ftcs import FaultTolerance, FtcsConfig, FtcsStep
+from service.core.fdi import Fdi
+from service.core.ftcs import FtcsConfig, FtcsStep
 from service.core.guarding import Guarding
 from service.core.mpc import MpcConfig, MpcProblem, MpcResult, MpcStatus
+from service.core.preview import ForecastMap, Preview, reference_shift
+
+
+@dataclass(frozen=True)
+class Known:
+    """What a scan knows besides the measured outputs, absolute units: the measured disturbances' readings
+    (nv; NaN: bad, the last good one held), a setpoint trajectory r(k+1 … k+p) (p × r) and a forecast of
+    the disturbances v(k+1 …) (rows × nv, NaN or missing rows: held at the reading)."""
+
+    disturbances: np.ndarray | None = None
+    setpoints: np.ndarray | None = None
+    forecast: np.ndarray | None = None
 
 
 @dataclass
@@ -60,7 +79,7 @@ class ControlCore(Guarding):
         self.model = model
         self.mpc_config = mpc_config
         self.problem = MpcProblem.from_config(mpc_config, model, limitable_outputs)
-        self.ftcs = FaultTolerance(model, ftcs_config) if ftcs_config is not None else None
+        self.ftcs = Fdi(model, ftcs_config) if ftcs_config is not None else None
         self.ftcs_enabled = ftcs_enabled and self.ftcs is not None
         self._set_up_controllers()
         self.scans = 0  # the core's own count (events carry it; the supervisor puts its scan count instead)
@@ -70,6 +89,9 @@ class ControlCore(Guarding):
         self._bu = np.zeros(model.m)  # actuator compensation in force in the MPC
         self.ftcs_settle_scans = ftcs_settle_scans
         self.settling = ftcs_settle_scans  # scans left in which the FDI predictor only tracks
+        self._v = np.zeros(model.nv)  # measured disturbances in force (deviation): the last good readings
+        self._unmeasured = False  # the last scan lacked a reading (the FDI settles once all are back)
+        self._forecasts: ForecastMap | None = None  # built on the first forecast
 
     def start_settling(self) -> None:
         """From now on the FDI predictor tracks the plant for `ftcs_settle_scans` scans before it
@@ -118,6 +140,11 @@ class ControlCore(Guarding):
             self._guarded_outputs = enabled.copy()
             self._watch()
 
+    @property
+    def actuator_offset(self) -> np.ndarray:
+        """The actuator compensation in force in the MPC (deviation; true input = command + it)."""
+        return self._bu.copy()
+
     def _actuator_compensation(self) -> np.ndarray:
         if not self.ftcs_enabled:
             return np.zeros(self.model.m)
@@ -150,7 +177,8 @@ class ControlCore(Guarding):
 
     def scan(
         self, y: np.ndarray, setpoint: np.ndarray, t_s: float, manual_u: np.ndarray | None = None, *,
-        applied_u: np.ndarray | None = None, input_in_force: np.ndarray | None = None,
+        applied_u: np.ndarray | None = None, input_in_force: np.ndarray | None = None, known: Known | None = None,
+        propose: bool = False,
     ) -> ScanResult:
         """One period: y measured outputs, setpoint, manual_u the operator's outputs (manual mode).
 
@@ -161,7 +189,10 @@ class ControlCore(Guarding):
         applied, and this scan's rate limit starts from it.
         `input_in_force`: a sample caught up behind a newer one in the same scan: the plant held this
         input after it (the command published while the core waited), so the core steps with it, plans
-        nothing and does not guard; only the newest sample's move is published."""
+        nothing and does not guard; only the newest sample's move is published.
+        `known`: measured disturbances, setpoint trajectory, forecast (`Known`). `propose`: the move is only
+        proposed (commissioning: the plant keeps its own inputs, reported by `applied_u` next scan), so the
+        guard does not judge it."""
         model = self.model
         self.scans += 1
         if applied_u is not None:
@@ -169,20 +200,27 @@ class ControlCore(Guarding):
         y = np.asarray(y, dtype=float)
         y_dev = y - model.y0
         events: list[Any] = []
-        step, yc = self._compensate(y_dev, t_s, events)  # 1–2. FDI and compensation
+        known = known or Known()
+        good_v = self._good_readings(known.disturbances)
+        step, yc = self._compensate(y_dev, t_s, events, bool(np.isnan(y).any() or not good_v.all()))  # 1–2.
         tracked = self._stepped
+        if good_v.any():
+            self._read(np.asarray(known.disturbances, dtype=float), good_v)
         zs = [t.predictor.innovate(yc)[1] for t in tracked]  # 3. estimate
         e = self.predictor.last_innovation
+        if np.isnan(yc).any():  # a CV without a good reading: the MPC sees its prediction
+            yc = np.where(np.isnan(yc), self.aug.c @ self.predictor.x, yc)
         # The MPC and the predictor work with true inputs (command + actuator compensation);
         # without compensation in force the two are the same array and no adds are spent.
         bu = self._bu if self._bu.any() else None
         # The guard judges the controller, in auto only, on the scans whose move goes out.
-        guarded = manual_u is None and self.holding is None and input_in_force is None
+        guarded = manual_u is None and self.holding is None and input_in_force is None and not propose
         if input_in_force is not None:
             manual_u = input_in_force
         elif self.holding is not None:
             manual_u = self._hold_move()
-        res, u_dev, u_true_dev = self._move(zs[0], yc, np.asarray(setpoint, dtype=float) - model.y0, manual_u, bu)
+        r_dev = np.asarray(setpoint, dtype=float) - model.y0
+        res, u_dev, u_true_dev = self._move(zs[0], yc, r_dev, manual_u, bu, self._preview(known, r_dev))
         for t, z_t in zip(tracked, zs, strict=True):  # 5. commit the input the plant receives
             t.predictor.commit(z_t, u_true_dev)
         self.u_prev = u_dev
@@ -198,32 +236,70 @@ class ControlCore(Guarding):
             innovation=e.copy(), mpc=res, ftcs=step, events=events, guard_score=score,
         )
 
-    def _compensate(self, y_dev: np.ndarray, t_s: float, events: list[Any]) -> tuple[FtcsStep | None, np.ndarray]:
-        """The FDI step on y(k) with u(k−1) (settling: tracking only), its state corrections to every
-        predictor, and the compensated measurement (FTCS off: the raw one, the FDI predictor still tracking)."""
-        if self.ftcs_enabled and self.settling > 0:
-            self.settling -= 1
-            self.ftcs.track(y_dev, self.u_prev)
-            return None, self.ftcs.compensate_measurement(y_dev)
-        if self.ftcs_enabled:
-            step = self.ftcs.update(y_dev, self.u_prev, t_s)
+    def _read(self, readings: np.ndarray, good: np.ndarray) -> None:
+        """This scan's good disturbance readings, in force over the step that follows (bad ones held)."""
+        v_dev = readings - self.model.disturbance_point
+        self._v[good] = v_dev[good]
+        for t in self._stepped:
+            t.predictor.set_measured(self._v)
+
+    def _good_readings(self, readings: np.ndarray | None) -> np.ndarray:
+        """Which measured disturbances have a good reading this scan (None: none read, all held)."""
+        if readings is None:
+            return np.zeros(self.model.nv, dtype=bool)
+        return np.isfinite(np.asarray(readings, dtype=float))
+
+    def _compensate(self, y_dev: np.ndarray, t_s: float, events: list[Any],
+                    unmeasured: bool) -> tuple[FtcsStep | None, np.ndarray]:
+        """The FDI step on y(k) with u(k−1) (and the disturbances over it): tracking only while settling or
+        without every reading (`unmeasured`, the missing ones filled with its own prediction; a window of
+        settling once they are all back); its state corrections to every predictor, and the compensated
+        measurement (FTCS off: the raw one, the FDI predictor still tracking)."""
+        if self.ftcs is None:
+            return None, y_dev
+        u = np.concatenate([self.u_prev, self._v]) if self.model.nv else self.u_prev
+        if not unmeasured and self._unmeasured:  # every reading back: not tested before it settles
+            self.settling = max(self.settling, self.ftcs.config.window)
+        self._unmeasured = unmeasured
+        if self.ftcs_enabled and self.settling == 0 and not unmeasured:
+            step = self.ftcs.update(y_dev, u, t_s)
             events.extend(step.events)
             if step.corrections:
                 for t in self._stepped:
                     t.correct(step.corrections)
             self._sync_input_offset()
             return step, self.ftcs.compensate_measurement(y_dev)
-        if self.ftcs is not None:
-            self.ftcs.track(y_dev, self.u_prev)
-        return None, y_dev
+        if self.ftcs_enabled and self.settling > 0 and not unmeasured:
+            self.settling -= 1
+        self.ftcs.track(self.ftcs.fill(y_dev, u), u)
+        return None, self.ftcs.compensate_measurement(y_dev) if self.ftcs_enabled else y_dev
+
+    def _preview(self, known: Known, r_dev: np.ndarray) -> Preview | None:
+        """The setpoint trajectory's and the forecast's effect over the horizon (None: neither given)."""
+        if known.setpoints is None and known.forecast is None:
+            return None
+        model, p = self.model, self.problem.p
+        shift = np.zeros((p, model.r))
+        if known.setpoints is not None:
+            shift += reference_shift(np.asarray(known.setpoints, dtype=float)[:p] - model.y0, r_dev,
+                                     self.problem.alpha)
+        free = None
+        if known.forecast is not None and model.nv:
+            self._forecasts = self._forecasts or ForecastMap(model, p)
+            rows = np.tile(self._v, (p, 1))  # held beyond the forecast and where it has no value
+            given = np.asarray(known.forecast, dtype=float)[:p] - model.disturbance_point
+            rows[: len(given)] = np.where(np.isfinite(given), given, self._v)
+            free = self._forecasts.response(rows, self._v)
+            shift -= free
+        return Preview(shift, free)
 
     def _move(self, z: np.ndarray, yc: np.ndarray, r_dev: np.ndarray, manual_u: np.ndarray | None,
-              bu: np.ndarray | None) -> tuple[MpcResult | None, np.ndarray, np.ndarray]:
+              bu: np.ndarray | None, preview: Preview | None = None) -> tuple[MpcResult | None, np.ndarray, np.ndarray]:
         """4. optimise: the MPC's move (auto), or the given input (manual, a hold, an input in force), within
         the limits in force; (the MPC's result or None, command, true input), deviations."""
         if manual_u is None:
             u_prev_true = self.u_prev if bu is None else self.u_prev + bu
-            res = self.mpc.solve(z, yc, r_dev, u_prev_true, self.predictor.disturbance)
+            res = self.mpc.solve(z, yc, r_dev, u_prev_true, self.predictor.disturbance, preview)
             return res, (res.u if bu is None else res.u - bu), res.u
         u_dev = self.clip_command(np.asarray(manual_u, dtype=float)) - self.model.u0
         self.mpc.reset_plan()
@@ -283,17 +359,21 @@ class ControlCore(Guarding):
         """Restore from `retained_state()`; raises as `check_retained` does, changing nothing."""
         x, u_prev = self.check_retained(state)
         self._reset_guard()  # the state is the configured controller's; a hold or a trip of before is not
-        configured = self._controllers[0][0].predictor
+        first = self._controllers[0][0]
+        configured = first.predictor
         configured.x[:] = x
-        # The other predictors share the model's states (their disturbance states start at 0).
+        self._v = x[first.aug.measured].copy()
+        # The other predictors share the model's states and measured disturbances (their artificial
+        # disturbance states start at 0).
         for t in self._stepped:
             if t.predictor is not configured:
                 t.predictor.x[:] = 0.0
                 t.predictor.x[: self.model.n] = x[: self.model.n]
+                t.predictor.x[t.aug.measured] = self._v
         self.u_prev = u_prev
         if self.ftcs is not None and "ftcs" in state:
             self.ftcs.restore(state["ftcs"])
         self._sync_input_offset()
 
 
-__all__ = ["ControlCore", "MpcStatus", "ScanResult"]
+__all__ = ["ControlCore", "Known", "MpcStatus", "ScanResult"]

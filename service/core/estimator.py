@@ -16,6 +16,11 @@ where d holds the artificial disturbance states of the chosen formulation
 The Riccati equation uses the innovations model's noise: R1a = blkdiag(K Ve Kᵀ, Qd),
 R12a = [K Ve; 0], R2a = Ve.
 
+A model with measured disturbances v (feedforward, `InnovationsModel.gamma_d`) appends nv states that hold
+v: Φa gains [Γd; 0] into the plant states and I on them, Ca and Ka nothing, so every predictor and the MPC's
+free response Ψ z carry v held over the horizon; the scan sets them to the reading before `innovate`
+(`set_measured`), and a bad reading simply leaves them at the last good value.
+
 A scan splits the predictor update in two so that the MPC can sit in between:
 `innovate(y)` gives e(k) and z = Φa x̂a(k|k−1) + Ka e(k) (the prediction without
 this scan's input), `commit(z, u)` stores x̂a(k+1|k) = z + Γa u once the applied
@@ -24,7 +29,7 @@ input is known. Both work on preallocated vectors only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -70,15 +75,21 @@ class AugmentedModel:
     k: np.ndarray
     n: int
     nd: int
-    bd: np.ndarray
-    cd: np.ndarray
+    bd: np.ndarray  # (n × (nd + nv)): the artificial disturbances' and then the measured ones' (Γd)
+    cd: np.ndarray  # (r × (nd + nv)): the measured ones' columns 0
     # Steady-state covariance of the innovation e(k) = y − Ca x̂a(k|k−1) when the model fits the plant;
     # None for CMPC, whose DMC gain is no Kalman gain (its innovation is not white).
     ve: np.ndarray | None = None
+    nv: int = 0  # measured-disturbance states (last), set from the readings each scan
 
     @property
     def na(self) -> int:
-        return self.n + self.nd
+        return self.n + self.nd + self.nv
+
+    @property
+    def measured(self) -> slice:
+        """The measured-disturbance states of x̂a."""
+        return slice(self.n + self.nd, self.na)
 
 
 # Paper default for Qβ and Qη (× I); the paper used Qβ = 1e-5 I on the CSTH.
@@ -88,8 +99,21 @@ DEFAULT_Q_DISTURBANCE = 1e-4
 def innovations_predictor(model: InnovationsModel) -> AugmentedModel:
     """The innovations model's own Kalman predictor (no disturbance states): gain K."""
     empty = np.zeros((model.n, 0))
-    return AugmentedModel(None, model.phi, model.gamma, model.c, model.k, model.n, 0, empty, np.zeros((model.r, 0)),
-                          model.ve)
+    return with_measured(AugmentedModel(None, model.phi, model.gamma, model.c, model.k, model.n, 0, empty,
+                                        np.zeros((model.r, 0)), model.ve), model)
+
+
+def with_measured(aug: AugmentedModel, model: InnovationsModel) -> AugmentedModel:
+    """`aug` with the model's measured disturbances appended as held states (none: `aug` itself)."""
+    nv = model.nv
+    if not nv:
+        return aug
+    na, r = aug.na, aug.c.shape[0]
+    gd = np.vstack([model.disturbance_gain, np.zeros((aug.nd, nv))])
+    phi = np.block([[aug.phi, gd], [np.zeros((nv, na)), np.eye(nv)]])
+    return replace(aug, phi=phi, gamma=np.vstack([aug.gamma, np.zeros((nv, aug.gamma.shape[1]))]),
+                   c=np.hstack([aug.c, np.zeros((r, nv))]), k=np.vstack([aug.k, np.zeros((nv, r))]),
+                   bd=np.hstack([aug.bd, model.disturbance_gain]), cd=np.hstack([aug.cd, np.zeros((r, nv))]), nv=nv)
 
 
 def augment(
@@ -143,7 +167,7 @@ def augment(
         rho = spectral_radius(phi_a - k_a @ c_a)
         if rho >= 1.0:
             raise AugmentationError(f"{formulation.value}: augmented predictor unstable (ρ = {rho:.6g})")
-    return AugmentedModel(formulation, phi_a, gamma_a, c_a, k_a, n, nd, bd, cd, ve_a)
+    return with_measured(AugmentedModel(formulation, phi_a, gamma_a, c_a, k_a, n, nd, bd, cd, ve_a), model)
 
 
 class Predictor:
@@ -157,10 +181,14 @@ class Predictor:
         self._tmp = np.zeros(aug.na)
 
     def innovate(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """e(k) = y − Ca x̂a(k|k−1) and z = Φa x̂a + Ka e. Returned arrays are reused next scan."""
+        """e(k) = y − Ca x̂a(k|k−1) and z = Φa x̂a + Ka e. An output not measured this scan (NaN: a bad
+        reading) gives no innovation: the predictor rides on its prediction there. Returned arrays are
+        reused next scan."""
         aug = self.aug
         np.dot(aug.c, self.x, out=self._e)
         np.subtract(y, self._e, out=self._e)
+        if np.isnan(self._e).any():
+            self._e[np.isnan(self._e)] = 0.0
         np.dot(aug.phi, self.x, out=self._z)
         np.dot(aug.k, self._e, out=self._tmp)
         self._z += self._tmp
@@ -175,6 +203,15 @@ class Predictor:
         """x̂a(k+1|k) = z + Γa u, with u the input the plant actually received."""
         np.dot(self.aug.gamma, u, out=self.x)
         self.x += z
+
+    def set_measured(self, v: np.ndarray, good: np.ndarray | None = None) -> None:
+        """The measured disturbances (deviations) read this scan, before `innovate`; `good` (mask): only
+        those entries, the others held at their last good value."""
+        held = self.x[self.aug.measured]
+        if good is None:
+            held[:] = v
+        else:
+            held[good] = v[good]
 
     def correct(self, dx: np.ndarray) -> None:
         """Add a state correction (FTCS accommodation of a late-isolated fault)."""

@@ -24,6 +24,7 @@ from scipy.optimize import lsq_linear
 from apc_common.model import InnovationsModel
 from service.core.divergence import GuardConfig
 from service.core.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation
+from service.core.preview import Preview
 from service.core.qp import CondensedQp, QpInstance, QpProblem, Scaling, condense, condition
 from service.core.qpsolvers import SOLVERS, QpSolver, QpSolverName
 
@@ -320,9 +321,11 @@ class Mpc:
         return np.clip(np.nan_to_num(nxt, nan=0.0), lo, hi)
 
     def solve(
-        self, z: np.ndarray, y: np.ndarray, r: np.ndarray, u_prev: np.ndarray, d_hat: np.ndarray | None = None
+        self, z: np.ndarray, y: np.ndarray, r: np.ndarray, u_prev: np.ndarray, d_hat: np.ndarray | None = None,
+        preview: Preview | None = None,
     ) -> MpcResult:
-        """One scan: z from the predictor, measured y, setpoint r, last applied input (deviations)."""
+        """One scan: z from the predictor, measured y, setpoint r, last applied input (deviations); `preview`:
+        a setpoint trajectory or a disturbance forecast over the horizon (service.core.preview)."""
         qp, m, q = self._qp, self.m, self.q
         nm = qp.n_moves
         v = self._v
@@ -331,8 +334,10 @@ class Mpc:
         v[self._ir] = r
         v[self._iu] = u_prev
         if self._use_target:
-            v[self._ius] = self.steady_target(r, np.zeros(self.aug.nd) if d_hat is None else d_hat)
+            v[self._ius] = self.steady_target(r, np.zeros(self._g_d.shape[1]) if d_hat is None else d_hat)
         np.dot(qp.cost_map, v, out=self._f[:nm])
+        if preview is not None:  # f − 2 Θᵀ WE (Δyr − Δŷ)
+            self._f[:nm] -= 2.0 * qp.theta.T @ (self._we * preview.shift).reshape(-1)
         if self._rate_limited:  # the first move's rate row holds u_prev
             self._a_low[:m] = u_prev - self.prob.du_max
             self._a_high[:m] = u_prev + self.prob.du_max
@@ -340,6 +345,9 @@ class Mpc:
             self._a_high[self._high_rows] = self._y_high_rows - qp.psi_high @ z
         if qp.n_low:
             self._a_low[self._low_rows] = self._y_low_rows - qp.psi_low @ z
+        if preview is not None:
+            preview.move_rows(self._a_high[self._high_rows], self._a_low[self._low_rows], qp.high_outputs,
+                              qp.low_outputs)
         var, row = self._scale.var, self._scale.row
         warm = None
         if self._plan is not None and self._warm_start:
@@ -376,6 +384,11 @@ class Mpc:
         if self._plan is None:
             return (qp.psi @ z).reshape(self.prob.p, self.r)
         return (qp.psi @ z + qp.theta @ self._plan.reshape(-1)).reshape(self.prob.p, self.r)
+
+    @property
+    def plan(self) -> np.ndarray | None:
+        """The last solution's moves (q × m, true inputs, deviations), or None."""
+        return None if self._plan is None else self._plan.copy()
 
     def reset_plan(self) -> None:
         """Forget the previous plan (after manual mode: the operator's moves replaced it)."""
