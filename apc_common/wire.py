@@ -41,11 +41,14 @@ class Measurement(_Message):
     `wall_time` (Unix seconds at publication) lets a receiver check staleness. `inputs`, where the
     plant side sends them, are the read-backs of the manipulated inputs: the values its output blocks
     held over the plant step that ended at t_s (after their range clip and rate limit, before any
-    actuator fault), so a controller steps its estimator and its rate limit from what was applied."""
+    actuator fault), so a controller steps its estimator and its rate limit from what was applied.
+    `forecast`, optional: per measured disturbance, the values expected at the next samples (t_s + T,
+    t_s + 2T, …); a controller holds a disturbance at its reading beyond (and without) them."""
 
     values: Values
     wall_time: FiniteFloat | None = None
     inputs: Values | None = None
+    forecast: dict[Name, Annotated[list[FiniteFloat], Field(max_length=1000)]] | None = None
 
 
 class Truth(_Message):
@@ -68,6 +71,19 @@ class Command(_Message):
     # The sending instance of a pair (its [redundancy] instance); None: a single service. The plant
     # counts steps in which one epoch's commands came from two instances (two commanders).
     instance: Name | None = None
+
+
+class Proposal(_Message):
+    """What a controller in commissioning would command (apc/<id>/proposed, one per scan with a sample):
+    nothing of it goes to the plant. `seq`/`t_s` are those of the sample it answers."""
+
+    values: Values = Field(description="the proposed command per MV (within its limits)")
+    applied: Values | None = Field(None, description="the plant's read-backs it started from")
+    mv_targets: Values = Field(description="per MV: where the plan ends (held from the end of the control "
+                               "horizon on)")
+    cv_targets: Values = Field(description="per CV: the prediction at the end of the horizon under the plan")
+    setpoints: Values = Field(description="per CV: the setpoint in force")
+    source: Name
 
 
 class StaleCommand(BaseModel):
@@ -164,6 +180,11 @@ class Keys:
     def ops_for(self, role: str) -> str:
         """The request key of one role (service.scan.requests.Role): apc/<id>/ops/<role>."""
         return self._key("apc", self.plant_id, "ops", role)
+
+    @property
+    def proposed(self) -> str:
+        """What the controller would command, while it is commissioning (`Proposal`, one per scan)."""
+        return self._key("apc", self.plant_id, "proposed")
 
     @property
     def apc_alive(self) -> str:

@@ -14,7 +14,10 @@ Fault semantics (active for at_s ≤ t_k < at_s + duration_s; no duration_s = pe
   (its current value if there is none);
 - sensor_dropout: the measurement is absent from the sample;
 - actuator_bias: adds `magnitude` to the true input, not to the command;
-- disturbance_step: adds `magnitude` to the disturbance.
+- disturbance_step: adds `magnitude` to the disturbance;
+- local_override: the DCS takes the input back from the controller (its loop put in local or manual): its
+  output block holds `value`, or the value it had when the fault began, and ignores the commands; the
+  read-back (`Sample.commands`, Measurement.inputs) shows what it holds.
 """
 
 from __future__ import annotations
@@ -129,8 +132,14 @@ class DisturbanceStep(_Fault):
     magnitude: Finite
 
 
+class LocalOverride(_Fault):
+    kind: Literal["local_override"]
+    value: Finite | None = None  # None: the value the output block had when the fault began
+
+
 Fault = Annotated[
-    SensorBias | SensorFreeze | SensorDropout | ActuatorBias | DisturbanceStep, Field(discriminator="kind")
+    SensorBias | SensorFreeze | SensorDropout | ActuatorBias | DisturbanceStep | LocalOverride,
+    Field(discriminator="kind")
 ]
 SENSOR_FAULTS = (SensorBias, SensorFreeze, SensorDropout)
 
@@ -159,7 +168,7 @@ def check_faults(faults: list[Fault], spec: PlantSpec, duration_s: float) -> Non
     for i, f in enumerate(faults):
         if isinstance(f, SENSOR_FAULTS):
             role, names = "a measurement", spec.measurement_names
-        elif isinstance(f, ActuatorBias):
+        elif isinstance(f, ActuatorBias | LocalOverride):
             role, names = "an input", spec.input_names
         else:
             role, names = "a disturbance", spec.disturbance_names
@@ -251,6 +260,7 @@ class ScenarioPlant:
         self._true_input = self._command.copy()
         self._last_measured: dict[str, float] = {}
         self._held: dict[int, float] = {}  # freeze fault index -> held value
+        self._overrides: dict[int, float] = {}  # local_override fault index -> the input held
         self._sample = self._make_sample()
 
     @classmethod
@@ -284,6 +294,7 @@ class ScenarioPlant:
         command, limited = rate_limited(command, self._command, self._rate_limit)
         self.rate_limited += int(limited.sum())
         t = self.t_s
+        command = self._overridden(command, t)
         bias = self._offsets(ActuatorBias, self.spec.input_names, t)
         d_offset = self._offsets(DisturbanceStep, self.spec.disturbance_names, t)
         true_input, _ = clip_to_ranges(self.spec, command + bias)
@@ -308,6 +319,20 @@ class ScenarioPlant:
         if vec.shape != self._command.shape:
             raise ValueError(f"u: shape {vec.shape}, expected {self._command.shape}")
         return vec
+
+    def _overridden(self, command: np.ndarray, t: float) -> np.ndarray:
+        """`command` with the inputs the DCS holds (local_override faults active at t) at their held values."""
+        for i, f in enumerate(self.scenario.faults):
+            if not isinstance(f, LocalOverride):
+                continue
+            if not f.active(t):
+                self._overrides.pop(i, None)
+                continue
+            j = self.spec.input_names.index(f.signal)
+            held = self._overrides.setdefault(i, self._command[j] if f.value is None else f.value)
+            command = command.copy()
+            command[j] = held
+        return command
 
     def _offsets(self, kind: type[_Fault], names: tuple[str, ...], t: float) -> np.ndarray:
         out = np.zeros(len(names))

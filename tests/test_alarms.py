@@ -236,7 +236,7 @@ def run(sup: Supervisor, plant: CsthPlant, seqs: range, bias: float = 0.0, silen
     events = []
     for k in seqs:
         measured, _ = plant.measure()
-        values = dict(zip(names[:2], map(float, measured[:2]), strict=True))
+        values = dict(zip(names, map(float, measured), strict=True))
         values["temperature"] += bias
         out = sup.scan([] if silent else [encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=values))])
         events += out.events
@@ -318,11 +318,11 @@ def test_an_alarm_arising_in_manual_is_suppressed_then_annunciated_on_return_to_
 
 
 def test_the_watchdog_reaches_the_alarm_book_through_the_daemon(tmp_path):
-    from test_contract import daemon_without_bus
+    from test_contract import daemon_without_bus, operating_point
 
     d = daemon_without_bus(tmp_path)
     try:
-        y0 = dict(zip(d.model.output_names, map(float, d.model.y0), strict=True))
+        y0 = operating_point(d.model)
         d.on_stall(3.2)  # the scheduler's clock thread, while a scan holds the lock
         out = d.sup.scan([encode(Measurement(plant_id="csth", seq=0, t_s=0.0, values=y0))])
         assert [(e.alarm, e.state) for e in out.events if e.kind == "alarm_changed"] == [
@@ -340,11 +340,11 @@ def test_a_scan_that_raises_is_an_alarm_in_manual_too_and_returns_after_clean_sc
     the scan_error alarm (priority 1) active at once, in manual too (a failing scan stops the operator's outputs);
     its alarm_changed goes out with the next scan that completes, and it returns after scan_error_return_scans
     (3) scans without an error."""
-    from test_contract import daemon_without_bus
+    from test_contract import daemon_without_bus, operating_point
 
     d = daemon_without_bus(tmp_path)
     try:
-        y0 = dict(zip(d.model.output_names, map(float, d.model.y0), strict=True))
+        y0 = operating_point(d.model)
         sample = lambda k: encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=y0))  # noqa: E731
         d.sup.scan([sample(0)])
         assert json.loads(d._on_ops(b'{"op": "set_mode", "mode": "manual"}'))["accepted"]
@@ -372,7 +372,9 @@ def test_a_solver_fallback_is_an_alarm_until_the_mpc_solves_again():
     from service.core.mpc import Mpc, MpcProblem
 
     sup = make_sup()
-    y0 = dict(zip(sup.outputs, map(float, sup.model.y0), strict=True))
+    from test_contract import operating_point
+
+    y0 = operating_point(sup.model)
 
     def scan(k: int) -> list:
         out = sup.scan([encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=y0))])

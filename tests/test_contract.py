@@ -28,6 +28,12 @@ def test_the_exported_schema_is_current():
         "run: python -m service.edge.contract --write"
 
 
+def operating_point(model) -> dict[str, float]:
+    """A sample's values at the model's operating point: the outputs at y0, the measured disturbances at d0."""
+    names = model.output_names + model.disturbance_names
+    return dict(zip(names, map(float, [*model.y0, *model.disturbance_point]), strict=True))
+
+
 def daemon_without_bus(tmp_path: Path) -> Daemon:
     """The daemon with what `_open` sets up except the Zenoh session (status and ops need no bus)."""
     cfg = ServiceConfig.builtin_csth().model_copy(update={"state_dir": tmp_path})
@@ -44,7 +50,7 @@ def daemon_without_bus(tmp_path: Path) -> Daemon:
 def test_what_the_service_sends_fits_the_contract(tmp_path):
     d = daemon_without_bus(tmp_path)
     try:
-        y0 = dict(zip(d.model.output_names, map(float, d.model.y0), strict=True))
+        y0 = operating_point(d.model)
         d.sup.scan([encode(Measurement(plant_id="csth", seq=0, t_s=0.0, values=y0))])
         StatusReply.model_validate_json(d._on_status(b""))
         for request in (b'{"op": "set_mode", "mode": "manual"}', b'{"op": "set_mode", "mode": "bogus"}'):

@@ -20,6 +20,9 @@ from service.core.synthetic import csth_like
 # -- the MPC: limits and enabled outputs as vectors -------------------------------------------------
 
 
+GOOD = {"level": 12.0, "temperature": 11.0, "hot_water_flow": 7.0}  # hot_water_flow: measured
+
+
 def test_run_time_limits_are_the_exact_optimum_of_the_qp_with_those_limits():
     """Limits set at run time (inputs tightened, soft limits on both outputs that had none configured) give
     the optimum of the QP built independently with those limits, to 1e-6 by its KKT conditions, with the
@@ -106,7 +109,7 @@ def run(sup, plant, scans, start, ops=None):
         for request in (ops or {}).get(k, []):
             assert op(sup, **request)["accepted"]
         measured, _ = plant.measure()
-        values = dict(zip(names[:2], map(float, measured[:2]), strict=True))
+        values = dict(zip(names, map(float, measured), strict=True))
         out = sup.scan([encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=values))])
         u = np.array([out.command[n] for n in inputs])
         assert np.all(u >= sup.core.u_low) and np.all(u <= sup.core.u_high)
@@ -209,7 +212,7 @@ BAD_REQUESTS = [
 @pytest.mark.parametrize(("request_", "role", "reason"), BAD_REQUESTS)
 def test_bad_requests_are_refused_with_the_field_and_change_nothing(request_, role, reason):
     sup = make_sup()
-    sup.scan([encode(Measurement(plant_id="csth", seq=0, t_s=0.0, values={"level": 12.0, "temperature": 11.0}))])
+    sup.scan([encode(Measurement(plant_id="csth", seq=0, t_s=0.0, values=GOOD))])
     before = (json.dumps(sup.status()), json.dumps(sup.retained_state()))
     reply = op(sup, role, **request_)
     assert not reply["accepted"] and reason in reply["reason"], reply
@@ -305,10 +308,10 @@ def test_an_actuator_compensation_beyond_its_bound_takes_the_mv_out_held_at_its_
     beyond = EVENT.validate_python({"kind": "compensation_beyond_bound", "t_s": 9.0, "scan": 10, "step": "isolation",
                                     "location": {"type": "actuator", "signal": "steam_valve"}, "estimate": 9.0,
                                     "cumulative": 0.0, "bound": 8.0})
-    taken = sup._auto_take_out(beyond, 9.0, 10)
+    taken = sup.take_out.beyond_bound(beyond, 9.0, 10)
     assert taken.kind == "variable_taken_out" and taken.variable == "steam_valve"
     assert sup.core.u_low[1] == sup.core.u_high[1] == sup.last_command[1]
-    assert sup._auto_take_out(beyond, 9.0, 10) is None  # already out: no second event
+    assert sup.take_out.beyond_bound(beyond, 9.0, 10) is None  # already out: no second event
 
 
 def test_limits_config_errors_name_the_field():

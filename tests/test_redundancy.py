@@ -157,7 +157,7 @@ def _samples(n: int) -> list[Measurement]:
     for k in range(n):
         measured, _ = plant.measure()
         out.append(Measurement(plant_id="csth", seq=k, t_s=float(k),
-                               values=dict(zip(names[:2], map(float, measured[:2]), strict=True))))
+                               values=dict(zip(names, map(float, measured), strict=True))))
         plant.step(np.array([12.0, 12.0]), np.zeros(1))
     return out
 

@@ -19,12 +19,14 @@ from apc_common.wire import Command, Measurement, decode, encode
 from apc_common.zenoh_settings import ZenohSettings
 from service.scan.intake import MeasurementInbox
 
+GOOD = {"level": 12.0, "temperature": 11.0, "hot_water_flow": 7.0}  # hot_water_flow: measured
+
 
 def test_a_junk_flood_never_evicts_the_valid_sample():
     """The inbox holds only admitted samples: 100,000 junk payloads (other plant, bad JSON,
     wrong schema, oversized) after one valid sample leave that sample in place and are counted."""
     inbox = MeasurementInbox("csth", maxlen=16)
-    valid = encode(Measurement(plant_id="csth", seq=7, t_s=7.0, values={"level": 12.0, "temperature": 11.0}))
+    valid = encode(Measurement(plant_id="csth", seq=7, t_s=7.0, values=GOOD))
     inbox.push(valid)
     junk = [b"{", b'{"plant_id": "csth"}', valid.replace(b'"csth"', b'"other"'), b" " * 70_000]
     for i in range(100_000):

@@ -10,6 +10,7 @@ from apc_common import model as model_io
 from apc_common.wire import Measurement, encode
 from plant_emulator.csth import CsthConfig, CsthPlant
 from service.config import ServiceConfig
+from service.core.controller import Known
 from service.scan.intake import Freshness
 from service.scan.supervisor import Supervisor
 
@@ -24,10 +25,20 @@ def meas(seq, values, t_s=None, plant_id="csth"):
     return encode(Measurement(plant_id=plant_id, seq=seq, t_s=float(seq if t_s is None else t_s), values=values))
 
 
-GOOD = {"level": 12.0, "temperature": 11.0}
+# hot_water_flow: the built-in model's measured disturbance, at its operating point
+GOOD = {"level": 12.0, "temperature": 11.0, "hot_water_flow": 7.0}
+HOT_WATER = Known(disturbances=np.array([GOOD["hot_water_flow"]]))  # what the supervisor gives the core of GOOD
 
 
-def test_bad_samples_are_rejected_by_reason_and_never_give_nan(sup):
+def critical_cvs(cfg: ServiceConfig) -> ServiceConfig:
+    """`cfg` with every CV critical: a bad reading of either rejects the whole sample (as before per-CV bad data)."""
+    return cfg.model_copy(update={"bad_data": cfg.bad_data.model_validate(
+        {"cvs": {"level": {"critical": True}, "temperature": {"critical": True}}})})
+
+
+def test_bad_samples_are_rejected_by_reason_and_never_give_nan():
+    cfg = critical_cvs(ServiceConfig.builtin_csth())
+    sup = Supervisor(cfg, model_io.load(cfg.model))
     out = sup.scan([meas(5, GOOD)])
     assert out.command is not None
     payloads = [b"not json", b'{"plant_id": "csth"}', b'{"plant_id":"csth","seq":9,"t_s":1,"values":{"level":NaN}}',
@@ -44,7 +55,7 @@ def closed_loop(sup, plant, scans, start_seq=0, drop=()):
     names = plant.spec.measurement_names
     for k in range(start_seq, start_seq + scans):
         measured, _ = plant.measure()
-        payload = [] if k in drop else [meas(k, dict(zip(names[:2], map(float, measured[:2]), strict=True)))]
+        payload = [] if k in drop else [meas(k, dict(zip(names, map(float, measured), strict=True)))]
         out = sup.scan(payload)
         assert out.command is not None
         u = np.array([out.command[n] for n in plant.spec.input_names])
@@ -259,7 +270,7 @@ def feed(sup, plant, seqs, forged=None):
     modes = []
     for k in seqs:
         measured, _ = plant.measure()
-        real = meas(k, dict(zip(names[:2], map(float, measured[:2]), strict=True)))
+        real = meas(k, dict(zip(names, map(float, measured), strict=True)))
         out = sup.scan([*forged.get(k, []), real])
         u = np.array([out.command[n] for n in plant.spec.input_names])
         plant.step(u, np.zeros(1))
@@ -306,7 +317,7 @@ def test_a_sample_published_since_the_previous_scan_is_fresh_at_any_phase():
         for k in range(1, 60):
             now = k * period + rng.uniform(0, 0.3) * period  # scan start with jitter
             published = (k - 1 + phase) * period  # the sample published since the previous scan
-            values = {"level": 12.0, "temperature": 11.0}
+            values = {"level": 12.0, "temperature": 11.0, "hot_water_flow": 7.0}
             payload = encode(Measurement(plant_id="csth", seq=k, t_s=float(k), values=values, wall_time=published))
             window = Freshness.since_previous_scan(previous, now, cfg.max_sample_age_periods * period)
             s.scan([payload], window)
@@ -391,7 +402,7 @@ def test_late_samples_caught_up_together_never_move_the_command_beyond_the_rate_
     u = None
     for k in range(30):
         older = 10 <= k < 12 or 20 <= k < 23
-        u = ref.scan(y, sp, float(k), input_in_force=u if older else None).u
+        u = ref.scan(y, sp, float(k), input_in_force=u if older else None, known=HOT_WATER).u
     assert commands[-1] == dict(zip(s.inputs, map(float, u), strict=True))
     np.testing.assert_allclose(s.core.predictor.x, ref.predictor.x, rtol=0, atol=1e-12)
 
@@ -414,6 +425,7 @@ def test_the_read_back_of_the_applied_input_is_what_the_move_and_the_estimator_s
         out = s.scan([encode(sample)])
         u = np.array([out.command[n] for n in s.inputs])
         assert np.all(np.abs(u - applied) <= du + 1e-9), (k, u)
+        ref.set_measured(HOT_WATER.disturbances - s.model.disturbance_point)
         _, z = ref.innovate(y - s.model.y0)
         ref.commit(z.copy(), (u if k == 24 else applied) - s.model.u0)
     np.testing.assert_allclose(s.core.predictor.x, ref.x, rtol=0, atol=1e-9)
@@ -429,7 +441,7 @@ def run_with_temperature_bias(sup, bias, scans=450, onset=150, seed=3):
     events = []
     for k in range(scans):
         measured, _ = plant.measure()
-        values = dict(zip(names[:2], map(float, measured[:2]), strict=True))
+        values = dict(zip(names, map(float, measured), strict=True))
         if k >= onset:
             values["temperature"] += bias
         out = sup.scan([meas(k, values)])
@@ -506,10 +518,17 @@ def test_an_output_in_ma_without_a_configured_range_gets_the_namur_range():
     (broken-wire) temperature drove the steam valve fully open."""
     cfg = ServiceConfig.builtin_csth().model_copy(update={"measurement_ranges": {}})
     plain = Supervisor(cfg, model_io.load(cfg.model))
-    assert plain.ranges == {"level": (3.6, 21.0), "temperature": (3.6, 21.0)}
+    assert plain.ranges == {"level": (3.6, 21.0), "temperature": (3.6, 21.0), "hot_water_flow": (3.6, 21.0)}
     plain.scan([meas(1, GOOD)])
-    plain.scan([meas(2, {"level": 12.0, "temperature": 0.0})])
-    assert plain.counters.rejected["out_of_range"] == 1
+    out = plain.scan([meas(2, {"level": 12.0, "temperature": 0.0, "hot_water_flow": 7.0})])
+    # A bad reading of that CV alone (not critical): it rides on its prediction, the 0 mA never reaches the core.
+    assert plain.status()["readings"]["temperature"] | {"good_scans": 0} == {
+        "state": "predicted", "reason": "out_of_range", "bad_scans": 1, "good_scans": 0, "bad_readings": 1}
+    assert abs(out.result.y_compensated[1] - 11.0) < 0.5
+    critical = Supervisor(critical_cvs(cfg), plain.model)  # a critical CV: the whole sample is refused
+    critical.scan([meas(1, GOOD)])
+    critical.scan([meas(2, {"level": 12.0, "temperature": 0.0, "hot_water_flow": 7.0})])
+    assert critical.counters.rejected["out_of_range"] == 1
 
 
 def test_a_tampered_retained_state_is_refused(sup):

@@ -19,7 +19,7 @@ import math
 import os
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
@@ -29,9 +29,11 @@ from apc_common.zenoh_settings import ZenohSettings, zenoh_from_environment
 from service.config.paths import shipped_model_path
 from service.config.sections import (
     AlarmsConfig,
+    BadDataSection,
     EventLogSettings,
     FallbackPolicy,
     LimitsSection,
+    ReadbackSection,
     RedundancySettings,
     RerunSettings,
 )
@@ -88,6 +90,13 @@ class ServiceConfig(BaseModel):
                                  "suppression (docs/alarms.md)")
     limits: LimitsSection = Field(default_factory=LimitsSection)
     redundancy: RedundancySettings = Field(default_factory=RedundancySettings)  # a hot-standby pair
+    bad_data: BadDataSection = Field(default_factory=BadDataSection, description="per CV and measured "
+                                     "disturbance: a bad reading rides on the prediction, then is taken out")
+    readback: ReadbackSection = Field(default_factory=ReadbackSection, description="MVs whose read-back "
+                                      "departs from the command are taken out of service")
+    start_mode: Literal["auto", "commissioning"] = Field(
+        "auto", description="the mode of a start without retained state; commissioning: propose only, "
+        "command nothing (a restart resumes the retained mode)")
     # Where the config came from, for error messages ("the built-in configuration" or the file).
     _source: str = PrivateAttr("the built-in configuration")
 
@@ -115,8 +124,13 @@ class ServiceConfig(BaseModel):
 # No FTCS settling: the shipped model's operating point is the emulator's initial steady state,
 # so there is nothing to settle, and the service stays scan for scan the lock-step simulator's run.
 NAMUR_NE43_MA = (3.6, 21.0)
-BUILTIN_CSTH: dict[str, Any] = {"measurement_ranges": {"level": NAMUR_NE43_MA, "temperature": NAMUR_NE43_MA},
-                                "ftcs": FtcsConfig.csth().model_dump() | {"settle_scans": 0}}
+# The read-back watch: the emulator's output blocks apply each command within its step (a read-back is the
+# command, or the one before when a command came late), so a read-back 0.05 mA off both for 5 scans in a
+# row is an MV the plant no longer takes from the controller (the MPC's moves when it needs one are larger).
+BUILTIN_CSTH: dict[str, Any] = {"measurement_ranges": {"level": NAMUR_NE43_MA, "temperature": NAMUR_NE43_MA,
+                                                       "hot_water_flow": NAMUR_NE43_MA},
+                                "ftcs": FtcsConfig.csth().model_dump() | {"settle_scans": 0},
+                                "readback": {"tolerance": {"level_setpoint": 0.05, "steam_valve": 0.05}}}
 
 # What a config file must say itself (section, field, why).
 REQUIRED_IN_FILE: tuple[tuple[str | None, str, str], ...] = (
@@ -169,11 +183,13 @@ def field_path(source: str | Path, section: str | None, name: str) -> str:
 
 
 def measurement_ranges(config: ServiceConfig, model: InnovationsModel) -> dict[str, tuple[float, float]]:
-    """Each output's valid range: the configured one; else, for an output in mA (a 4–20 mA loop), the
-    NAMUR NE 43 range (below 3.6 or above 21 mA is a failure signal: a broken wire, a short); else none."""
-    units = model.output_units or ("",) * model.r
+    """Each output's and measured disturbance's valid range: the configured one; else, for one in mA (a
+    4–20 mA loop), the NAMUR NE 43 range (below 3.6 or above 21 mA is a failure signal: a broken wire, a
+    short); else none."""
+    names = model.output_names + model.disturbance_names
+    units = (model.output_units or ("",) * model.r) + (model.disturbance_units or ("",) * model.nv)
     default = {n: NAMUR_NE43_MA if unit == "mA" else (-math.inf, math.inf)
-               for n, unit in zip(model.output_names, units, strict=True)}
-    return {n: config.measurement_ranges.get(n, default[n]) for n in model.output_names}
+               for n, unit in zip(names, units, strict=True)}
+    return {n: config.measurement_ranges.get(n, default[n]) for n in names}
 
 

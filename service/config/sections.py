@@ -63,6 +63,52 @@ class LimitsSection(BaseModel):
 
 
 
+class CvDataPolicy(BaseModel):
+    """`[bad_data.cvs.<name>]`: one CV's handling of bad readings (unset fields: `[bad_data]`'s)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    critical: bool = Field(False, description="a bad reading of this CV makes the whole sample invalid (the "
+                           "controller falls back after [fallback] after_scans such scans), as for every CV "
+                           "before per-variable bad data")
+    bad_scans_allowed: int | None = Field(None, ge=0)
+    good_scans: int | None = Field(None, ge=1)
+
+
+class BadDataSection(BaseModel):
+    """`[bad_data]`: a reading that is missing, non-finite, outside its range or a NAMUR failure signal.
+    A CV rides on its prediction for `bad_scans_allowed` scans, then is taken out of the controller
+    (`variable_taken_out`, an alarm) until `good_scans` good readings in a row bring it back
+    (`variable_restored`); a measured disturbance is held at its last good reading at once
+    (`feedforward_held`, an alarm) until `good_scans` good ones (`feedforward_resumed`)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    bad_scans_allowed: int = Field(5, ge=0, description="scans a CV without a good reading stays in the "
+                                   "controller on its prediction")
+    good_scans: int = Field(10, ge=1, description="good readings in a row before a CV or disturbance is back")
+    cvs: dict[str, CvDataPolicy] = Field(default_factory=dict, description="per CV")
+
+    def policy(self, name: str) -> tuple[bool, int, int]:
+        """(critical, bad_scans_allowed, good_scans) of one CV."""
+        cv = self.cvs.get(name, CvDataPolicy())
+        allowed = self.bad_scans_allowed if cv.bad_scans_allowed is None else cv.bad_scans_allowed
+        return cv.critical, allowed, self.good_scans if cv.good_scans is None else cv.good_scans
+
+
+class ReadbackSection(BaseModel):
+    """`[readback]`: an MV whose read-back (Measurement.inputs) departs from the command by more than its
+    tolerance for `mismatch_scans` scans in a row in auto (the DCS took it back, or stopped applying it) is
+    taken out of service, held, with an alarm (`readback_mismatch`). Only the MVs named are checked."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    tolerance: dict[str, Annotated[float, Field(gt=0)]] = Field(
+        default_factory=dict, description="per MV, engineering units: above the plant's own rate limit per "
+        "scan (its output block follows the command within a scan)")
+    mismatch_scans: int = Field(5, ge=1, description="scans in a row beyond the tolerance")
+
+
 AlarmPriority = Literal[1, 2, 3]
 
 

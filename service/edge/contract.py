@@ -1,7 +1,7 @@
 """The message contract, in one place: every message on every key expression, as pydantic models.
 
 The models themselves live with their owners and are gathered here — `apc_common.wire`
-(Measurement, Truth, Command), `service.scan.events` (every event kind, the FTCS's and the
+(Measurement, Truth, Command, Proposal), `service.scan.events` (every event kind, the FTCS's and the
 service's), `service.scan.requests` (the operator requests), `service.scan.status` (`StatusReply`,
 apc/<id>/status) — and the request's reply is defined here: `OpReply` (apc/<id>/ops). `KEYS` says which message
 travels on which key and who publishes it. `schema()` is the JSON Schema of all of them;
@@ -18,7 +18,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
-from apc_common.wire import Command, Measurement, StaleCommand, Truth
+from apc_common.wire import Command, Measurement, Proposal, StaleCommand, Truth
 from service.scan.events import EVENT, Level
 from service.scan.requests import OpRequest
 from service.scan.retained import Replica
@@ -64,6 +64,8 @@ KEYS: dict[str, tuple[str, str, str]] = {
     "apc/<id>/ops/<role>": ("OperatorRequest → OpReply", "service", "queryable: request → reply; one key per "
                             "role (operator, engineer), the router's access control decides who may send"),
     "apc/<id>/alive": ("—", "service", "liveliness token"),
+    "apc/<id>/proposed": ("Proposal", "service", "put, every scan with a sample while in commissioning (the "
+                          "plant gets no command then)"),
     "apc/<id>/primary/<instance>": ("—", "a pair's primary", "liveliness token while it is primary"),
     "apc/<id>/retained": ("Replica", "a pair's primary", "put, after each write of its state or events"),
     "apc/<id>/standby/status": ("StatusReply", "a pair's standby", "queryable: empty query → reply"),
@@ -81,6 +83,7 @@ MESSAGES: dict[str, TypeAdapter[Any]] = {
     "Event": EVENT, "EventRecord": TypeAdapter(EventRecord), "OperatorRequest": OperatorRequest,
     "OpReply": TypeAdapter(OpReply), "StatusReply": TypeAdapter(StatusReply),
     "Replica": TypeAdapter(Replica), "StaleCommand": TypeAdapter(StaleCommand),
+    "Proposal": TypeAdapter(Proposal),
 }
 
 

@@ -136,12 +136,14 @@ class Controller:
     def attach(self, bus: Scope) -> None:
         """Declare this controller's keys on `bus` and start its writer and trace sink."""
         self.bus = bus
-        self.meas_inbox = MeasurementInbox(self.config.plant_id, 16, self.sup.outputs, self.sup.ranges)
+        self.meas_inbox = MeasurementInbox(self.config.plant_id, 16, self.sup.outputs, self.sup.ranges,
+                                           self.sup.readings.critical)
         self.bus.on_payload(self.keys.meas, self.meas_inbox.push)
         # The ground truth and the trace are for the operator view: none without a trace sink.
         self.traced = self.config.rerun is not None
         self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else Inbox(1)
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
+        self.proposed_pub = self.bus.publisher(self.keys.proposed)  # commissioning: instead of commands
         self.events_pub = self.bus.publisher(self.keys.events)
         self.writer = StateWriter(self.store, self.log, lambda rec: self.events_pub.put(json.dumps(rec).encode()),
                                   replicate=self.pairing.replicate)
@@ -267,6 +269,8 @@ class Controller:
                 self.cmd_pub.put(encode(Command(plant_id=self.config.plant_id, seq=seq, t_s=t_s,
                                                 values=out.command, source="apc",
                                                 epoch=self.pairing.epoch, instance=self.pairing.instance)))
+            if out.proposal is not None and self.pairing.may_command():
+                self.proposed_pub.put(encode(out.proposal))
             # The state goes out every scan (so a restart resumes from this scan's command, no
             # bump); fsynced when it changed or every `retain_every_scans`.
             durable = out.retain or self.sup.counters.scans % self.config.retain_every_scans == 0

@@ -107,6 +107,22 @@ SOURCES: dict[str, AlarmSource] = {s.name: s for s in (
         "variable_taken_out", 2, "the controller keeps running on the other variables: act soon",
         "{subject} taken out automatically",
         raised_by={"variable_taken_out": lambda ev: (ev.variable, f"{ev.variable} taken out: {ev.reason}")},
+        returned_by={"op_applied": _put_back,
+                     "variable_restored": lambda ev: (ev.variable, f"{ev.variable} back in: {ev.reason}")},
+        subject="variable"),
+    AlarmSource(
+        "feedforward_held", 2, "the controller keeps running without that disturbance's feedforward: act soon",
+        "{subject}'s feedforward off (reading held)",
+        raised_by={"feedforward_held": lambda ev: (ev.variable, f"{ev.variable} held at {ev.held:.4g}: {ev.reason}")},
+        returned_by={"feedforward_resumed": lambda ev: (ev.variable, f"{ev.variable} read again after "
+                                                                     f"{ev.healthy_scans} good readings")},
+        subject="variable"),
+    AlarmSource(
+        "readback_mismatch", 2, "the plant no longer takes that MV from the controller (the DCS took it back): "
+        "it is held out of service; act soon", "{subject}'s read-back departs from its command",
+        raised_by={"readback_mismatch": lambda ev: (ev.variable, f"{ev.variable} read back {ev.readback:.4g} "
+                                                                 f"against the command {ev.command:.4g} for "
+                                                                 f"{ev.scans} scans: out of service, held")},
         returned_by={"op_applied": _put_back}, subject="variable"),
     AlarmSource(
         "estimator_diverged", 1, "the divergence guard replaced the controller or holds the command: act now",

@@ -21,7 +21,8 @@ def bounded_ftcs(config: ServiceConfig, model: InnovationsModel) -> FtcsSection:
     qp = MpcProblem.from_config(config.controller, model)
     limits = dict(zip(model.input_names, zip(qp.u_low + model.u0, qp.u_high + model.u0, strict=True), strict=True))
     # An output without a finite range gets no default bound (default_compensation_bounds skips it).
-    bounds = default_compensation_bounds(measurement_ranges(config, model), limits) | config.ftcs.compensation_bounds
+    ranges = {n: r for n, r in measurement_ranges(config, model).items() if n in model.output_names}  # sensors
+    bounds = default_compensation_bounds(ranges, limits) | config.ftcs.compensation_bounds
     return config.ftcs.model_validate(config.ftcs.model_dump() | {"compensation_bounds": bounds})
 
 

@@ -55,7 +55,7 @@ def _signals_and_sizes(cfg: ServiceConfig, model: InnovationsModel, f: Findings)
     """Every signal name the configuration uses is the model's, every vector has the model's size."""
     outputs, inputs = list(model.output_names), list(model.input_names)
     f.known("setpoints", "", cfg.setpoints, outputs, "output")
-    f.known("measurement_ranges", "", cfg.measurement_ranges, outputs, "output")
+    f.known("measurement_ranges", "", cfg.measurement_ranges, outputs + list(model.disturbance_names), "output")
     f.known("fallback", "safe_outputs", cfg.fallback.safe_outputs, inputs, "input")
     sized = {"output": (outputs, ("we", "setpoint_filter", "y_low", "y_high")),
              "input": (inputs, ("wu", "ws", "u_low", "u_high", "du_max"))}
@@ -125,8 +125,14 @@ def _inputs(cfg: ServiceConfig, model: InnovationsModel, f: Findings) -> None:
                    f"of {name!r}: its limits ramp at {du_max:g} per scan")
 
 
+def _readings(cfg: ServiceConfig, model: InnovationsModel, f: Findings) -> None:
+    """[bad_data] names CVs, [readback] MVs of the model."""
+    f.known("bad_data", "cvs", cfg.bad_data.cvs, list(model.output_names), "output")
+    f.known("readback", "tolerance", cfg.readback.tolerance, list(model.input_names), "input")
+
+
 # The checks, in two stages: the names and sizes first (the value checks index by them).
-STRUCTURE_CHECKS = (_signals_and_sizes,)
+STRUCTURE_CHECKS = (_signals_and_sizes, _readings)
 VALUE_CHECKS = (_policies, _outputs, _inputs)
 
 

@@ -151,13 +151,55 @@ class AlarmChanged(_ServiceEvent):
 
 
 class VariableTakenOut(_ServiceEvent):
-    """The service took a CV out of the controller or an MV out of service by itself
-    (`[limits] auto_take_out`); an operator puts it back with set_cv / set_mv."""
+    """The service took a CV out of the controller or an MV out of service by itself: `[limits]
+    auto_take_out` (an operator puts it back with set_cv / set_mv), or a CV without a good reading for
+    more than `[bad_data] bad_scans_allowed` scans (back by itself: `variable_restored`)."""
 
     kind: Literal["variable_taken_out"] = "variable_taken_out"
     level: Literal["WARN"] = "WARN"
     variable: str
     reason: str
+
+
+class VariableRestored(_ServiceEvent):
+    """A CV taken out for bad readings is back in the controller after `[bad_data] good_scans` good ones."""
+
+    kind: Literal["variable_restored"] = "variable_restored"
+    level: Literal["INFO"] = "INFO"
+    variable: str
+    reason: str
+
+
+class FeedforwardHeld(_ServiceEvent):
+    """A measured disturbance without a good reading: its feedforward is off, the last good value held."""
+
+    kind: Literal["feedforward_held"] = "feedforward_held"
+    level: Literal["WARN"] = "WARN"
+    variable: str
+    held: float = Field(description="the last good reading, held in the model")
+    reason: str
+
+
+class FeedforwardResumed(_ServiceEvent):
+    """A measured disturbance held for bad readings is read again after `[bad_data] good_scans` good ones."""
+
+    kind: Literal["feedforward_resumed"] = "feedforward_resumed"
+    level: Literal["INFO"] = "INFO"
+    variable: str
+    healthy_scans: int
+
+
+class ReadbackMismatch(_ServiceEvent):
+    """An MV whose read-back departed from the command beyond `[readback] tolerance` for `mismatch_scans`
+    scans in auto (the DCS took it back): out of service, held; an operator puts it back with set_mv."""
+
+    kind: Literal["readback_mismatch"] = "readback_mismatch"
+    level: Literal["WARN"] = "WARN"
+    variable: str
+    command: float
+    readback: float
+    tolerance: float
+    scans: int
 
 
 class RoleChanged(_ServiceEvent):
@@ -197,7 +239,8 @@ class ClockSkew(_ServiceEvent):
 FtcsEvent = get_args(ftcs.FtcsEvent)[0]  # the FTCS's own union of its event models
 ServiceEvent = FallbackEntered | FallbackLeft | SolverFallback | CommandRejected | OpApplied | OpRejected \
     | ModeChanged | WatchdogStall | ScanError | Restarted | AlarmChanged | VariableTakenOut | RoleChanged \
-    | StandbyUnsynced | ClockSkew | EstimatorDiverged
+    | StandbyUnsynced | ClockSkew | EstimatorDiverged | VariableRestored | FeedforwardHeld | FeedforwardResumed \
+    | ReadbackMismatch
 Event = Annotated[FtcsEvent | ServiceEvent, Field(discriminator="kind")]
 EVENT: TypeAdapter[Any] = TypeAdapter(Event)
 

@@ -1,5 +1,8 @@
 """What a measurement must be to be used: admission on arrival (and the inbox that holds only
-admitted samples), freshness. (Each output's range is `config.measurement_ranges`.)
+admitted samples), freshness, and which of its readings are bad. (Each output's range is
+`config.measurement_ranges`.) A bad reading of a CV (missing, non-finite, outside its range: a NAMUR failure
+signal) makes the sample unusable only when that CV is critical or no CV has a good one; otherwise the CV
+rides on its prediction (service.scan.health).
 
 Pure functions of a sample and the configuration; `Supervisor` checks sequence and plant time on
 top (it holds the stream's state), the daemon admits on Zenoh's callback thread with `admit`.
@@ -7,7 +10,9 @@ top (it holds the stream's state), the daemon admits on Zenoh's callback thread 
 
 from __future__ import annotations
 
+import json
 import math
+import re
 import threading
 from collections import Counter
 from collections.abc import Mapping, Sequence
@@ -16,34 +21,78 @@ from dataclasses import dataclass
 from apc_common.dropqueue import DropOldestQueue
 from apc_common.wire import Measurement, WireError, decode
 
+_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
-def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]]) -> str | None:
-    """Why a sample cannot be used ("missing_signal", "out_of_range"), or None: every controlled
-    output present and within its transmitter range."""
-    values = msg.values
-    if any(n not in values for n in outputs):
-        return "missing_signal"
-    for n in outputs:
-        lo, hi = ranges.get(n, (-math.inf, math.inf))
-        if not lo <= values[n] <= hi:
-            return "out_of_range"
-    return None
+
+def reading_problems(values: Mapping[str, float], names: Sequence[str],
+                     ranges: Mapping[str, tuple[float, float]]) -> dict[str, str]:
+    """Each of `names` whose reading is bad, with why: "missing_signal", "non_finite", "out_of_range"."""
+    out = {}
+    for n in names:
+        v = values.get(n)
+        if v is None:
+            out[n] = "missing_signal"
+        elif not math.isfinite(v):
+            out[n] = "non_finite"
+        else:
+            lo, hi = ranges.get(n, (-math.inf, math.inf))
+            if not lo <= v <= hi:
+                out[n] = "out_of_range"
+    return out
+
+
+def signal_problem(msg: Measurement, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]],
+                   critical: Sequence[str] | None = None) -> str | None:
+    """Why a sample cannot be used: a critical CV's reading is bad, or no CV has a good one (the reason of
+    the first such reading); None otherwise. `critical` None: every CV is (one bad reading rejects it)."""
+    problems = reading_problems(msg.values, outputs, ranges)
+    if not problems:
+        return None
+    critical = outputs if critical is None else critical
+    first = next((n for n in outputs if n in problems and n in critical), None)
+    if first is None and len(problems) == len(outputs):
+        first = outputs[0]
+    return None if first is None else problems[first]
+
+
+def decode_measurement(payload: bytes) -> Measurement:
+    """`decode(Measurement, payload)`, except that a non-finite reading in `values` (NaN, ±Infinity: a
+    transmitter's bad value) is kept as a bad reading of that variable instead of refusing the sample;
+    anything else non-finite is refused as before (WireError "non_finite")."""
+    try:
+        return decode(Measurement, payload)
+    except WireError as err:
+        if err.reason != "non_finite":
+            raise
+        try:
+            data = json.loads(bytes(payload))
+        except ValueError:
+            raise err from None
+        values = data.get("values") if isinstance(data, dict) else None
+        bad = {k: v for k, v in values.items() if isinstance(v, float) and not math.isfinite(v)} \
+            if isinstance(values, dict) else {}
+        if not bad or not all(_NAME.match(k) for k in bad):
+            raise err from None
+        rest = {k: v for k, v in values.items() if k not in bad}
+        msg = decode(Measurement, json.dumps(data | {"values": rest}).encode())
+        return msg.model_copy(update={"values": rest | bad})
 
 
 def admit(payload: bytes, plant_id: str, outputs: Sequence[str] = (),
-          ranges: Mapping[str, tuple[float, float]] | None = None) -> Measurement | str:
+          ranges: Mapping[str, tuple[float, float]] | None = None,
+          critical: Sequence[str] | None = None) -> Measurement | str:
     """What may enter the measurement inbox (checked on Zenoh's callback thread, before any
-    queue): a payload of bounded size that is a well-formed `Measurement` of this plant, with
-    every one of `outputs` present and within `ranges`. A sample that could never be used must
-    not take a place a usable one needs. Returns the sample or the reason it was refused (a
-    `WireError` reason, "plant_id", "missing_signal" or "out_of_range")."""
+    queue): a payload of bounded size that is a well-formed `Measurement` of this plant, usable
+    (`signal_problem` with `critical`). A sample that could never be used must not take a place a usable
+    one needs. Returns the sample or the reason it was refused (a `WireError` reason, "plant_id",
+    "missing_signal", "non_finite" or "out_of_range")."""
     try:
-        msg = decode(Measurement, payload)
+        msg = decode_measurement(payload)
     except WireError as err:
         return err.reason
     if msg.plant_id != plant_id:
         return "plant_id"
-    return signal_problem(msg, outputs, ranges or {}) or msg
+    return signal_problem(msg, outputs, ranges or {}, critical) or msg
 
 
 @dataclass(frozen=True)
@@ -72,14 +121,16 @@ class MeasurementInbox:
     profile's access control, docs/security.md.)"""
 
     def __init__(self, plant_id: str, maxlen: int, outputs: Sequence[str] = (),
-                 ranges: Mapping[str, tuple[float, float]] | None = None) -> None:
+                 ranges: Mapping[str, tuple[float, float]] | None = None,
+                 critical: Sequence[str] | None = None) -> None:
         self.plant_id, self.outputs, self.ranges = plant_id, tuple(outputs), dict(ranges or {})
+        self.critical = None if critical is None else tuple(critical)
         self._queue: DropOldestQueue[Measurement] = DropOldestQueue(maxlen)
         self._lock = threading.Lock()
         self._refused: Counter[str] = Counter()
 
     def push(self, payload: bytes) -> None:
-        admitted = admit(payload, self.plant_id, self.outputs, self.ranges)
+        admitted = admit(payload, self.plant_id, self.outputs, self.ranges, self.critical)
         if isinstance(admitted, str):
             with self._lock:
                 self._refused[admitted] += 1

@@ -1,19 +1,26 @@
 """The mode arbiter: the one writer of a controller's mode, and what each mode commands without a plan.
 
 Modes: "auto" (the MPC), "manual" (the operator's outputs, published with or without a sample; the
-estimator keeps tracking the applied input so that the return to auto is bumpless) and "fallback"
+estimator keeps tracking the applied input so that the return to auto is bumpless), "fallback"
 (measurements missing or invalid for `[fallback] after_scans` scans: hold the last command or, while
-they stay missing, ramp to the safe outputs). Every change goes through one request, with its
-preconditions:
+they stay missing, ramp to the safe outputs) and "commissioning" (the controller estimates, optimises and
+publishes its proposal on apc/<id>/proposed every scan, and nothing on plant/<id>/cmd: the DCS keeps its
+own outputs, which the predictor runs on through their read-backs, so the switch to auto is bumpless from
+them). Every change goes through one request, with its preconditions:
 
 - data health, each scan: auto → fallback once a command was published and `after_scans` scans had no
   valid sample (fallback_entered); fallback → auto with `recover = "auto"` after `recover_after_scans`
   good scans (fallback_left, or mode_changed if that fallback was never announced);
 - an operator: → manual at any time; → auto only while the data are healthy (no fallback's worth of
-  bad scans, none since a fallback) (mode_changed);
+  bad scans, none since a fallback) (mode_changed); → commissioning only while the plant sends every MV's
+  read-back (Measurement.inputs: without them the predictor would take its proposals as applied)
+  (mode_changed);
+- data health in commissioning: no transition (nothing is commanded, so there is nothing to fall back
+  from); the counts go on, so auto is refused while the data are not healthy;
 - the divergence guard: → manual, its hold (mode_changed);
-- a restart: → manual or fallback, no event now (`restarted` says it); the fallback is announced if it
-  lasts: silence for `after_scans`, or `recover = "operator"` (fallback_entered);
+- a start without retained state: `start_mode` (auto, or commissioning: a new controller proposes first);
+- a restart: → manual, commissioning (what it was) or fallback, no event now (`restarted` says it); the
+  fallback is announced if it lasts: silence for `after_scans`, or `recover = "operator"` (fallback_entered);
 - a standby's cold takeover: auto → fallback, as a restart: no command from a state this old
   (fallback_entered);
 - a standby following its primary: the primary's mode, no event (the primary's log has them).
@@ -31,7 +38,7 @@ import numpy as np
 from service.config.sections import FallbackPolicy
 from service.scan.events import FallbackEntered, FallbackLeft, ModeChanged
 
-Mode = Literal["auto", "manual", "fallback"]
+Mode = Literal["auto", "manual", "fallback", "commissioning"]
 
 
 class Transition(NamedTuple):
@@ -46,9 +53,9 @@ class Transition(NamedTuple):
 class ModeArbiter:
     """The mode and the counts of bad and good scans in a row it decides on (no I/O, times passed in)."""
 
-    def __init__(self, policy: FallbackPolicy) -> None:
+    def __init__(self, policy: FallbackPolicy, start: Mode = "auto") -> None:
         self.policy = policy
-        self._mode: Mode = "auto"
+        self._mode: Mode = start
         self.bad_scans = 0  # scans in a row without a valid sample
         self.good_scans = 0  # scans in a row with one
         self._announced = False  # the fallback in force was announced (fallback_entered)
@@ -75,6 +82,8 @@ class ModeArbiter:
             self.bad_scans, self.good_scans = self.bad_scans + 1, 0
         fb = self.policy
         self._restart_pending &= self._mode == "fallback"  # left since the restart: nothing to announce
+        if self._mode == "commissioning":  # nothing commanded: nothing to fall back from
+            return Transition([])
         if self._mode == "auto" and has_command and self.silent:
             return Transition([self._enter(f"measurements missing or invalid for {self.bad_scans} scans", t_s, scan)],
                               entered=True)
@@ -96,13 +105,17 @@ class ModeArbiter:
 
     # -- requests ----------------------------------------------------------------------------------
 
-    def operator(self, target: Mode, t_s: float, scan: int) -> list[ModeChanged]:
-        """An operator's set_mode (auto or manual). Auto is refused (ValueError, nothing changed) while the
-        data are not healthy, in any mode (it would only fall back again on the next silent scan); manual,
-        operator control, needs no measurement."""
+    def operator(self, target: Mode, t_s: float, scan: int, readbacks: bool = True) -> list[ModeChanged]:
+        """An operator's set_mode (auto, manual or commissioning). Auto is refused (ValueError, nothing
+        changed) while the data are not healthy, in any mode (it would only fall back again on the next
+        silent scan); commissioning without the plant's read-backs (`readbacks`: the last sample had every
+        MV's); manual, operator control, needs no measurement."""
         if target == "auto" and (self.silent or (self._mode == "fallback" and self.bad_scans > 0)):
             raise ValueError(f"mode: measurements are not healthy yet ({self.bad_scans} scans without a valid "
                              f"sample); staying in {self._mode}")
+        if target == "commissioning" and not readbacks:
+            raise ValueError("mode: commissioning needs the plant's read-back of every MV (Measurement.inputs) "
+                             f"in its samples, which the last one lacks; staying in {self._mode}")
         previous, self._mode = self._mode, target
         self._restart_pending = self._announced = False
         return [] if previous == target else [ModeChanged(t_s=t_s, scan=scan, previous=previous, mode=target)]
@@ -113,8 +126,9 @@ class ModeArbiter:
         return ModeChanged(t_s=t_s, scan=scan, previous=previous, mode="manual")
 
     def restored(self, mode: Mode) -> None:
-        """A restart: manual stays manual; anything else resumes in fallback (no fresh data yet)."""
-        self._mode = "manual" if mode == "manual" else "fallback"
+        """A restart: manual stays manual, commissioning commissioning (it commands nothing); anything else
+        resumes in fallback (no fresh data yet)."""
+        self._mode = mode if mode in ("manual", "commissioning") else "fallback"
         self._restart_pending, self._announced = self._mode == "fallback", False
 
     def followed(self, mode: Mode) -> None:

@@ -25,6 +25,7 @@ from service.scan.requests import (
     SetMv,
     SetSetpoint,
 )
+from service.scan.setpoints import SetpointChange
 
 if TYPE_CHECKING:
     from service.scan.supervisor import Supervisor
@@ -70,8 +71,16 @@ class Operations:
         hi = min(sup.ranges[req.signal][1], sup.limits.target_high[i], role_high)
         if not lo <= req.value <= hi:
             raise ValueError(f"value: {req.value} outside [{lo:g}, {hi:g}] for {req.signal} ({role})")
-        sup.setpoints[i] = req.value
-        return f"setpoint {req.signal} = {req.value}", []
+        if req.at_t_s is None and req.rate is None:
+            sup.schedule.changes.pop(i, None)  # at once: a change under way is replaced
+            sup.setpoints[i] = req.value
+            return f"setpoint {req.signal} = {req.value}", []
+        if req.at_t_s is not None and req.at_t_s < t_s:
+            raise ValueError(f"at_t_s: {req.at_t_s} is before the plant time now ({t_s:g} s)")
+        start = t_s if req.at_t_s is None else req.at_t_s
+        sup.schedule.changes[i] = SetpointChange(req.value, start, req.rate, float(sup.setpoints[i]))
+        how = "in steps" if req.rate is None else f"at {req.rate:g}/s"
+        return f"setpoint {req.signal} -> {req.value} from {start:g} s ({how})", []
 
     def set_mode(self, req: SetMode, role: Role, t_s: float, scan: int) -> tuple[str, list[Any]]:
         sup = self.sup
@@ -80,7 +89,8 @@ class Operations:
         elif req.outputs:
             raise ValueError("outputs: only with mode 'manual'")
         previous = sup.mode
-        events = sup.modes.operator(req.mode, t_s, scan)  # raises while the data are not healthy (auto)
+        # raises while the data are not healthy (auto), or without the plant's read-backs (commissioning)
+        events = sup.modes.operator(req.mode, t_s, scan, readbacks=sup.last_readback is not None)
         if req.mode == "manual":
             sup.manual_outputs = outputs
         # An operator's mode ends the divergence guard's hold; auto also re-arms the guard.

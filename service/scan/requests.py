@@ -38,14 +38,19 @@ StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
 
 class SetSetpoint(_Op):
+    """A CV's setpoint: at once, or from plant time `at_t_s` on, stepped or ramped at `rate` (units per
+    second) from the setpoint in force; the MPC sees a scheduled or ramped change over its horizon."""
+
     op: Literal["set_setpoint"]
     signal: Name
     value: StrictFinite
+    at_t_s: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)] | None = None
+    rate: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)] | None = None
 
 
 class SetMode(_Op):
     op: Literal["set_mode"]
-    mode: Literal["auto", "manual"]
+    mode: Literal["auto", "manual", "commissioning"]
     outputs: Annotated[dict[Name, StrictFinite], Field(max_length=64)] | None = None
 
 
@@ -167,7 +172,7 @@ def name_value(text: str) -> tuple[str, float]:
 
 
 def _mode_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("target_mode", choices=("auto", "manual"), metavar="auto|manual")
+    p.add_argument("target_mode", choices=("auto", "manual", "commissioning"), metavar="auto|manual|commissioning")
     p.add_argument("--output", action="append", type=name_value, default=[], metavar="NAME=VALUE",
                    help="manual output of an input (repeatable; with manual only)")
 
@@ -218,6 +223,13 @@ def _alarm_request(args: argparse.Namespace) -> dict[str, Any] | None:
 def _setpoint_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("name")
     p.add_argument("value", type=finite_float)
+    p.add_argument("--at", dest="at_t_s", type=finite_float, help="plant time (s) the change begins at")
+    p.add_argument("--rate", type=finite_float, help="ramp at this many units per second (default: a step)")
+
+
+def _setpoint_request(args: argparse.Namespace) -> dict[str, Any]:
+    timing = {k: v for k, v in (("at_t_s", args.at_t_s), ("rate", args.rate)) if v is not None}
+    return {"op": "set_setpoint", "signal": args.name, "value": args.value} | timing
 
 
 _ALARMS = Console("alarms", "alarms: list, ack ID, shelve ID --for S --reason TEXT, unshelve ID", _alarm_arguments,
@@ -227,10 +239,11 @@ _ALARMS = Console("alarms", "alarms: list, ack ID, shelve ID --for S --reason TE
 # within the engineering bounds (the role is checked again by the operation).
 REQUESTS: dict[str, RequestKind] = {
     "set_setpoint": RequestKind(SetSetpoint, "operator", "set_setpoint", Console(
-        "set-setpoint", "set_setpoint: the setpoint of a controlled output", _setpoint_arguments,
-        lambda a: {"op": "set_setpoint", "signal": a.name, "value": a.value})),
+        "set-setpoint", "set_setpoint: the setpoint of a controlled output, at once or scheduled (--at) or "
+        "ramped (--rate)", _setpoint_arguments, _setpoint_request)),
     "set_mode": RequestKind(SetMode, "operator", "set_mode", Console(
-        "mode", "set_mode: auto, or manual (optionally with the outputs per input)", _mode_arguments, _mode_request)),
+        "mode", "set_mode: auto, manual (optionally with the outputs per input), or commissioning (propose only)",
+        _mode_arguments, _mode_request)),
     "set_ftcs": RequestKind(SetFtcs, "engineer", "set_ftcs", Console(
         "ftcs", "set_ftcs: FTCS on or off (engineer)", lambda p: p.add_argument("state", choices=("on", "off")),
         lambda a: {"op": "set_ftcs", "enabled": a.state == "on"})),

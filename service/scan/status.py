@@ -24,17 +24,34 @@ class RedundancyStatus(BaseModel):
     instance: str
 
 
+class ReadingStatus(BaseModel):
+    """The health of one CV's or measured disturbance's readings (service.scan.health)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    state: Literal["good", "predicted", "held", "out", "returning"] = Field(
+        description="good; predicted: a CV on its prediction (bad readings, still in the controller); held: a "
+        "disturbance at its last good reading (feedforward off); out: a CV taken out; returning: good readings "
+        "counting toward [bad_data] good_scans")
+    reason: str | None = Field(description="why the last bad reading was bad (missing_signal, non_finite, "
+                               "out_of_range), or null")
+    bad_scans: int = Field(description="bad readings in a row")
+    good_scans: int = Field(description="good readings in a row")
+    bad_readings: int = Field(description="bad readings since the start")
+
+
 class ScanStatus(BaseModel):
     """What the scan knows: mode, setpoints, commands, compensation, counters, alarms, limits."""
 
     model_config = ConfigDict(extra="forbid")
 
     plant_id: Name
-    mode: Literal["auto", "manual", "fallback"]
+    mode: Literal["auto", "manual", "fallback", "commissioning"]
     ftcs: bool = Field(description="FTCS switched on")
     setpoints: dict[str, float] = Field(description="per controlled output, in force")
     manual_outputs: dict[str, float] = Field(description="per input: what manual mode applies")
-    last_command: dict[str, float] = Field(description="per input: the last command published")
+    last_command: dict[str, float] = Field(description="per input: the last command published (commissioning: "
+                                           "the plant's read-back)")
     compensation: dict[str, float] = Field(description="cumulative compensation per location "
                                            "(\"sensor:<output>\", \"actuator:<input>\")")
     compensation_interval_95: dict[str, tuple[float, float]] = Field(
@@ -63,6 +80,11 @@ class ScanStatus(BaseModel):
     mv_in_service: dict[str, bool] = Field(description="per manipulated input: in service (false: held)")
     guard: GuardStatus | None = Field(None, description="the divergence guard (docs/mpc.md); null: off (absent "
                                       "from older services)")
+    readings: dict[str, ReadingStatus] = Field(default_factory=dict, description="per CV and measured disturbance: "
+                                               "the health of its readings ([bad_data]; absent from older services)")
+    setpoint_changes: dict[str, dict[str, float | None]] = Field(
+        default_factory=dict, description="per CV, a scheduled or ramped setpoint change under way: value, "
+        "at_t_s, rate (per second; null: a step), from (absent from older services)")
 
 
 class RuntimeStatus(BaseModel):

@@ -1,7 +1,8 @@
 """The plant's sample stream: which of the samples that arrived since the last scan are used, in order.
 
-A sample is admitted (service.scan.intake: size, schema, plant id, every controlled output present and in
-its range), fresh (its `wall_time` in the scan's window) and continues the stream: its `seq` moves on by
+A sample is admitted (service.scan.intake: size, schema, plant id, usable: every critical CV and at least
+one CV with a good reading; the others ride on their prediction, service.scan.health), fresh (its
+`wall_time` in the scan's window) and continues the stream: its `seq` moves on by
 1 … `max_seq_step` and its plant time by about that many periods (within a factor T_S_STEP_FACTOR either
 way). A sample off the stream is refused but kept as a candidate; the next sample that follows it
 plausibly starts a new stream (a restarted plant, lost samples), so one implausible sample (forged
@@ -31,8 +32,9 @@ class SampleStream:
     """The stream's position (the last sample taken) and the candidate that may start a new one."""
 
     def __init__(self, plant_id: str, outputs: Sequence[str], ranges: Mapping[str, tuple[float, float]],
-                 period_s: float, max_seq_step: int, rejected: Counter[str]) -> None:
+                 period_s: float, max_seq_step: int, rejected: Counter[str], critical: Sequence[str] = ()) -> None:
         self.plant_id, self.outputs, self.ranges = plant_id, tuple(outputs), ranges
+        self.critical = tuple(critical)  # CVs whose bad reading makes a sample unusable
         self.period_s, self.max_seq_step = period_s, max_seq_step
         self.rejected = rejected  # reason → samples refused (the status's `rejected`)
         self.last_seq = -1
@@ -79,7 +81,7 @@ class SampleStream:
                 self.rejected[admitted] += 1
                 return None
             msg = admitted
-        problem = signal_problem(msg, self.outputs, self.ranges)
+        problem = signal_problem(msg, self.outputs, self.ranges, self.critical)
         if problem is None and window is not None and msg.wall_time is not None:
             problem = "stale" if msg.wall_time < window.not_before else \
                 "future" if msg.wall_time > window.not_after else None

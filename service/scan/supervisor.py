@@ -20,23 +20,27 @@ import numpy as np
 
 from apc_common.errors import clip
 from apc_common.model import InnovationsModel
-from apc_common.wire import Measurement
+from apc_common.wire import Measurement, Proposal
 from service.config import ServiceConfig, measurement_ranges
-from service.core.controller import ScanResult
+from service.core.controller import Known, ScanResult
 from service.core.mpc import MpcStatus
 from service.scan.alarm_sources import alarm_ids
 from service.scan.alarms import AlarmBook
 from service.scan.build import build_core
 from service.scan.checks import check_against_model
-from service.scan.events import CommandRejected, ScanError, SolverFallback, VariableTakenOut, WatchdogStall
+from service.scan.events import CommandRejected, ScanError, SolverFallback, WatchdogStall
 from service.scan.intake import Freshness
 from service.scan.limits import LimitBook
 from service.scan.modes import Mode, ModeArbiter
 from service.scan.operations import Operations, Reply
+from service.scan.proposal import proposal
+from service.scan.readings import Readings
 from service.scan.requests import Role, parse_op
 from service.scan.retained import RetainedSupervisor, fingerprint, restore, retained_state
+from service.scan.setpoints import SetpointSchedule
 from service.scan.status import ScanStatus
 from service.scan.stream import Accepted, SampleStream
+from service.scan.takeout import TakeOut
 
 
 @dataclass
@@ -48,6 +52,7 @@ class ScanOutcome:
     result: ScanResult | None  # the core's scan, None when it did not run (no valid sample)
     measurement: Measurement | None
     retain: bool  # retained state changed: write it
+    proposal: Proposal | None = None  # commissioning: what it would command (command is then None)
 
 
 @dataclass
@@ -69,22 +74,25 @@ class Supervisor:
         self.outputs, self.inputs = model.output_names, model.input_names
         self.limits = LimitBook(config.limits, config.controller, self.outputs, self.inputs)
         self.core = build_core(config, model, self.limits)
+        self.counters = Counters()
+        self.ranges = measurement_ranges(config, model)
+        self.readings = Readings(config, model, self.limits, self.ranges, self.counters.rejected)
         self.push_limits()
         self.fingerprint = fingerprint(config, model)
         self.setpoints = np.array([config.setpoints.get(n, y0) for n, y0 in zip(self.outputs, model.y0, strict=True)])
-        self.modes = ModeArbiter(config.fallback)
+        self.modes = ModeArbiter(config.fallback, config.start_mode)
         self.manual_outputs = self.core.clip_command(model.u0.copy())
         self.last_command = self.core.clip_command(model.u0.copy())
         self.has_command = False  # nothing published yet: a restart with no good sample publishes nothing
-        self.counters = Counters()
-        self.ranges = measurement_ranges(config, model)
         self.stream = SampleStream(config.plant_id, self.outputs, self.ranges, config.period_s, config.max_seq_step,
-                                   self.counters.rejected)
+                                   self.counters.rejected, self.readings.critical)
+        self.schedule = SetpointSchedule(self.outputs, config.period_s, config.controller.prediction_horizon)
         ftcs = self.core.ftcs
         locations = [*ftcs.compensation, *ftcs.innovation_offset] if ftcs is not None else []
         bounded = list(ftcs.config.compensation_bounds) if ftcs is not None else []
         self.alarms = AlarmBook(config.alarms, alarm_ids({"location": locations, "bounded_location": bounded,
-                                                           "variable": [*self.outputs, *self.inputs]}))
+                                                           "variable": [*self.outputs, *self.inputs,
+                                                                        *model.disturbance_names]}))
         # Watchdog events the host reports from its clock thread while a scan holds the lock
         # (deque: append and popleft are atomic); the alarm book takes them at the end of a scan.
         self._watchdog_reports: deque[WatchdogStall] = deque()
@@ -93,7 +101,9 @@ class Supervisor:
         # held for): a lost sample's catch-up, or a fallback's entry, holds with what was actually applied.
         self._waited: list[np.ndarray] = []
         self._undelivered: list[Any] = []  # events made between scans (a raising scan's alarms, a takeover's)
+        self.last_readback: np.ndarray | None = None  # the newest sample's read-backs (None: none usable)
         self.operations = Operations(self)
+        self.take_out = TakeOut(self)
 
     @property
     def mode(self) -> Mode:
@@ -170,11 +180,20 @@ class Supervisor:
         if not np.all(np.isfinite(command)):
             events.append(CommandRejected(t_s=t_s, scan=scan_no, reason="non-finite command"))
             command = self.last_command.copy()
-        cmd = self._publish(self.core.clip_command(command), msg is not None, result is not None)
-        events += [e for e in (self._auto_take_out(ev, t_s, scan_no) for ev in beyond) if e is not None]
+        proposed = None
+        if self.mode == "commissioning":  # nothing to the plant: the proposal; the plant's inputs (read-backs)
+            # stand for the last command (a lost sample holds them, auto and manual start from them)
+            back = self.last_readback
+            proposed = None if result is None else proposal(self.core, result, msg, back, self.setpoints)
+            if result is not None and back is not None:
+                self.last_command, self.manual_outputs = back.copy(), back.copy()
+            cmd = None
+        else:
+            cmd = self._publish(self.core.clip_command(command), msg is not None, result is not None)
+        events += [e for e in (self.take_out.beyond_bound(ev, t_s, scan_no) for ev in beyond) if e is not None]
         alarm_events = self._alarm_scan(events, result, t_s, scan_no)
         retain = bool(alarm_events) or any(e.kind in RETAINED_KINDS for e in events)
-        return ScanOutcome(cmd, events + alarm_events, result, msg, retain)
+        return ScanOutcome(cmd, events + alarm_events, result, msg, retain, proposed)
 
     def _step(self, accepted: list[Accepted], answered: int, scan: int) -> tuple[ScanResult, list[Any], list[Any]]:
         """The core once per sample, in order: the core steps with the plant's samples, not with the scans.
@@ -186,20 +205,30 @@ class Supervisor:
         manual = self.manual_outputs if self.mode == "manual" else None
         waited, self._waited = self._waited, []
         events: list[Any] = []
-        beyond: list[Any] = []  # compensation_beyond_bound events (`_auto_take_out`, after the command)
+        beyond: list[Any] = []  # compensation_beyond_bound events (`take_out.beyond_bound`, after the command)
         newest = len(accepted) - 1
         result = None
+        proposing = self.mode == "commissioning"
         for i, (sample, lost) in enumerate(accepted):
             for _ in range(lost):  # each with the command published while the core waited for it
                 self.core.hold(waited.pop(0) if waited else self.last_command)
-            y = np.array([sample.values[n] for n in self.outputs])
+            reading = self.readings.read(sample, sample.t_s, scan)
+            events += reading.events
+            if i == newest:
+                events += self.take_out.readback(reading.applied, sample.t_s, scan)
+            if self.readings.health.changed_controller:
+                self.push_limits()
             in_force = None
             if i < newest:
                 guess = waited.pop(0) if waited else self.last_command
-                after = self._read_back(accepted[i + 1].sample) if accepted[i + 1].lost == 0 else None
+                after = self.readings.readback(accepted[i + 1].sample) if accepted[i + 1].lost == 0 else None
                 in_force = after if after is not None else None if i < answered else guess
-            result = self.core.scan(y, self.setpoints, sample.t_s, manual, applied_u=self._read_back(sample),
-                                    input_in_force=in_force)
+            # Commissioning: the plant keeps its own inputs; without a read-back, the last one it sent.
+            applied = self.last_command if proposing and reading.applied is None else reading.applied
+            known = Known(reading.v, self.schedule.apply(self.setpoints, sample.t_s), reading.forecast)
+            result = self.core.scan(reading.y, self.setpoints, sample.t_s, manual, applied_u=applied,
+                                    input_in_force=in_force, known=known, propose=proposing)
+            self.last_readback = reading.applied
             events += self._core_events(result, sample.t_s, scan, beyond)
             self.last_measured = result.y_compensated
         assert result is not None
@@ -240,21 +269,6 @@ class Supervisor:
                 self._waited.append(command.copy())
         return dict(zip(self.inputs, map(float, command), strict=True))
 
-    def _read_back(self, sample: Measurement) -> np.ndarray | None:
-        """The inputs the plant says it applied over the step that ended at `sample` (Measurement.inputs),
-        when it names every MV and each lies within the MV's engineering bounds; else None (the core
-        takes the command it returned as applied). One outside its bounds is counted and not used: a
-        read-back moves the estimator's state, so it is checked as a measurement is."""
-        back = sample.inputs
-        if not back or any(n not in back for n in self.inputs):
-            return None
-        u = np.array([back[n] for n in self.inputs])
-        r = len(self.outputs)
-        if np.any(u < self.limits.eng_low[r:]) or np.any(u > self.limits.eng_high[r:]):
-            self.counters.rejected["readback_out_of_range"] += 1
-            return None
-        return u
-
     def _alarm_scan(self, events: list[Any], result: ScanResult | None, t_s: float, scan: int) -> list[Any]:
         """The scan's events (and the watchdog reports since the last scan) through the alarm book."""
         reported = [self._watchdog_reports.popleft() for _ in range(len(self._watchdog_reports))]
@@ -278,7 +292,8 @@ class Supervisor:
     def push_limits(self) -> None:
         """Hand the limits in force, the MVs held and the CVs enabled to the core (bound vectors only)."""
         self.core.set_limits(*self.limits.bounds())
-        self.core.set_outputs_enabled(self.limits.cv_enabled)
+        # A CV in the controller: an operator's (set_cv) and its readings' (taken out after bad ones).
+        self.core.set_outputs_enabled(self.limits.cv_enabled & np.array(self.readings.health.in_controller))
 
     def mv_service(self, i: int, in_service: bool) -> bool:
         """MV i out of service (held at its last command) or back in; whether it changed. The operator's
@@ -287,25 +302,6 @@ class Supervisor:
         if changed and not in_service:
             self.manual_outputs[i] = self.last_command[i]
         return changed
-
-    def _auto_take_out(self, ev: Any, t_s: float, scan: int) -> VariableTakenOut | None:
-        """`[limits] auto_take_out`: a compensation beyond its bound on sensor:<cv> takes the CV out,
-        on actuator:<mv> the MV (held at the command just published), from the next scan on."""
-        if not self.config.limits.auto_take_out:
-            return None
-        loc = ev.location
-        if loc.type == "sensor" and loc.signal in self.outputs:
-            changed = self.limits.set_cv(self.outputs.index(loc.signal), False, None)
-        elif loc.type == "actuator" and loc.signal in self.inputs:
-            changed = self.mv_service(self.inputs.index(loc.signal), False)
-        else:
-            changed = False
-        if not changed:  # not a CV or MV, or out already
-            return None
-        self.push_limits()
-        return VariableTakenOut(t_s=t_s, scan=scan, variable=loc.signal,
-                                reason=clip(f"compensation_beyond_bound on {loc.key}: estimate {ev.estimate:.4g} "
-                                            f"would take the compensation beyond its bound {ev.bound:.4g}"))
 
     # -- operator requests ----------------------------------------------------------------------
 
@@ -356,6 +352,7 @@ class Supervisor:
             alarm_clock_s=self.alarms.clock_s, limits=self.limits.status(),
             cv_enabled=per(self.outputs, self.limits.cv_enabled, bool),
             mv_in_service=per(self.inputs, self.limits.mv_in_service, bool), guard=self.core.guard_status(),
+            readings=self.readings.health.status(), setpoint_changes=self.schedule.status(),
         ).model_dump()
 
     def retained_state(self) -> dict[str, Any]:

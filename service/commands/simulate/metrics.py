@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from plant_emulator.scenario import ActuatorBias, DisturbanceStep, Scenario
+from plant_emulator.scenario import ActuatorBias, DisturbanceStep, LocalOverride, Scenario
 
 # Event times are k·T in floating point: "at or after" within this tolerance.
 _TIME_TOL_S = 1e-6
@@ -75,6 +75,8 @@ def introduced_faults(scenario: Scenario, disturbance_hypothesis: bool) -> list[
                 out[out.index(seen[0])] = IntroducedFault("disturbance", None, f.at_s)
         elif isinstance(f, ActuatorBias):
             out.append(IntroducedFault("actuator", f.signal, f.at_s))
+        elif isinstance(f, LocalOverride):  # the DCS took an input back: no fault for the FTCS to find
+            continue
         else:
             out.append(IntroducedFault("sensor", f.signal, f.at_s))
     return out
