@@ -523,7 +523,7 @@ def test_default_compensation_bounds_are_fractions_of_range_and_span():
     with pytest.raises(ValueError, match="sensor_fraction"):
         default_compensation_bounds(ranges, limits, sensor_fraction=0.0)
     # what a service passes: its model's transmitter ranges and input limits
-    model = model_io.load(Path(__file__).resolve().parents[1] / "models" / "csth.json")
+    model = model_io.load(Path(__file__).resolve().parents[1] / "models" / "csth-unmeasured.json")
     bounds = default_compensation_bounds(ranges, dict.fromkeys(model.input_names, (4.0, 20.0)))
     FaultTolerance(model, FtcsConfig.csth(compensation_bounds=bounds))
 

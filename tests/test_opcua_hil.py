@@ -24,7 +24,8 @@ from apc_common.bus import Bus
 from apc_common.wire import Command, Keys, Measurement, StaleCommand, decode, encode
 from apc_common.zenoh_settings import ZenohSettings
 from plant_emulator.scenario import load_scenario
-from service.commands.simulate import default_model_path, make_setup, simulate
+from service.commands.simulate import make_setup, simulate
+from service.config.paths import shipped_model_path
 from service.edge.opcua.messages import BridgeKeys
 from service.runtime.eventlog import read_all
 
@@ -244,7 +245,7 @@ CHAIN_SCALE = 25.0
 def lockstep_isolations(scenario: Path, before_s: float) -> list[dict]:
     """The FTCS isolations of the scenario run in lock-step (the same core and plant seed, no bus)."""
     sc = load_scenario(scenario)
-    events = simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed).events
+    events = simulate(make_setup(sc, model_io.load(shipped_model_path("csth"))), True, sc.plant.seed).events
     return [e for e in events if e["kind"] == "fault_isolated" and e["t_s"] < before_s]
 
 

@@ -39,7 +39,8 @@ from apc_common.bus import Bus
 from apc_common.wire import Keys, Measurement, Truth, decode
 from apc_common.zenoh_settings import ZenohSettings
 from plant_emulator.scenario import load_scenario
-from service.commands.simulate import ClosedLoopRun, default_model_path, make_setup, simulate
+from service.commands.simulate import ClosedLoopRun, make_setup, simulate
+from service.config.paths import shipped_model_path
 from service.runtime.eventlog import read_all
 
 pytestmark = pytest.mark.hil
@@ -129,7 +130,7 @@ class Watcher:
 def lockstep(scenario: str) -> ClosedLoopRun:
     """The scenario run in lock-step at its own seed (one run per scenario)."""
     sc = load_scenario(ROOT / "scenarios" / scenario)
-    return simulate(make_setup(sc, model_io.load(default_model_path("csth"))), True, sc.plant.seed)
+    return simulate(make_setup(sc, model_io.load(shipped_model_path("csth"))), True, sc.plant.seed)
 
 
 def lockstep_compensation(scenario: str, t_s: float) -> dict[str, float]:
@@ -142,7 +143,7 @@ def divergence_s(scenario: str, truths: list[Truth]) -> float:
     """Plant time of the first sample whose noise-free outputs differ from the lock-step run's
     (inf: none did). Before it the plant got exactly the lock-step commands."""
     run = lockstep(scenario)
-    names = model_io.load(default_model_path("csth")).output_names
+    names = model_io.load(shipped_model_path("csth")).output_names
     for t in truths:
         k = round((t.t_s - run.t_s[0]) / (run.t_s[1] - run.t_s[0]))
         if k >= len(run.t_s) or any(abs(t.outputs[n] - run.y_true[k, i]) > 1e-9 for i, n in enumerate(names)):

@@ -135,7 +135,7 @@ def test_same_seed_same_json(tmp_path: Path) -> None:
 
 
 def test_csth_temperature_sensor_bias_is_isolated() -> None:
-    model = model_io.load(ROOT / "models" / "csth.json")
+    model = model_io.load(sim.default_model_path("csth"))  # the paper's setting: hot water unmeasured
     setup = sim.make_setup(_csth_bias(650, seed=8), model)
     result = sim.trial(setup, 0, ftcs_enabled=True, compare=False)
     isolations = [e for e in result["events"] if e["kind"] == "fault_isolated"]
@@ -171,7 +171,7 @@ def test_recording_uses_the_service_levels_and_texts(tmp_path: Path) -> None:
     from service.commands.simulate.recording import write_rrd
     from service.scan.events import FTCS_LEVELS
 
-    setup = sim.make_setup(_csth_bias(650, seed=8), model_io.load(ROOT / "models" / "csth.json"))
+    setup = sim.make_setup(_csth_bias(650, seed=8), model_io.load(sim.default_model_path("csth")))
     temporal, _, _ = read_rrd(write_rrd(setup, True, 8, tmp_path / "run.rrd"))
     events = sim.simulate(setup, True, 8).events
     log = temporal["/events"]
@@ -189,19 +189,21 @@ def test_models_dir_from_the_environment(tmp_path: Path, monkeypatch: pytest.Mon
     (an installed package has no models/ beside it); the simulator used to ignore it."""
     from service.config import ServiceConfig
 
-    (tmp_path / "csth.json").write_bytes((ROOT / "models" / "csth.json").read_bytes())
+    for name in ("csth.json", "csth-unmeasured.json"):
+        (tmp_path / name).write_bytes((ROOT / "models" / name).read_bytes())
     scenario = tmp_path / "s.toml"
     scenario.write_text('[plant]\nkind = "csth"\nseed = 3\nduration_s = 20\n')
     monkeypatch.setenv("APC_MODELS_DIR", str(tmp_path))
     settings = sim.SimulationSettings(scenario=scenario)
-    assert sim.document(settings, sim.setup_from_settings(settings))["model"] == str(tmp_path / "csth.json")
+    # The paper's studies run the paper's setting (hot water unmeasured); the service the shipped model.
+    assert sim.document(settings, sim.setup_from_settings(settings))["model"] == str(tmp_path / "csth-unmeasured.json")
     assert ServiceConfig().model == tmp_path / "csth.json"
     monkeypatch.delenv("APC_MODELS_DIR")
     assert sim.default_model_path("scp") == ROOT / "models" / "scp.json"
 
 
 def test_each_trial_reports_the_compensation_in_force_at_the_end_and_isolations_their_interval() -> None:
-    setup = sim.make_setup(_csth_bias(650, seed=8), model_io.load(ROOT / "models" / "csth.json"))
+    setup = sim.make_setup(_csth_bias(650, seed=8), model_io.load(sim.default_model_path("csth")))
     doc, _ = sim.study(setup, 2, True, workers=1, progress=False)
     for t in doc["per_trial"]:
         final = t["compensation_final"]
