@@ -17,7 +17,8 @@ Without `--scenario` it writes the design (columns `time` and one per input). Wi
 names, nominal inputs, limits and sample time are the scenario's plant's (any kind: the shipped
 ones, a model file, a user's class), the experiment runs in lock-step on that plant (its faults
 are not applied: an identification test is run on a healthy plant) and the file holds `time`,
-the inputs and the outputs, ready for `apc identify --data`. Progress goes to stderr.
+the inputs, the measured disturbances named by `--disturbances` (their own variation: a test cannot
+move them) and the outputs, ready for `apc identify --data … --disturbances …`. Progress goes to stderr.
 
 `--live` runs the design against a plant over Zenoh (`LiveExperiment`): each measurement on
 `plant/<id>/meas` is answered with the design's next input on `plant/<id>/cmd` (source
@@ -244,6 +245,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     plant.add_argument("--inputs", type=_list(str), help="input names, comma separated (design only)")
     plant.add_argument("--nominal", type=_list(float), help="nominal input values (design only)")
     plant.add_argument("--sample-time", type=float, help="seconds per sample (design only)")
+    plant.add_argument("--disturbances", type=_list(str), default=[],
+                       help="with --scenario: measurements recorded as measured disturbances (columns after the "
+                       "inputs, for apc identify --disturbances; a live test records every measurement)")
     sig = parser.add_argument_group("the test (per-input lists: one value for all, or one per input)")
     sig.add_argument("--signal", type=_list(str), default=["gbn"], help="gbn, prbs or multisine per input")
     sig.add_argument("--amplitude", type=_list(float), required=True, help="± amplitude per input")
@@ -314,7 +318,7 @@ def run(args: argparse.Namespace) -> int:
         if done % step == 0 or done == total:
             print(f"apc excite: {done}/{total} samples ({100 * done // total} %)", file=sys.stderr)
 
-    data = run_experiment(plant, u - plant.spec.nominal_inputs, design.warmup, progress)
+    data = run_experiment(plant, u - plant.spec.nominal_inputs, design.warmup, progress, args.disturbances)
     data_io.save(data, args.out)
     print(f"apc excite: wrote {args.out}: {design.samples} samples, inputs {', '.join(data.input_names)}, "
           f"outputs {', '.join(data.output_names)}", file=sys.stderr)

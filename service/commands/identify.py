@@ -172,11 +172,17 @@ SHIPPED: dict[str, Recipe] = {
         method=MethodSpec(method="gobf", poles=[[0.0, 0.0, 0.3, 0.6 + 0.2j, 0.85]], noise_poles=[0.9, 0.3]),
     ),
     # SCP with the intermediate reflux duty d1 measured (the problem statement treats it so): the same test,
-    # d1 recorded as a fourth input and moved by GBN ±0.1 (as the inputs) besides its own wander, d2 not.
+    # d1 recorded as a fourth input and moved by GBN ±0.1 (as the inputs) besides its own wander, d2 not. The
+    # poles are not refined: refined over four inputs one went to −1 (no balanced truncation) after 29 min;
+    # the inputs' are those the refinement gave scp.json, d1's from its time constants (25–45 min at 4 min).
     "scp-d1": Recipe(
         plant="scp", plant_seed=21,
         excitation=ExcitationSpec(kind="gbn", samples=3000, amplitude=[0.1], switch_time=5, seed=22),
-        method=MethodSpec(method="gobf", poles=[[0.0, 0.0, 0.3, 0.6 + 0.2j, 0.85]], noise_poles=[0.9, 0.3]),
+        method=MethodSpec(method="gobf", refine_poles=False, noise_poles=[0.9, 0.3], poles=[
+            [0.566657, 0.830319, 0.567163, 0.387102 + 0.619442j, 0.926978],
+            [0.915097, 0.42105, 0.421052, 0.338355 + 0.545707j, 0.915518],
+            [0.855692, 0.529911, 0.529905, 0.372816 + 0.590334j, 0.915153],
+            [0.0, 0.0, 0.3, 0.6 + 0.2j, 0.88]]),
         disturbances=["intermediate_reflux_duty"],
         disturbance_excitation=ExcitationSpec(kind="gbn", samples=3000, amplitude=[0.1, 0.0], switch_time=5,
                                               seed=23),

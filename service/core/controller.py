@@ -18,8 +18,9 @@ Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
  Measured disturbances (a model with Γd) are set on every predictor before 3 (`Known.disturbances`; a bad
  reading holds the last good one) and are inputs of the FDI's model (service.core.fdi). A CV without a
  good reading (NaN in y) rides on its prediction: it gives no innovation, and the MPC sees the
- prediction; on such scans, and on those with a disturbance held, the FDI only tracks, and it settles a
- window once every reading is back. `Known.setpoints` / `Known.forecast`: a setpoint trajectory and a
+ prediction; on such scans, and on those with a disturbance held, the FDI only tracks, and once every
+ reading is back it tracks until the innovations it holds (its window and the onset search's reach) are
+ measured ones. `Known.setpoints` / `Known.forecast`: a setpoint trajectory and a
  disturbance forecast the MPC sees over its horizon (service.core.preview).
  6. guard (auto only, `MpcConfig.guard`, service.core.divergence): the watched innovation's windowed
     energy. When it trips, the core walks to the mean command of the last healthy window, within the
@@ -38,7 +39,7 @@ import numpy as np
 
 from apc_common.model import InnovationsModel
 from service.core.fdi import Fdi
-from service.core.ftcs import FtcsConfig, FtcsStep
+from service.core.ftcs import FtcsConfig, FtcsStep, history_length
 from service.core.guarding import Guarding
 from service.core.mpc import MpcConfig, MpcProblem, MpcResult, MpcStatus
 from service.core.preview import ForecastMap, Preview, reference_shift
@@ -258,8 +259,9 @@ class ControlCore(Guarding):
         if self.ftcs is None:
             return None, y_dev
         u = np.concatenate([self.u_prev, self._v]) if self.model.nv else self.u_prev
-        if not unmeasured and self._unmeasured:  # every reading back: not tested before it settles
-            self.settling = max(self.settling, self.ftcs.config.window)
+        if not unmeasured and self._unmeasured:  # every reading back: not tested before it has settled and
+            # the innovations it keeps (the window and the onset search's reach) are all measured ones
+            self.settling = max(self.settling, history_length(self.ftcs.config.window))
         self._unmeasured = unmeasured
         if self.ftcs_enabled and self.settling == 0 and not unmeasured:
             step = self.ftcs.update(y_dev, u, t_s)

@@ -10,7 +10,8 @@ tracks on.
 - **A scan without every reading** (a CV riding on its prediction, a measured disturbance held): the core
   only tracks (`track`, no test), with the missing entries filled by `predicted_measurement`, the FDI's own
   prediction of them, so that they give no innovation: the FDI never treats a predicted value as a
-  measurement. The core then lets it settle for a window before it tests again.
+  measurement. Once every reading is back the core lets it track on until the innovations it keeps (its
+  window and the onset search's reach, `history_length`) are all measured ones, before it tests again.
 """
 
 from __future__ import annotations

@@ -292,13 +292,13 @@ class Controller:
         truth = None
         if self.truth is not None and all(n in self.truth.outputs for n in names):
             truth = np.array([self.truth.outputs[n] for n in names])
-        measured = None if out.measurement is None else np.array([out.measurement.values[n] for n in names])
+        measured = None if out.measurement is None else np.array([out.measurement.values.get(n, np.nan) for n in names])
         sup = self.sup
         return scan_trace(sup.core, out.result, scan=sup.counters.scans, t_s=sup.last_t_s, measured=measured,
                           truth=truth, setpoint=sup.setpoints, command=sup.last_command, mode=sup.mode,
                           scan_ms=self.clock.stats.last_scan_ms, jitter_ms=jitter_ms,
                           overruns=self.clock.stats.overruns, limits=sup.limits,
-                          alarms=tuple(sup.alarms.rows()))
+                          alarms=tuple(sup.alarms.rows()), readings=sup.readings.health.status())
 
     def close(self) -> None:
         with self.lock:

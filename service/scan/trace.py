@@ -64,6 +64,9 @@ class ScanTrace:
     # completed window must exceed; None: the guard is off.
     guard_energy: float | None = None
     guard_threshold: float | None = None
+    # Per CV and measured disturbance, the health of its readings (service.scan.health: state, reason, …);
+    # None: not known to the builder.
+    readings: dict[str, dict] | None = None
 
     def at_limit(self) -> dict[str, str | None]:
         """Per variable, "low" or "high" when it is at (or beyond) a limit in force, else None: an output's
@@ -112,6 +115,7 @@ def scan_trace(
     overruns: int = 0,
     limits: LimitBook | None = None,
     alarms: tuple[AlarmRow, ...] = (),
+    readings: dict[str, dict] | None = None,
 ) -> ScanTrace:
     """The trace of the scan `core` has just run; `result` is None when it held the command
     (no usable measurement, fallback). Call it before the next scan: the predictions are
@@ -140,7 +144,7 @@ def scan_trace(
         mv_in_service=None if limits is None else tuple(map(bool, limits.mv_in_service)), alarms=tuple(alarms),
         compensation_interval_95=core.ftcs.compensation_interval_95 if core.ftcs is not None else None,
         guard_energy=None if core.guard is None else core.guard.energy,
-        guard_threshold=None if core.guard is None else core.guard.threshold,
+        guard_threshold=None if core.guard is None else core.guard.threshold, readings=readings,
     )
 
 

@@ -85,11 +85,12 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False) 
         elif guard is not None and res.guard_score is not None:
             run.guard_score[k] = res.guard_score
         if record and res is not None:
-            y = np.array([s.measured[name] for name in names])
+            y = np.array([s.measured.get(name, np.nan) for name in names])  # a dropped-out CV: NaN
             truth = np.array([s.true_outputs[name] for name in names])
             run.traces.append(scan_trace(core, res, scan=k, t_s=s.t_s, measured=y, truth=truth,
                                          setpoint=sup.setpoints, command=u, mode=sup.mode, limits=sup.limits,
-                                         alarms=tuple(sup.alarms.rows())))
+                                         alarms=tuple(sup.alarms.rows()),
+                                         readings=sup.readings.health.status()))
             run.trace_events.extend(trace_event(e, k, s.t_s) for e in out.events)
         if guard is not None:
             run.guard_statistic[k] = guard.statistic

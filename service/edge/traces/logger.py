@@ -248,8 +248,19 @@ def variables_markdown(tr: ScanTrace) -> str:
         for i, name in enumerate(names):
             state = on if flags is None or flags[i] else off
             lim = "–" if limits is None else _limit_text(float(limits[0][i]), float(limits[1][i]))
-            lines.append(f"| {name} | {kind} | {state} | {lim} | {at[name] or ''} |")
+            lines.append(f"| {name} | {kind} | {state}{_reading_text(tr, name)} | {lim} | {at[name] or ''} |")
+    for name in (tr.readings or {}):  # the measured disturbances (feedforward)
+        if name not in tr.output_names:
+            lines.append(f"| {name} | DV | feedforward{_reading_text(tr, name)} | – | |")
     return "\n".join(lines)
+
+
+def _reading_text(tr: ScanTrace, name: str) -> str:
+    """A bad or recovering reading's health ("; reading predicted (missing_signal)"), else nothing."""
+    r = (tr.readings or {}).get(name)
+    if r is None or r["state"] == "good":
+        return ""
+    return f"; **reading {r['state']}** ({r['reason']})"
 
 
 def alarms_markdown(rows: Sequence[AlarmRow]) -> str:
