@@ -18,6 +18,9 @@ Fault semantics (active for at_s ≤ t_k < at_s + duration_s; no duration_s = pe
 - disturbance_ramp: adds a linear change of `magnitude` over `ramp_s` seconds to the disturbance,
   then holds it: over the step from t_k the offset is magnitude · min(1, (t_k − at_s + T) / ramp_s),
   the ramp's value at the step's end (so ramp_s = T is a step; a slow load drift is a long ramp).
+- local_override: the DCS takes the input back from the controller (its loop put in local or manual): its
+  output block holds `value`, or the value it had when the fault began, and ignores the commands; the
+  read-back (`Sample.commands`, Measurement.inputs) shows what it holds.
 """
 
 from __future__ import annotations
@@ -146,8 +149,13 @@ class DisturbanceRamp(_Fault):
         return min(1.0, (t_s - self.at_s + sample_time_s) / self.ramp_s)
 
 
+class LocalOverride(_Fault):
+    kind: Literal["local_override"]
+    value: Finite | None = None  # None: the value the output block had when the fault began
+
+
 Fault = Annotated[
-    SensorBias | SensorFreeze | SensorDropout | ActuatorBias | DisturbanceStep | DisturbanceRamp,
+    SensorBias | SensorFreeze | SensorDropout | ActuatorBias | DisturbanceStep | DisturbanceRamp | LocalOverride,
     Field(discriminator="kind"),
 ]
 SENSOR_FAULTS = (SensorBias, SensorFreeze, SensorDropout)
@@ -178,7 +186,7 @@ def check_faults(faults: list[Fault], spec: PlantSpec, duration_s: float) -> Non
     for i, f in enumerate(faults):
         if isinstance(f, SENSOR_FAULTS):
             role, names = "a measurement", spec.measurement_names
-        elif isinstance(f, ActuatorBias):
+        elif isinstance(f, ActuatorBias | LocalOverride):
             role, names = "an input", spec.input_names
         else:
             role, names = "a disturbance", spec.disturbance_names
@@ -269,6 +277,7 @@ class ScenarioPlant:
         self._true_input = self._command.copy()
         self._last_measured: dict[str, float] = {}
         self._held: dict[int, float] = {}  # freeze fault index -> held value
+        self._overrides: dict[int, float] = {}  # local_override fault index -> the input held
         self._sample = self._make_sample()
 
     @classmethod
@@ -302,6 +311,7 @@ class ScenarioPlant:
         command, limited = rate_limited(command, self._command, self._rate_limit)
         self.rate_limited += int(limited.sum())
         t = self.t_s
+        command = self._overridden(command, t)
         bias = self._offsets(ActuatorBias, self.spec.input_names, t)
         d_offset = self._offsets(DISTURBANCE_FAULTS, self.spec.disturbance_names, t)
         true_input, _ = clip_to_ranges(self.spec, command + bias)
@@ -326,6 +336,20 @@ class ScenarioPlant:
         if vec.shape != self._command.shape:
             raise ValueError(f"u: shape {vec.shape}, expected {self._command.shape}")
         return vec
+
+    def _overridden(self, command: np.ndarray, t: float) -> np.ndarray:
+        """`command` with the inputs the DCS holds (local_override faults active at t) at their held values."""
+        for i, f in enumerate(self.scenario.faults):
+            if not isinstance(f, LocalOverride):
+                continue
+            if not f.active(t):
+                self._overrides.pop(i, None)
+                continue
+            j = self.spec.input_names.index(f.signal)
+            held = self._overrides.setdefault(i, self._command[j] if f.value is None else f.value)
+            command = command.copy()
+            command[j] = held
+        return command
 
     def _offsets(self, kind: type[_Fault] | tuple[type[_Fault], ...], names: tuple[str, ...], t: float) -> np.ndarray:
         out = np.zeros(len(names))

@@ -24,6 +24,7 @@ from scipy.optimize import lsq_linear
 from apc_common.model import InnovationsModel
 from service.core.divergence import GuardConfig
 from service.core.estimator import DEFAULT_Q_DISTURBANCE, AugmentedModel, Formulation, steady_state_gains
+from service.core.preview import Preview
 from service.core.qp import CondensedQp, QpInstance, QpProblem, Scaling, condense, condition
 from service.core.qpsolvers import SOLVERS, QpSolver, QpSolverName
 
@@ -322,11 +323,12 @@ class Mpc:
 
     def solve(
         self, z: np.ndarray, y: np.ndarray, r: np.ndarray, u_prev: np.ndarray, d_hat: np.ndarray | None = None,
-        us: np.ndarray | None = None,
+        us: np.ndarray | None = None, preview: Preview | None = None,
     ) -> MpcResult:
         """One scan: z from the predictor, measured y, setpoint r, last applied input (deviations). `us`: the
         input target WS pulls toward, given (the steady-state optimizer's, service.core.optimizer) instead of
-        this MPC's own `steady_target` (used only when WS ≠ 0)."""
+        this MPC's own `steady_target` (used only when WS ≠ 0); `preview`: a setpoint trajectory or a
+        disturbance forecast over the horizon (service.core.preview)."""
         qp, m, q = self._qp, self.m, self.q
         nm = qp.n_moves
         v = self._v
@@ -335,9 +337,11 @@ class Mpc:
         v[self._ir] = r
         v[self._iu] = u_prev
         if self._use_target:
-            v[self._ius] = us if us is not None else self.steady_target(r, np.zeros(self.aug.nd) if d_hat is None
-                                                                        else d_hat)
+            v[self._ius] = us if us is not None else self.steady_target(
+                r, np.zeros(self._g_d.shape[1]) if d_hat is None else d_hat)
         np.dot(qp.cost_map, v, out=self._f[:nm])
+        if preview is not None:  # f − 2 Θᵀ WE (Δyr − Δŷ)
+            self._f[:nm] -= 2.0 * qp.theta.T @ (self._we * preview.shift).reshape(-1)
         if self._rate_limited:  # the first move's rate row holds u_prev
             self._a_low[:m] = u_prev - self.prob.du_max
             self._a_high[:m] = u_prev + self.prob.du_max
@@ -345,6 +349,9 @@ class Mpc:
             self._a_high[self._high_rows] = self._y_high_rows - qp.psi_high @ z
         if qp.n_low:
             self._a_low[self._low_rows] = self._y_low_rows - qp.psi_low @ z
+        if preview is not None:
+            preview.move_rows(self._a_high[self._high_rows], self._a_low[self._low_rows], qp.high_outputs,
+                              qp.low_outputs)
         var, row = self._scale.var, self._scale.row
         warm = None
         if self._plan is not None and self._warm_start:
@@ -391,6 +398,11 @@ class Mpc:
         """The last move of the last plan (held to the horizon's end: where the plan settles), deviation
         and true-input space; None without a plan."""
         return None if self._plan is None else self._plan[-1].copy()
+
+    @property
+    def plan(self) -> np.ndarray | None:
+        """The last solution's moves (q × m, true inputs, deviations), or None."""
+        return None if self._plan is None else self._plan.copy()
 
     def reset_plan(self) -> None:
         """Forget the previous plan (after manual mode: the operator's moves replaced it)."""

@@ -138,12 +138,14 @@ class Controller:
     def attach(self, bus: Scope) -> None:
         """Declare this controller's keys on `bus` and start its writer and trace sink."""
         self.bus = bus
-        self.meas_inbox = MeasurementInbox(self.config.plant_id, 16, self.sup.outputs, self.sup.ranges)
+        self.meas_inbox = MeasurementInbox(self.config.plant_id, 16, self.sup.outputs, self.sup.ranges,
+                                           self.sup.readings.critical)
         self.bus.on_payload(self.keys.meas, self.meas_inbox.push)
         # The ground truth and the trace are for the operator view: none without a trace sink.
         self.traced = self.config.rerun is not None
         self.truth_inbox = self.bus.subscribe(self.keys.truth, maxlen=64) if self.traced else Inbox(1)
         self.cmd_pub = self.bus.publisher(self.keys.cmd)
+        self.proposed_pub = self.bus.publisher(self.keys.proposed)  # commissioning: instead of commands
         self.events_pub = self.bus.publisher(self.keys.events)
         self.writer = StateWriter(self.store, self.log, self._publish_event, replicate=self.pairing.replicate)
         self.writer.start()
@@ -281,6 +283,8 @@ class Controller:
                 self.cmd_pub.put(encode(Command(plant_id=self.config.plant_id, seq=seq, t_s=t_s,
                                                 values=out.command, source="apc",
                                                 epoch=self.pairing.epoch, instance=self.pairing.instance)))
+            if out.proposal is not None and self.pairing.may_command():
+                self.proposed_pub.put(encode(out.proposal))
             # The state goes out every scan (so a restart resumes from this scan's command, no
             # bump); fsynced when it changed or every `retain_every_scans`.
             durable = out.retain or self.sup.counters.scans % self.config.retain_every_scans == 0
@@ -302,13 +306,14 @@ class Controller:
         truth = None
         if self.truth is not None and all(n in self.truth.outputs for n in names):
             truth = np.array([self.truth.outputs[n] for n in names])
-        measured = None if out.measurement is None else np.array([out.measurement.values[n] for n in names])
+        measured = None if out.measurement is None else np.array([out.measurement.values.get(n, np.nan) for n in names])
         sup = self.sup
         return scan_trace(sup.core, out.result, scan=sup.counters.scans, t_s=sup.last_t_s, measured=measured,
                           truth=truth, setpoint=sup.setpoints, command=sup.last_command, mode=sup.mode,
                           scan_ms=self.clock.stats.last_scan_ms, jitter_ms=jitter_ms,
                           overruns=self.clock.stats.overruns, limits=sup.limits,
-                          alarms=tuple(sup.alarms.rows()), kpi=sup.kpi.summary())
+                          alarms=tuple(sup.alarms.rows()), kpi=sup.kpi.summary(),
+                          readings=sup.readings.health.status())
 
     def close(self) -> None:
         with self.lock:

@@ -76,6 +76,9 @@ class ScanTrace:
         """The layer's targets of `names` (an MV's as a command), None without a layer or a target yet."""
         targets = (self.steady_state or {}).get("targets") or {}
         return np.array([targets[n] for n in names]) if targets else None
+    # Per CV and measured disturbance, the health of its readings (service.scan.health: state, reason, …);
+    # None: not known to the builder.
+    readings: dict[str, dict] | None = None
 
     def at_limit(self) -> dict[str, str | None]:
         """Per variable, "low" or "high" when it is at (or beyond) a limit in force, else None: an output's
@@ -125,6 +128,7 @@ def scan_trace(
     limits: LimitBook | None = None,
     alarms: tuple[AlarmRow, ...] = (),
     kpi: dict | None = None,
+    readings: dict[str, dict] | None = None,
 ) -> ScanTrace:
     """The trace of the scan `core` has just run; `result` is None when it held the command
     (no usable measurement, fallback). Call it before the next scan: the predictions are
@@ -156,7 +160,7 @@ def scan_trace(
         guard_energy=None if core.guard is None else core.guard.energy,
         guard_threshold=None if core.guard is None else core.guard.threshold,
         input_target=core.planned_input() if result is not None and result.mpc is not None else None, kpi=kpi,
-        steady_state=core.optimizer_status(),
+        steady_state=core.optimizer_status(), readings=readings,
     )
 
 
