@@ -9,7 +9,8 @@ import json
 import sys
 from typing import Any
 
-from service.commands.ctl import EXIT_APPLIED, EXIT_REJECTED, _num, _table
+from service.commands.ctl import EXIT_APPLIED, EXIT_REJECTED
+from service.commands.ctl_view import num, table
 
 WINDOW_CHOICES = ("1h", "8h", "24h", "since_start")
 
@@ -26,17 +27,17 @@ def format_kpi(kpi: dict[str, Any], window: str) -> str:
     """One window's figures, the model-quality watch and the objective, as an operator reads them."""
     w = kpi["windows"][window]
     ops = w["interventions"]
-    lines = [f"window {window} ({_num(w['seconds'])} s of scans)   service factor {_pct(w['service_factor'])}   "
+    lines = [f"window {window} ({num(w['seconds'])} s of scans)   service factor {_pct(w['service_factor'])}   "
              f"fallback {_pct(w['fallback_fraction'])}",
-             f"interventions {_num(w['interventions_per_hour'])} /h (" + ", ".join(f"{k} {v}" for k, v in ops.items())
+             f"interventions {num(w['interventions_per_hour'])} /h (" + ", ".join(f"{k} {v}" for k, v in ops.items())
              + f")   fallbacks {w['fallbacks']}   solver fallbacks {w['solver_fallbacks']}   overruns {w['overruns']}",
-             f"innovation energy {_num(w['innovation_energy'])} (χ² threshold {_num(w['energy_threshold'])}, ratio "
-             f"{_num(w['energy_ratio'])})", ""]
-    lines += _table(["output (CV)", "at low", "at high", "entries", "innov std", "model std", "ratio", "Harris"],
+             f"innovation energy {num(w['innovation_energy'])} (χ² threshold {num(w['energy_threshold'])}, ratio "
+             f"{num(w['energy_ratio'])})", ""]
+    lines += table(["output (CV)", "at low", "at high", "entries", "innov std", "model std", "ratio", "Harris"],
                     [[n, _pct(c["at_low"]), _pct(c["at_high"]), f"{c['low_entries']}/{c['high_entries']}",
                       c["innovation_std"], c["model_std"], c["innovation_ratio"], c["harris"]]
                      for n, c in w["cv"].items()])
-    lines += ["", *_table(["input (MV)", "utilisation", "in service", "at low", "at high", "entries"],
+    lines += ["", *table(["input (MV)", "utilisation", "in service", "at low", "at high", "entries"],
                           [[n, _pct(v["utilisation"]), _pct(v["in_service"]), _pct(v["at_low"]), _pct(v["at_high"]),
                             f"{v['low_entries']}/{v['high_entries']}"] for n, v in w["mv"].items()])]
     mq = kpi.get("model_quality")
@@ -49,13 +50,13 @@ def format_kpi(kpi: dict[str, Any], window: str) -> str:
                       "yes" if g["degraded"] else ""] for g in mq["inputs"]]
             rows += [[f"output {g['name']} (all its pairs)", _pct(g["gain_error"]), _pct(g["sd"]),
                       "yes" if g["degraded"] else ""] for g in mq["outputs"]]
-            lines += _table(["gain error of", "estimate", "± sd", "degraded"], rows)
+            lines += table(["gain error of", "estimate", "± sd", "degraded"], rows)
             white = mq["whiteness_p"].items()
-            lines.append("whiteness (Ljung–Box p): " + ", ".join(f"{n} {_num(p)}" for n, p in white))
+            lines.append("whiteness (Ljung–Box p): " + ", ".join(f"{n} {num(p)}" for n, p in white))
     objective = kpi.get("objective")
     if objective is not None:
-        lines += ["", f"objective: now {_num(objective['now'])}, at target {_num(objective['at_target'])} "
-                      f"(gap {_num(objective['gap'])})"]
+        lines += ["", f"objective: now {num(objective['now'])}, at target {num(objective['at_target'])} "
+                      f"(gap {num(objective['gap'])})"]
     return "\n".join(lines)
 
 
@@ -79,5 +80,5 @@ def show(status: dict[str, Any], window: str, as_json: bool) -> int:
         rest = {k: v for k, v in kpi.items() if k != "windows"}
         print(json.dumps({"window": window, "figures": kpi["windows"][window], **rest}))
     else:
-        print(f"plant {_num(status.get('plant_id'))}   mode {_num(status.get('mode'))}\n" + format_kpi(kpi, window))
+        print(f"plant {num(status.get('plant_id'))}   mode {num(status.get('mode'))}\n" + format_kpi(kpi, window))
     return EXIT_APPLIED

@@ -32,31 +32,20 @@ Order inside `scan` (k is this scan, u(k−1) the command applied last scan):
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from apc_common.model import InnovationsModel
-from service.core.estimator import steady_state_gains
+from service.core.economics import SteadyStateTargets
 from service.core.fdi import Fdi
+from service.core.feedforward import Known, KnownInputs
 from service.core.ftcs import FtcsConfig, FtcsStep, history_length
 from service.core.guarding import Guarding
 from service.core.mpc import MpcConfig, MpcProblem, MpcResult, MpcStatus
-from service.core.optimizer import EconomicLayer, OptimizerConfig
-from service.core.preview import ForecastMap, Preview, reference_shift
-
-
-@dataclass(frozen=True)
-class Known:
-    """What a scan knows besides the measured outputs, absolute units: the measured disturbances' readings
-    (nv; NaN: bad, the last good one held), a setpoint trajectory r(k+1 … k+p) (p × r) and a forecast of
-    the disturbances v(k+1 …) (rows × nv, NaN or missing rows: held at the reading)."""
-
-    disturbances: np.ndarray | None = None
-    setpoints: np.ndarray | None = None
-    forecast: np.ndarray | None = None
+from service.core.optimizer import OptimizerConfig
+from service.core.preview import ForecastMap, Preview
 
 
 @dataclass
@@ -73,7 +62,7 @@ class ScanResult:
     guard_score: float | None = None  # the guard's s(k) = eᵀ Ve⁻¹ e this scan (None: the guard did not look)
 
 
-class ControlCore(Guarding):
+class ControlCore(Guarding, SteadyStateTargets, KnownInputs):
     """Set up once from a model and tunings; `scan` once per period."""
 
     def __init__(
@@ -182,72 +171,6 @@ class ControlCore(Guarding):
         self._sync_input_offset()
         return events
 
-    # -- the steady-state economic layer (service.core.optimizer) ------------------------------------
-
-    def _set_up_economics(self, config: OptimizerConfig | None) -> None:
-        """The layer, when configured; the steady-state offset map Gd of each controller (by formulation)."""
-        self.economics: EconomicLayer | None = None
-        self.last_optimizer_s = 0.0  # wall time of the layer's last step (statistics, benchmarks)
-        if config is None:
-            return
-        g, _ = steady_state_gains(self.aug)
-        model = self.model
-        self.economics = EconomicLayer(config, model.output_names, model.input_names, g, self.problem.u_low,
-                                       self.problem.u_high, model.u0, model.y0)
-        self._offset_maps = {id(t): steady_state_gains(t.aug)[1] for t, _ in self._controllers}
-
-    def _economic_target(self, z: np.ndarray, yc: np.ndarray, r_dev: np.ndarray, t_s: float,
-                         events: list[Any]) -> tuple[np.ndarray, np.ndarray] | None:
-        """The layer's (u_ss, y_ss) for this scan (true inputs, deviations), its relaxation events into
-        `events`; None without the layer or with it switched off. The offset is the disturbance estimate after
-        this scan's measurement (z's disturbance states), as the MPC's own prediction has it."""
-        econ = self.economics
-        if econ is None or not econ.enabled:
-            return None
-        t0 = time.perf_counter()
-        tracked = self._controllers[self._active][0]
-        offset = self._offset_maps[id(tracked)] @ z[self.aug.n:]
-        mpc = self.mpc
-        y_low, y_high = mpc.output_limits()
-        bu = self._bu
-        target = econ.step(offset, self._u_low + bu, self._u_high + bu, y_low, y_high, r_dev, mpc.outputs_enabled,
-                           bu, self.u_prev, yc)
-        events += econ.relaxation_events(t_s, self.scans)
-        self.last_optimizer_s = time.perf_counter() - t0
-        return target
-
-    def set_optimizer(self, enabled: bool | None = None, costs: dict[str, float] | None = None,
-                      ranks: dict[str, int] | None = None, t_s: float = 0.0) -> list[Any]:
-        """Run-time changes of the layer (checked by the caller); the events of the relaxations a switch-off
-        ends."""
-        econ = self.economics
-        if econ is None:
-            raise ValueError("optimizer: no [optimizer] section is configured for this service")
-        events: list[Any] = []
-        if costs:
-            econ.set_costs(costs)
-        if ranks:
-            econ.set_ranks(ranks)
-        if enabled is not None and enabled != econ.enabled:
-            econ.enabled = enabled
-            econ.reset()
-            if not enabled:
-                events = econ.relaxation_events(t_s, self.scans, end_all=True)
-        return events
-
-    def ranked_constraints(self) -> list[str]:
-        """The layer's CV constraints ("<cv>:<low|high|setpoint>": its alarms' subjects); none without it."""
-        if self.economics is None:
-            return []
-        low, high = self.mpc.output_limits()
-        exists = {"low": np.isfinite(low), "high": np.isfinite(high), "setpoint": ~self.economics.zone_mask}
-        return [key for key in self.economics.ranks
-                if exists[key.rpartition(":")[2]][self.model.output_names.index(key.rpartition(":")[0])]]
-
-    def optimizer_status(self) -> dict[str, Any] | None:
-        """The layer for the service's status (service.core.optimizer.OptimizerStatus); None: none configured."""
-        return None if self.economics is None else self.economics.status()
-
     # -- the scan -------------------------------------------------------------------------
 
     def scan(
@@ -266,8 +189,7 @@ class ControlCore(Guarding):
         input after it (the command published while the core waited), so the core steps with it, plans
         nothing and does not guard; only the newest sample's move is published.
         `known`: measured disturbances, setpoint trajectory, forecast (`Known`). `propose`: the move is only
-        proposed (commissioning: the plant keeps its own inputs, reported by `applied_u` next scan), so the
-        guard does not judge it."""
+        proposed (commissioning: the plant keeps its own inputs), so the guard does not judge it."""
         model = self.model
         self.scans += 1
         if applied_u is not None:
@@ -312,19 +234,6 @@ class ControlCore(Guarding):
             innovation=e.copy(), mpc=res, ftcs=step, events=events, guard_score=score,
         )
 
-    def _read(self, readings: np.ndarray, good: np.ndarray) -> None:
-        """This scan's good disturbance readings, in force over the step that follows (bad ones held)."""
-        v_dev = readings - self.model.disturbance_point
-        self._v[good] = v_dev[good]
-        for t in self._stepped:
-            t.predictor.set_measured(self._v)
-
-    def _good_readings(self, readings: np.ndarray | None) -> np.ndarray:
-        """Which measured disturbances have a good reading this scan (None: none read, all held)."""
-        if readings is None:
-            return np.zeros(self.model.nv, dtype=bool)
-        return np.isfinite(np.asarray(readings, dtype=float))
-
     def _compensate(self, y_dev: np.ndarray, t_s: float, events: list[Any],
                     unmeasured: bool) -> tuple[FtcsStep | None, np.ndarray]:
         """The FDI step on y(k) with u(k−1) (and the disturbances over it): tracking only while settling or
@@ -350,25 +259,6 @@ class ControlCore(Guarding):
             self.settling -= 1
         self.ftcs.track(self.ftcs.fill(y_dev, u), u)
         return None, self.ftcs.compensate_measurement(y_dev) if self.ftcs_enabled else y_dev
-
-    def _preview(self, known: Known, r_dev: np.ndarray) -> Preview | None:
-        """The setpoint trajectory's and the forecast's effect over the horizon (None: neither given)."""
-        if known.setpoints is None and known.forecast is None:
-            return None
-        model, p = self.model, self.problem.p
-        shift = np.zeros((p, model.r))
-        if known.setpoints is not None:
-            shift += reference_shift(np.asarray(known.setpoints, dtype=float)[:p] - model.y0, r_dev,
-                                     self.problem.alpha)
-        free = None
-        if known.forecast is not None and model.nv:
-            self._forecasts = self._forecasts or ForecastMap(model, p)
-            rows = np.tile(self._v, (p, 1))  # held beyond the forecast and where it has no value
-            given = np.asarray(known.forecast, dtype=float)[:p] - model.disturbance_point
-            rows[: len(given)] = np.where(np.isfinite(given), given, self._v)
-            free = self._forecasts.response(rows, self._v)
-            shift -= free
-        return Preview(shift, free)
 
     def _move(self, z: np.ndarray, yc: np.ndarray, r_dev: np.ndarray, manual_u: np.ndarray | None,
               bu: np.ndarray | None, target: tuple[np.ndarray, np.ndarray] | None = None,

@@ -111,13 +111,7 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False,
         elif guard is not None and res.guard_score is not None:
             run.guard_score[k] = res.guard_score
         if record and res is not None:
-            y = np.array([s.measured.get(name, np.nan) for name in names])  # a dropped-out CV: NaN
-            truth = np.array([s.true_outputs[name] for name in names])
-            run.traces.append(scan_trace(core, res, scan=k, t_s=s.t_s, measured=y, truth=truth,
-                                         setpoint=sup.setpoints, command=u, mode=sup.mode, limits=sup.limits,
-                                         alarms=tuple(sup.alarms.rows()), kpi=sup.kpi.summary(),
-                                         readings=sup.readings.health.status()))
-            run.trace_events.extend(trace_event(e, k, s.t_s) for e in out.events)
+            _record(run, sup, s, k, u, out)
         if guard is not None:
             run.guard_statistic[k] = guard.statistic
         if econ is not None and res is not None and res.mpc is not None and (now := econ.targets()) is not None:
@@ -136,3 +130,15 @@ def simulate(setup: Setup, ftcs_enabled: bool, seed: int, record: bool = False,
     run.optimizer_final = core.optimizer_status()
     run.kpi_final = sup.kpi.status()
     return run
+
+
+def _record(run: ClosedLoopRun, sup: Supervisor, s: Sample, k: int, u: np.ndarray, out: Any) -> None:
+    """The operator trace and the event lines of scan k (sample `s`, command `u`, the scan's outcome `out`)."""
+    names = sup.core.model.output_names
+    y = np.array([s.measured.get(name, np.nan) for name in names])  # a dropped-out CV: NaN
+    truth = np.array([s.true_outputs[name] for name in names])
+    run.traces.append(scan_trace(sup.core, out.result, scan=k, t_s=s.t_s, measured=y, truth=truth,
+                                 setpoint=sup.setpoints, command=u, mode=sup.mode, limits=sup.limits,
+                                 alarms=tuple(sup.alarms.rows()), kpi=sup.kpi.summary(),
+                                 readings=sup.readings.health.status()))
+    run.trace_events.extend(trace_event(e, k, s.t_s) for e in out.events)

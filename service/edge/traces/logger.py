@@ -163,8 +163,14 @@ class TraceLogger:
             self.rec.log(path_of(name, role), rr.Scalars(float(v)))
 
     def scan(self, tr: ScanTrace) -> None:
-        rec = self.rec
         self._at(tr.scan, tr.t_s)
+        self._variables(tr)
+        self._detection(tr)
+        self._panels(tr)
+
+    def _variables(self, tr: ScanTrace) -> None:
+        """Each output's and input's lines: measured, targets, predictions, limits."""
+        rec = self.rec
         for role, values in (
             ("measured", tr.measured),
             ("compensated", tr.compensated),
@@ -193,6 +199,10 @@ class TraceLogger:
                 for name, v in zip(names, np.asarray(values, dtype=float), strict=True):
                     if np.isfinite(v):  # no line where there is no limit
                         rec.log(path_of(name, role), rr.Scalars(float(v)))
+
+    def _detection(self, tr: ScanTrace) -> None:
+        """The FDI's and the guard's statistics, the GLR and compensations per location, the scan's health."""
+        rec = self.rec
         for path, value in (
             ("fdi/fdt/stat", tr.fdt_stat),
             ("fdi/fdt/threshold", tr.fdt_threshold),
@@ -215,9 +225,12 @@ class TraceLogger:
                 rec.log(compensation_interval_path(loc, side), rr.Scalars(float(value)))
         for h, value in zip(HEALTH, (tr.scan_ms, tr.jitter_ms, tr.overruns), strict=True):
             rec.log(health_path(h), rr.Scalars(float(value)))
+
+    def _panels(self, tr: ScanTrace) -> None:
+        """The mode's log line on a change, and the text panels (each logged only when its text changed)."""
         if tr.mode != self._mode:
             self._mode = tr.mode
-            rec.log(MODE, rr.TextLog(f"mode: {tr.mode}", level=rr.TextLogLevel.INFO))
+            self.rec.log(MODE, rr.TextLog(f"mode: {tr.mode}", level=rr.TextLogLevel.INFO))
         self._document(VARIABLES, variables_markdown(tr))
         self._document(ALARMS, alarms_markdown(tr.alarms))
         if tr.steady_state is not None:
