@@ -132,9 +132,11 @@ def _series_view(name: str, origin: str, contents: list[str], window_s: float,
 _GROUND = [224, 224, 224]
 _OVERVIEW_LINES = {"compensated": ([40, 55, 80], 2.5), "command": ([40, 55, 80], 2.5), "setpoint": ([0, 0, 0], 1.0),
                    "limit_low": ([170, 95, 30], 1.5), "limit_high": ([170, 95, 30], 1.5),
-                   "predicted_end": ([120, 140, 185], 1.0), "target": ([120, 140, 185], 1.0)}
-OVERVIEW_OUTPUT_ROLES = ("compensated", "setpoint", "limit_low", "limit_high", "predicted_end")
-OVERVIEW_INPUT_ROLES = ("command", "limit_low", "limit_high", "target")
+                   "predicted_end": ([120, 140, 185], 1.0), "target": ([120, 140, 185], 1.0),
+                   "ss_target": ([120, 140, 185], 1.0)}
+# ss_target: the economic layer's (only with an [optimizer] section; issue 31: the steady-state target).
+OVERVIEW_OUTPUT_ROLES = ("compensated", "setpoint", "limit_low", "limit_high", "predicted_end", "ss_target")
+OVERVIEW_INPUT_ROLES = ("command", "limit_low", "limit_high", "target", "ss_target")
 
 
 def _overview_plot(title: str, path_of, name: str, roles: tuple[str, ...], window_s: float) -> rrb.TimeSeriesView:

@@ -88,7 +88,7 @@ def test_emulator_publishes_applies_commands_survives_garbage_and_stops(emulator
     nominal = TIME_SCALE / 240.0
     assert nominal / 4 < rate < nominal * 4, rate
     assert last.t_s == pytest.approx(last.seq * 240.0)
-    assert set(last.values) == {"top_end_point", "side_end_point", "bottoms_reflux_temp"}
+    assert set(last.values) == {"top_end_point", "side_end_point", "bottoms_reflux_temp", "intermediate_reflux_duty"}
 
     cmd_pub = bus.publisher(keys.cmd)
     assert Bus.wait_for_subscriber(cmd_pub, timeout=10)

@@ -126,7 +126,9 @@ def test_innovations_against_a_replayed_predictor() -> None:
     model = sup.model
     p = Predictor(aug)
     es = []
-    for yc, ut in zip(trace.yc, trace.ut, strict=True):
+    for yc, ut, v in zip(trace.yc, trace.ut, trace.v, strict=True):
+        if model.nv:  # the built-in model measures the hot-water flow (feedforward)
+            p.set_measured(v - model.disturbance_point)
         e, z = p.innovate(yc - model.y0)
         es.append(e.copy())
         p.commit(z, ut - model.u0)

@@ -302,21 +302,22 @@ def test_chain_over_opcua_isolation_bad_quality_and_server_restart(tmp_path, fre
     log = read_all(state)
     first_run = [e for e in log if e["scan"] <= before_restart["scans"]]
     check_isolations(first_run, lockstep_isolations(scenario, DROPOUT[0]), {"sensor:temperature": 0.4})
-    # Bad quality on the temperature during the dropout: those samples lack it, the service falls
-    # back after its 3 bad scans and returns after 5 healthy scans in a row once the transmitter is
-    # back. A late sample (a scan with none) starts that count again: at ×25 on a loaded machine,
-    # late samples kept the service in fallback until 598 s once, so the return is bounded by the
-    # status taken before the server's kill (plant time ≥ 610 s: the end of the first run's log),
-    # not by a number of plant seconds.
+    # Bad quality on the temperature during the dropout: those samples lack it. The temperature rides on its
+    # prediction, is taken out of the controller after [bad_data] bad_scans_allowed (5) scans and is back
+    # after good_scans (10) good ones; the level stays controlled and nothing falls back (only a critical
+    # CV sheds the controller: docs/reliability.md).
     seen = [m for m in watch.samples if DROPOUT[0] - 40 <= m.t_s < 600]
     bad = sorted({round(m.t_s) for m in seen if "temperature" not in m.values})
     assert bad and bad[0] >= DROPOUT[0] and bad[-1] < DROPOUT[1], bad
     assert all("temperature" in m.values for m in seen if not DROPOUT[0] <= m.t_s < DROPOUT[1])
-    fallbacks = [e for e in first_run if e["kind"] in ("fallback_entered", "fallback_left")
-                 and DROPOUT[0] - 5 <= e["t_s"]]
-    assert [e["kind"] for e in fallbacks] == ["fallback_entered", "fallback_left"], fallbacks
-    assert "for 3 scans" in fallbacks[0]["reason"]  # fallback.after_scans of the built-in configuration
-    assert fallbacks[0]["t_s"] < DROPOUT[0] + 5 and DROPOUT[1] <= fallbacks[1]["t_s"], fallbacks
+    dropout = [e for e in first_run if e["kind"] in ("variable_taken_out", "variable_restored")
+               and DROPOUT[0] - 5 <= e["t_s"]]
+    assert [(e["kind"], e["variable"]) for e in dropout] == [("variable_taken_out", "temperature"),
+                                                             ("variable_restored", "temperature")], dropout
+    assert dropout[0]["t_s"] < DROPOUT[0] + 10 and DROPOUT[1] <= dropout[1]["t_s"], dropout
+    # A fallback there can only be the load's (scans without any sample on time, at ×25 on a busy machine),
+    # never the transmitter's: no fallback reason names a signal.
+    assert not [e for e in first_run if e["kind"] == "fallback_entered" and "temperature" in e["reason"]]
     # The server killed and restarted: fallback, then auto again; the bridge reported both and
     # wrote none of the commands computed from samples of the lost session.
     restart = [e["kind"] for e in log if e["scan"] > before_restart["scans"]]
@@ -436,7 +437,8 @@ def test_per_item_refusal_and_readback_mismatch_against_a_dcs_like_server(tmp_pa
         server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
         idx = await server.register_namespace("urn:apc-ftcs:plant-emulator")
         root = await server.nodes.objects.add_object(ua.NodeId("csth", idx), "csth")
-        outs = [await root.add_variable(ua.NodeId(f"csth.meas.{n}", idx), n, 11.0) for n in ("level", "temperature")]
+        outs = [await root.add_variable(ua.NodeId(f"csth.meas.{n}", idx), n, 11.0)
+                for n in ("level", "temperature", "hot_water_flow")]  # the shipped bridge file's outputs
         level_sp = await root.add_variable(ua.NodeId("csth.in.level_setpoint", idx), "level_setpoint", 12.0)
         await root.add_variable(ua.NodeId("csth.in.steam_valve", idx), "steam_valve", 11.0)  # read only
         await level_sp.set_writable()

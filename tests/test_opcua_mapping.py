@@ -21,8 +21,10 @@ GOOD, UNCERTAIN, BAD = (ua.StatusCodes.Good, ua.StatusCodes.UncertainLastUsableV
 
 
 def config(readbacks: bool = False, **changes):
-    """The shipped bridge file without security and, unless asked, without the inputs' read-backs."""
+    """The shipped bridge file without security, without the measured disturbance (the assembler's cases are
+    written for the two CVs) and, unless asked, without the inputs' read-backs."""
     data = tomllib.loads(SHIPPED.read_text()) | {"time_scale": 1.0}
+    data["outputs"] = [o for o in data["outputs"] if o["name"] in ("level", "temperature")]
     data["opcua"]["security"] = {"mode": "none"}
     if not readbacks:
         data["inputs"] = [{k: v for k, v in m.items() if k != "readback"} for m in data["inputs"]]
@@ -32,7 +34,7 @@ def config(readbacks: bool = False, **changes):
 
 def test_shipped_bridge_file_loads_and_bad_fields_are_named(tmp_path) -> None:
     cfg = load_bridge_config(SHIPPED)
-    assert [m.name for m in cfg.outputs] == ["level", "temperature"]
+    assert [m.name for m in cfg.outputs] == ["level", "temperature", "hot_water_flow"]  # the last: feedforward
     assert cfg.opcua.security.mode == "sign_encrypt"
     assert cfg.opcua.security.certificate == SHIPPED.parent / "certs" / "bridge-cert.der"  # relative to the file
     assert cfg.opcua.security.resolved_password() == (SHIPPED.parent / "bridge-password.txt").read_text().strip()

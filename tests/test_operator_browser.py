@@ -47,6 +47,7 @@ ENGINEERING = {
     "Divergence guard: window energy vs threshold",
     "Alarms",
     "Variables",
+    "Steady state",
     "Events",
     "Compensation in force",
     "Scan health",

@@ -486,8 +486,9 @@ def test_the_viewer_opens_on_the_overview_tab(tmp_path: Path) -> None:
     assert active == "Overview"
     assert tabs["Overview"] == {"CV temperature", "CV level", r"MV steam valve", "MV flow",
                                 "Mode and alarms to act on", "KPIs (last hour)"}
-    assert {"Output temperature", "FDT statistic vs threshold", "Predicted outputs", "Scan health"} <= tabs[
-        "Engineering"] and len(tabs["Engineering"]) == 15  # 2 outputs, 2 inputs, predictions, 5 FDI, 5 health
+    assert {"Output temperature", "FDT statistic vs threshold", "Predicted outputs", "Steady state",
+            "Scan health"} <= tabs["Engineering"] and len(tabs["Engineering"]) == 16
+    # 2 outputs, 2 inputs, predictions, 5 FDI; alarms, variables, steady state, events, compensation, health
     temporal, _, _ = read_rrd(path)
     assert len(temporal[r"/inputs/steam\ valve/target"]["Scalars:scalars"]) == 50
     status = {s: v[0] for s, _, v in temporal["/overview/status"]["TextDocument:text"]}

@@ -203,7 +203,7 @@ class ControlCore(Guarding, SteadyStateTargets, KnownInputs):
         tracked = self._stepped
         if good_v.any():
             self._read(np.asarray(known.disturbances, dtype=float), good_v)
-        zs = [t.predictor.innovate(yc)[1] for t in tracked]  # 3. estimate
+        zs = [t.predictor.innovate(self.measured_for(t, yc))[1] for t in tracked]  # 3. estimate
         e = self.predictor.last_innovation
         if np.isnan(yc).any():  # a CV without a good reading: the MPC sees its prediction
             yc = np.where(np.isnan(yc), self.aug.c @ self.predictor.x, yc)

@@ -173,6 +173,16 @@ class Guarding:
         if self.guard is not None:
             self.guard.watch(self._watched().aug.ve, self._guarded_outputs)
 
+    def measured_for(self, tracked: _Tracked, yc: np.ndarray) -> np.ndarray:
+        """What predictor `tracked` innovates on this scan: the measurement, except that the monitor rides on
+        its prediction for the CVs out of the controller. Their reading is often why they are out (a failed
+        transmitter); through the monitor's Kalman gain its noise moved the other CVs' innovations (±1.5 mA
+        on the temperature gave the level's ±3.4 σ with the feedforward model) and tripped the guard, which
+        judges the controller on the CVs in it. The controllers' own predictors keep the reading."""
+        if tracked is not self._monitor or self._guarded_outputs.all():
+            return yc
+        return np.where(self._guarded_outputs, yc, np.nan)
+
     def _hold_move(self) -> np.ndarray:
         """This scan's command while holding (absolute): toward the held command by at most du_max (a hold
         is no reason to break the rate limit the MPC keeps), within the limits in force."""
