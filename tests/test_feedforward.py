@@ -15,6 +15,8 @@ from service.commands.identify import MethodSpec, identify_dataset, split_distur
 from service.core.controller import ControlCore, Known
 from service.core.estimator import augment
 from service.core.identification.data import Dataset
+from service.core.identification.validation import validate as validate_model
+from service.core.identification.verdict import verdict
 from service.core.mpc import Mpc, MpcConfig, MpcProblem
 from service.core.preview import Preview, reference_shift
 from service.core.synthetic import random_stable_model
@@ -47,9 +49,8 @@ def test_a_model_file_with_measured_disturbances_round_trips_and_is_checked(tmp_
     assert "gamma_d" not in json.loads((tmp_path / "p.json").read_text())
 
 
-def test_identification_splits_a_known_systems_disturbance_gain():
-    """CVA on data of a known system whose third input is the measured disturbance: Γd's Markov parameters
-    come back (within 0.05 of the largest) and the model's inputs are the two others."""
+def known_system() -> tuple[InnovationsModel, Dataset]:
+    """A known system whose third input is the measured disturbance v, and 6000 samples of it."""
     true = random_stable_model(np.random.default_rng(1), n=3, m=3, r=2, radius=0.8, k_scale=0.1)
     rng = np.random.default_rng(2)
     n_s = 6000
@@ -59,7 +60,13 @@ def test_identification_splits_a_known_systems_disturbance_gain():
     for t in range(n_s):
         y[t] = true.c @ x + e[t]
         x = true.phi @ x + true.gamma @ u[t] + true.k @ e[t]
-    data = Dataset(u, y, 1.0, ("a", "b", "v"), ("y1", "y2"), "synthetic")
+    return true, Dataset(u, y, 1.0, ("a", "b", "v"), ("y1", "y2"), "synthetic")
+
+
+def test_identification_splits_a_known_systems_disturbance_gain():
+    """CVA on data of a known system whose third input is the measured disturbance: Γd's Markov parameters
+    come back (within 0.05 of the largest) and the model's inputs are the two others."""
+    true, data = known_system()
     model, _ = identify_dataset(data, MethodSpec(method="subspace", horizon=10, validation_fraction=0.2),
                                 u0=np.zeros(3), disturbances=1)
     assert model.input_names == ("a", "b") and model.disturbance_names == ("v",)
@@ -69,6 +76,22 @@ def test_identification_splits_a_known_systems_disturbance_gain():
 
     want, got = markov(true.phi, true.gamma[:, 2:], true.c), markov(model.phi, model.gamma_d, model.c)
     assert np.max(np.abs(got - want)) < 0.05 * np.max(np.abs(want))
+
+
+def test_the_verdict_names_a_measured_disturbance_the_model_misses():
+    """The verdict reads the residual tests' columns as the inputs then the measured disturbances: the
+    known system's model with its Γd zeroed leaves residuals that correlate with v, which the verdict names
+    (it indexed the inputs alone, so any model with a measured disturbance raised IndexError)."""
+    true, data = known_system()
+    exact = dataclasses.replace(true, input_names=("a", "b", "v"))
+    blind = dataclasses.replace(exact, gamma=exact.gamma * [1.0, 1.0, 0.0])
+    # As identify_dataset does: validated with v as an input, judged as the model with v measured.
+    judged = {name: verdict(split_disturbances(m, 1), [validate_model(m, part) for part in data.split(0.7)])
+              for name, m in (("exact", exact), ("blind", blind))}
+    assert judged["exact"].fit and not any("correlate with" in r for r in judged["exact"].reasons)
+    assert not judged["blind"].fit
+    assert any("correlate with v " in r for r in judged["blind"].reasons), judged["blind"].reasons
+    assert not any("correlate with a " in r or "correlate with b " in r for r in judged["blind"].reasons)
 
 
 def test_a_measured_disturbance_moves_the_mpc_as_a_pinned_input_does():

@@ -78,6 +78,8 @@ def verdict(model: InnovationsModel, results: list[Validation]) -> Verdict:
                                                "it was fitted to"]
     t = v.tests
     ratio = np.asarray(v.simulation_error_std) / noise_std(model)
+    # The residuals are tested against every column the model takes: the inputs, then the measured disturbances.
+    columns = (*model.input_names, *model.disturbance_names)
     for i, name in enumerate(model.output_names):
         said = (f"{name}: simulated from the inputs alone its error is {ratio[i]:.2f} times what its own noise "
                 f"model allows (fit {v.fit_simulation[i]:.1f} %)")
@@ -87,7 +89,7 @@ def verdict(model: InnovationsModel, results: list[Validation]) -> Verdict:
         elif ratio[i] > RATIO_NOTE:
             notes.append(f"{said}: gains or dynamics may be somewhat off")
         for j, lags in enumerate(t.cross_outside[i]):
-            cross = (f"{name}: its residuals correlate with {model.input_names[j]} at {lags} of {t.lags + 1} lags: "
+            cross = (f"{name}: its residuals correlate with {columns[j]} at {lags} of {t.lags + 1} lags: "
                      "input dynamics the model")
             if lags >= CROSS_LAGS_FAIL:
                 failures.append(f"{cross} does not have")
