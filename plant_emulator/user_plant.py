@@ -12,8 +12,11 @@ the scenario file) or `path/to/file.py:Class` (relative to the scenario file), w
         def step(self, u: numpy.ndarray) -> numpy.ndarray: ...  # apply u for one period, return y at its end
 
 and optionally `input_ranges: dict[str, tuple[float, float]]` (what an actuator accepts: commands
-are clipped there, as for the shipped plants; default unlimited) and `truth() -> ndarray` (the
-noise-free outputs at the last step, for the truth channel; default: the measurement).
+are clipped there, as for the shipped plants; default unlimited), `truth() -> ndarray` (the
+noise-free outputs at the last step, for the truth channel; default: the measurement), and
+`extra_names: tuple[str, ...]` with `extras() -> ndarray` (further measurements at the last step, after
+the outputs in every sample: a measured disturbance's meter, for `apc excite --disturbances` and a
+feedforward model; their truth is their reading).
 The adapter (`ClassPlant`) gives it the emulators' `Plant` interface, so scenario faults
 (sensor bias/freeze/dropout, actuator bias) act around it exactly as around the CSTH. The
 first sample (seq 0) is the measurement after one period at the nominal inputs. A user's plant
@@ -117,13 +120,19 @@ class ClassPlant:
         if unknown:
             raise UserPlantError(f"class: {ref}.input_ranges: {sorted(unknown)} are not inputs {list(inputs)}")
         self.ref = ref
+        self._extra_names = tuple(getattr(plant, "extra_names", ()))
+        if self._extra_names and not callable(getattr(plant, "extras", None)):
+            raise UserPlantError(f"class: {ref} has extra_names but no extras() (plant_emulator/user_plant.py)")
         self._y = self._call_step(nominal)
+        extras = self._extras()
         self.spec = PlantSpec(
             kind=ref, sample_time_s=t,
             inputs=tuple(Signal(n, "", *ranges.get(n, (-math.inf, math.inf)), float(u))
                          for n, u in zip(inputs, nominal, strict=True)),
             outputs=tuple(Signal(n, "", -math.inf, math.inf, float(y)) for n, y in zip(outputs, self._y, strict=True)),
-            extras=(), disturbances=())
+            extras=tuple(Signal(n, "", -math.inf, math.inf, float(v)) for n, v in zip(self._extra_names, extras,
+                                                                                    strict=True)),
+            disturbances=())
 
     def _call_step(self, u: np.ndarray) -> np.ndarray:
         y = np.asarray(self.user.step(np.array(u, dtype=float)), dtype=float)
@@ -132,9 +141,20 @@ class ClassPlant:
             raise UserPlantError(f"class: {self.ref}.step returned {y!r}: need {n} finite numbers")
         return y
 
+    def _extras(self) -> np.ndarray:
+        if not self._extra_names:
+            return np.zeros(0)
+        v = np.asarray(self.user.extras(), dtype=float)
+        if v.shape != (len(self._extra_names),) or not np.all(np.isfinite(v)):
+            raise UserPlantError(f"class: {self.ref}.extras returned {v!r}: need {len(self._extra_names)} "
+                                 "finite numbers")
+        return v
+
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
         truth = getattr(self.user, "truth", None)
-        return self._y.copy(), (self._y.copy() if truth is None else np.asarray(truth(), dtype=float))
+        extras = self._extras()
+        true = self._y if truth is None else np.asarray(truth(), dtype=float)
+        return np.concatenate([self._y, extras]), np.concatenate([true, extras])
 
     def step(self, u: np.ndarray, d_offset: np.ndarray) -> None:
         self._y = self._call_step(u)

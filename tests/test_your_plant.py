@@ -56,6 +56,31 @@ def test_a_plant_class_that_breaks_the_protocol_is_named():
                         "faults": [{"kind": "sensor_bias", "signal": "reflux", "at_s": 0, "magnitude": 1}]})
 
 
+def test_a_plant_class_carries_its_extra_measurements_after_the_outputs(tmp_path):
+    """The column's feed meter (extra_names, extras()): a measurement of every sample after the compositions,
+    the class's own feed plus the meter's noise (std 0.005: within 5 σ), the compositions first, as the class's
+    step returns them; a class with extra_names and no extras() is named."""
+    plant = ClassPlant(PLANT, seed=3)
+    assert plant.spec.measurement_names == ("top_composition", "bottoms_composition", "feed_flow")
+    for _ in range(50):
+        measured, truth = plant.measure()
+        assert measured[2] == truth[2] == plant.user.extras()[0]
+        assert measured[2] == pytest.approx(2.45 + plant.user._feed, abs=5 * 0.005)
+        plant.step(np.array([2.0, 1.7]), np.zeros(0))
+    bare = ClassPlant(PLANT, seed=3).user
+    again = ClassPlant(PLANT, seed=3)
+    for _ in range(20):
+        y = bare.step(np.array([2.0, 1.7]))
+        again.step(np.array([2.0, 1.7]), np.zeros(0))
+        np.testing.assert_array_equal(again.measure()[0][:2], y)
+    (tmp_path / "p.py").write_text("class P:\n    input_names = ('u',)\n    output_names = ('y',)\n"
+                                   "    sample_time_s = 1.0\n    nominal_inputs = (0.0,)\n"
+                                   "    extra_names = ('v',)\n    def __init__(self, seed): pass\n"
+                                   "    def step(self, u): return u\n")
+    with pytest.raises(UserPlantError, match="has extra_names but no extras"):
+        ClassPlant(f"{tmp_path / 'p.py'}:P")
+
+
 def test_scenario_faults_act_around_a_user_plant_as_around_the_shipped_ones():
     scenario = parse_scenario({"plant": {"kind": "python", "class": PLANT, "duration_s": 600, "seed": 4},
                                "faults": [{"kind": "sensor_bias", "signal": "top_composition", "at_s": 120,

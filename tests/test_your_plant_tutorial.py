@@ -1,7 +1,8 @@
 """docs/your-plant.md runs as written: its ```sh blocks (experiment, identification, check,
-simulation and fault drill) here, its ```sh zenoh block (emulator and service over Zenoh) under
-`-m slow`, with a free loopback port for 7447. The commands run from a scratch directory that
-sees the repository's examples/, so they write nothing into the tree."""
+simulation and fault drill) and its ```sh feedforward block (the feed meter as a measured disturbance)
+here, its ```sh zenoh block (emulator and service over Zenoh) under `-m slow`, with a free loopback port
+for 7447. The commands run from a scratch directory that sees the repository's examples/, so they write
+nothing into the tree."""
 
 from __future__ import annotations
 
@@ -50,6 +51,23 @@ def test_the_tutorial_from_experiment_to_fault_drill(workdir, monkeypatch):
     drill = json.loads((workdir / "wb" / "drill.json").read_text())
     assert drill["isolations"]["found"] == {"sensor:top_composition": True, "actuator:steam": True}
     assert drill["isolations"]["false_alarms"] == 0 and drill["isolations"]["unisolated"] == 0
+
+
+def test_the_tutorial_feedforward_on_the_feed_meter(workdir, monkeypatch):
+    """Section 7: the feed meter as a measured disturbance halves (at least) each composition's ISE of the
+    same seed's run of the section-3 model (measured 0.44 × and 0.07 ×), no false isolation in either."""
+    if not (workdir / "wb" / "wood-berry.json").exists():
+        test_the_tutorial_from_experiment_to_fault_drill(workdir, monkeypatch)
+    lines = blocks("sh feedforward")
+    assert [line.split()[:2] for line in lines if line.startswith("apc")] == [
+        ["apc", "excite"], ["apc", "identify"], ["apc", "simulate"], ["apc", "simulate"]]
+    for line in lines:
+        assert run_line(line, workdir, monkeypatch) == 0, line
+    without, with_ff = (json.loads((workdir / "wb" / f).read_text()) for f in ("no-ff.json", "ff.json"))
+    assert json.loads((workdir / "wb" / "wood-berry-ff.json").read_text())["disturbance_names"] == ["feed_flow"]
+    for name, ise in with_ff["metrics"]["ise"].items():
+        assert ise <= 0.5 * without["metrics"]["ise"][name], (name, ise, without["metrics"]["ise"][name])
+    assert with_ff["isolations"]["false_alarms"] == without["isolations"]["false_alarms"] == 0
 
 
 @pytest.mark.slow
