@@ -11,10 +11,11 @@ import pytest
 from test_mpc import simulate_predictions
 
 from apc_common.model import InnovationsModel, ModelFileError, load, save, validate
-from service.commands.identify import MethodSpec, identify_dataset, split_disturbances
+from service.commands.identify import SHIPPED, MethodSpec, disturbance_design, identify_dataset, split_disturbances
 from service.core.controller import ControlCore, Known
 from service.core.estimator import augment
 from service.core.identification.data import Dataset
+from service.core.identification.excitation import design
 from service.core.identification.validation import validate as validate_model
 from service.core.identification.verdict import verdict
 from service.core.mpc import Mpc, MpcConfig, MpcProblem
@@ -76,6 +77,20 @@ def test_identification_splits_a_known_systems_disturbance_gain():
 
     want, got = markov(true.phi, true.gamma[:, 2:], true.c), markov(model.phi, model.gamma_d, model.c)
     assert np.max(np.abs(got - want)) < 0.05 * np.max(np.abs(want))
+
+
+def test_a_recipe_moves_only_the_disturbances_it_gives_amplitudes_for():
+    """The CSTH recipe moves the hot water (±0.5 mA) and not the plant's cold-water temperature, with the
+    one-signal design the shipped models/csth.json was identified on (broadcast to both disturbances, the
+    design changed and moved the cold water ±0.5 °C; the slow test_regenerate_shipped_gives_the_same_systems
+    compares the regenerated model with the shipped one)."""
+    spec = SHIPPED["csth"].disturbance_excitation
+    d = disturbance_design(spec, 2)
+    assert d.shape == (spec.samples, 2) and not d[:, 1].any()
+    np.testing.assert_array_equal(d[:, 0], design(spec, 1)[:, 0])
+    assert set(np.abs(d[:, 0])) == {0.5}
+    with pytest.raises(ValueError, match="3 amplitudes for 2 disturbances"):
+        disturbance_design(spec.model_copy(update={"amplitude": [0.5, 0.1, 0.1]}), 2)
 
 
 def test_the_verdict_names_a_measured_disturbance_the_model_misses():

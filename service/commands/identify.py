@@ -192,11 +192,23 @@ SHIPPED: dict[str, Recipe] = {
 }
 
 
+def disturbance_design(spec: ExcitationSpec, disturbances: int) -> np.ndarray:
+    """A recipe's moves of the plant's own disturbances (samples, disturbances): one amplitude per
+    disturbance, in the plant's order; those after the amplitudes given are not moved. The CSTH recipe names
+    the hot water alone, and the plant's cold-water temperature, a disturbance added after it, must stay
+    unmoved (broadcast to both, it moved that ±0.5 °C too and the design's first column changed: the
+    recipe no longer gave models/csth.json)."""
+    moved = len(spec.amplitude)
+    if moved > disturbances:
+        raise ValueError(f"disturbance_excitation: {moved} amplitudes for {disturbances} disturbances")
+    return np.hstack([design(spec, moved), np.zeros((spec.samples, disturbances - moved))])
+
+
 def experiment(recipe: Recipe) -> data_io.Dataset:
     plant = build_plant(recipe.plant, recipe.plant_seed)
     exc = design(recipe.excitation, len(plant.spec.inputs))
     d_spec = recipe.disturbance_excitation
-    d_exc = None if d_spec is None else design(d_spec, len(plant.spec.disturbances))
+    d_exc = None if d_spec is None else disturbance_design(d_spec, len(plant.spec.disturbances))
     step = max(1, recipe.excitation.samples // 10)
 
     def progress(done: int, total: int) -> None:
