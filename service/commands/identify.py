@@ -290,9 +290,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     exp.add_argument("--plant-seed", type=int, default=0, help="seed of the plant's disturbances and noise")
     exp.add_argument("--save-data", type=Path, help="also write the experiment data (CSV or NPZ)")
     exp.add_argument("--disturbance-amplitude", type=_floats, default=None,
-                     help="also move the emulator's own disturbances by GBN ± this (per disturbance, comma "
-                     "separated; the excitation's switch time, its seed + 1), so that the measured "
-                     "disturbances vary more than they do alone")
+                     help="also move the emulator's own disturbances by GBN ± this (per disturbance in the "
+                     "plant's order, comma separated, those after the values given not moved; the excitation's "
+                     "switch time, its seed + 1), so that the measured disturbances vary more than they do alone")
     met = parser.add_argument_group("method")
     met.add_argument("--method", choices=["gobf", "subspace"], default="gobf")
     met.add_argument("--order", type=int, help="fix the model order (default: AIC)")
