@@ -19,6 +19,7 @@ from service.core.identification.excitation import design
 from service.core.identification.validation import validate as validate_model
 from service.core.identification.verdict import verdict
 from service.core.mpc import Mpc, MpcConfig, MpcProblem
+from service.core.optimizer import OptimizerConfig
 from service.core.preview import Preview, reference_shift
 from service.core.synthetic import random_stable_model
 
@@ -128,6 +129,36 @@ def test_a_measured_disturbance_moves_the_mpc_as_a_pinned_input_does():
         a = core.scan(y, np.zeros(2), float(k), known=Known(disturbances=np.array([v]))).u
         b = pinned.scan(y, np.zeros(2), float(k)).u[:2]
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_the_economic_layer_on_a_measured_disturbance_is_the_layer_on_a_pinned_input():
+    """With the steady-state layer on (a cost on u1, the setpoints ranked after the limits), its MV and CV
+    targets and the moves are those of the layer on the model with v as an input pinned at its reading by
+    its bounds: the layer's offset c carries the held disturbance's steady state (Gd of the augmented model,
+    v's column included), as the pinned model's G carries it as an input."""
+    model = dv_model()
+    cfg = MpcConfig(we=[1.0, 0.5], wu=[0.3, 0.3], u_low=[-2.0, -2.0], u_high=[2.0, 2.0], prediction_horizon=30,
+                    control_horizon=5)
+    pinned_cfg = cfg.model_copy(update={"wu": [0.3, 0.3, 0.0], "u_low": [-2.0, -2.0, -10.0],
+                                        "u_high": [2.0, 2.0, 10.0]})
+    layer = OptimizerConfig(costs={"u1": 1.0})
+    core = ControlCore(model, cfg, optimizer=layer)
+    pinned = ControlCore(model.with_disturbances_as_inputs(), pinned_cfg, optimizer=layer)
+    rng = np.random.default_rng(5)
+    bound_hit = False
+    for k in range(30):
+        y, v = rng.normal(scale=0.3, size=2), 0.5 + rng.normal(scale=0.5)
+        pinned.set_limits(np.array([-2.0, -2.0, v]), np.array([2.0, 2.0, v]), np.full(2, -np.inf),
+                          np.full(2, np.inf))
+        a = core.scan(y, np.zeros(2), float(k), known=Known(disturbances=np.array([v]))).u
+        b = pinned.scan(y, np.zeros(2), float(k)).u[:2]
+        np.testing.assert_allclose(a, b, atol=1e-6)
+        ta, tb = core.optimizer_status()["targets"], pinned.optimizer_status()["targets"]
+        assert tb["v"] == pytest.approx(v, abs=1e-9)
+        for name in ("u1", "u2", "y1", "y2"):
+            assert ta[name] == pytest.approx(tb[name], abs=1e-8), (k, name)
+        bound_hit |= abs(ta["u2"]) == pytest.approx(2.0)
+    assert bound_hit  # the layer's MV limits were active in some scans, not only its unconstrained optimum
 
 
 def least_squares_move(aug, prob, z, y, trajectory, free, u_prev):
