@@ -11,11 +11,15 @@ import pytest
 from test_mpc import simulate_predictions
 
 from apc_common.model import InnovationsModel, ModelFileError, load, save, validate
-from service.commands.identify import MethodSpec, identify_dataset, split_disturbances
+from service.commands.identify import SHIPPED, MethodSpec, disturbance_design, identify_dataset, split_disturbances
 from service.core.controller import ControlCore, Known
 from service.core.estimator import augment
 from service.core.identification.data import Dataset
+from service.core.identification.excitation import design
+from service.core.identification.validation import validate as validate_model
+from service.core.identification.verdict import verdict
 from service.core.mpc import Mpc, MpcConfig, MpcProblem
+from service.core.optimizer import OptimizerConfig
 from service.core.preview import Preview, reference_shift
 from service.core.synthetic import random_stable_model
 
@@ -47,9 +51,8 @@ def test_a_model_file_with_measured_disturbances_round_trips_and_is_checked(tmp_
     assert "gamma_d" not in json.loads((tmp_path / "p.json").read_text())
 
 
-def test_identification_splits_a_known_systems_disturbance_gain():
-    """CVA on data of a known system whose third input is the measured disturbance: Γd's Markov parameters
-    come back (within 0.05 of the largest) and the model's inputs are the two others."""
+def known_system() -> tuple[InnovationsModel, Dataset]:
+    """A known system whose third input is the measured disturbance v, and 6000 samples of it."""
     true = random_stable_model(np.random.default_rng(1), n=3, m=3, r=2, radius=0.8, k_scale=0.1)
     rng = np.random.default_rng(2)
     n_s = 6000
@@ -59,7 +62,13 @@ def test_identification_splits_a_known_systems_disturbance_gain():
     for t in range(n_s):
         y[t] = true.c @ x + e[t]
         x = true.phi @ x + true.gamma @ u[t] + true.k @ e[t]
-    data = Dataset(u, y, 1.0, ("a", "b", "v"), ("y1", "y2"), "synthetic")
+    return true, Dataset(u, y, 1.0, ("a", "b", "v"), ("y1", "y2"), "synthetic")
+
+
+def test_identification_splits_a_known_systems_disturbance_gain():
+    """CVA on data of a known system whose third input is the measured disturbance: Γd's Markov parameters
+    come back (within 0.05 of the largest) and the model's inputs are the two others."""
+    true, data = known_system()
     model, _ = identify_dataset(data, MethodSpec(method="subspace", horizon=10, validation_fraction=0.2),
                                 u0=np.zeros(3), disturbances=1)
     assert model.input_names == ("a", "b") and model.disturbance_names == ("v",)
@@ -69,6 +78,36 @@ def test_identification_splits_a_known_systems_disturbance_gain():
 
     want, got = markov(true.phi, true.gamma[:, 2:], true.c), markov(model.phi, model.gamma_d, model.c)
     assert np.max(np.abs(got - want)) < 0.05 * np.max(np.abs(want))
+
+
+def test_a_recipe_moves_only_the_disturbances_it_gives_amplitudes_for():
+    """The CSTH recipe moves the hot water (±0.5 mA) and not the plant's cold-water temperature, with the
+    one-signal design the shipped models/csth.json was identified on (broadcast to both disturbances, the
+    design changed and moved the cold water ±0.5 °C; the slow test_regenerate_shipped_gives_the_same_systems
+    compares the regenerated model with the shipped one)."""
+    spec = SHIPPED["csth"].disturbance_excitation
+    d = disturbance_design(spec, 2)
+    assert d.shape == (spec.samples, 2) and not d[:, 1].any()
+    np.testing.assert_array_equal(d[:, 0], design(spec, 1)[:, 0])
+    assert set(np.abs(d[:, 0])) == {0.5}
+    with pytest.raises(ValueError, match="3 amplitudes for 2 disturbances"):
+        disturbance_design(spec.model_copy(update={"amplitude": [0.5, 0.1, 0.1]}), 2)
+
+
+def test_the_verdict_names_a_measured_disturbance_the_model_misses():
+    """The verdict reads the residual tests' columns as the inputs then the measured disturbances: the
+    known system's model with its Γd zeroed leaves residuals that correlate with v, which the verdict names
+    (it indexed the inputs alone, so any model with a measured disturbance raised IndexError)."""
+    true, data = known_system()
+    exact = dataclasses.replace(true, input_names=("a", "b", "v"))
+    blind = dataclasses.replace(exact, gamma=exact.gamma * [1.0, 1.0, 0.0])
+    # As identify_dataset does: validated with v as an input, judged as the model with v measured.
+    judged = {name: verdict(split_disturbances(m, 1), [validate_model(m, part) for part in data.split(0.7)])
+              for name, m in (("exact", exact), ("blind", blind))}
+    assert judged["exact"].fit and not any("correlate with" in r for r in judged["exact"].reasons)
+    assert not judged["blind"].fit
+    assert any("correlate with v " in r for r in judged["blind"].reasons), judged["blind"].reasons
+    assert not any("correlate with a " in r or "correlate with b " in r for r in judged["blind"].reasons)
 
 
 def test_a_measured_disturbance_moves_the_mpc_as_a_pinned_input_does():
@@ -90,6 +129,36 @@ def test_a_measured_disturbance_moves_the_mpc_as_a_pinned_input_does():
         a = core.scan(y, np.zeros(2), float(k), known=Known(disturbances=np.array([v]))).u
         b = pinned.scan(y, np.zeros(2), float(k)).u[:2]
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_the_economic_layer_on_a_measured_disturbance_is_the_layer_on_a_pinned_input():
+    """With the steady-state layer on (a cost on u1, the setpoints ranked after the limits), its MV and CV
+    targets and the moves are those of the layer on the model with v as an input pinned at its reading by
+    its bounds: the layer's offset c carries the held disturbance's steady state (Gd of the augmented model,
+    v's column included), as the pinned model's G carries it as an input."""
+    model = dv_model()
+    cfg = MpcConfig(we=[1.0, 0.5], wu=[0.3, 0.3], u_low=[-2.0, -2.0], u_high=[2.0, 2.0], prediction_horizon=30,
+                    control_horizon=5)
+    pinned_cfg = cfg.model_copy(update={"wu": [0.3, 0.3, 0.0], "u_low": [-2.0, -2.0, -10.0],
+                                        "u_high": [2.0, 2.0, 10.0]})
+    layer = OptimizerConfig(costs={"u1": 1.0})
+    core = ControlCore(model, cfg, optimizer=layer)
+    pinned = ControlCore(model.with_disturbances_as_inputs(), pinned_cfg, optimizer=layer)
+    rng = np.random.default_rng(5)
+    bound_hit = False
+    for k in range(30):
+        y, v = rng.normal(scale=0.3, size=2), 0.5 + rng.normal(scale=0.5)
+        pinned.set_limits(np.array([-2.0, -2.0, v]), np.array([2.0, 2.0, v]), np.full(2, -np.inf),
+                          np.full(2, np.inf))
+        a = core.scan(y, np.zeros(2), float(k), known=Known(disturbances=np.array([v]))).u
+        b = pinned.scan(y, np.zeros(2), float(k)).u[:2]
+        np.testing.assert_allclose(a, b, atol=1e-6)
+        ta, tb = core.optimizer_status()["targets"], pinned.optimizer_status()["targets"]
+        assert tb["v"] == pytest.approx(v, abs=1e-9)
+        for name in ("u1", "u2", "y1", "y2"):
+            assert ta[name] == pytest.approx(tb[name], abs=1e-8), (k, name)
+        bound_hit |= abs(ta["u2"]) == pytest.approx(2.0)
+    assert bound_hit  # the layer's MV limits were active in some scans, not only its unconstrained optimum
 
 
 def least_squares_move(aug, prob, z, y, trajectory, free, u_prev):

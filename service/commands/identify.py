@@ -192,11 +192,23 @@ SHIPPED: dict[str, Recipe] = {
 }
 
 
+def disturbance_design(spec: ExcitationSpec, disturbances: int) -> np.ndarray:
+    """A recipe's moves of the plant's own disturbances (samples, disturbances): one amplitude per
+    disturbance, in the plant's order; those after the amplitudes given are not moved. The CSTH recipe names
+    the hot water alone, and the plant's cold-water temperature, a disturbance added after it, must stay
+    unmoved (broadcast to both, it moved that ±0.5 °C too and the design's first column changed: the
+    recipe no longer gave models/csth.json)."""
+    moved = len(spec.amplitude)
+    if moved > disturbances:
+        raise ValueError(f"disturbance_excitation: {moved} amplitudes for {disturbances} disturbances")
+    return np.hstack([design(spec, moved), np.zeros((spec.samples, disturbances - moved))])
+
+
 def experiment(recipe: Recipe) -> data_io.Dataset:
     plant = build_plant(recipe.plant, recipe.plant_seed)
     exc = design(recipe.excitation, len(plant.spec.inputs))
     d_spec = recipe.disturbance_excitation
-    d_exc = None if d_spec is None else design(d_spec, len(plant.spec.disturbances))
+    d_exc = None if d_spec is None else disturbance_design(d_spec, len(plant.spec.disturbances))
     step = max(1, recipe.excitation.samples // 10)
 
     def progress(done: int, total: int) -> None:
@@ -278,9 +290,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     exp.add_argument("--plant-seed", type=int, default=0, help="seed of the plant's disturbances and noise")
     exp.add_argument("--save-data", type=Path, help="also write the experiment data (CSV or NPZ)")
     exp.add_argument("--disturbance-amplitude", type=_floats, default=None,
-                     help="also move the emulator's own disturbances by GBN ± this (per disturbance, comma "
-                     "separated; the excitation's switch time, its seed + 1), so that the measured "
-                     "disturbances vary more than they do alone")
+                     help="also move the emulator's own disturbances by GBN ± this (per disturbance in the "
+                     "plant's order, comma separated, those after the values given not moved; the excitation's "
+                     "switch time, its seed + 1), so that the measured disturbances vary more than they do alone")
     met = parser.add_argument_group("method")
     met.add_argument("--method", choices=["gobf", "subspace"], default="gobf")
     met.add_argument("--order", type=int, help="fix the model order (default: AIC)")
