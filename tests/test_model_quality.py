@@ -22,6 +22,8 @@ from service.core.estimator import Formulation, Predictor, augment
 from service.core.ftcs import FtcsConfig
 from service.core.monitoring.hysteresis import at_limits, entries
 from service.core.monitoring.mismatch import (
+    MismatchFit,
+    Verdict,
     block_sums,
     family_signatures,
     pair_impulse_responses,
@@ -32,6 +34,7 @@ from service.core.monitoring.mismatch import (
 from service.core.monitoring.whiteness import cross_correlation, ljung_box
 from service.core.mpc import MpcConfig
 from service.core.synthetic import random_stable_model
+from service.scan.kpi.watch import ModelQualityWatch
 
 
 def small_model(seed: int = 4) -> InnovationsModel:
@@ -186,3 +189,27 @@ def test_the_watch_in_the_scan(tmp_path: Path, ratio: float, alarm: bool) -> Non
         assert changed and changed[0]["state"] == "active_unacknowledged" and changed[0]["priority"] == 3
         u2 = next(g for g in quality["inputs"] if g["name"] == "u2")
         assert u2["degraded"] and abs(u2["gain_error"] - 0.3) < 4 * u2["sd"]
+
+
+def test_the_alarm_clears_only_when_the_estimates_are_back_within_the_tolerance() -> None:
+    """An alarm on input u2's pairs; then evaluations whose u2 estimate is 27 % ± 3.6 % (z 3.5: its bound
+    0.144 is no longer beyond the 15 % tolerance, as in csth-steam30's seed 20, docs/kpi.md) keep it, and
+    one at 5 % ± 3.6 % clears it."""
+    model = small_model()
+    aug = augment(model, Formulation.SSMPC_A, 1e-4)
+    watch = ModelQualityWatch(ModelQualitySection(confirm=1), model, aug.phi, aug.k, aug.c, aug.ve)
+    u2 = tuple(p for p, (_, j) in enumerate(watch.pairs) if j == 1)
+    watch.alarmed = u2
+
+    def evaluate(u2_error: float) -> list:
+        n = len(watch.pairs)
+        fits = {"pair": MismatchFit(np.zeros(n), np.full(n, np.inf), 1000, 8),
+                "input": MismatchFit(np.array([0.0, u2_error]), np.array([0.03, 0.036]), 1000, 8),
+                "output": MismatchFit(np.zeros(model.r), np.full(model.r, np.inf), 1000, 8)}
+        flags = {name: fit.degraded(0.15, 3.5) for name, fit in fits.items()}
+        watch.verdict = Verdict(fits, flags, {})
+        return watch._decide(100.0, 100)
+
+    assert evaluate(0.27) == [] and watch.alarmed == u2
+    cleared = evaluate(0.05)
+    assert [e.kind for e in cleared] == ["model_quality_restored"] and watch.alarmed == ()

@@ -6,7 +6,8 @@ innovations, the true inputs, the setpoints), computes each pair's innovation si
 pair, each input's pairs together (a valve), each output's together (a transmitter). A hypothesis is
 degraded when |δ̂| − z·sd > tolerance (z: Bonferroni over the hypotheses at `alpha`); `confirm`
 evaluations in a row that name degraded pairs raise a `model_quality` event naming them (and the alarm of
-that name); `confirm` in a row that name none, on data that informs the test, a `model_quality_restored`.
+that name); `confirm` in a row that name none, on data that informs the alarmed pairs' tests and puts each of
+their estimates back within the tolerance (w·|δ̂| ≤ tolerance), a `model_quality_restored`.
 
 Why instrumental variables. In closed loop the inputs answer the disturbances: a controller rejecting a
 load moves its inputs against it, so a regression of the innovations on the inputs' signatures reads
@@ -180,9 +181,10 @@ class ModelQualityWatch:
         """The alarm's hysteresis: `confirm` evaluations in a row that disagree with it change it."""
         assert self.verdict is not None
         bad = tuple(sorted(self.verdict.named))
-        # No degraded pair on data that cannot see one proves nothing: only a test informed on the alarmed
-        # pairs clears the alarm.
-        disagrees = (bad and bad != self.alarmed) or (not bad and self.alarmed and self._informed(self.alarmed))
+        # No degraded pair on data that cannot see one proves nothing: only tests informed on the alarmed
+        # pairs whose estimates are back within the tolerance clear the alarm (hysteresis: raised when the
+        # confidence bound is beyond it, cleared only when the estimate itself is inside it).
+        disagrees = (bad and bad != self.alarmed) or (not bad and self.alarmed and self._within(self.alarmed))
         self.streak = self.streak + 1 if disagrees else 0
         if self.streak < self.section.confirm:
             return []
@@ -205,6 +207,19 @@ class ModelQualityWatch:
             return any(bool(np.any(fit.sd < tol)) for fit in fits.values())
         return all(min(fits["pair"].sd[p], fits["input"].sd[self.pairs[p][1]], fits["output"].sd[self.pairs[p][0]])
                    < tol for p in pairs)
+
+    def _within(self, pairs: tuple[int, ...]) -> bool:
+        """Whether each of `pairs` is informed (`_informed`) and every informed test of it (its own, its
+        input's, its output's) puts its gain within the tolerance: w·|δ̂| ≤ tolerance."""
+        assert self.verdict is not None
+        fits, tol = self.verdict.fits, self.section.tolerance
+        for p in pairs:
+            i, j = self.pairs[p]
+            for family, index, w in (("pair", p, self.weights[p]), ("input", j, 1.0), ("output", i, 1.0)):
+                fit = fits[family]
+                if fit.sd[index] < tol and w * abs(fit.delta[index]) > tol:
+                    return False
+        return self._informed(pairs)
 
     def _pair_error(self, p: int) -> PairError:
         """A named pair with the estimate of the test that named it."""
