@@ -29,6 +29,7 @@ class Trace:
     mv_on: list[np.ndarray] = field(default_factory=list)
     yc: list[np.ndarray | None] = field(default_factory=list)
     ut: list[np.ndarray | None] = field(default_factory=list)
+    v: list[np.ndarray] = field(default_factory=list)  # the measured disturbances' readings (NaN: none sent)
     events: list[Any] = field(default_factory=list)  # (scan, event model)
 
 
@@ -47,6 +48,8 @@ def run(sup: Supervisor, plant: dict[str, Any], scans: int, requests: dict[int, 
             assert reply["accepted"], reply
             applied += evs
         out = sup.scan([] if k in drop else [sample_message(sup.config.plant_id, s)])
+        trace.v.append(np.array([np.nan if k in drop else s.measured.get(name, np.nan)
+                                 for name in sup.model.disturbance_names]))
         for ev in [*applied, *out.events]:
             trace.events.append((k, ev))
         if events_log is not None:

@@ -6,6 +6,7 @@ the per-scan record, and the Harris index against the closed form of a first-ord
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from scipy.stats import chi2
 
 from apc_common import model as model_io
 from apc_common.model import InnovationsModel
-from service.config import ServiceConfig
+from service.config import ServiceConfig, load_config
 from service.config.paths import shipped_model_path
 from service.config.sections import KpiSection
 from service.core.estimator import Predictor
@@ -25,6 +26,7 @@ from service.scan.kpi.status import window_figures
 from service.scan.supervisor import Supervisor
 
 CSTH = {"kind": "csth", "seed": 3, "duration_s": 2000}
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def mode_seconds(events: list, scans: int, period: float = 1.0) -> dict[str, float]:
@@ -117,7 +119,8 @@ def test_time_at_limits_and_utilisation_against_a_scan_by_scan_loop(csth_run) ->
 
 
 def test_innovations_against_a_replayed_predictor() -> None:
-    """FTCS off (no state corrections), so the watched predictor is replayed on what the scans recorded."""
+    """FTCS off (no state corrections), so the watched predictor is replayed on what the scans recorded:
+    the shipped CSTH model's measured disturbance (hot_water_flow) set from each scan's reading first."""
     cfg = ServiceConfig.builtin_csth()
     cfg = cfg.model_copy(update={"ftcs": cfg.ftcs.model_copy(update={"active": False})})
     sup = Supervisor(cfg, model_io.load(cfg.model))
@@ -126,7 +129,9 @@ def test_innovations_against_a_replayed_predictor() -> None:
     model = sup.model
     p = Predictor(aug)
     es = []
-    for yc, ut in zip(trace.yc, trace.ut, strict=True):
+    assert model.nv == 1  # the replay sets the disturbance, or this test would not see it
+    for yc, ut, v in zip(trace.yc, trace.ut, trace.v, strict=True):
+        p.set_measured(v - model.disturbance_point)
         e, z = p.innovate(yc - model.y0)
         es.append(e.copy())
         p.commit(z, ut - model.u0)
@@ -217,3 +222,20 @@ def test_overruns_and_the_objective(csth_run) -> None:
     assert perf.status()["objective"] is None  # no optimizer: left out
     kpi = perf.status({"objective_now": 12.5, "objective_at_target": 11.0})
     assert kpi["objective"] == {"now": 12.5, "at_target": 11.0, "gap": 1.5}
+
+
+def test_the_objective_with_the_scp_optimizer_example() -> None:
+    """examples/scp-optimizer.toml (cost 1 on the bottoms reflux duty u3): status.kpi's objective now is
+    the cost times the u3 command in force when the last sample was taken (the one before the last scan's,
+    from the trace), at target the cost times the u3 target the layer published."""
+    cfg = load_config(EXAMPLES / "scp-optimizer.toml")
+    sup = Supervisor(cfg, model_io.load(cfg.model))
+    trace = run(sup, {"kind": "scp", "seed": 1, "duration_s": 60 * 240}, 40)
+    status = sup.status()
+    cost = cfg.optimizer.costs["bottoms_reflux_duty"]
+    j = sup.inputs.index("bottoms_reflux_duty")
+    objective = status["kpi"]["objective"]
+    assert objective["now"] == pytest.approx(cost * trace.command[-2][j], rel=1e-12)
+    assert objective["at_target"] == pytest.approx(cost * status["optimizer"]["targets"]["bottoms_reflux_duty"])
+    assert objective["gap"] == pytest.approx(objective["now"] - objective["at_target"])
+    assert trace.command[-2][j] != trace.command[-1][j]  # the two commands differ: the test tells them apart
