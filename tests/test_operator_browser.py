@@ -47,6 +47,7 @@ ENGINEERING = {
     "Divergence guard: window energy vs threshold",
     "Alarms",
     "Variables",
+    "Steady state",  # the economic layer's panel (issue 27), empty without an [optimizer] section
     "Events",
     "Compensation in force",
     "Scan health",
