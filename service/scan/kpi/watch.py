@@ -12,8 +12,7 @@ their estimates back within the tolerance (w·|δ̂| ≤ tolerance), a `model_qu
 Why instrumental variables. In closed loop the inputs answer the disturbances: a controller rejecting a
 load moves its inputs against it, so a regression of the innovations on the inputs' signatures reads
 "the plant responds less than the model" whenever a disturbance the model's noise does not describe is
-rejected (measured: the shipped CSTH, its true plant, no operator move: δ̂ of temperature ← steam valve
-−0.5 by least squares, where an open-loop experiment on the same plant gives −0.03 ± 0.03; docs/kpi.md).
+rejected (tests/model_quality_confounding.py; docs/kpi.md gives what it measures on today's models).
 So the instruments are the signatures of what the operator asked for, not of what the controller did:
 the steady-state inputs G(1)⁺ (r − y0) that would put the outputs at their setpoints, lagged to the loop's
 pace. They move only with the setpoints, which no disturbance moves, so the estimate is unbiased whatever
