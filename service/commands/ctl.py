@@ -3,12 +3,15 @@
   apc ctl status [--json]                          the status as a table (--json: the status JSON)
   apc ctl events [--follow | --for S] [--json]     events as the service publishes them
   apc ctl set-setpoint NAME VALUE                  set_setpoint
-  apc ctl mode auto|manual [--output NAME=VALUE]   set_mode (manual outputs per input)
+  apc ctl mode auto|manual|commissioning [--output NAME=VALUE]
+                                                   set_mode (manual outputs per input; commissioning:
+                                                   propose on apc/<id>/proposed, command nothing)
   apc ctl ftcs on|off                              set_ftcs (engineer)
   apc ctl reset-compensation LOCATION              reset_compensation (engineer), e.g. sensor:temperature
   apc ctl limits NAME --low X --high Y             set_limits of a controlled output or an input
   apc ctl cv NAME enable|disable                   set_cv
   apc ctl mv NAME in|out                           set_mv
+  apc ctl optimizer [on|off] [--cost NAME=C] [--rank CV:SIDE=R]   set_optimizer (engineer)
   apc ctl alarms list | ack ID | shelve ID --for S --reason TEXT | unshelve ID
   apc ctl kpi [--window 1h|8h|24h|since_start]     the KPIs and the model-quality watch (docs/kpi.md)
 
