@@ -215,7 +215,8 @@ def test_sensor_bias_through_router_with_kill9_restart_ops_and_garbage(router, t
         assert watch.op(b"{nonsense")["accepted"] is False
         reply = watch.op({"op": "set_limits", "variable": "steam_valve", "low": 3.0, "high": 19.0})
         assert reply["accepted"] is False and reply["reason"].startswith("low: 3.0 below the operator bound 4")
-        assert before["limits"]["steam_valve"] == {"low": 4.0, "high": 20.0, "target_low": 4.0, "target_high": 20.0}
+        assert before["limits"]["steam_valve"] == {"low": 4.0, "high": 20.0, "target_low": 4.0, "target_high": 20.0,
+                                                   "held": None}  # in service: not held
         assert before["mv_in_service"] == {"level_setpoint": True, "steam_valve": True}
         assert before["cv_enabled"] == {"level": True, "temperature": True}
         assert watch.status()["setpoints"] == before["setpoints"]
@@ -227,14 +228,14 @@ def test_sensor_bias_through_router_with_kill9_restart_ops_and_garbage(router, t
         watch.pump()
         real = watch.raw_meas[-1]
         stale_copy = decode(Measurement, real)
-        for bad in (b"garbage", b'{"plant_id": "csth", "seq": 1}', real,
-                    real.replace(b'"values":{', b'"values":{"x":NaN,'),
+        # (A NaN reading of a CV is no longer a refused sample: it is that CV's bad reading, docs/reliability.md.)
+        for bad in (b"garbage", b'{"plant_id": "csth", "seq": ', b'{"plant_id": "csth", "seq": 1}', real,
                     stale_copy.model_copy(update={"seq": 1}).model_dump_json().encode()):
             watch.meas_pub.put(bad)
         time.sleep(0.5)
         status = watch.status()
+        assert status["rejected"].get("not_this_plant", 0) >= 1  # no plant id: refused unparsed
         assert status["rejected"].get("json", 0) >= 1
-        assert status["rejected"].get("non_finite", 0) >= 1
         assert status["rejected"].get("schema", 0) >= 1
         assert status["rejected"].get("replayed", 0) + status["rejected"].get("out_of_order", 0) >= 2
         # At ×25 the period is 40 ms and two processes share two cores: a rare late wake-up is
