@@ -62,6 +62,9 @@ SIZE_CASES: dict[str, tuple[str, str, float, float]] = {
     "L+3s": ("sensor_bias", "level", 0.0, 500.0),  # magnitude filled in from the level's bound
     "V+3s": ("actuator_bias", "steam_valve", 1.128, 450.0),
     "V-3s": ("actuator_bias", "steam_valve", -1.128, 600.0),
+    # 6 σ of one window: what the onset search's threshold (17.6) isolates in 19 of 20 (5.84 σ, closed form)
+    "T+6s": ("sensor_bias", "temperature", 0.1704, 500.0),
+    "T-6s": ("sensor_bias", "temperature", -0.1704, 600.0),
 }
 DRIFT_CASES: dict[str, tuple[str, float, float, float]] = {  # name → (signal, magnitude, at_s, ramp_s)
     "hot+0.43/200s": ("hot_water_setpoint", 0.43, 500.0, 200.0),
