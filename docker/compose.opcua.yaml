@@ -1,7 +1,8 @@
 # The demo deployment through OPC UA: the CSTH emulator as an OPC UA server (Basic256Sha256
 # SignAndEncrypt, trusted client certificates, user/password), the OPC UA bridge, the Zenoh
 # router of the secured profile, the control service and the viewer. From the repository root,
-# after building the images of docker/compose.yaml once:
+# with a wheelhouse that holds the optional extra (the build reaches no registry: docker/Dockerfile):
+#   rm -rf wheels && pip wheel '.[opcua]' -w wheels/
 #   docker compose -f docker/compose.yaml build
 #   docker compose -f docker/compose.opcua.yaml up --build
 # See docs/opcua.md (the router needs the bridge rules given there for bridge/*/events).
@@ -10,12 +11,12 @@ name: apc-opcua
 x-opcua-image: &opcua-image
   build:
     context: ..
-    # The project image plus the optional extra `opcua` (asyncua).
-    dockerfile_inline: |
-      FROM apc-emulator:latest
-      USER root
-      RUN pip install "asyncua>=1.1,<3"
-      USER apc
+    dockerfile: docker/Dockerfile
+    # The emulator's image with the optional extra `opcua` (asyncua), from the same wheelhouse: no
+    # pip run against an index inside the build.
+    target: emulator
+    args:
+      APC_EXTRAS: "[opcua]"
   image: apc-opcua:latest
 
 services:
