@@ -243,6 +243,7 @@ def bench_site(hosts: int, controllers: int, kills: int, splits: int, loopback_o
             "requests_sent": drill.sent, "requests_accepted": len(drill.accepted), "requests_lost": lost,
             "rejoined_as_standby": sum(f["fault"] == "kill" and bool(f["rejoined_as_standby"]) for f in drill.faults),
             "network": topo.kind, "network_why": why or None, "lease_s": lease_s or LEASE_S,
+            "unsettled": drill.unsettled,
             "by_fault": by_fault(drill.faults), "startup": drill.startup, "faults": drill.faults,
             "wall_s": round(time.monotonic() - t0, 1), "logs": str(tmp)}
 
@@ -252,8 +253,8 @@ def run_site_bench(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(figures))
         return 0
-    for key in ("controllers", "hosts", "network", "network_why", "lease_s", "kills", "splits", "takeovers",
-                "takeover_max_steps", "silent_steps_max", "by_fault",
+    for key in ("controllers", "hosts", "network", "network_why", "lease_s", "kills", "splits", "unsettled",
+                "takeovers", "takeover_max_steps", "silent_steps_max", "by_fault",
                 "takeover_p99_steps", "two_commander_steps", "stale_commands_applied", "stale_commands_refused",
                 "requests_accepted", "requests_lost", "rejoined_as_standby", "wall_s"):
         print(f"{key}: {figures[key]}")

@@ -54,15 +54,21 @@ class Drill:
         self.epochs: dict[str, set[int]] = {}  # per plant: the epochs seen applied so far
         self.startup: dict[str, Any] = {}
         self.silent: dict[str, int] = {}  # per plant: its longest run of steps without a command so far
+        self.unsettled: str | None = None  # why the drill ended early, or None
 
     def run(self, kills: int, splits: int) -> None:
+        """The faults in turn. A site that does not settle (every controller one primary and a standby
+        following it, within the bench's settle timeout) ends the drill there, said in `unsettled`: the
+        plants' counts so far are still the figures (a drill that raised printed none of them)."""
         if self.obs.wait_paired(self.plants, self.topo.hosts) is None:
-            raise RuntimeError("the site did not come up: every controller one primary and a standby following it")
+            self.unsettled = "the site did not come up: every controller one primary and a standby following it"
+            return
         self.startup = self._takeovers_since()  # the epochs of the start, not a fault's
         n_kill = n_split = 0
         for kind in _order(kills, splits):
             if self.obs.wait_paired(self.plants, self.topo.hosts) is None:
-                raise RuntimeError(f"the site did not settle before fault {len(self.faults) + 1} ({kind})")
+                self.unsettled = f"the site did not settle before fault {len(self.faults) + 1} ({kind})"
+                return
             if kind == "kill":  # the host holding the most primaries (a kill that moves nothing proves nothing)
                 primaries, _ = self.obs.roles()
                 held = [sum(primaries.get(p) == {f"h{i}"} for p in self.plants) for i in range(self.topo.hosts)]
@@ -75,7 +81,7 @@ class Drill:
             self.faults[-1] |= self._takeovers_since()
             print(f"apc bench site: {json.dumps(self.faults[-1])}", file=sys.stderr, flush=True)
         if self.obs.wait_paired(self.plants, self.topo.hosts) is None:
-            raise RuntimeError("the site did not settle after the last fault")
+            self.unsettled = "the site did not settle after the last fault"
 
     def _takeovers_since(self) -> dict[str, Any]:
         """The epoch changes at the plants since the last fault (this fault's takeovers) and their gaps."""
