@@ -55,13 +55,14 @@ bus.close()
 
 class TimedController(Controller):
     """A controller that keeps, per scan: its start (monotonic), start jitter, whole scan time, the
-    time inside the numeric core, and the sequence number of the new sample it answered (or None)."""
+    time inside the numeric core (None: the core did not run, a scan in fallback holds its command), and
+    the sequence number of the new sample it answered (or None)."""
 
     def __init__(self, config: ServiceConfig, window: Window, scans: int) -> None:
         super().__init__(config, quiet=True)
         self.window, self.scans = window, scans
-        self.records: list[tuple[float, float, float, float, int | None]] = []
-        self.core_s = 0.0
+        self.records: list[tuple[float, float, float, float | None, int | None]] = []
+        self.core_s: float | None = None
         core_scan = self.sup.core.scan
 
         def timed_core_scan(*args: Any, **kwargs: Any) -> Any:
@@ -69,16 +70,17 @@ class TimedController(Controller):
             try:
                 return core_scan(*args, **kwargs)
             finally:
-                self.core_s += time.perf_counter() - t0
+                self.core_s = (self.core_s or 0.0) + time.perf_counter() - t0
 
         self.sup.core.scan = timed_core_scan  # type: ignore[method-assign]
 
     def _scan(self, jitter_ms: float) -> None:
         started, t0 = time.monotonic(), time.perf_counter()
-        valid, self.core_s = self.sup.counters.valid_samples, 0.0
+        valid, self.core_s = self.sup.counters.valid_samples, None
         super()._scan(jitter_ms)
         new_seq = self.sup.last_seq if self.sup.counters.valid_samples > valid else None
-        self.records.append((started, jitter_ms, (time.perf_counter() - t0) * 1e3, self.core_s * 1e3, new_seq))
+        core_ms = None if self.core_s is None else self.core_s * 1e3
+        self.records.append((started, jitter_ms, (time.perf_counter() - t0) * 1e3, core_ms, new_seq))
         if len(self.records) in (1, self.scans):
             self.window.scanned(len(self.records) == self.scans)
 
@@ -218,7 +220,7 @@ def _figures(made: list[TimedController], receipts: dict[str, dict[int, float]],
              rss_before: float, workers: int) -> dict[str, Any]:
     """The figures of the scans after the warm-up (docs/fleet.md says what each is)."""
     controllers, scans = len(made), made[0].scans if made else 0
-    jitter, latency, scan_ms, core_ms = [], [], [], []
+    jitter, latency, scan_ms, core_ms, cored_scan_ms = [], [], [], [], []
     late = 0
     for i, c in enumerate(made):
         firsts = receipts.get(f"csth-{i}", {})
@@ -228,14 +230,16 @@ def _figures(made: list[TimedController], receipts: dict[str, dict[int, float]],
             if seq is None:
                 late += 1
                 continue
-            core_ms.append(inside_ms)
+            if inside_ms is not None:  # the shell's ratio over the scans that ran the core, not the held ones
+                core_ms.append(inside_ms)
+                cored_scan_ms.append(whole_ms)
             if seq in firsts:
                 latency.append((firsts[seq] - started) * 1e3)
     start, end = window.start, window.end
     assert start is not None and end is not None, "the fleet did not complete its scans"
     wall = end["t"] - start["t"]
     (j50, j99, jmax), (l50, l99, lmax) = _percentiles(jitter), _percentiles(latency)
-    (s50, s99, _), (c50, _, _) = _percentiles(scan_ms), _percentiles(core_ms)
+    (s50, s99, _), (c50, _, _), (sc50, _, _) = _percentiles(scan_ms), _percentiles(core_ms), _percentiles(cored_scan_ms)
     return {
         "controllers": controllers, "scans": scans, "workers": workers, "period_s": 1.0, "wall_s": round(wall, 2),
         "cpu_core_share": round((end["cpu"] - start["cpu"]) / wall, 4),
@@ -247,7 +251,7 @@ def _figures(made: list[TimedController], receipts: dict[str, dict[int, float]],
         "jitter_p50_ms": j50, "jitter_p99_ms": j99, "jitter_max_ms": jmax,
         "cmd_latency_p50_ms": l50, "cmd_latency_p99_ms": l99, "cmd_latency_max_ms": lmax,
         "commands_matched": len(latency), "scan_p50_ms": s50, "scan_p99_ms": s99, "core_p50_ms": c50,
-        "shell_ratio": round(s50 / c50, 2) if c50 else None,
+        "shell_ratio": round(sc50 / c50, 2) if c50 else None, "core_scans": len(core_ms),
         "rss_mb_process": round(end["rss"], 1), "rss_mb_before": round(rss_before, 1),
         "rss_mb_per_controller": round((end["rss"] - rss_before) / controllers, 3),
         "late_samples": late, "scan_errors": sum(c.scan_errors for c in made),
