@@ -4,8 +4,10 @@ files; the figures are `apc bench fleet` (docs/fleet.md)."""
 
 from __future__ import annotations
 
+import gc
 import json
 import os
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -15,6 +17,8 @@ from apc_common.wire import Measurement, encode
 from plant_emulator.csth import CsthConfig, CsthPlant
 from service.cli import main
 from service.config import ServiceConfig
+from service.core.ftcs import StateCorrection, signatures, state_correction
+from service.core.ftcs.locations import Location
 from service.runtime.retain import RetainedStore, slot_path
 from service.scan.alarms import RetainedAlarms
 from service.scan.retained import RetainedSupervisor
@@ -104,3 +108,45 @@ def test_state_reset_sets_the_slot_aside_too(tmp_path, capsys):
     assert len(list(tmp_path.glob("retained.scan.reset-*"))) == 1
     assert "retained.scan moved to" in capsys.readouterr().out
     assert not os.path.exists(slot_path(tmp_path / "retained.json"))
+
+
+def test_the_state_correction_signatures_by_age_are_those_of_every_age():
+    """The controller's predictors no longer keep J of every age (the FTCS's state correction reads one age
+    after an isolation): each age computed when asked is the full recursion's, to the last bit, and a
+    correction of a tracked predictor moves its state as `state_correction` on the full arrays does."""
+    cfg = ServiceConfig.builtin_csth()
+    core = Supervisor(cfg, model_io.load(cfg.model)).core
+    for tracked in core._stepped:
+        aug, horizon = tracked.aug, core.ftcs.signature_horizon
+        for kind, lazy in (("sensor", tracked.j_sensor), ("actuator", tracked.j_actuator)):
+            full = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, kind)[1]
+            assert lazy.shape == full.shape
+            assert all(np.array_equal(lazy[age], full[age]) for age in (0, 1, 2, 37, horizon - 1, horizon))
+            with pytest.raises(IndexError):
+                lazy[horizon + 1]
+        full_s, full_a = (signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, k)[1] for k in ("sensor", "actuator"))
+        corrections = [StateCorrection(Location(type="sensor", signal="temperature"), 1, 0.4, 37),
+                       StateCorrection(Location(type="actuator", signal="steam_valve"), 1, -2.9, horizon)]
+        x0 = tracked.predictor.x.copy()
+        tracked.correct(corrections)
+        assert np.array_equal(tracked.predictor.x - x0, state_correction(corrections, full_s, full_a))
+
+
+def test_a_csth_controller_with_ftcs_keeps_under_2_mb():
+    """Issue 30's ≤ 2 MB per controller, as Python's allocations count it (the process's RSS per controller is
+    `apc bench fleet`'s): 2 supervisors of the built-in CSTH with FTCS after 60 scans each. It was 2.6 MB with
+    J of every age kept for both predictors; 1.6 MB without."""
+    gc.collect()
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        sups = []
+        for _ in range(2):
+            cfg = ServiceConfig.builtin_csth()
+            sups.append(Supervisor(cfg, model_io.load(cfg.model)))
+            _run(sups[-1], 60)
+        gc.collect()
+        per_controller = (tracemalloc.get_traced_memory()[0] - before) / len(sups)
+    finally:
+        tracemalloc.stop()
+    assert per_controller < 2e6, per_controller

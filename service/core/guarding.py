@@ -29,16 +29,33 @@ if TYPE_CHECKING:
     from service.core.mpc import MpcConfig, MpcProblem
 
 
+class _SignatureAtAge:
+    """J of `signatures` for one kind, one age at a time, computed when asked: a state correction reads one
+    age of it after an isolation, so the (horizon + 1, n, dim) array of every age is not kept (issue 30: it
+    was 0.96 MB of a CSTH controller's 2.6 MB, for the two predictors it steps). The recursion is causal, so
+    J(age) from a run to `age` is the same number as from a run to the horizon."""
+
+    def __init__(self, aug: AugmentedModel, horizon: int, kind: str) -> None:
+        self.aug, self.kind = aug, kind
+        self.shape = (horizon + 1, aug.phi.shape[0], aug.c.shape[0] if kind == "sensor" else aug.gamma.shape[1])
+
+    def __getitem__(self, age: int) -> np.ndarray:
+        if not 0 <= age < self.shape[0]:
+            raise IndexError(f"age {age} beyond the signature horizon {self.shape[0] - 1}")
+        aug = self.aug
+        return signatures(aug.phi, aug.gamma, aug.c, aug.k, age, self.kind)[1][age]  # type: ignore[arg-type]
+
+
 class _Tracked:
-    """A predictor the core steps every scan, with its FTCS state-correction signatures (J)."""
+    """A predictor the core steps every scan, with its FTCS state-correction signatures (J, by age)."""
 
     def __init__(self, aug: AugmentedModel, ftcs: FaultTolerance | None) -> None:
         self.aug = aug
         self.predictor = Predictor(aug)
         if ftcs is not None:
             horizon = ftcs.signature_horizon
-            self.j_sensor = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, "sensor")[1]
-            self.j_actuator = signatures(aug.phi, aug.gamma, aug.c, aug.k, horizon, "actuator")[1]
+            self.j_sensor = _SignatureAtAge(aug, horizon, "sensor")
+            self.j_actuator = _SignatureAtAge(aug, horizon, "actuator")
 
     def correct(self, corrections: list[StateCorrection]) -> None:
         self.predictor.correct(state_correction(corrections, self.j_sensor, self.j_actuator))
