@@ -155,6 +155,10 @@ def may_take_over(others_alive: bool, quiet_since: float | None, now: float, wai
 # hosts' liveliness tokens come back with that link.
 PLANT_GAP_PERIODS = 3.0
 REJOIN_WAIT_S = 6.0
+# ... and never a gap shorter than this (wall seconds): at a time scale (100 ms periods) a busy machine's late
+# scan made 3 periods' gap, and a standby that saw the plant all along waited REJOIN_WAIT_S after a kill,
+# long enough for its takeover to be a cold one (fallback). A split lasts the router's seconds.
+PLANT_GAP_MIN_S = 1.0
 
 
 def plant_in_view(samples_since: float | None, now: float, wait_s: float) -> bool:

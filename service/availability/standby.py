@@ -29,6 +29,7 @@ A standby's own role events go to `STATE_DIR/role.jsonl`, not to the pair's numb
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -41,6 +42,7 @@ from apc_common.bus import BusError
 from apc_common.wire import Keys, Measurement
 from service.availability.pair_link import PairLink
 from service.availability.redundancy import (
+    PLANT_GAP_MIN_S,
     PLANT_GAP_PERIODS,
     REJOIN_WAIT_S,
     RolePolicy,
@@ -260,10 +262,16 @@ class Pair(PairLink):
             self.buffer.popleft()
 
     def _watch_samples(self, sampled: bool, now: float) -> None:
-        """Since when the plant's samples have come without a gap of PLANT_GAP_PERIODS (`plant_in_view`)."""
+        """Since when the plant's samples have come without a gap of PLANT_GAP_PERIODS, at least PLANT_GAP_MIN_S
+        (`plant_in_view`)."""
         if not sampled:
             return
-        if self._last_sample_wall is None or now - self._last_sample_wall > PLANT_GAP_PERIODS * self.ctl.period_wall:
+        gap_s = max(PLANT_GAP_PERIODS * self.ctl.period_wall, PLANT_GAP_MIN_S)
+        if self._last_sample_wall is None:
+            # In view since this instance began: its start already listened for a primary (`attach`), so a
+            # primary killed soon after must not wait REJOIN_WAIT_S (its takeover would turn cold: fallback).
+            self._samples_since = -math.inf
+        elif now - self._last_sample_wall > gap_s:  # back from a split: listen before taking over
             self._samples_since = now
         self._last_sample_wall = now
 
