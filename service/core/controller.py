@@ -39,6 +39,7 @@ import numpy as np
 
 from apc_common.model import InnovationsModel
 from service.core.economics import SteadyStateTargets
+from service.core.estimator import has_nan
 from service.core.fdi import Fdi
 from service.core.feedforward import Known, KnownInputs
 from service.core.ftcs import FtcsConfig, FtcsStep, history_length
@@ -136,6 +137,7 @@ class ControlCore(Guarding, SteadyStateTargets, KnownInputs):
         enabled = np.asarray(enabled, dtype=bool)
         if not np.array_equal(enabled, self._guarded_outputs):
             self._guarded_outputs = enabled.copy()
+            self._all_guarded = bool(enabled.all())
             self._watch()
 
     @property
@@ -199,13 +201,15 @@ class ControlCore(Guarding, SteadyStateTargets, KnownInputs):
         events: list[Any] = []
         known = known or Known()
         good_v = self._good_readings(known.disturbances)
-        step, yc = self._compensate(y_dev, t_s, events, bool(np.isnan(y).any() or not good_v.all()))  # 1–2.
+        missing_y = has_nan(y)
+        held_v = good_v.size > 0 and not good_v.all()  # a measured disturbance without a good reading
+        step, yc = self._compensate(y_dev, t_s, events, missing_y or held_v)  # 1–2.
         tracked = self._stepped
-        if good_v.any():
+        if good_v.size and good_v.any():
             self._read(np.asarray(known.disturbances, dtype=float), good_v)
         zs = [t.predictor.innovate(self.measured_for(t, yc))[1] for t in tracked]  # 3. estimate
         e = self.predictor.last_innovation
-        if np.isnan(yc).any():  # a CV without a good reading: the MPC sees its prediction
+        if missing_y:  # a CV without a good reading: the MPC sees its prediction
             yc = np.where(np.isnan(yc), self.aug.c @ self.predictor.x, yc)
         # The MPC and the predictor work with true inputs (command + actuator compensation);
         # without compensation in force the two are the same array and no adds are spent.

@@ -29,6 +29,7 @@ input is known. Both work on preallocated vectors only.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from enum import StrEnum
 
@@ -179,6 +180,12 @@ def augment(
     return with_measured(AugmentedModel(formulation, phi_a, gamma_a, c_a, k_a, n, nd, bd, cd, ve_a), model)
 
 
+def has_nan(a: np.ndarray) -> bool:
+    """Whether a small vector holds a NaN: once per scan per vector, so the cheapest test (the sum of a
+    Python list, 0.2 µs for two entries, against 1.7 µs for np.isnan(a).any(); ±inf together count too)."""
+    return math.isnan(sum(a.tolist()))
+
+
 class Predictor:
     """The steady-state one-step predictor of an AugmentedModel, on preallocated vectors."""
 
@@ -196,7 +203,7 @@ class Predictor:
         aug = self.aug
         np.dot(aug.c, self.x, out=self._e)
         np.subtract(y, self._e, out=self._e)
-        if np.isnan(self._e).any():
+        if has_nan(self._e):
             self._e[np.isnan(self._e)] = 0.0
         np.dot(aug.phi, self.x, out=self._z)
         np.dot(aug.k, self._e, out=self._tmp)

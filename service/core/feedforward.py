@@ -17,6 +17,9 @@ if TYPE_CHECKING:
     from service.core.mpc import MpcProblem
 
 
+_NONE_READ = np.zeros(0, dtype=bool)
+
+
 @dataclass(frozen=True)
 class Known:
     """What a scan knows besides the measured outputs, absolute units: the measured disturbances' readings
@@ -45,9 +48,10 @@ class KnownInputs:
             t.predictor.set_measured(self._v)
 
     def _good_readings(self, readings: np.ndarray | None) -> np.ndarray:
-        """Which measured disturbances have a good reading this scan (None: none read, all held)."""
-        if readings is None:
-            return np.zeros(self.model.nv, dtype=bool)
+        """Which measured disturbances have a good reading this scan (None: none read, all held); a model
+        without any gets one empty array, kept (every scan of most controllers)."""
+        if readings is None or not self.model.nv:
+            return _NONE_READ if not self.model.nv else np.zeros(self.model.nv, dtype=bool)
         return np.isfinite(np.asarray(readings, dtype=float))
 
     def _preview(self, known: Known, r_dev: np.ndarray) -> Preview | None:

@@ -94,6 +94,7 @@ class Guarding:
         self.guard: DivergenceGuard | None = None
         self._monitor: _Tracked | None = None
         self._guarded_outputs = np.ones(model.r, dtype=bool)  # the CVs in the controller (set_outputs_enabled)
+        self._all_guarded = True  # every CV in (asked every scan: kept where the mask is set)
         if guard.enabled:
             if mpc_config.formulation is not Formulation.CMPC and guard.on_trip == "switch_to_cmpc":
                 cmpc = _Tracked(augment(model, Formulation.CMPC), self.ftcs)
@@ -196,7 +197,7 @@ class Guarding:
         transmitter); through the monitor's Kalman gain its noise moved the other CVs' innovations (±1.5 mA
         on the temperature gave the level's ±3.4 σ with the feedforward model) and tripped the guard, which
         judges the controller on the CVs in it. The controllers' own predictors keep the reading."""
-        if tracked is not self._monitor or self._guarded_outputs.all():
+        if tracked is not self._monitor or self._all_guarded:
             return yc
         return np.where(self._guarded_outputs, yc, np.nan)
 
