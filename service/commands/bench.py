@@ -138,6 +138,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the QP solver to measure (default daqp, the product's default)")
     parser.add_argument("--controllers", type=int, default=10, help="fleet: controllers and plants (default 10)")
     parser.add_argument("--workers", type=int, default=2, help="fleet: the scheduler's scan workers (default 2)")
+    parser.add_argument("--router-port", type=int, default=0, help="fleet: the loopback port of its router "
+                        "(default: a free one)")
     parser.add_argument("--tags", type=int, default=100, help="bridge: outputs and inputs each (default 100)")
     parser.add_argument("--samples", type=int, default=60, help="bridge: 1 s samples to measure (default 60)")
     parser.add_argument("--hosts", type=int, default=2, help="site: hosts, each a router and a fleet (default 2)")

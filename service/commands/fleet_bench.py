@@ -16,6 +16,7 @@ import argparse
 import contextlib
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -204,15 +205,20 @@ def _run_fleet(controllers: int, scans: int, workers: int, client: ZenohSettings
     return made, rss_before
 
 
-def bench_fleet(controllers: int, scans: int, workers: int = 2) -> dict[str, Any]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+def bench_fleet(controllers: int, scans: int, workers: int = 2, router_port: int = 0) -> dict[str, Any]:
+    """`router_port`: the loopback port of the bench's router (0: a free one). Its state and command logs
+    live in a temporary directory, removed at the end whatever happens."""
+    endpoint = f"tcp/127.0.0.1:{router_port or _free_port()}"
     client = ZenohSettings(mode="client", connect=[endpoint], multicast_scouting=False)
     tmp = Path(tempfile.mkdtemp(prefix="apc-bench-fleet-"))
-    command_log = tmp / "commands.json"
-    with plant_processes(controllers, scans, endpoint, command_log) as pids:
-        window = Window(controllers, pids)
-        made, rss_before = _run_fleet(controllers, scans, workers, client, tmp, window)
-    receipts = {plant: _first_receipts(pairs) for plant, pairs in json.loads(command_log.read_text()).items()}
+    try:
+        command_log = tmp / "commands.json"
+        with plant_processes(controllers, scans, endpoint, command_log) as pids:
+            window = Window(controllers, pids)
+            made, rss_before = _run_fleet(controllers, scans, workers, client, tmp, window)
+        receipts = {plant: _first_receipts(pairs) for plant, pairs in json.loads(command_log.read_text()).items()}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return _figures(made, receipts, window, rss_before, workers)
 
 
@@ -266,7 +272,7 @@ def _first_receipts(pairs: list[list[float]]) -> dict[int, float]:
 
 
 def run_fleet_bench(args: argparse.Namespace) -> int:
-    figures = bench_fleet(args.controllers, args.scans or 60, args.workers)
+    figures = bench_fleet(args.controllers, args.scans or 60, args.workers, args.router_port)
     if args.json:
         print(json.dumps(figures))
         return 0
