@@ -110,3 +110,18 @@ def test_every_status_field_comes_from_one_part() -> None:
     assert not scan & runtime
     assert set(StatusReply.model_fields) == scan | runtime | {"redundancy"}
     assert StatusReply.model_fields["redundancy"].annotation == RedundancyStatus | None
+
+
+def test_the_console_bounds_a_cost_as_the_layer_does() -> None:
+    """set_optimizer's cost bound (requests.py cannot import the core) is the layer's own, at both ends."""
+    from service.core.optimizer import MAX_COST, OptimizerConfig
+    from service.scan.requests import parse_op
+
+    for cost, ok in ((MAX_COST, True), (-MAX_COST, True), (MAX_COST * 1.01, False), (-1e308, False)):
+        parsed = parse_op(json.dumps({"op": "set_optimizer", "costs": {"steam_valve": cost}}).encode(), "engineer")
+        assert (parsed.request is not None) is ok, (cost, parsed)
+        try:
+            OptimizerConfig(costs={"steam_valve": cost})
+            assert ok, cost
+        except ValueError:
+            assert not ok, cost

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -33,6 +33,13 @@ RELAXATION_RETURN_SCANS = 5
 State = Literal["at_low", "at_high", "free", "relaxed", "at_setpoint", "held"]
 
 
+# The largest |cost| per engineering unit: beyond it the economics drown the ranked relaxations' and the pulls'
+# weights in the QP's objective (a cost of 1e308 overflowed, the layer's every solve failed and the MPC held
+# its command each scan). service.scan.requests keeps the same bound for set_optimizer (tests/test_tables.py).
+MAX_COST = 1e6
+Cost = Annotated[float, Field(ge=-MAX_COST, le=MAX_COST)]
+
+
 class OptimizerConfig(BaseModel):
     """`[optimizer]`: the steady-state economic layer (docs/optimizer.md). Names are the model's signal names;
     `service.scan.checks` checks them against the model and the controller."""
@@ -40,8 +47,8 @@ class OptimizerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     enabled: bool = True
-    costs: dict[str, float] = Field(default_factory=dict, description="linear cost per MV or CV, per engineering "
-                                    "unit at steady state (negative: maximise)")
+    costs: dict[str, Cost] = Field(default_factory=dict, description="linear cost per MV or CV, per engineering "
+                                   "unit at steady state (negative: maximise; |cost| ≤ 1e6)")
     resting: dict[str, float] = Field(default_factory=dict, description="resting value per MV (engineering units)")
     resting_weight: float = Field(1.0, ge=0, description="weight of ((u − resting) / span)² per MV with a resting "
                                   "value")
@@ -229,7 +236,8 @@ class EconomicLayer:
         p = RankedProblem(offset, u_low, u_high, y_low, y_high, setpoint, self._ranks, self._concern,
                           self._linear_fixed - self._two_w_prev * previous)
         sol = self._solver.solve(p)
-        if not sol.ok:
+        # A solve that says optimal with a non-finite target is a failure too: the MPC must never track it.
+        if not sol.ok or not math.isfinite(sum(sol.u.tolist()) + sum(sol.y.tolist())):
             self.failures += 1
             return None if self.published is None else (self.published, self.last.y if self.last else offset)
         self.last, self._last_problem = sol, p

@@ -144,7 +144,8 @@ class SetOptimizer(_Op):
 
     op: Literal["set_optimizer"]
     enabled: bool | None = None
-    costs: Annotated[dict[Name, StrictFinite], Field(max_length=64)] | None = None
+    # |cost| ≤ service.core.optimizer.MAX_COST (not imported: the console does not load the core)
+    costs: Annotated[dict[Name, Annotated[StrictFinite, Field(ge=-1e6, le=1e6)]], Field(max_length=64)] | None = None
     ranks: Annotated[dict[RankKey, Rank], Field(max_length=64)] | None = None
 
 
