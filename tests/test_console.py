@@ -302,8 +302,10 @@ def test_the_console_uses_the_service_endpoints_but_not_its_identity(tmp_path: P
                             multicast_scouting=False, config_file=tmp_path / "zenoh-service.json5",
                             user="apc-service", password="secret")
     mine = ctl.client_zenoh_settings(service, _args("status"))
-    assert mine.model_dump(exclude_unset=True) == {
-        "connect": ["tcp/10.0.0.5:7447", "tcp/127.0.0.1:7447", "tcp/[::1]:7448"], "multicast_scouting": False}
+    assert mine.model_dump(exclude_unset=True) == {  # a client of the endpoints it connects to (ctl.py says why)
+        "connect": ["tcp/10.0.0.5:7447", "tcp/127.0.0.1:7447", "tcp/[::1]:7448"], "multicast_scouting": False,
+        "mode": "client"}
+    assert ctl.client_zenoh_settings(service, _args("status", "--mode", "peer")).mode == "peer"  # asked: as asked
     profile = tmp_path / "zenoh-operator.json5"
     mine = ctl.client_zenoh_settings(service, _args("status", "--zenoh-config", str(profile), "--connect", "tcp/r:1"))
     assert (mine.config_file, mine.connect, mine.user, mine.listen) == (profile, ["tcp/r:1"], None, [])

@@ -158,7 +158,13 @@ def client_zenoh_settings(service: ZenohSettings, args: argparse.Namespace) -> Z
     given = service.model_dump(include={"multicast_scouting"}, exclude_unset=True)
     if service.connect or listened:
         given["connect"] = [*service.connect, *listened]
-    return zenoh_settings_from_args(args, ZenohSettings(**given))
+    settings = zenoh_settings_from_args(args, ZenohSettings(**given))
+    if settings.connect and not args.mode and settings.config_file is None:
+        # A console only asks: as a client it goes through the peer or router it connects to. As a peer it
+        # reached the service only when gossip happened to link them (a peer does not route for peers): with
+        # the emulator listening and the service connected to it, 7 of 8 status calls got no reply.
+        settings = settings.model_copy(update={"mode": "client"})
+    return settings
 
 
 def _replies(payloads: Iterable[bytes]) -> list[dict[str, Any]]:
