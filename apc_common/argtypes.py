@@ -1,5 +1,5 @@
-"""Argparse types the commands share: a finite number, a finite number above 0, and an option's default
-for a parser that also has a copy of it. Plain (argparse, math)."""
+"""Argparse types the commands share: a finite number, a finite number above 0, a whole number ≥ 1, and an
+option's default for a parser that also has a copy of it. Plain (argparse, math)."""
 
 from __future__ import annotations
 
@@ -27,6 +27,17 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"{text}: must be a finite number above 0")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text}: must be 1 or more")
     return value
 
 

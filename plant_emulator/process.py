@@ -37,6 +37,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from apc_common.argtypes import positive_float
 from apc_common.bus import Bus, BusError, Publisher, add_zenoh_arguments, zenoh_settings_from_args
 from apc_common.clock import ScanClock
 from apc_common.dropqueue import DropOldestQueue
@@ -48,7 +49,7 @@ from plant_emulator.scenario import Sample, Scenario, ScenarioError, ScenarioPla
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", required=True, type=Path, help="scenario TOML file")
-    parser.add_argument("--time-scale", type=float, default=1.0, help="run S times faster than real time")
+    parser.add_argument("--time-scale", type=positive_float, default=1.0, help="run S times faster than real time")
     parser.add_argument(
         "--id", dest="plant_ids", action="append", default=[], metavar="NAME",
         help="plant id on the bus (default: plant kind); several: one plant each",

@@ -215,7 +215,7 @@ def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as err:
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:  # a binary file: not UTF-8
         raise ScenarioError(f"{path}: {err}") from None
     # A user's model file or plant file is relative to the scenario file.
     plant = data.get("plant")

@@ -134,7 +134,7 @@ class SiteFile(BaseModel):
 def load_site(path: Path) -> SiteFile:
     try:
         return SiteFile.model_validate(tomllib.loads(Path(path).read_text()))
-    except (OSError, tomllib.TOMLDecodeError) as err:
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:  # a binary file: not UTF-8
         raise ConfigError(f"{path}: cannot read site file: {err}") from None
     except ValidationError as err:
         raise ConfigError(f"{path}: invalid site file: {describe(err)}") from None

@@ -39,13 +39,14 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from apc_common.argtypes import positive_float
+from apc_common.argtypes import finite_float, positive_float
 from apc_common.bus import Bus, Inbox, add_zenoh_arguments, zenoh_settings_from_args
 from apc_common.errors import describe
 from apc_common.wire import Command, Keys, Measurement, WireError, decode, encode
@@ -254,7 +255,8 @@ def _next_sample(inbox: Inbox, keys: Keys, args: argparse.Namespace, design: Exp
 
 # -- command line --------------------------------------------------------------------------------
 
-def _list(cast: type) -> object:
+def _list(cast: Callable[[str], Any]) -> object:
+    """A comma-separated list of `cast` (argparse reports the item it refuses, e.g. a NaN nominal value)."""
     return lambda text: [cast(v) for v in text.split(",")]
 
 
@@ -263,21 +265,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     plant.add_argument("--scenario", type=Path, help="run the test in lock-step on this scenario's plant "
                        "(names, nominal inputs, limits and sample time from it) and record the outputs")
     plant.add_argument("--inputs", type=_list(str), help="input names, comma separated (design only)")
-    plant.add_argument("--nominal", type=_list(float), help="nominal input values (design only)")
+    plant.add_argument("--nominal", type=_list(finite_float), help="nominal input values (design only)")
     plant.add_argument("--sample-time", type=float, help="seconds per sample (design only)")
     plant.add_argument("--disturbances", type=_list(str), default=[],
                        help="with --scenario: measurements recorded as measured disturbances (columns after the "
                        "inputs, for apc identify --disturbances; a live test records every measurement)")
     sig = parser.add_argument_group("the test (per-input lists: one value for all, or one per input)")
     sig.add_argument("--signal", type=_list(str), default=["gbn"], help="gbn, prbs or multisine per input")
-    sig.add_argument("--amplitude", type=_list(float), required=True, help="± amplitude per input")
+    sig.add_argument("--amplitude", type=_list(finite_float), required=True, help="± amplitude per input")
     sig.add_argument("--hold", type=_list(int), default=[10], help="GBN mean hold / PRBS clock, samples")
-    sig.add_argument("--band", type=_list(float), default=[0.01, 0.3], help="multisine band low,high "
+    sig.add_argument("--band", type=_list(finite_float), default=[0.01, 0.3], help="multisine band low,high "
                      "(fractions of Nyquist)")
-    sig.add_argument("--rate-limit", type=_list(float), help="largest |Δu| per sample, per input")
-    sig.add_argument("--low", type=_list(float), help="lowest input the test may command (default: the "
+    sig.add_argument("--rate-limit", type=_list(finite_float), help="largest |Δu| per sample, per input")
+    sig.add_argument("--low", type=_list(finite_float), help="lowest input the test may command (default: the "
                      "plant's range with --scenario)")
-    sig.add_argument("--high", type=_list(float), help="highest input the test may command")
+    sig.add_argument("--high", type=_list(finite_float), help="highest input the test may command")
     sig.add_argument("--samples", type=int, required=True)
     sig.add_argument("--warmup", type=int, default=0, help="samples at the nominal inputs first (--scenario)")
     sig.add_argument("--seed", type=int, default=0, help="GBN seed")
@@ -288,7 +290,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     live.add_argument("--id", dest="plant_id", help="plant id: keys plant/<id>/meas and plant/<id>/cmd")
     live.add_argument("--outputs", type=_list(str), help="outputs to record (default: every measured value)")
     live.add_argument("--prefix", default="", help="key namespace")
-    live.add_argument("--time-scale", type=float, default=1.0, help="the plant's time scale (for the silence "
+    live.add_argument("--time-scale", type=positive_float, default=1.0, help="the plant's time scale (for the silence "
                       "timeout)")
     live.add_argument("--wait-for-plant", type=positive_float, default=60.0, metavar="S",
                       help="seconds to wait for the plant's first sample (default 60; at least the 5 periods of "

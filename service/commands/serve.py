@@ -16,7 +16,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from apc_common import model as model_io
-from apc_common.argtypes import positive_float
+from apc_common.argtypes import positive_float, positive_int
 from apc_common.bus import add_zenoh_arguments, zenoh_settings_from_args
 from apc_common.errors import describe
 from apc_common.wire import FleetKeys, Keys
@@ -45,7 +45,7 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instance", help="this instance's name in a pair (default: [redundancy] instance, the "
                         "host name)")
     parser.add_argument("--rrd", type=Path, help="also write the operator traces to this Rerun file")
-    parser.add_argument("--max-scans", type=int, help="stop after this many scans (tests, demos)")
+    parser.add_argument("--max-scans", type=positive_int, help="stop after this many scans (tests, demos)")
     parser.add_argument("--quiet", action="store_true", help="nothing on the console: no line per isolation, mode "
                         "change and alarm while it runs, no summary line on exit")
     parser.add_argument("--check", action="store_true", help="build everything serve builds (model, controller "
@@ -136,7 +136,7 @@ def plan_from_args(args: argparse.Namespace, env: dict[str, str] | None = None) 
             raise ConfigError("--fleet and --config: give one or the other")
         try:
             spec = FleetFile.model_validate(tomllib.loads(args.fleet.read_text()))
-        except (OSError, tomllib.TOMLDecodeError) as err:
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
             raise ConfigError(f"{args.fleet}: cannot read fleet file: {err}") from None
         except ValidationError as err:
             raise ConfigError(f"{args.fleet}: invalid fleet file: {describe(err)}") from None

@@ -157,7 +157,7 @@ def load_config(path: Path | None, env: dict[str, str] | None = None) -> Service
     else:
         try:
             data = tomllib.loads(Path(path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as err:
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:  # a binary file: not UTF-8
             raise ConfigError(f"{path}: cannot read config: {err}") from None
         base = Path(path).resolve().parent
         unknown = unknown_keys(data)

@@ -167,7 +167,7 @@ def parse_bridge_config(data: dict, base: Path = Path(".")) -> BridgeConfig:
 def load_bridge_config(path: Path) -> BridgeConfig:
     try:
         data = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as err:
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:  # a binary file: not UTF-8
         raise BridgeConfigError(f"{path}: cannot read: {err}") from None
     try:
         return parse_bridge_config(data, Path(path).resolve().parent)
