@@ -1,4 +1,4 @@
-"""The emulator process: scenario plants on the Zenoh bus, paced by the runtime's ScanClock.
+"""The emulator process: scenario plants on the Zenoh bus, one sample per plant period (scaled by --time-scale).
 
 One plant, or many in one process (`--id` several times, or `--count N`: ids <id>-0 … <id>-N-1,
 plant i with seed + i) on one session and one clock: all publish at the same deadlines. Per
@@ -8,7 +8,7 @@ applies it at the next sample. Bad commands are counted and ignored, never fatal
 token `plant/<id>/alive` is held while it runs.
 
 Commands of a hot-standby pair carry an epoch: a command of an older epoch than the newest applied
-is refused (the epoch fence of `apc_common.gateway`), counted, and reported on `plant/<id>/stale` (the
+is refused (the plant's epoch fence: docs/gateway.md), counted, and reported on `plant/<id>/stale` (the
 commander that sent it steps down). `plant/<id>/status` answers the counters (JSON): commands
 applied, the fence's `epoch`, `stale_commands`, `steps_with_two_epochs` (steps run on inputs of two
 commanders), `handover_steps` (steps in which two commanders' commands were taken),

@@ -25,7 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("service.commands.demo", "the demo: emulator + service over Zenoh, sequential CSTH faults"),
     "state": ("service.commands.state", "show or reset the service's retained state (apc state show|reset "
               "--state-dir DIR)"),
-    "bench": ("service.commands.bench", "benchmarks that print figures (apc bench core | fleet)"),
+    "bench": ("service.commands.bench", "benchmarks that print figures (apc bench core | fleet | bridge | site | kpi)"),
     "ctl": ("service.commands.ctl", "the operators' and engineers' console of a running service: status, events, "
             "setpoints, modes, limits, CV/MV, alarms, FTCS (apc ctl ACTION --help)"),
     "bridge": ("service.commands.bridge", "gateway to a plant's OPC UA server (apc bridge opcua --config FILE)"),

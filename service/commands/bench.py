@@ -1,8 +1,8 @@
 """`apc bench core`: per-scan compute time of the core (estimator + MPC), and how exact its move is.
 `apc bench fleet --controllers N`: N CSTH controllers in one process against N emulated plants
-through one Zenoh router, at the real period (service.commands.fleet_bench).
+through one Zenoh router, at the real period (docs/fleet.md).
 
-Two synthetic problem sizes (service.core.synthetic): CSTH-like (2×2, n 10, p 150, q 10) and
+Two synthetic problem sizes: CSTH-like (2×2, n 10, p 150, q 10) and
 SCP-like (3×3, n 12, p 40, q 10, output limits). The CSTH-like limits are tightened here
 (inputs ±1, rates 0.15 per scan, y1 ≤ 0.4) so that, as in the SCP-like case, limits are active
 in a good share of the scans. Each scan gets a new noisy measurement (model plus innovations
@@ -130,7 +130,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "estimator + MPC scan; 'fleet' = N controllers against N plants through one router, in real "
                         "time; 'bridge' = the OPC UA gateway's added latency each way (= apc bridge bench; needs "
                         "[opcua]); 'site' = the site drill: hosts killed and the network split (docs/deploy.md); "
-                        "'kpi' = the KPIs and the model-quality watch per scan (service.commands.kpi_bench)")
+                        "'kpi' = the KPIs and the model-quality watch per scan (docs/kpi.md)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     parser.add_argument("--scans", type=int, default=None, help="core: scans per size (default 3000; at least "
                         "2000); fleet: scans per controller (default 60)")

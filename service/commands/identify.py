@@ -1,7 +1,7 @@
 """`apc identify`: experiment or data file → identified model file with provenance.
 
-The orchestration (I/O, progress on stderr, the shipped-model recipes) lives here; the
-numerics are in the sibling modules. `identify_dataset` is the programmatic entry.
+Progress goes to stderr; `--regenerate-shipped` remakes the shipped models from their recipes
+(models/README.md says how each was made).
 """
 
 from __future__ import annotations

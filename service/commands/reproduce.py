@@ -1,4 +1,4 @@
-"""`apc reproduce`: the paper's studies (METHOD.md §6) run through the lock-step simulator, and REPORT.md.
+"""`apc reproduce`: the paper's studies (REPORT.md lists them) run through the lock-step simulator, and REPORT.md.
 
 Shell control problem: Tables 2–3 (controller comparison, FTCS off, one realisation), Tables 5–9
 (FTCS on CMPC, Monte Carlo: sensor-1 bias, sequential actuator-1 / sensor-2 faults, unmeasured

@@ -1,6 +1,7 @@
 """`apc serve`: the control service. One controller (with `--redundancy auto`, one of a hot-standby
 pair, docs/availability.md), or with several `--config` files or a `--fleet` file, a fleet of them in
-one process (docs/fleet.md); `--check` builds everything and opens nothing (service.commands.check)."""
+one process (docs/fleet.md); `--check` builds everything, opens nothing and reports each problem
+(exit 2 on any error)."""
 
 from __future__ import annotations
 

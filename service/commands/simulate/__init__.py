@@ -1,4 +1,4 @@
-"""Lock-step closed-loop simulation, the performance measures of METHOD.md §5, and Monte Carlo studies.
+"""Lock-step closed-loop simulation, the paper's performance measures (docs/simulate.md), and Monte Carlo studies.
 
 `apc simulate` runs a scenario's plant and the same controller and FTCS the service runs, stepped in
 lock-step (no bus, no clock), so a run is a pure function of its settings and seed. Trial i of a study
