@@ -313,3 +313,19 @@ def test_the_mpc_tracking_the_targets_still_moves_by_the_exact_optimum_of_its_qp
     off = sup.core.mpc.last_solution.copy()
     off[2] += 1e-3
     assert _kkt_bound(sup.core.mpc.last_qp(), off)[1] > 1e-6 or _kkt_bound(sup.core.mpc.last_qp(), off)[0] > 1e-9
+
+
+def test_a_zone_cv_refuses_a_setpoint_while_the_layer_runs() -> None:
+    """Hostile review: set_setpoint on the zone CV was applied and did nothing. Refused (the setpoints as they
+    were) while the layer runs; with the layer off the MPC tracks setpoints again, so it is taken."""
+    from service.scan.supervisor import Supervisor
+
+    cfg = load_config(CSTH)
+    sup = Supervisor(cfg, model_io.load(cfg.model))
+    before = sup.setpoints.copy()
+    reply, _, _ = sup.handle_op(b'{"op": "set_setpoint", "signal": "temperature", "value": 11.2}')
+    assert reply["accepted"] is False and "zone CV" in reply["reason"]
+    assert np.array_equal(sup.setpoints, before)
+    assert sup.handle_op(b'{"op": "set_setpoint", "signal": "level", "value": 12.1}')[0]["accepted"]
+    assert sup.handle_op(b'{"op": "set_optimizer", "enabled": false}', "engineer")[0]["accepted"]
+    assert sup.handle_op(b'{"op": "set_setpoint", "signal": "temperature", "value": 11.2}')[0]["accepted"]

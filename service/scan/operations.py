@@ -36,6 +36,10 @@ if TYPE_CHECKING:
 Reply = tuple[dict[str, Any], list[Any], bool]
 
 
+
+# How far ahead a setpoint change may be scheduled (plant seconds).
+MAX_SCHEDULE_AHEAD_S = 30 * 86400.0
+
 class Operations:
     """The operator requests of one supervisor (its state is theirs to change, between scans)."""
 
@@ -68,6 +72,11 @@ class Operations:
     def set_setpoint(self, req: SetSetpoint, role: Role, t_s: float, scan: int) -> tuple[str, list[Any]]:
         sup = self.sup
         i = _index(req.signal, sup.outputs, "signal", "a controlled output")
+        econ = sup.core.economics
+        if econ is not None and econ.enabled and econ.zone_mask[i]:  # the layer ignores it: say so, change nothing
+            raise ValueError(f"signal: {req.signal} is a zone CV of the steady-state layer ([optimizer] zone): it "
+                             "has no setpoint while the layer runs; move its limits (apc ctl limits), or switch "
+                             "the layer off first")
         # Within the measurement range, the limits it ramps to and what the role may set (its bounds).
         role_low, role_high = sup.limits.role_bounds(i, role)
         lo = max(sup.ranges[req.signal][0], sup.limits.target_low[i], role_low)
@@ -80,6 +89,8 @@ class Operations:
             return f"setpoint {req.signal} = {req.value}", []
         if req.at_t_s is not None and req.at_t_s < t_s:
             raise ValueError(f"at_t_s: {req.at_t_s} is before the plant time now ({t_s:g} s)")
+        if req.at_t_s is not None and req.at_t_s > t_s + MAX_SCHEDULE_AHEAD_S:  # a typo, not a plan (1e300 was taken)
+            raise ValueError(f"at_t_s: {req.at_t_s:g} is more than 30 days after the plant time now ({t_s:g} s)")
         start = t_s if req.at_t_s is None else req.at_t_s
         sup.schedule.changes[i] = SetpointChange(req.value, start, req.rate, float(sup.setpoints[i]))
         how = "in steps" if req.rate is None else f"at {req.rate:g}/s"
