@@ -63,10 +63,11 @@ def format_kpi(kpi: dict[str, Any], window: str) -> str:
 def _model_quality_line(mq: dict[str, Any]) -> str:
     where = "" if mq["evaluated_scan"] is None else f", evaluated at scan {mq['evaluated_scan']}"
     named = f": re-identify {', '.join(mq['alarmed'])}" if mq["alarmed"] else ""
-    z = "-" if mq["confidence_z"] is None else f"{mq['confidence_z']:.2f}"
+    # The rule, once the watch has its confidence (before: no z yet, the tolerance alone).
+    rule = f"|gain error| > {_pct(mq['tolerance'])}" if mq["confidence_z"] is None else \
+        f"|gain error| − {mq['confidence_z']:.2f} sd > {_pct(mq['tolerance'])}"
     return (f"model quality: {mq['state']}{named} ({mq['samples']} samples in {mq['blocks']} blocks of "
-            f"{mq['block_scans']}, {mq['excluded']} left out{where}; degraded: |gain error| − {z} sd > "
-            f"{_pct(mq['tolerance'])})")
+            f"{mq['block_scans']}, {mq['excluded']} left out{where}; degraded: {rule})")
 
 
 def show(status: dict[str, Any], window: str, as_json: bool) -> int:
