@@ -45,18 +45,31 @@ def log_files(state_dir: Path) -> list[Path]:
     return [p for p in rotated if p.name.split(".")[1].isdigit()] + ([current] if current.exists() else [])
 
 
-def read_records(state_dir: Path) -> list[dict[str, Any]]:
-    """Every complete record of the log, in id order (a torn last line is skipped)."""
+def read_records(state_dir: Path, unreadable: list[str] | None = None) -> list[dict[str, Any]]:
+    """Every complete record of the log, in id order. A line that is no record is skipped; with `unreadable`,
+    each such line but a file's torn last one (a kill mid-write) is appended to it, for the user to be told."""
     records = []
     for path in log_files(state_dir):
-        for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+        for n, line in enumerate(lines):
             try:
                 rec = json.loads(line)
             except ValueError:
-                continue
+                rec = None
             if isinstance(rec, dict) and isinstance(rec.get("kind"), str) and isinstance(rec.get("t_s"), int | float):
                 records.append(rec)
+            elif unreadable is not None and n < len(lines) - 1 and line.strip():
+                unreadable.append(f"{path.name}:{n + 1}")
     return sorted(records, key=lambda r: r.get("id", 0))
+
+
+def plant_of(state_dir: Path) -> str:
+    """The plant id the state directory's retained state names, else the directory's name."""
+    try:
+        plant = json.loads((state_dir / "retained.json").read_text(encoding="utf-8")).get("plant_id")
+    except (OSError, ValueError, AttributeError):
+        plant = None
+    return plant if isinstance(plant, str) else state_dir.resolve().name
 
 
 def period(records: list[dict[str, Any]], start: str | None, end: str | None) -> tuple[float, float]:
@@ -70,7 +83,8 @@ def period(records: list[dict[str, Any]], start: str | None, end: str | None) ->
         t, relative = plant_time(text)
         return last + t if relative else t
 
-    t0, t1 = resolve(start, first), resolve(end, last)
+    # Within the log: --from=-8h on a shorter log starts at its first record (a report of negative times is none).
+    t0, t1 = max(resolve(start, first), first), min(resolve(end, last), last)
     if not t1 > t0:
         raise ValueError(f"--from {t0:.0f} s is not before --to {t1:.0f} s")
     return t0, t1
@@ -89,7 +103,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if not log_files(args.state_dir):
             raise ValueError(f"{args.state_dir}: no event log (events.jsonl) in this directory")
-        records = read_records(args.state_dir)
+        unreadable: list[str] = []
+        records = read_records(args.state_dir, unreadable)
+        if unreadable:
+            print(f"apc report: {len(unreadable)} lines of the event log are no record and are left out (first: "
+                  f"{unreadable[0]})", file=sys.stderr)
         if not records:
             raise ValueError(f"{args.state_dir}/events.jsonl: no records")
         t0, t1 = period(records, args.start, args.end)
@@ -100,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     if not chosen:
         print(f"apc report: no records between {t0:.0f} s and {t1:.0f} s", file=sys.stderr)
         return 2
-    title = args.title or f"Shift report: {args.state_dir.resolve().name}, plant time {t0:.0f}–{t1:.0f} s"
+    title = args.title or f"Shift report: {plant_of(args.state_dir)}, plant time {t0:.0f}–{t1:.0f} s"
     try:
         args.out.write_text(build(chosen, t0, t1, title), encoding="utf-8")
     except OSError as err:
