@@ -75,8 +75,8 @@ def test_every_alarm_source_is_complete(name: str) -> None:
         assert s.clean_scans_field and s.clean_of
     if s.returns_after == "mode_left":
         assert s.mode_left in ("auto", "manual", "fallback")
-    ids = alarm_ids({"location": ["sensor:x"], "bounded_location": ["sensor:x"], "variable": ["x"],
-                     "constraint": ["x:low"]})
+    ids = alarm_ids({"location": ["sensor:x"], "bounded_location": ["sensor:x"], "variable": ["x"], "mv": ["x"],
+                     "disturbance": ["x"], "constraint": ["x:low"]})
     mine = [a for a in ids if source_of(a) is s]
     assert len(mine) == 1 and (s.subject is None) == (":" not in mine[0])
 
@@ -125,3 +125,16 @@ def test_the_console_bounds_a_cost_as_the_layer_does() -> None:
             assert ok, cost
         except ValueError:
             assert not ok, cost
+
+
+def test_an_alarm_is_listed_only_for_the_variables_it_can_name() -> None:
+    """Hostile review: the built-in controller listed readback_mismatch:level (a CV), feedforward_held:steam_valve
+    (an MV) and variable_taken_out:hot_water_flow (a measured disturbance): alarms that can never fire."""
+    from apc_common import model as model_io
+    from service.config import ServiceConfig
+    from service.scan.supervisor import Supervisor
+
+    cfg = ServiceConfig.builtin_csth()
+    ids = {a["alarm"] for a in Supervisor(cfg, model_io.load(cfg.model)).alarms.status()}
+    assert {"readback_mismatch:steam_valve", "feedforward_held:hot_water_flow", "variable_taken_out:level"} <= ids
+    assert not ids & {"readback_mismatch:level", "feedforward_held:steam_valve", "variable_taken_out:hot_water_flow"}

@@ -18,7 +18,8 @@ from service.config.sections import AlarmsConfig
 
 # An event → (the alarm's subject or None, the text), or None: this event does not concern the source.
 Match = Callable[[Any], tuple[str | None, str] | None]
-Subject = Literal["location", "bounded_location", "variable", "constraint"]
+# variable: a CV or an MV; mv: an MV; disturbance: a measured disturbance (feedforward)
+Subject = Literal["location", "bounded_location", "variable", "mv", "disturbance", "constraint"]
 
 
 @dataclass(frozen=True)
@@ -129,14 +130,14 @@ SOURCES: dict[str, AlarmSource] = {s.name: s for s in (
         raised_by={"feedforward_held": lambda ev: (ev.variable, f"{ev.variable} held at {ev.held:.4g}: {ev.reason}")},
         returned_by={"feedforward_resumed": lambda ev: (ev.variable, f"{ev.variable} read again after "
                                                                      f"{ev.healthy_scans} good readings")},
-        subject="variable"),
+        subject="disturbance"),
     AlarmSource(
         "readback_mismatch", 2, "the plant no longer takes that MV from the controller (the DCS took it back): "
         "it is held out of service; act soon", "{subject}'s read-back departs from its command",
         raised_by={"readback_mismatch": lambda ev: (ev.variable, f"{ev.variable} read back {ev.readback:.4g} "
                                                                  f"against the command {ev.command:.4g} for "
                                                                  f"{ev.scans} scans: out of service, held")},
-        returned_by={"op_applied": _put_back}, subject="variable"),
+        returned_by={"op_applied": _put_back}, subject="mv"),
     AlarmSource(
         "estimator_diverged", 1, "the divergence guard replaced the controller or holds the command: act now",
         "divergence guard: the controller's innovations far above their covariance",

@@ -92,8 +92,9 @@ class Supervisor:
         locations = [*ftcs.compensation, *ftcs.innovation_offset] if ftcs is not None else []
         bounded = list(ftcs.config.compensation_bounds) if ftcs is not None else []
         self.alarms = AlarmBook(config.alarms, alarm_ids({"location": locations, "bounded_location": bounded,
-                                                           "variable": [*self.outputs, *self.inputs,
-                                                                        *model.disturbance_names],
+                                                           "variable": [*self.outputs, *self.inputs],
+                                                           "mv": list(self.inputs),
+                                                           "disturbance": list(model.disturbance_names),
                                                            "constraint": self.core.ranked_constraints()}))
         # Watchdog events the host reports from its clock thread while a scan holds the lock
         # (deque: append and popleft are atomic); the alarm book takes them at the end of a scan.
