@@ -29,6 +29,20 @@ from apc_common.zenoh_settings import ZenohSettings
 Publisher = zenoh.Publisher
 
 
+def _plain(err: Exception) -> str:
+    """Zenoh's error text without its Rust source locations (" at /root/.cargo/…rs:86.") and wrappers."""
+    text = re.sub(r" at /\S+\.rs:\d+\.?", "", str(err))
+    found = re.search(r'msg: "([^"]*)"', text)
+    return found.group(1) if found else text
+
+
+def _where(settings: ZenohSettings) -> str:
+    """The endpoints a session was asked for, for an error that must say which."""
+    parts = [f"mode {settings.mode}"] + [f"connect {e}" for e in settings.connect] + \
+        [f"listen {e}" for e in settings.listen]
+    return ", ".join(parts)
+
+
 class BusError(RuntimeError):
     """The session could not be opened (bad configuration, endpoint in use, ...)."""
 
@@ -217,10 +231,12 @@ class Bus(Scope):
     """One Zenoh session and what was declared on it; `close()` undeclares everything and closes it."""
 
     def __init__(self, settings: ZenohSettings) -> None:
+        if settings.config_file is not None and not Path(settings.config_file).is_file():
+            raise BusError(f"--zenoh-config / [zenoh] config_file: {settings.config_file}: no such file")
         try:
             session = zenoh.open(settings.to_config())
         except zenoh.ZError as err:
-            raise BusError(f"cannot open the zenoh session: {err}") from None
+            raise BusError(f"cannot open the zenoh session ({_where(settings)}): {_plain(err)}") from None
         super().__init__(session)
         self.settings = settings
 
