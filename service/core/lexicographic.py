@@ -40,7 +40,7 @@ _OPTIMAL = (1, 2)
 _SETTINGS = {"primal_tol": PRIMAL_TOL, "iter_limit": 2000, "eps_prox": 1.0, "eta_prox": 1e-10}
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass's __init__ costs twice as much
 class RankedProblem:
     """One scan's vectors. r rows (CVs) and m inputs; ±inf: no limit; nan setpoint: none (a zone CV, or a CV
     out of the controller); `ranks[i, kind]` is read only where that constraint exists."""
@@ -194,7 +194,7 @@ class LexicographicSolver:
     def _solution(self, p: RankedProblem, relaxed: np.ndarray, out: tuple[np.ndarray, np.ndarray],
                   qps: int) -> RankedSolution:
         x, lam = out
-        u = np.clip(x, p.u_low, p.u_high)  # removes the solver's tolerance only
+        u = np.minimum(np.maximum(x, p.u_low), p.u_high)  # removes the solver's tolerance only (np.clip: 3× slower)
         return RankedSolution(u, self.g @ u + p.offset, relaxed, lam[self.m:], lam[: self.m], qps, True)
 
 

@@ -244,8 +244,7 @@ class EconomicLayer:
         pub = self.published
         # Held while the optimum moves less than the deadband and the held target stays within the MV limits.
         self.deadband_held = pub is not None and bool(
-            np.all(np.abs(sol.u - pub) <= self._band) and np.all(pub >= u_low - self._tol)
-            and np.all(pub <= u_high + self._tol))
+            ((np.abs(sol.u - pub) <= self._band) & (pub >= u_low - self._tol) & (pub <= u_high + self._tol)).all())
         if not self.deadband_held:
             self.published = sol.u.copy()
         return self.published, sol.y
@@ -253,8 +252,9 @@ class EconomicLayer:
     def relaxation_events(self, t_s: float, scan: int, end_all: bool = False) -> list[Any]:
         """The relaxations that started or ended with the last step (`end_all`: every one in force ends: the
         layer was switched off)."""
-        if not self._relaxations and (self.last is None or not self.last.relaxed.any()):
-            return []  # nothing given up, before or now: the usual scan
+        # Nothing given up, before or now: the usual scan (one QP solved means every constraint held).
+        if not self._relaxations and (self.last is None or self.last.qps == 1 or not self.last.relaxed.any()):
+            return []
         events: list[Any] = []
         amounts = {} if end_all or self.last is None else {
             f"{self.outputs[i]}:{KINDS[k]}": float(self.last.relaxed[i, k])
