@@ -30,6 +30,11 @@ def test_the_demo_stops_the_service_before_the_plant_and_reports_progress(tmp_pa
                                                          "the plant"), done.stdout
     assert "fault isolated at sensor:temperature" in done.stdout  # the service's own console line
     kinds = [e["kind"] for e in read_all(out / "state")]
-    assert "fault_isolated" in kinds and "fallback_entered" not in kinds
+    assert "fault_isolated" in kinds
+    # What the demo guarantees is its end: never in fallback (it used to end there, the plant gone first). A
+    # late sample on a busy machine may send it to fallback and back mid-run (docs/reliability.md, "HIL tests
+    # on a loaded machine"; seen once under the stress-suite): each such entry has its return.
+    fallbacks = [k for k in kinds if k in ("fallback_entered", "fallback_left")]
+    assert not fallbacks or fallbacks[-1] == "fallback_left", fallbacks
     retained = json.loads((out / "state" / "retained.json").read_text())
     assert retained["mode"] == "auto" and retained["last_t_s"] >= 299.0

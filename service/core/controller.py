@@ -190,18 +190,15 @@ class ControlCore(Guarding, SteadyStateTargets, KnownInputs):
         `input_in_force`: a sample caught up behind a newer one in the same scan: the plant held this
         input after it (the command published while the core waited), so the core steps with it, plans
         nothing and does not guard; only the newest sample's move is published.
-        `known`: measured disturbances, setpoint trajectory, forecast (`Known`). `propose`: the move is only
-        proposed (commissioning: the plant keeps its own inputs), so the guard does not judge it."""
+        `known`: measured disturbances, setpoint trajectory, forecast. `propose`: the move is only proposed
+        (commissioning), so the guard does not judge it."""
         model = self.model
         self.scans += 1
         if applied_u is not None:
             self._take_applied(np.asarray(applied_u, dtype=float) - model.u0)
         y = np.asarray(y, dtype=float)
-        y_dev = y - model.y0
-        events: list[Any] = []
-        known = known or Known()
-        good_v = self._good_readings(known.disturbances)
-        missing_y = has_nan(y)
+        y_dev, events, known = y - model.y0, [], known or Known()
+        good_v, missing_y = self._good_readings(known.disturbances), has_nan(y)
         held_v = good_v.size > 0 and not good_v.all()  # a measured disturbance without a good reading
         step, yc = self._compensate(y_dev, t_s, events, missing_y or held_v)  # 1–2.
         tracked = self._stepped
@@ -229,8 +226,7 @@ class ControlCore(Guarding, SteadyStateTargets, KnownInputs):
         score = None
         if guarded and self.guard is not None:  # 6. guard
             score, diverged = self._guard(t_s)
-            if diverged is not None:
-                events.append(diverged)
+            events += [diverged] if diverged is not None else []
         u = u_dev + model.u0
         return ScanResult(
             u=u, u_true=u if bu is None else u_true_dev + model.u0,
