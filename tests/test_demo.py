@@ -4,7 +4,6 @@ silent for 80 s)."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from service.runtime.eventlog import read_all
+from service.runtime.retain import RetainedStore
 
 pytestmark = pytest.mark.hil
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,5 +36,5 @@ def test_the_demo_stops_the_service_before_the_plant_and_reports_progress(tmp_pa
     # on a loaded machine"; seen once under the stress-suite): each such entry has its return.
     fallbacks = [k for k in kinds if k in ("fallback_entered", "fallback_left")]
     assert not fallbacks or fallbacks[-1] == "fallback_left", fallbacks
-    retained = json.loads((out / "state" / "retained.json").read_text())
+    retained = RetainedStore(out / "state").load()  # as a restart reads it: the scan slot, else retained.json
     assert retained["mode"] == "auto" and retained["last_t_s"] >= 299.0
