@@ -124,11 +124,16 @@ def test_a_measured_disturbance_moves_the_mpc_as_a_pinned_input_does():
     rng = np.random.default_rng(5)
     for k in range(40):
         y, v = rng.normal(scale=0.3, size=2), 0.5 + rng.normal(scale=0.5)
-        pinned.set_limits(np.array([-2.0, -2.0, v]), np.array([2.0, 2.0, v]), np.full(2, -np.inf),
-                          np.full(2, np.inf))
-        a = core.scan(y, np.zeros(2), float(k), known=Known(disturbances=np.array([v]))).u
-        b = pinned.scan(y, np.zeros(2), float(k)).u[:2]
-        np.testing.assert_allclose(a, b, atol=1e-6)
+        _scan_both(core, pinned, y, v, k)
+
+
+def _scan_both(core: ControlCore, pinned: ControlCore, y: np.ndarray, v: float, k: int) -> None:
+    """One scan of the core reading v and of the model with v as an input pinned at v by its bounds: the same
+    moves."""
+    pinned.set_limits(np.array([-2.0, -2.0, v]), np.array([2.0, 2.0, v]), np.full(2, -np.inf), np.full(2, np.inf))
+    a = core.scan(y, np.zeros(2), float(k), known=Known(disturbances=np.array([v]))).u
+    b = pinned.scan(y, np.zeros(2), float(k)).u[:2]
+    np.testing.assert_allclose(a, b, atol=1e-6)
 
 
 def test_the_economic_layer_on_a_measured_disturbance_is_the_layer_on_a_pinned_input():
@@ -148,11 +153,7 @@ def test_the_economic_layer_on_a_measured_disturbance_is_the_layer_on_a_pinned_i
     bound_hit = False
     for k in range(30):
         y, v = rng.normal(scale=0.3, size=2), 0.5 + rng.normal(scale=0.5)
-        pinned.set_limits(np.array([-2.0, -2.0, v]), np.array([2.0, 2.0, v]), np.full(2, -np.inf),
-                          np.full(2, np.inf))
-        a = core.scan(y, np.zeros(2), float(k), known=Known(disturbances=np.array([v]))).u
-        b = pinned.scan(y, np.zeros(2), float(k)).u[:2]
-        np.testing.assert_allclose(a, b, atol=1e-6)
+        _scan_both(core, pinned, y, v, k)
         ta, tb = core.optimizer_status()["targets"], pinned.optimizer_status()["targets"]
         assert tb["v"] == pytest.approx(v, abs=1e-9)
         for name in ("u1", "u2", "y1", "y2"):
